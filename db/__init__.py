@@ -1,0 +1,1 @@
+"""The exemplar map: a FAISS index plus SQLite metadata."""

@@ -1,0 +1,1 @@
+"""Place-recognition methods (O-CNN and baselines) and their learning."""
