@@ -1,0 +1,299 @@
+"""Pair-aware batch sampling and the O-CNN training loop.
+
+Batch composition decides what the loss learns (DESIGN.md, "What a probe found"): a batch
+holds several rooms, several places a room and several samples a place, so that every
+positive pair has pseudo-negatives in its own room and negatives in the others.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from models.losses import continuous_lifted_loss, lifted_structured_loss
+from models.ocnn import OCNN
+
+
+@dataclass
+class TrainingSet:
+    """Training panoramas in memory with their labels (see `load_training_set`)."""
+
+    images: np.ndarray  # (N, H, W, 3) uint8
+    rooms: np.ndarray  # (N,) int room class over the whole set (scene and room)
+    places: np.ndarray  # (N,) int place id, unique over the whole set
+    positions: np.ndarray  # (N, 2) float32 metres
+    yaws: np.ndarray  # (N,) float32 degrees
+    fingerprint: str = ""
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+
+def load_training_set(directory: Path, size: tuple[int, int]) -> TrainingSet:
+    """Read a world training set (images + poses.csv with a ``place`` column) at ``size``."""
+    directory = Path(directory)
+    poses = directory / "poses.csv"
+    with poses.open(newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    if not rows or "place" not in rows[0]:
+        raise ValueError(f"{poses}: no rows, or no 'place' column (not a training set)")
+    room_ids: dict[tuple[str, str], int] = {}
+    place_ids: dict[tuple[str, str], int] = {}
+    height, width = size
+    images = np.empty((len(rows), height, width, 3), np.uint8)
+    for i, row in enumerate(rows):
+        image = cv2.imread(str(directory / row["name"]), cv2.IMREAD_COLOR)
+        if image is None:
+            raise ValueError(f"{directory / row['name']}: cannot read image")
+        if image.shape[:2] != (height, width):
+            image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
+        images[i] = image[..., ::-1]
+        room_ids.setdefault((row["scene"], row["room"]), len(room_ids))
+        place_ids.setdefault((row["scene"], row["place"]), len(place_ids))
+    return TrainingSet(
+        images=images,
+        rooms=np.asarray([room_ids[(r["scene"], r["room"])] for r in rows], np.int64),
+        places=np.asarray([place_ids[(r["scene"], r["place"])] for r in rows], np.int64),
+        positions=np.asarray([[float(r["x"]), float(r["y"])] for r in rows], np.float32),
+        yaws=np.asarray([float(r["yaw_deg"]) for r in rows], np.float32),
+        fingerprint=hashlib.sha256(poses.read_bytes()).hexdigest()[:16],
+    )
+
+
+@dataclass
+class BatchSampler:
+    """Draws ``rooms x places x samples`` indices: e.g. 4 rooms, 4 places, 2 samples = 32."""
+
+    data: TrainingSet
+    rooms_per_batch: int = 4
+    places_per_room: int = 4
+    samples_per_place: int = 2
+    seed: int = 0
+    _by_room: dict[int, dict[int, np.ndarray]] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.rng = np.random.default_rng(self.seed)
+        self._by_room = {}
+        for index, (room, place) in enumerate(zip(self.data.rooms, self.data.places)):
+            self._by_room.setdefault(int(room), {}).setdefault(int(place), []).append(index)
+        self._by_room = {
+            room: {p: np.asarray(ix) for p, ix in places.items()}
+            for room, places in self._by_room.items()
+            if len(places) >= 2
+        }
+        if len(self._by_room) < 2:
+            raise ValueError("training needs at least two rooms with two places each")
+
+    @property
+    def batch_size(self) -> int:
+        return self.rooms_per_batch * self.places_per_room * self.samples_per_place
+
+    def sample(self) -> np.ndarray:
+        rooms = list(self._by_room)
+        chosen = self.rng.choice(rooms, size=min(self.rooms_per_batch, len(rooms)), replace=False)
+        batch = []
+        for room in chosen:
+            places = list(self._by_room[room])
+            count = min(self.places_per_room, len(places))
+            for place in self.rng.choice(places, size=count, replace=False):
+                members = self._by_room[room][place]
+                take = self.rng.choice(
+                    members,
+                    size=self.samples_per_place,
+                    replace=len(members) < self.samples_per_place,
+                )
+                batch.extend(int(i) for i in take)
+        return np.asarray(batch)
+
+
+def augment_rolls(
+    images: np.ndarray, yaws: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Turn each panorama by a random whole number of columns, updating its yaw label.
+
+    A turned camera at the same place is a free, exact new sample (CONVENTIONS.md).
+    """
+    width = images.shape[2]
+    shifts = rng.integers(0, width, size=len(images))
+    rolled = np.stack([np.roll(img, -int(s), axis=1) for img, s in zip(images, shifts)])
+    return rolled, (yaws + shifts * 360.0 / width) % 360.0
+
+
+def to_tensor(images: np.ndarray) -> torch.Tensor:
+    """uint8 (N, H, W, 3) -> float (N, 3, H, W) in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def batch_loss(model: OCNN, batch: dict[str, torch.Tensor], positive_radius: float) -> torch.Tensor:
+    """The variant's loss on one batch of images and labels."""
+    z = model(batch["images"])
+    if model.switches.loss == "lifted":
+        return lifted_structured_loss(z, batch["rooms"], roll=model.switches.roll)
+    return continuous_lifted_loss(
+        z,
+        batch["rooms"],
+        batch["positions"],
+        batch["yaws"],
+        roll=model.switches.roll,
+        positive_radius=positive_radius,
+    )
+
+
+@dataclass
+class TrainConfig:
+    iterations: int = 3000
+    lr: float = 3e-4
+    weight_decay: float = 1e-4
+    rooms_per_batch: int = 4
+    places_per_room: int = 4
+    samples_per_place: int = 2
+    positive_radius: float = 1.0
+    seed: int = 0
+    checkpoint_every_s: float = 180.0
+
+
+def train(
+    model: OCNN,
+    data: TrainingSet,
+    config: TrainConfig,
+    state_path: Path,
+    log_path: Path,
+    on_step: Callable[[int, float], None] | None = None,
+) -> dict:
+    """Train ``model`` in place; resumable from ``state_path``; one JSON line a step in ``log_path``.
+
+    Returns a summary: iterations, final loss (mean of the last 50 steps), seconds.
+    """
+    torch.manual_seed(config.seed)
+    sampler = BatchSampler(
+        data,
+        config.rooms_per_batch,
+        config.places_per_room,
+        config.samples_per_place,
+        seed=config.seed,
+    )
+    optimizer = torch.optim.AdamW(
+        model.parameters(), lr=config.lr, weight_decay=config.weight_decay
+    )
+    scheduler = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=config.lr, total_steps=config.iterations, pct_start=0.05
+    )
+    start, elapsed, recent = 0, 0.0, []
+    if state_path.exists():
+        state = torch.load(state_path, weights_only=True)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        sampler.rng.bit_generator.state = json.loads(state["rng"])
+        start, elapsed = int(state["step"]), float(state["elapsed"])
+        recent = [float(v) for v in state["recent"]]
+    aug_rng = np.random.default_rng(config.seed + 1 + start)
+    model.train()
+    last_save = time.monotonic()
+    began = time.monotonic() - elapsed
+    with log_path.open("a") as log:
+        for step in range(start, config.iterations):
+            index = sampler.sample()
+            images, yaws = augment_rolls(data.images[index], data.yaws[index], aug_rng)
+            batch = {
+                "images": to_tensor(images),
+                "rooms": torch.from_numpy(data.rooms[index]),
+                "positions": torch.from_numpy(data.positions[index]),
+                "yaws": torch.from_numpy(yaws.astype(np.float32)),
+            }
+            loss = batch_loss(model, batch, config.positive_radius)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            scheduler.step()
+            value = float(loss.detach())
+            recent = (recent + [value])[-50:]
+            log.write(
+                json.dumps(
+                    {
+                        "step": step + 1,
+                        "loss": round(value, 6),
+                        "lr": scheduler.get_last_lr()[0],
+                        "seconds": round(time.monotonic() - began, 2),
+                    }
+                )
+                + "\n"
+            )
+            if on_step is not None:
+                on_step(step + 1, value)
+            done = step + 1 == config.iterations
+            if done or time.monotonic() - last_save > config.checkpoint_every_s:
+                log.flush()
+                _save_state(state_path, model, optimizer, scheduler, sampler, step + 1,
+                            time.monotonic() - began, recent)
+                last_save = time.monotonic()
+    model.eval()
+    return {
+        "iterations": config.iterations,
+        "final_loss": float(np.mean(recent)) if recent else float("nan"),
+        "seconds": round(time.monotonic() - began, 1),
+    }
+
+
+def _save_state(path, model, optimizer, scheduler, sampler, step, elapsed, recent) -> None:
+    state = {
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "rng": json.dumps(sampler.rng.bit_generator.state),
+        "step": step,
+        "elapsed": elapsed,
+        "recent": recent,
+    }
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+@torch.no_grad()
+def embed(model: OCNN, images: np.ndarray, batch_size: int = 64) -> np.ndarray:
+    """Descriptors (N, w, d) float32 for uint8 panoramas already at the model's input size."""
+    model.eval()
+    out = [model(to_tensor(images[i : i + batch_size])).numpy() for i in range(0, len(images),
+                                                                             batch_size)]
+    return np.concatenate(out).astype(np.float32)
+
+
+def fit_distance_calibration(
+    descriptors: np.ndarray,
+    rooms: np.ndarray,
+    positions: np.ndarray,
+    roll: bool,
+    bins: int = 24,
+) -> dict[str, list[float]]:
+    """A monotone map from feature distance to metres, fitted on same-room pairs.
+
+    Pairs are binned by feature distance; each bin's median metric distance is a knot, made
+    non-decreasing; `np.interp` over the knots gives the estimate.
+    """
+    from models.ocnn import roll_distances
+
+    z = torch.from_numpy(descriptors)
+    dist = roll_distances(z, z)
+    feature = (dist.min(dim=2).values if roll else dist[..., 0]).numpy()
+    metres = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=-1)
+    same = (rooms[:, None] == rooms[None, :]) & ~np.eye(len(rooms), dtype=bool)
+    f, m = feature[same], metres[same]
+    edges = np.quantile(f, np.linspace(0, 1, bins + 1))
+    knots_f, knots_m = [], []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        inside = (f >= lo) & (f <= hi)
+        if inside.any():
+            knots_f.append(float(np.median(f[inside])))
+            knots_m.append(float(np.median(m[inside])))
+    knots_m = np.maximum.accumulate(np.asarray(knots_m)).tolist()
+    return {"feature": knots_f, "metres": knots_m}
