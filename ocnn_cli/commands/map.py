@@ -1,0 +1,112 @@
+"""`ocnn map ...`: build, inspect and edit an exemplar map."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from db.store import MapStore
+from ocnn_cli.commands.common import fail, progress_bar, stderr, user_errors
+from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+from ocnn_cli.localize import default_map_path
+from ocnn_cli.mapping import build_map
+
+app = typer.Typer(help="The exemplar map: build, info, list, remove, verify.", no_args_is_help=True)
+console = Console(highlight=False)
+
+MapOption = typer.Option(None, "--map", help="Map directory [default: $OCNN_MAP or ./ocnn-map].")
+SKIPPED_EXIT = 3
+
+
+@app.command()
+def build(
+    directory: Path = typer.Argument(..., help="Folder of equirectangular JPEG/PNG panoramas."),
+    map_path: Path | None = MapOption,
+    model: str = typer.Option(DEFAULT_MODEL, help="Shipped model name or checkpoint path."),
+    poses: Path | None = typer.Option(None, help="poses.csv [default: DIR/poses.csv if present]."),
+    index: str = typer.Option("flat", help="flat (exact) or ivf (approximate, for 100k+)."),
+    rebuild: bool = typer.Option(False, "--rebuild", help="Start the map over."),
+    force: bool = typer.Option(False, "--force", help="Accept panoramas that are not 2:1."),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Embed every panorama in DIR into the map; a rerun adds only new images.
+
+    Exit status 3 when some files were skipped (each is listed with its reason).
+    """
+    if index not in ("flat", "ivf"):
+        fail(f"--index {index!r}: choose flat or ivf")
+    map_path = map_path or default_map_path()
+    with user_errors():
+        embedder = load_embedder(model)
+        with progress_bar("embedding", 0, quiet) as update:
+            report = build_map(directory, map_path, embedder, poses, index, rebuild, force, update)
+    for path, reason in report.skipped:
+        stderr.print(f"skipped: {path}: {reason}", markup=False)
+    if not quiet:
+        console.print(
+            f"{map_path}: added {len(report.added)}, already there {len(report.already)}, "
+            f"skipped {len(report.skipped)} of {report.total} files"
+        )
+    if report.skipped:
+        raise typer.Exit(SKIPPED_EXIT)
+
+
+@app.command()
+def info(map_path: Path | None = MapOption, as_json: bool = typer.Option(False, "--json")) -> None:
+    """What the map holds and which model built it."""
+    with user_errors(), MapStore.open(map_path or default_map_path()) as store:
+        details = store.info()
+    if as_json:
+        typer.echo(json.dumps(details, default=str))
+        return
+    table = Table(show_header=False, box=None)
+    for key, value in details.items():
+        table.add_row(str(key), str(value))
+    console.print(table)
+
+
+@app.command("list")
+def list_(map_path: Path | None = MapOption, as_json: bool = typer.Option(False, "--json")) -> None:
+    """Every exemplar: name, scene, room, position, yaw."""
+    with user_errors(), MapStore.open(map_path or default_map_path()) as store:
+        rows = store.list()
+    if as_json:
+        for row in rows:
+            typer.echo(json.dumps(row, default=str))
+        return
+    table = Table("id", "name", "scene", "room", "x", "y", "yaw")
+    for row in rows:
+        table.add_row(
+            str(row["id"]), row["name"], row.get("scene") or "", row.get("room") or "",
+            _num(row.get("x")), _num(row.get("y")), _num(row.get("yaw_deg")),
+        )
+    console.print(table)
+
+
+@app.command()
+def remove(names: list[str], map_path: Path | None = MapOption) -> None:
+    """Remove exemplars by name."""
+    with user_errors(), MapStore.open(map_path or default_map_path(), writable=True) as store:
+        removed = store.remove(names)
+    console.print(f"removed {removed} exemplar(s)")
+
+
+@app.command()
+def verify(map_path: Path | None = MapOption) -> None:
+    """Check the index and the database against each other; exit 1 on any problem."""
+    path = map_path or default_map_path()
+    with user_errors(), MapStore.open(path) as store:
+        problems = store.verify()
+    for problem in problems:
+        stderr.print(f"problem: {problem}", markup=False)
+    if problems:
+        raise typer.Exit(1)
+    console.print(f"{path}: ok")
+
+
+def _num(value) -> str:
+    return "" if value is None else f"{value:.2f}"

@@ -1,0 +1,61 @@
+"""`ocnn query`: where was this panorama taken?"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from ocnn_cli.commands.common import stderr, user_errors
+from ocnn_cli.localize import Answer, default_map_path, localize_files
+from ocnn_cli.panorama import PanoramaError
+
+console = Console(highlight=False)
+
+
+def query(
+    images: list[Path] = typer.Argument(..., help="Panoramas, or folders of them."),
+    map_path: Path | None = typer.Option(
+        None, "--map", help="Map directory [default: $OCNN_MAP or ./ocnn-map]."
+    ),
+    top_k: int = typer.Option(5, "--top-k", min=1, help="How many exemplars to list."),
+    as_json: bool = typer.Option(False, "--json", help="One JSON object a query (NDJSON)."),
+    force: bool = typer.Option(False, "--force", help="Accept panoramas that are not 2:1."),
+) -> None:
+    """The closest exemplar, feature distance, metres and relative rotation of each image."""
+    failed = 0
+    with user_errors():
+        for result in localize_files(images, map_path or default_map_path(), top_k, force):
+            if isinstance(result, PanoramaError):
+                failed += 1
+                stderr.print(f"error: {result}", markup=False)
+            elif as_json:
+                typer.echo(json.dumps(result.to_dict()))
+            else:
+                console.print(_table(result))
+    if failed:
+        raise typer.Exit(2)
+
+
+def _fmt(value: float | None, digits: int = 2, unit: str = "") -> str:
+    return "?" if value is None else f"{value:.{digits}f}{unit}"
+
+
+def _table(answer: Answer) -> Table:
+    best = answer.best
+    title = (
+        f"{answer.query} -> {best.name}  (room {best.room or '?'}, "
+        f"feature distance {best.feature_distance:.3f}, ~{_fmt(answer.metres)} m, "
+        f"turn {_fmt(best.rotation_deg, 1, ' deg')})"
+    )
+    table = Table("rank", "exemplar", "room", "x", "y", "feature dist", "rotation", title=title,
+                  title_justify="left")
+    for rank, match in enumerate(answer.top, start=1):
+        table.add_row(
+            str(rank), match.name, match.room or "", _fmt(match.x), _fmt(match.y),
+            f"{match.feature_distance:.3f}", _fmt(match.rotation_deg, 1),
+        )
+    return table

@@ -1,0 +1,118 @@
+"""Embedders: anything that turns panoramas into roll-able (w, d) descriptors.
+
+The map and the query path only see this interface, so the O-CNN checkpoints and the
+``pixels`` floor baseline share one code path for search and rotation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from models.zoo import LoadedModel, load_model
+from ocnn_cli.panorama import resize
+
+DEFAULT_MODEL = "ocnn-clcr"
+
+
+@dataclass
+class Embedder:
+    """Base: ``embed`` maps uint8 panoramas to L2-normalised (N, w, d) float32 descriptors."""
+
+    name: str
+    sha256: str
+    w: int
+    d: int
+    roll: bool
+    input_size: tuple[int, int]
+    calibration: dict[str, list[float]] | None = None
+    meta: dict = field(default_factory=dict)
+    source: str = ""  # what `load_embedder` was given: a name, or a resolved path
+
+    @property
+    def dim(self) -> int:
+        return self.w * self.d
+
+    def embed(self, images: list[np.ndarray] | np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def metres(self, feature_distance: float) -> float | None:
+        """Estimated metres for a feature distance, from the checkpoint's calibration."""
+        if not self.calibration:
+            return None
+        return float(
+            np.interp(feature_distance, self.calibration["feature"], self.calibration["metres"])
+        )
+
+
+@dataclass
+class ModelEmbedder(Embedder):
+    """An O-CNN checkpoint: resize to its input size, then one batched forward pass."""
+
+    loaded: LoadedModel | None = None
+    batch_size: int = 32
+
+    def prepare(self, images: list[np.ndarray] | np.ndarray) -> torch.Tensor:
+        batch = np.stack([resize(image, self.input_size) for image in images])
+        return torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)
+
+    @torch.inference_mode()
+    def forward(self, batch: torch.Tensor) -> np.ndarray:
+        return self.loaded.model(batch).numpy().astype(np.float32)
+
+    def embed(self, images: list[np.ndarray] | np.ndarray) -> np.ndarray:
+        out = [
+            self.forward(self.prepare(images[i : i + self.batch_size]))
+            for i in range(0, len(images), self.batch_size)
+        ]
+        return np.concatenate(out) if out else np.zeros((0, self.w, self.d), np.float32)
+
+
+@dataclass
+class PixelEmbedder(Embedder):
+    """The ``pixels`` floor: grey thumbnails, zero-mean and unit-norm, one column a bin."""
+
+    def embed(self, images: list[np.ndarray] | np.ndarray) -> np.ndarray:
+        out = np.empty((len(images), self.w, self.d), np.float32)
+        for i, image in enumerate(images):
+            grey = cv2.cvtColor(resize(image, self.input_size), cv2.COLOR_RGB2GRAY)
+            z = grey.astype(np.float32).T  # (columns, rows): a roll of the image rolls z
+            z -= z.mean()
+            out[i] = z / max(float(np.linalg.norm(z)), 1e-8)
+        return out
+
+
+def pixel_embedder(height: int = 16, width: int = 32) -> PixelEmbedder:
+    return PixelEmbedder(
+        name="pixels",
+        sha256=f"pixels-{height}x{width}",
+        w=width,
+        d=height,
+        roll=True,
+        input_size=(height, width),
+        source="pixels",
+    )
+
+
+def load_embedder(name: str = DEFAULT_MODEL) -> Embedder:
+    """``pixels``, a shipped model's name (``ocnn-clcr``), or a checkpoint path."""
+    if name == "pixels":
+        return pixel_embedder()
+    loaded = load_model(name)
+    card = loaded.card
+    return ModelEmbedder(
+        name=card["name"],
+        sha256=card["sha256"],
+        w=int(card["w"]),
+        d=int(card["d"]),
+        roll=bool(card["switches"]["roll"]),
+        input_size=tuple(card["input_size"]),
+        calibration=card.get("calibration"),
+        meta={"variant": card["variant"], "backbone": card["backbone"]},
+        loaded=loaded,
+        source=str(Path(name).resolve()) if Path(name).exists() else name,
+    )
