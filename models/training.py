@@ -20,7 +20,8 @@ import numpy as np
 import torch
 
 from models.losses import continuous_lifted_loss, lifted_structured_loss
-from models.ocnn import OCNN
+from models.ocnn import CPU_DEFAULT, OCNN, build_model, roll_distances
+from models.zoo import ModelCard, save_checkpoint
 
 
 @dataclass
@@ -280,8 +281,6 @@ def fit_distance_calibration(
     Pairs are binned by feature distance; each bin's median metric distance is a knot, made
     non-decreasing; `np.interp` over the knots gives the estimate.
     """
-    from models.ocnn import roll_distances
-
     z = torch.from_numpy(descriptors)
     dist = roll_distances(z, z)
     feature = (dist.min(dim=2).values if roll else dist[..., 0]).numpy()
@@ -297,3 +296,60 @@ def fit_distance_calibration(
             knots_m.append(float(np.median(m[inside])))
     knots_m = np.maximum.accumulate(np.asarray(knots_m)).tolist()
     return {"feature": knots_f, "metres": knots_m}
+
+
+CALIBRATION_SAMPLES = 800
+
+
+def train_ocnn(
+    variant: str,
+    data_dir: Path,
+    out: Path,
+    command: str,
+    config: TrainConfig,
+    backbone: str = "efficientnet-lite0",
+    input_size: tuple[int, int] | None = None,
+    d: int | None = None,
+    fp16: bool = True,
+    on_step: Callable[[int, float], None] | None = None,
+) -> ModelCard:
+    """Train a variant on a world training set, calibrate metres, save the checkpoint.
+
+    Progress and resume state live beside ``out``: ``OUT.log.jsonl`` and ``OUT.state.pt``.
+    """
+    out = Path(out).with_suffix(".safetensors")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model = build_model(
+        variant,
+        backbone=backbone,
+        input_size=input_size or CPU_DEFAULT.input_size,
+        d=d or CPU_DEFAULT.d,
+        last_stage=CPU_DEFAULT.last_stage if backbone == CPU_DEFAULT.backbone else None,
+        output_stride=CPU_DEFAULT.output_stride if backbone == CPU_DEFAULT.backbone else None,
+        pretrained=True,
+    )
+    data = load_training_set(data_dir, model.config.input_size)
+    summary = train(
+        model,
+        data,
+        config,
+        state_path=out.with_suffix(".state.pt"),
+        log_path=out.with_suffix(".log.jsonl"),
+        on_step=on_step,
+    )
+    rng = np.random.default_rng(config.seed)
+    pick = rng.choice(len(data), size=min(CALIBRATION_SAMPLES, len(data)), replace=False)
+    calibration = fit_distance_calibration(
+        embed(model, data.images[pick]), data.rooms[pick], data.positions[pick],
+        roll=model.switches.roll,
+    )
+    return save_checkpoint(
+        model,
+        out,
+        command=command,
+        data_fingerprint=data.fingerprint,
+        iterations=summary["iterations"],
+        final_loss=summary["final_loss"],
+        calibration=calibration,
+        fp16=fp16,
+    )

@@ -13,7 +13,8 @@ import cv2
 import numpy as np
 import torch
 
-from models.zoo import LoadedModel, load_model
+from models.ocnn import OCNN
+from models.zoo import load_model
 from ocnn_cli.panorama import resize
 
 DEFAULT_MODEL = "ocnn-clcr"
@@ -53,7 +54,7 @@ class Embedder:
 class ModelEmbedder(Embedder):
     """An O-CNN checkpoint: resize to its input size, then one batched forward pass."""
 
-    loaded: LoadedModel | None = None
+    model: OCNN | None = None
     batch_size: int = 32
 
     def prepare(self, images: list[np.ndarray] | np.ndarray) -> torch.Tensor:
@@ -62,7 +63,7 @@ class ModelEmbedder(Embedder):
 
     @torch.inference_mode()
     def forward(self, batch: torch.Tensor) -> np.ndarray:
-        return self.loaded.model(batch).numpy().astype(np.float32)
+        return self.model(batch).numpy().astype(np.float32)
 
     def embed(self, images: list[np.ndarray] | np.ndarray) -> np.ndarray:
         out = [
@@ -102,17 +103,17 @@ def load_embedder(name: str = DEFAULT_MODEL) -> Embedder:
     """``pixels``, a shipped model's name (``ocnn-clcr``), or a checkpoint path."""
     if name == "pixels":
         return pixel_embedder()
-    loaded = load_model(name)
-    card = loaded.card
+    model, card = load_model(name)
+    config = card.config
     return ModelEmbedder(
-        name=card["name"],
-        sha256=card["sha256"],
-        w=int(card["w"]),
-        d=int(card["d"]),
-        roll=bool(card["switches"]["roll"]),
-        input_size=tuple(card["input_size"]),
-        calibration=card.get("calibration"),
-        meta={"variant": card["variant"], "backbone": card["backbone"]},
-        loaded=loaded,
+        name=Path(name).stem,
+        sha256=card.sha256,
+        w=config.w,
+        d=config.d,
+        roll=model.switches.roll,
+        input_size=tuple(config.input_size),
+        calibration=card.calibration or None,
+        meta={"variant": config.variant, "backbone": config.backbone},
+        model=model,
         source=str(Path(name).resolve()) if Path(name).exists() else name,
     )

@@ -11,13 +11,11 @@ import shutil
 import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
 from db.store import MapStore
-from ocnn_cli import __version__
 from ocnn_cli.descriptors import Embedder
 from ocnn_cli.panorama import PanoramaError, check_equirectangular, decode_image, list_images
 from ocnn_cli.poses import Pose, read_poses
@@ -38,19 +36,17 @@ class BuildReport:
     total: int = 0
 
 
-def map_meta(embedder: Embedder, index_type: str) -> dict:
+def map_meta(embedder: Embedder) -> dict:
+    """What the map records about the model that made its descriptors."""
     return {
         "model": embedder.name,
         "model_source": embedder.source,
         "model_sha256": embedder.sha256,
         "variant": embedder.meta.get("variant", embedder.name),
-        "input_size": "x".join(str(v) for v in embedder.input_size),
+        "input_size": list(embedder.input_size),
         "w": embedder.w,
         "d": embedder.d,
-        "roll": int(embedder.roll),
-        "index_type": index_type,
-        "ocnn_version": __version__,
-        "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        "roll": embedder.roll,
     }
 
 
@@ -114,7 +110,7 @@ def _build_into(
     create: bool,
 ) -> BuildReport:
     if create:
-        store = MapStore.create(map_path, map_meta(embedder, index_type), dim=embedder.dim,
+        store = MapStore.create(map_path, map_meta(embedder), dim=embedder.dim,
                                 index_type=index_type, exist_ok=True)
     else:
         store = MapStore.open(map_path, writable=True)

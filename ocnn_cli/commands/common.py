@@ -22,6 +22,7 @@ USER_ERRORS: tuple[type[Exception], ...] = (
     BuildError,
     MapError,
     CheckpointError,
+    FileNotFoundError,
 )
 
 stderr = Console(stderr=True, highlight=False, soft_wrap=True)

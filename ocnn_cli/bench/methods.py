@@ -1,0 +1,102 @@
+"""One interface over every method the bench compares.
+
+A method gets an evaluation scene's mapping folder and localization folder (world format:
+images + poses.csv) and predicts, for each query, the mapping exemplar it believes closest.
+O-CNN variants and ``pixels`` run through the product's own map and query path
+(`build_map`, `localize_files`), so the bench measures what a user gets.
+"""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ocnn_cli.descriptors import Embedder, load_embedder
+from ocnn_cli.localize import localize_files
+from ocnn_cli.mapping import build_map
+from ocnn_cli.panorama import PanoramaError
+from ocnn_cli.poses import read_poses
+
+
+@dataclass
+class Predictions:
+    """Per query (in the order of the localization poses.csv): the predicted exemplar name,
+    and where the method has them, rotation, feature distance and metres estimate."""
+
+    exemplar: list[str]
+    rotation_deg: np.ndarray | None
+    feature_distance: np.ndarray | None
+    metres: np.ndarray | None
+    seconds_per_query: list[float]
+
+
+class Method:
+    """Base: ``localize(mapping_dir, queries_dir) -> Predictions``."""
+
+    name: str = ""
+    has_rotation: bool = False
+    has_distance: bool = False
+
+    def localize(self, mapping_dir: Path, queries_dir: Path) -> Predictions:
+        raise NotImplementedError
+
+
+class EmbeddingMethod(Method):
+    """A descriptor (O-CNN checkpoint or pixels) searched through a real map."""
+
+    has_distance = True
+
+    def __init__(self, name: str, embedder: Embedder) -> None:
+        self.name = name
+        self.embedder = embedder
+        self.has_rotation = embedder.roll
+
+    def localize(self, mapping_dir: Path, queries_dir: Path) -> Predictions:
+        names = list(read_poses(queries_dir / "poses.csv"))
+        with tempfile.TemporaryDirectory(prefix="ocnn-bench-") as tmp:
+            map_path = Path(tmp) / "map"
+            build_map(mapping_dir, map_path, self.embedder)
+            exemplar, rotation, distance, metres, seconds = [], [], [], [], []
+            start = time.perf_counter()
+            paths = [queries_dir / n for n in names]
+            for result in localize_files(paths, map_path, top_k=1):
+                if isinstance(result, PanoramaError):
+                    raise result
+                now = time.perf_counter()
+                seconds.append(now - start)
+                start = now
+                exemplar.append(result.best.name)
+                rotation.append(result.best.rotation_deg if self.has_rotation else np.nan)
+                distance.append(result.best.feature_distance)
+                metres.append(np.nan if result.metres is None else result.metres)
+        return Predictions(
+            exemplar=exemplar,
+            rotation_deg=np.asarray(rotation) if self.has_rotation else None,
+            feature_distance=np.asarray(distance),
+            metres=np.asarray(metres),
+            seconds_per_query=seconds,
+        )
+
+
+def _ocnn(variant: str) -> Callable[[], Method]:
+    return lambda: EmbeddingMethod(f"ocnn-{variant}", load_embedder(f"ocnn-{variant}"))
+
+
+METHODS: dict[str, Callable[[], Method]] = {
+    **{f"ocnn-{v}": _ocnn(v) for v in ("clcr", "l", "lc", "lcr", "cl", "clc", "clr")},
+    "pixels": lambda: EmbeddingMethod("pixels", load_embedder("pixels")),
+}
+
+
+def make_method(name: str) -> Method:
+    """A method by bench name, or a checkpoint path (an O-CNN trained elsewhere)."""
+    if name in METHODS:
+        return METHODS[name]()
+    if Path(name).exists():
+        return EmbeddingMethod(Path(name).stem, load_embedder(name))
+    raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)} or a path")

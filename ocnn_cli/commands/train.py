@@ -1,0 +1,66 @@
+"""`ocnn train`: train an O-CNN variant on a world training set."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+
+import typer
+from rich.console import Console
+
+from models.ocnn import BACKBONES, VARIANTS
+from models.training import TrainConfig, train_ocnn
+from ocnn_cli.commands.common import fail, parse_size, progress_bar, user_errors
+
+console = Console(highlight=False)
+ROOMS_PER_BATCH, SAMPLES_PER_PLACE = 4, 2
+
+
+def train(
+    variant: str = typer.Option("clcr", help=f"One of {', '.join(VARIANTS)}."),
+    data: Path = typer.Option(..., help="World training set (ocnn world generate --split train)."),
+    out: Path = typer.Option(..., help="Checkpoint path (.safetensors; a .json card beside it)."),
+    iterations: int = typer.Option(3000, min=1),
+    batch: int = typer.Option(32, help="Batch size: 4 rooms x (batch/8) places x 2 samples."),
+    lr: float = typer.Option(3e-4, help="Peak learning rate (one-cycle schedule)."),
+    size: str | None = typer.Option(None, help="Model input HxW [default: the CPU default]."),
+    backbone: str = typer.Option("efficientnet-lite0", help=f"One of {', '.join(BACKBONES)}."),
+    seed: int = typer.Option(0),
+    quiet: bool = typer.Option(False, "--quiet", "-q"),
+) -> None:
+    """Train, calibrate feature distance to metres, and save a checkpoint (resumable)."""
+    if variant not in VARIANTS:
+        fail(f"--variant {variant!r}: choose from {', '.join(VARIANTS)}")
+    if backbone not in BACKBONES:
+        fail(f"--backbone {backbone!r}: choose from {', '.join(BACKBONES)}")
+    per_room = ROOMS_PER_BATCH * SAMPLES_PER_PLACE
+    if batch % per_room or batch < 2 * per_room:
+        fail(f"--batch {batch}: must be a multiple of {per_room} and at least {2 * per_room}")
+    if not (data / "poses.csv").exists():
+        fail(f"{data}: no poses.csv (make one with `ocnn world generate DIR --split train`)")
+    config = TrainConfig(
+        iterations=iterations,
+        lr=lr,
+        rooms_per_batch=ROOMS_PER_BATCH,
+        places_per_room=batch // per_room,
+        samples_per_place=SAMPLES_PER_PLACE,
+        seed=seed,
+    )
+    command = shlex.join(["ocnn", *sys.argv[1:]])
+    with user_errors(), progress_bar(f"training {variant}", iterations, quiet) as update:
+        card = train_ocnn(
+            variant,
+            data,
+            out,
+            command=command,
+            config=config,
+            backbone=backbone,
+            input_size=parse_size(size) if size else None,
+            on_step=lambda step, loss: update(step, iterations),
+        )
+    if not quiet:
+        console.print(
+            f"saved {Path(out).with_suffix('.safetensors')} (variant {variant}, "
+            f"{card.iterations} iterations, final loss {card.final_loss:.4f})"
+        )
