@@ -8,6 +8,7 @@ positive pair has pseudo-negatives in its own room and negatives in the others.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import json
 import time
@@ -20,7 +21,7 @@ import numpy as np
 import torch
 
 from models.losses import continuous_lifted_loss, lifted_structured_loss
-from models.ocnn import CPU_DEFAULT, OCNN, build_model, roll_distances
+from models.ocnn import CPU_DEFAULT, OCNN, ModelConfig, roll_distances
 from models.zoo import ModelCard, save_checkpoint
 
 
@@ -170,7 +171,7 @@ def train(
     log_path: Path,
     on_step: Callable[[int, float], None] | None = None,
 ) -> dict:
-    """Train ``model`` in place; resumable from ``state_path``; one JSON line a step in ``log_path``.
+    """Train ``model`` in place, resumable from ``state_path``, logging a JSON line a step.
 
     Returns a summary: iterations, final loss (mean of the last 50 steps), seconds.
     """
@@ -319,13 +320,16 @@ def train_ocnn(
     """
     out = Path(out).with_suffix(".safetensors")
     out.parent.mkdir(parents=True, exist_ok=True)
-    model = build_model(
-        variant,
-        backbone=backbone,
-        input_size=input_size or CPU_DEFAULT.input_size,
-        d=d or CPU_DEFAULT.d,
-        last_stage=CPU_DEFAULT.last_stage if backbone == CPU_DEFAULT.backbone else None,
-        output_stride=CPU_DEFAULT.output_stride if backbone == CPU_DEFAULT.backbone else None,
+    base = CPU_DEFAULT if backbone == CPU_DEFAULT.backbone else ModelConfig(
+        variant, backbone=backbone, d=CPU_DEFAULT.d
+    )
+    model = OCNN(
+        dataclasses.replace(
+            base,
+            variant=variant,
+            input_size=tuple(input_size or base.input_size),
+            d=d or base.d,
+        ),
         pretrained=True,
     )
     data = load_training_set(data_dir, model.config.input_size)

@@ -57,6 +57,8 @@ def decode_image(data: bytes, name: str, max_pixels: int = MAX_PIXELS) -> np.nda
         with Image.open(io.BytesIO(data)) as header:
             width, height = header.size
             mode = header.mode
+    except Image.DecompressionBombError:
+        raise PanoramaError(f"{name}: too large to decode safely") from None
     except Exception:  # PIL raises many types for garbage headers
         raise PanoramaError(f"{name}: corrupt {fmt.upper()} header") from None
     if width * height > max_pixels:

@@ -35,5 +35,7 @@ def test_recall_distance_bins_by_query_distance():
 def test_rotation_accuracy_wraps_around():
     assert angle_error_deg(350.0, 10.0) == 20.0
     # exemplar taken at yaw 10, query at yaw 350: the robot must turn right 20 degrees
-    assert rotation_accuracy(np.array([25.0, 200.0]), np.array([350.0, 0.0]),
-                             np.array([10.0, 0.0])) == 0.5
+    assert (
+        rotation_accuracy(np.array([25.0, 200.0]), np.array([350.0, 0.0]), np.array([10.0, 0.0]))
+        == 0.5
+    )

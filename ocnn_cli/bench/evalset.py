@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ocnn_cli.world.datasets import generate_test_set
 
-EVAL_SIZE = (160, 320)  # the shipped model's input size: no resampling at query time
+EVAL_SIZE = (128, 256)  # the world default; models resize to their own input size
 EVAL_QUERIES = 400  # localization queries per scene
 COMPLETE = ".complete"
 

@@ -1,0 +1,56 @@
+"""Shared fixtures: small panoramas with poses, and a small untrained O-CNN checkpoint."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+ASSETS = Path(__file__).resolve().parents[1] / "ocnn_cli" / "world" / "assets"
+
+
+def write_rgb(path: Path, image: np.ndarray) -> Path:
+    assert cv2.imwrite(str(path), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    return path
+
+
+def photo_panorama(index: int, size: tuple[int, int] = (64, 128)) -> np.ndarray:
+    """A real-looking 2:1 panorama: shipped photographs side by side, shifted per index."""
+    photos = sorted(ASSETS.glob("*.jpg"))
+    height, width = size
+    tiles = []
+    for k in range(4):
+        photo = cv2.imread(str(photos[(index + k) % len(photos)]))[..., ::-1]
+        tiles.append(cv2.resize(photo, (width // 4, height), interpolation=cv2.INTER_AREA))
+    return np.roll(np.concatenate(tiles, axis=1), index * 7, axis=1)
+
+
+@pytest.fixture
+def pano_dir(tmp_path: Path) -> Path:
+    """Eight distinct photo panoramas with a poses.csv (x = index, y = 0, yaw = 0)."""
+    folder = tmp_path / "panos"
+    folder.mkdir()
+    with (folder / "poses.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["name", "scene", "room", "x", "y", "yaw_deg"])
+        for i in range(8):
+            write_rgb(folder / f"p{i}.png", photo_panorama(i))
+            writer.writerow([f"p{i}.png", "test", str(i // 4), str(float(i)), "0", "0"])
+    return folder
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    """An untrained circular-padded O-CNN (no pretrained weights) saved with a card."""
+    from models.ocnn import build_model
+    from models.zoo import save_checkpoint
+
+    model = build_model("clcr", input_size=(80, 160), d=16, last_stage=3, output_stride=8,
+                        pretrained=False).eval()
+    path = tmp_path_factory.mktemp("ckpt") / "tiny.safetensors"
+    save_checkpoint(model, path, command="test fixture", data_fingerprint="none", iterations=0,
+                    final_loss=None, calibration={"feature": [0.0, 1.0], "metres": [0.0, 3.0]})
+    return path

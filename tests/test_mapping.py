@@ -1,0 +1,282 @@
+"""`map build` and `query`: the product path, through the API and the CLI, with bad input."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+import zlib
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import photo_panorama, write_rgb
+from typer.testing import CliRunner
+
+from db.store import MapStore
+from ocnn_cli.cli import app
+from ocnn_cli.descriptors import load_embedder
+from ocnn_cli.localize import localize_files
+from ocnn_cli.mapping import BuildError, build_map
+from ocnn_cli.panorama import roll_yaw
+from ocnn_cli.poses import PosesError
+
+runner = CliRunner()
+
+
+def _snapshot(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir()) if p.is_file()}
+
+
+def _answers(paths, map_path):
+    return list(localize_files(list(paths), map_path, top_k=3))
+
+
+@pytest.mark.parametrize("model", ["pixels", "tiny"])
+def test_own_image_and_rolled_image_come_back(tmp_path, pano_dir, tiny_checkpoint, model):
+    embedder = load_embedder(str(tiny_checkpoint) if model == "tiny" else "pixels")
+    map_path = tmp_path / "map"
+    report = build_map(pano_dir, map_path, embedder)
+    assert len(report.added) == 8 and not report.skipped
+    bin_deg = 360.0 / embedder.w
+    queries = tmp_path / "q"
+    queries.mkdir()
+    image = cv2.imread(str(pano_dir / "p3.png"))[..., ::-1]
+    write_rgb(queries / "same.png", image)
+    turn = 4 * bin_deg  # the query camera turned right by four bins
+    write_rgb(queries / "turned.png", roll_yaw(image, turn))
+    same, turned = _answers([queries / "same.png", queries / "turned.png"], map_path)
+    assert same.best.name == "p3.png" and same.best.feature_distance < 1e-3
+    assert min(same.best.rotation_deg, 360 - same.best.rotation_deg) < 1e-3
+    assert turned.best.name == "p3.png" and turned.best.feature_distance < 0.05
+    expected = (-turn) % 360  # yaw_e - yaw_q: turn back left
+    error = abs((turned.best.rotation_deg - expected + 180) % 360 - 180)
+    assert error <= bin_deg / 2
+    assert same.best.x == 3.0 and same.best.room == "0"
+
+
+def test_second_build_adds_only_new_images(tmp_path, pano_dir):
+    embedder = load_embedder("pixels")
+    map_path = tmp_path / "map"
+    (pano_dir / "p7.png").rename(tmp_path / "p7.png")
+    assert len(build_map(pano_dir, map_path, embedder).added) == 7
+    (tmp_path / "p7.png").rename(pano_dir / "p7.png")
+    report = build_map(pano_dir, map_path, embedder)
+    assert report.added == ["p7.png"] and len(report.already) == 7
+    with MapStore.open(map_path) as store:
+        assert len(store) == 8 and store.verify() == []
+
+
+def test_rebuild_starts_over(tmp_path, pano_dir):
+    embedder = load_embedder("pixels")
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, embedder)
+    report = build_map(pano_dir, map_path, embedder, rebuild=True)
+    assert len(report.added) == 8
+    with MapStore.open(map_path) as store:
+        assert len(store) == 8
+
+
+def test_bad_files_are_skipped_with_reasons_and_good_ones_added(tmp_path, pano_dir):
+    (pano_dir / "corrupt.png").write_bytes((pano_dir / "p0.png").read_bytes()[:500])
+    (pano_dir / "notes.jpg").write_text("not an image")
+    write_rgb(pano_dir / "camera.png", np.zeros((768, 1280, 3), np.uint8))
+    write_rgb(pano_dir / "dot.png", np.zeros((1, 1, 3), np.uint8))
+    assert cv2.imwrite(str(pano_dir / "deep.png"), np.zeros((32, 64), np.uint16))
+    map_path = tmp_path / "map"
+    result = runner.invoke(app, ["map", "build", str(pano_dir), "--map", str(map_path),
+                                 "--model", "pixels", "--quiet"])
+    assert result.exit_code == 3
+    reasons = {Path(line.split(": ")[1]).name: line for line in result.stderr.splitlines()}
+    assert set(reasons) == {"corrupt.png", "notes.jpg", "camera.png", "dot.png", "deep.png"}
+    assert "truncated" in reasons["corrupt.png"] and "not a JPEG or PNG" in reasons["notes.jpg"]
+    assert "2:1" in reasons["camera.png"] and "too small" in reasons["dot.png"]
+    assert "8-bit" in reasons["deep.png"]
+    with MapStore.open(map_path) as store:
+        assert len(store) == 8
+
+
+def test_huge_image_is_refused_by_its_header(tmp_path, pano_dir):
+    data = bytearray((pano_dir / "p0.png").read_bytes())
+    data[16:24] = (200_000).to_bytes(4, "big") + (100_000).to_bytes(4, "big")  # IHDR size
+    data[29:33] = zlib.crc32(bytes(data[12:29])).to_bytes(4, "big")  # keep the chunk valid
+    (pano_dir / "huge.png").write_bytes(bytes(data))
+    report = build_map(pano_dir, tmp_path / "map", load_embedder("pixels"))
+    assert [Path(p).name for p, _ in report.skipped] == ["huge.png"]
+    assert "too large" in report.skipped[0][1]
+
+
+def test_grayscale_panorama_is_accepted(tmp_path, pano_dir):
+    grey = cv2.cvtColor(photo_panorama(2), cv2.COLOR_RGB2GRAY)
+    assert cv2.imwrite(str(pano_dir / "grey.png"), grey)
+    report = build_map(pano_dir, tmp_path / "map", load_embedder("pixels"))
+    assert "grey.png" in report.added
+
+
+def test_same_name_other_content_is_skipped(tmp_path, pano_dir):
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    other = tmp_path / "other"
+    other.mkdir()
+    write_rgb(other / "p1.png", photo_panorama(5)[::-1].copy())
+    report = build_map(other, map_path, load_embedder("pixels"))
+    assert report.skipped and "already in the map" in report.skipped[0][1]
+
+
+def test_empty_directory_is_an_error(tmp_path):
+    (tmp_path / "empty").mkdir()
+    result = runner.invoke(app, ["map", "build", str(tmp_path / "empty"), "--map",
+                                 str(tmp_path / "map"), "--model", "pixels"])
+    assert result.exit_code == 2
+    assert "no JPEG or PNG images" in result.stderr and "Traceback" not in result.output
+    assert not (tmp_path / "map").exists()
+
+
+@pytest.mark.parametrize(
+    "rows, message",
+    [
+        ("name,x\np0.png,1\n", "missing column"),
+        ("name,x,y\np0.png,1,\n", "missing y"),
+        ("name,x,y\np0.png,one,2\n", "not a number"),
+        ("name,x,y\np0.png,1,2\np0.png,3,4\n", "duplicate name"),
+    ],
+)
+def test_bad_poses_are_refused_and_map_unchanged(tmp_path, pano_dir, rows, message):
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    before = _snapshot(map_path)
+    write_rgb(pano_dir / "new.png", photo_panorama(11))
+    (pano_dir / "poses.csv").write_text(rows)
+    with pytest.raises(PosesError, match=message):
+        build_map(pano_dir, map_path, load_embedder("pixels"))
+    assert _snapshot(map_path) == before
+
+
+def test_query_against_missing_or_empty_map(tmp_path, pano_dir):
+    result = runner.invoke(app, ["query", str(pano_dir / "p0.png"), "--map",
+                                 str(tmp_path / "nowhere")])
+    assert result.exit_code == 2 and "nowhere" in result.stderr
+    MapStore.create(tmp_path / "empty", {"model": "pixels", "w": 32, "model_sha256": "x",
+                                         "model_source": "pixels"}, dim=512).close()
+    result = runner.invoke(app, ["query", str(pano_dir / "p0.png"), "--map",
+                                 str(tmp_path / "empty")])
+    assert result.exit_code == 2 and "error:" in result.stderr
+    assert "Traceback" not in result.output
+
+
+def test_map_built_with_another_model_is_refused(tmp_path, pano_dir, tiny_checkpoint):
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    before = _snapshot(map_path)
+    with pytest.raises(BuildError, match="built with model 'pixels'"):
+        build_map(pano_dir, map_path, load_embedder(str(tiny_checkpoint)))
+    assert _snapshot(map_path) == before
+
+
+def _as_unprivileged(command: list[str]) -> list[str]:
+    """Root ignores permissions, so as root (as in CI) run the command as nobody."""
+    if os.geteuid() != 0:
+        return command
+    if not shutil.which("setpriv"):
+        pytest.skip("running as root without setpriv: cannot test a read-only directory")
+    return ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", *command]
+
+
+def test_read_only_map_directory(pano_dir):
+    work = Path(tempfile.mkdtemp(prefix="ocnn-ro-"))
+    try:
+        work.chmod(0o755)
+        panos = work / "panos"
+        shutil.copytree(pano_dir, panos)
+        map_path = work / "map"
+        build_map(panos, map_path, load_embedder("pixels"))
+        write_rgb(panos / "new.png", photo_panorama(12))
+        for path in [work, *work.rglob("*")]:
+            path.chmod(0o755 if path.is_dir() else 0o644)
+        before = _snapshot(map_path)
+        map_path.chmod(0o555)
+        env = {**os.environ, "HOME": str(work), "MPLCONFIGDIR": str(work)}
+        ocnn = [sys.executable, "-m", "ocnn_cli", "map", "build", str(panos), "--map",
+                str(map_path), "--model", "pixels"]
+        done = subprocess.run(_as_unprivileged(ocnn), capture_output=True, text=True,
+                              env=env)
+        assert done.returncode == 2, done.stderr
+        assert "read-only" in done.stderr and "Traceback" not in done.stderr
+        query = [sys.executable, "-m", "ocnn_cli", "query", str(panos / "p1.png"), "--map",
+                 str(map_path), "--json"]
+        done = subprocess.run(_as_unprivileged(query), capture_output=True, text=True,
+                              env=env)
+        assert done.returncode == 0 and '"exemplar": "p1.png"' in done.stdout, done.stderr
+        assert _snapshot(map_path) == before
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def test_cli_query_prints_json_per_query(tmp_path, pano_dir):
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    result = runner.invoke(app, ["query", str(pano_dir / "p2.png"), str(pano_dir / "p5.png"),
+                                 "--map", str(map_path), "--json", "--top-k", "2"])
+    assert result.exit_code == 0, result.output
+    import json
+
+    lines = [json.loads(line) for line in result.stdout.splitlines()]
+    assert [a["exemplar"] for a in lines] == ["p2.png", "p5.png"]
+    assert len(lines[0]["top"]) == 2 and lines[0]["position"] == [2.0, 0.0]
+
+
+def test_default_map_location_from_environment(tmp_path, pano_dir, monkeypatch):
+    monkeypatch.setenv("OCNN_MAP", str(tmp_path / "envmap"))
+    assert runner.invoke(app, ["map", "build", str(pano_dir), "--model", "pixels",
+                               "-q"]).exit_code == 0
+    result = runner.invoke(app, ["query", str(pano_dir / "p4.png"), "--json"])
+    assert result.exit_code == 0 and '"exemplar": "p4.png"' in result.stdout
+
+
+def test_concurrent_build_gets_a_clear_message(tmp_path, pano_dir):
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    with MapStore.open(map_path, writable=True):
+        result = runner.invoke(app, ["map", "build", str(pano_dir), "--map", str(map_path),
+                                     "--model", "pixels"])
+    assert result.exit_code == 2 and "being written by another process" in result.stderr
+
+
+def test_build_killed_halfway_then_verify_and_rerun(tmp_path, pano_dir):
+    for i in range(8, 140):  # enough images for several batches
+        write_rgb(pano_dir / f"p{i}.png", photo_panorama(i))
+    map_path = tmp_path / "map"
+    script = textwrap.dedent(
+        f"""
+        import ocnn_cli.mapping as m
+        from ocnn_cli.descriptors import load_embedder
+        real = m._add_batch
+        calls = []
+        def slow(*a):
+            real(*a)
+            calls.append(1)
+            if len(calls) == 2:
+                print("two batches", flush=True)
+                import time; time.sleep(60)
+        m._add_batch = slow
+        m.build_map({str(pano_dir)!r}, {str(map_path)!r}, load_embedder("pixels"))
+        """
+    )
+    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    assert child.stdout.readline().strip() == "two batches"
+    time.sleep(0.05)
+    child.send_signal(signal.SIGKILL)
+    child.wait()
+    result = runner.invoke(app, ["map", "verify", "--map", str(map_path)])
+    assert result.exit_code == 0, result.output
+    with MapStore.open(map_path) as store:
+        assert len(store) == 64
+    report = build_map(pano_dir, map_path, load_embedder("pixels"))
+    assert len(report.added) == 140 - 64 and len(report.already) == 64
+    shutil.rmtree(map_path)
