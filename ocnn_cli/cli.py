@@ -28,13 +28,14 @@ def main(
 
 
 def _mount() -> None:
-    from ocnn_cli.commands import bench, map, query, train, world
+    from ocnn_cli.commands import bench, demo, map, query, train, world
 
     app.add_typer(world.app, name="world")
     app.add_typer(map.app, name="map")
     app.command()(query.query)
     app.command()(train.train)
     app.command()(bench.bench)
+    app.command()(demo.demo)
 
 
 _mount()
