@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from models.losses import continuous_lifted_loss, lifted_structured_loss
-from models.ocnn import CPU_DEFAULT, OCNN, ModelConfig, roll_distances
+from models.ocnn import CONFIGS, OCNN, roll_distances
 from models.zoo import ModelCard, save_checkpoint
 
 
@@ -184,7 +184,9 @@ def train(
         seed=config.seed,
     )
     optimizer = torch.optim.AdamW(
-        model.parameters(), lr=config.lr, weight_decay=config.weight_decay
+        [p for p in model.parameters() if p.requires_grad],
+        lr=config.lr,
+        weight_decay=config.weight_decay,
     )
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
         optimizer, max_lr=config.lr, total_steps=config.iterations, pct_start=0.05
@@ -300,6 +302,7 @@ def fit_distance_calibration(
 
 
 CALIBRATION_SAMPLES = 800
+CPU_CONFIGS = {"efficientnet-lite0": CONFIGS["cpu-default"], "googlenet": CONFIGS["googlenet-cpu"]}
 
 
 def train_ocnn(
@@ -320,9 +323,7 @@ def train_ocnn(
     """
     out = Path(out).with_suffix(".safetensors")
     out.parent.mkdir(parents=True, exist_ok=True)
-    base = CPU_DEFAULT if backbone == CPU_DEFAULT.backbone else ModelConfig(
-        variant, backbone=backbone, d=CPU_DEFAULT.d
-    )
+    base = CPU_CONFIGS[backbone]
     model = OCNN(
         dataclasses.replace(
             base,

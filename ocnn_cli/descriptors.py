@@ -103,6 +103,9 @@ def load_embedder(name: str = DEFAULT_MODEL) -> Embedder:
     """``pixels``, a shipped model's name (``ocnn-clcr``), or a checkpoint path."""
     if name == "pixels":
         return pixel_embedder()
+    # One thread: the network is small, and on a shared 2-core machine two threads that
+    # spin-wait on each other were measured up to 100x slower per query.
+    torch.set_num_threads(1)
     model, card = load_model(name)
     config = card.config
     return ModelEmbedder(
