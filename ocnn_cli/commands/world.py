@@ -1,5 +1,158 @@
 """`ocnn world ...`: list, render, generate and preview the virtual world."""
 
-import typer
+from __future__ import annotations
 
-app = typer.Typer(help="The virtual world: scenes, renders, datasets, previews.", no_args_is_help=True)
+from pathlib import Path
+
+import cv2
+import numpy as np
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from ocnn_cli.commands.common import fail, parse_size, progress_bar
+from ocnn_cli.world.scenes import SCENE_IDS, TEST_SCENES, TRAIN_SCENES, Scene, load_scene
+
+app = typer.Typer(help="The virtual world: scenes, renders, datasets, previews.",
+                  no_args_is_help=True)
+
+
+def _scene(scene_id: str) -> Scene:
+    try:
+        return load_scene(scene_id)
+    except ValueError as exc:
+        fail(str(exc))
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        return parse_size(text)
+    except typer.BadParameter as exc:
+        fail(f"--size {exc.message}")
+
+
+@app.command("list")
+def list_scenes() -> None:
+    """The 15 scenes: id, kind, split, rooms and total floor area."""
+    table = Table(title="ocnn virtual world")
+    for column in ("scene", "kind", "split", "rooms", "area m²", "room kinds"):
+        table.add_column(column, justify="right" if column in ("rooms", "area m²") else "left")
+    for scene_id in SCENE_IDS:
+        scene = load_scene(scene_id)
+        kinds = ", ".join(sorted(r.name for r in scene.rooms))
+        table.add_row(scene.id, scene.kind, scene.split, str(len(scene.rooms)),
+                      f"{scene.total_area:.0f}", kinds)
+    Console(soft_wrap=True).print(table)
+
+
+@app.command()
+def render(
+    scene_id: str = typer.Argument(..., metavar="SCENE", help="Scene id, e.g. home-11."),
+    out: Path = typer.Argument(..., help="Output PNG."),
+    x: float = typer.Option(None, "--x", help="East, metres (default: a free spot)."),
+    y: float = typer.Option(None, "--y", help="North, metres (default: a free spot)."),
+    yaw: float = typer.Option(0.0, "--yaw", help="Heading in degrees, 0 = north, 90 = east."),
+    size: str = typer.Option(None, "--size",
+                             help="HxW panorama (default 128x256); with --nfov S or SxS "
+                                  "(default 256)."),
+    nfov: bool = typer.Option(False, "--nfov",
+                              help="Write the four 90-degree views (yaw+0/90/180/270) side by "
+                                   "side instead of the panorama."),
+) -> None:
+    """Render one panorama (or its four NFoV views) at a pose."""
+    from ocnn_cli.world.render import render_nfov, render_panoramas
+
+    scene = _scene(scene_id)
+    if x is None or y is None:
+        spot = scene.sample_free(np.random.default_rng(0), 1, room=0)[0]
+        x = spot[0] if x is None else x
+        y = spot[1] if y is None else y
+    if scene.room_at([[x, y]])[0] < 0:
+        fail(f"({x}, {y}) is not inside any room of {scene.id} (see `ocnn world preview`)")
+    pose = np.array([[x, y, yaw]])
+    if nfov:
+        text = size or "256"
+        h, w = _size(text if "x" in text.lower() else f"{text}x{text}")
+        if h != w:
+            fail(f"--size {text!r}: NFoV views are square (S or SxS)")
+        image = np.concatenate(list(render_nfov(scene, pose, h)[0]), axis=1)
+    else:
+        h, w = _size(size or "128x256")
+        if w != 2 * h:
+            fail(f"--size {size!r}: a panorama is H x 2H, e.g. 128x256")
+        image = render_panoramas(scene, pose, (h, w))[0]
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(out), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
+        fail(f"cannot write {out} (is it a .png path?)")
+    typer.echo(f"{out}: {image.shape[1]}x{image.shape[0]} {scene.id} x={x:.2f} y={y:.2f} "
+               f"yaw={yaw:.1f}")
+
+
+@app.command()
+def generate(
+    out_dir: Path = typer.Argument(..., help="Output folder."),
+    split: str = typer.Option(..., "--split", help="train or test."),
+    size: str = typer.Option("128x256", "--size", help="Panorama HxW."),
+    seed: int = typer.Option(0, "--seed", help="Seed of positions, yaws and appearances."),
+    places: int = typer.Option(14, "--places", help="train: picked places per room."),
+    queries: int = typer.Option(400, "--queries", help="test: localization queries per scene."),
+    spacing: float = typer.Option(0.5, "--spacing", help="test: metres between exemplars."),
+    lane_spacing: float = typer.Option(4.0, "--lane-spacing",
+                                       help="test: metres between the path's lanes."),
+    appearance_change: bool = typer.Option(True, "--appearance-change/--no-appearance-change",
+                                           help="Vary light, tint, height, noise (training "
+                                                "samples and queries)."),
+    nfov_size: int = typer.Option(0, "--nfov-size",
+                                  help="Also write each sample's four NFoV views at this size."),
+    scenes: list[str] = typer.Option(None, "--scene", help="Only these scenes (repeatable)."),
+    quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+) -> None:
+    """Render a dataset: PNG panoramas plus poses.csv (name,scene,room,x,y,yaw_deg,stage,...).
+
+    train: one folder, all training scenes (home-01..10, office-01..02); extra columns place
+    and role (centre / near / far): 9 near samples (< 0.5 m) and 4 far ones per place.
+
+    test: OUT_DIR/<scene>/mapping/ (a serpentine path, exemplars every --spacing m, canonical
+    look; extra column step) and OUT_DIR/<scene>/localization/ (random free positions
+    0-3 m from the path, appearance change; extra columns nearest and dist_to_map), for
+    home-11, home-12 and office-03.
+    """
+    from ocnn_cli.world import datasets
+
+    if split not in ("train", "test"):
+        fail(f"--split {split!r}: use train or test")
+    shape = _size(size)
+    if shape[1] != 2 * shape[0]:
+        fail(f"--size {size!r}: a panorama is H x 2H, e.g. 128x256")
+    allowed = TRAIN_SCENES if split == "train" else TEST_SCENES
+    chosen = tuple(scenes) if scenes else allowed
+    wrong = [s for s in chosen if s not in allowed]
+    if wrong:
+        fail(f"--scene {wrong[0]!r} is not a {split} scene; {split} scenes: {', '.join(allowed)}")
+    if min(places, queries, nfov_size + 1) < 0 or spacing <= 0 or lane_spacing <= 0:
+        fail("counts must be >= 0 and spacings > 0")
+    with progress_bar(f"rendering {split}", 1, quiet) as update:
+        common = {"scenes": chosen, "size": shape, "seed": seed, "nfov_size": nfov_size,
+                  "appearance_change": appearance_change, "progress": update}
+        if split == "train":
+            paths = [datasets.generate_training_set(out_dir, places_per_room=places, **common)]
+        else:
+            paths = datasets.generate_test_set(out_dir, queries=queries, spacing=spacing,
+                                               lane_spacing=lane_spacing, **common)
+    if not quiet:
+        for path in paths:
+            typer.echo(f"{path}: {sum(1 for _ in path.open()) - 1} images")
+
+
+@app.command()
+def preview(
+    scene_id: str = typer.Argument(..., metavar="SCENE", help="Scene id, e.g. home-11."),
+    out: Path = typer.Argument(..., help="Output PNG."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the queries and the panoramas shown."),
+    panoramas: int = typer.Option(4, "--panoramas", min=1, max=8, help="Panoramas shown."),
+) -> None:
+    """Floor plan (rooms, walls, doors, furniture, lamps, mapping path, queries) and panoramas."""
+    from ocnn_cli.world.preview import save_preview
+
+    scene = _scene(scene_id)
+    typer.echo(str(save_preview(scene, out, seed, panoramas)))

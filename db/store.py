@@ -1,0 +1,580 @@
+"""MapStore: the exemplar map, a directory holding `map.db` (SQLite) and `index.faiss` (FAISS).
+
+Layout: `map.db` has the `exemplars` rows (`id` = FAISS id) and the `meta` key/values;
+`index.faiss` holds one float32 vector per row; `map.lock` is the writer lock. See
+`db.schema` for the tables and `db.index` for the index kinds and how IVF gets trained.
+
+Crash safety. `map.db` is the single point of truth: its `meta` records the committed index
+generation g with the sha256 and size of that index file. A change (1) writes the whole new
+index to `index.faiss.<g+1>.tmp`, fsyncs it and the directory; (2) commits, in one SQLite
+transaction, the row changes together with generation g+1 and the new sha256; (3) renames
+the temp file over `index.faiss` (`os.replace`) and fsyncs the directory. A crash before (2)
+commits leaves g and the old `index.faiss` intact (the temp file is stale and deleted at the
+next writable open); a crash after it leaves `index.faiss.<g+1>.tmp`, which the next
+writable open renames into place (a read-only open reads it where it lies). Every open checks
+the file's size and sha256 against map.db and the index's ids against the rows, so any other
+state is reported as a `MapError`, never used. A new map is built the same way and becomes a
+map only when its finished `map.db` is renamed into place.
+
+Concurrency: one writer at a time (`map.lock`, flock, non-blocking: a second writer gets
+`MapLocked`); any number of readers, each working on the snapshot it opened (a reader that
+catches a writer mid-change simply retries). Every change rewrites the index file, so add
+exemplars in batches.
+"""
+
+from __future__ import annotations
+
+import os
+import sqlite3
+from collections import Counter
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from datetime import datetime, timezone
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import faiss
+import numpy as np
+from sqlite_utils import Database
+
+from db.errors import MapEmpty, MapError, MapLocked
+from db.index import (
+    Hit,
+    all_vectors,
+    build_ivf,
+    describe,
+    file_sha256,
+    index_ids,
+    is_ivf,
+    needs_training,
+    new_flat,
+    read_index,
+    search_rolls,
+    tune_nprobe,
+    write_index,
+)
+from db.lock import WriterLock
+from db.schema import (
+    FORMAT_VERSION,
+    check_records,
+    check_user_meta,
+    create_schema,
+    is_map_db,
+    read_meta,
+    rows_in,
+    write_meta,
+)
+
+__all__ = ["Hit", "MapEmpty", "MapError", "MapLocked", "MapStore"]
+
+DB_NAME = "map.db"
+INDEX_NAME = "index.faiss"
+INDEX_TYPES = ("flat", "ivf")
+_OPEN_RETRIES = 5
+
+
+def _pending(path: Path, generation: int) -> Path:
+    return path / f"{INDEX_NAME}.{generation}.tmp"
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def _ocnn_version() -> str:
+    try:
+        return version("ocnn")
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def _listing(items: Sequence[Any], limit: int = 5) -> str:
+    shown = ", ".join(repr(i) for i in items[:limit])
+    return shown + (f" and {len(items) - limit} more" if len(items) > limit else "")
+
+
+class MapStore:
+    """An open map. Make one with `MapStore.create` or `MapStore.open`; close it after use."""
+
+    def __init__(
+        self,
+        path: Path,
+        db: Database,
+        index: faiss.Index,
+        meta: dict[str, Any],
+        lock: WriterLock | None,
+    ) -> None:
+        self.path = path
+        self._db = db
+        self._index = index
+        self._meta = meta
+        self._lock = lock
+
+    # ----------------------------------------------------------------- opening and closing
+
+    @classmethod
+    def create(
+        cls,
+        path: str | os.PathLike[str],
+        meta: Mapping[str, Any],
+        dim: int,
+        index_type: str = "flat",
+        exist_ok: bool = False,
+    ) -> MapStore:
+        """Create an empty map at `path` and return it open for writing.
+
+        `meta` is stored in the `meta` table (model, variant, w, d, ...); its `w`, the number
+        of descriptor columns, tells IVF tuning how to roll a vector. With `exist_ok`, an
+        existing map is opened instead, provided its dim, index type and the given meta keys
+        agree (new meta keys are added).
+        """
+        path = Path(path)
+        if index_type not in INDEX_TYPES:
+            raise MapError(f"{path}: index_type must be one of {INDEX_TYPES}, not {index_type!r}")
+        if not isinstance(dim, int) or dim < 1:
+            raise MapError(f"{path}: dim must be a positive integer, not {dim!r}")
+        user_meta = check_user_meta(path, meta)
+        w = user_meta.get("w", 1)
+        if not isinstance(w, int) or w < 1 or dim % w:
+            raise MapError(f"{path}: meta w (descriptor columns) must divide dim {dim}, not {w!r}")
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            raise MapError(f"{path}: cannot create the map directory ({e.strerror})") from e
+        lock = WriterLock(path)
+        try:
+            if (path / DB_NAME).exists():
+                if not exist_ok:
+                    raise MapError(f"{path}: a map already exists here")
+                store = cls._open(path, lock)
+                try:
+                    store._adopt_meta(user_meta, dim, index_type)
+                except BaseException:
+                    store.close()
+                    raise
+                return store
+            cls._build(path, user_meta, dim, index_type)
+            return cls._open(path, lock)
+        except BaseException:
+            lock.release()
+            raise
+
+    @classmethod
+    def _build(cls, path: Path, user_meta: dict[str, Any], dim: int, index_type: str) -> None:
+        building = path / f"{DB_NAME}.creating"
+        try:
+            sha, size = write_index(new_flat(dim), path / INDEX_NAME)
+            building.unlink(missing_ok=True)
+            db = Database(building)
+            with db.atomic():
+                create_schema(db)
+                write_meta(
+                    db,
+                    {
+                        **user_meta,
+                        "format_version": FORMAT_VERSION,
+                        "dim": dim,
+                        "index_type": index_type,
+                        "ocnn_version": _ocnn_version(),
+                        "created": _now(),
+                        "next_id": 0,
+                        "index_generation": 1,
+                        "index_sha256": sha,
+                        "index_bytes": size,
+                    },
+                )
+            db.close()
+            os.replace(building, path / DB_NAME)
+            _fsync_dir(path)
+        except (OSError, sqlite3.Error) as e:
+            raise MapError(f"{path}: cannot create the map ({e})") from e
+
+    @classmethod
+    def open(cls, path: str | os.PathLike[str], writable: bool = False) -> MapStore:
+        """Open an existing map; `writable` takes the writer lock (`MapLocked` if held)."""
+        path = Path(path)
+        if not path.is_dir():
+            raise MapError(f"{path}: no map here (no such directory)")
+        if not (path / DB_NAME).is_file():
+            raise MapError(f"{path}: no map here (no {DB_NAME})")
+        if not writable:
+            return cls._open(path, None)
+        if not (os.access(path, os.W_OK) and os.access(path / DB_NAME, os.W_OK)):
+            raise MapError(f"{path}: the map is read-only here; open it read-only to search it")
+        lock = WriterLock(path)
+        try:
+            return cls._open(path, lock)
+        except BaseException:
+            lock.release()
+            raise
+
+    @classmethod
+    def _open(cls, path: Path, lock: WriterLock | None) -> MapStore:
+        db = cls._connect(path, lock is not None)
+        try:
+            index, meta = cls._load(path, db, lock is not None)
+        except BaseException:
+            db.close()
+            raise
+        return cls(path, db, index, meta, lock)
+
+    @staticmethod
+    def _connect(path: Path, writable: bool) -> Database:
+        file = path / DB_NAME
+        can_write = writable or (os.access(path, os.W_OK) and os.access(file, os.W_OK))
+        try:
+            if can_write:  # lets SQLite roll back a journal left by a crashed writer
+                conn = sqlite3.connect(file)
+            else:
+                conn = sqlite3.connect(f"{file.resolve().as_uri()}?mode=ro", uri=True)
+            db = Database(conn)
+            if not is_map_db(db):
+                db.close()
+                raise MapError(f"{path}: {DB_NAME} is not a map database")
+        except sqlite3.Error as e:
+            raise MapError(f"{path}: cannot read {DB_NAME} ({e})") from e
+        return db
+
+    @classmethod
+    def _load(cls, path: Path, db: Database, writable: bool) -> tuple[faiss.Index, dict[str, Any]]:
+        """Read a consistent (meta, rows, index) snapshot, finishing a committed change."""
+        for attempt in range(_OPEN_RETRIES):
+            try:
+                with db.atomic():  # one read transaction: meta and rows from the same commit
+                    meta = read_meta(db)
+                    ids = cls._db_ids(db)
+            except sqlite3.Error as e:
+                raise MapError(f"{path}: cannot read {DB_NAME} ({e})") from e
+            if meta.get("format_version", 0) > FORMAT_VERSION:
+                raise MapError(f"{path}: map format {meta['format_version']} is newer than this")
+            try:
+                index = cls._read_generation(path, meta, writable)
+                break
+            except (OSError, ValueError) as e:
+                problem = e.strerror if isinstance(e, OSError) else str(e)
+                changed = read_meta(db)["index_generation"] != meta["index_generation"]
+                if writable or not changed or attempt == _OPEN_RETRIES - 1:
+                    raise MapError(f"{path}: {INDEX_NAME}: {problem}") from e
+        if index.d != meta["dim"]:
+            raise MapError(f"{path}: {INDEX_NAME} has dim {index.d}, map.db says {meta['dim']}")
+        problem = cls._compare_ids(index_ids(index), ids)
+        if problem:
+            raise MapError(f"{path}: {problem}")
+        return index, meta
+
+    @staticmethod
+    def _read_generation(path: Path, meta: dict[str, Any], writable: bool) -> faiss.Index:
+        generation = meta["index_generation"]
+        pending = _pending(path, generation)
+        final = path / INDEX_NAME
+        if writable:
+            for stale in path.glob(f"{INDEX_NAME}.*.tmp"):
+                if stale != pending:
+                    stale.unlink()
+            if pending.exists():
+                os.replace(pending, final)
+                _fsync_dir(path)
+            return read_index(final, meta["index_sha256"], meta["index_bytes"])
+        try:  # a reader takes a committed index where it lies ...
+            return read_index(pending, meta["index_sha256"], meta["index_bytes"])
+        except FileNotFoundError:  # ... unless it was never there or a writer renamed it
+            return read_index(final, meta["index_sha256"], meta["index_bytes"])
+
+    @staticmethod
+    def _db_ids(db: Database) -> np.ndarray:
+        rows = db.execute("select id from exemplars order by id")
+        return np.fromiter((r[0] for r in rows), dtype=np.int64)
+
+    @staticmethod
+    def _compare_ids(index_side: np.ndarray, db_side: np.ndarray) -> str | None:
+        if len(index_side) != len(db_side):
+            return (
+                f"{INDEX_NAME} holds {len(index_side)} vectors but {DB_NAME} "
+                f"has {len(db_side)} exemplars"
+            )
+        if not np.array_equal(index_side, db_side):
+            only = np.setdiff1d(index_side, db_side)
+            return f"{INDEX_NAME} and {DB_NAME} disagree on ids (e.g. {only[:3].tolist()})"
+        return None
+
+    def _adopt_meta(self, user_meta: dict[str, Any], dim: int, index_type: str) -> None:
+        """Check a re-`create`d map's settings against the stored ones; store new meta keys."""
+        if self.dim != dim or self._meta["index_type"] != index_type:
+            stored = (self.dim, self._meta["index_type"])
+            raise MapError(
+                f"{self.path}: existing map has (dim, index_type) {stored}, not {(dim, index_type)}"
+            )
+        for key, value in user_meta.items():
+            if key in self._meta and self._meta[key] != value:
+                raise MapError(
+                    f"{self.path}: existing map has {key}={self._meta[key]!r}, not {value!r}"
+                )
+        new = {k: v for k, v in user_meta.items() if k not in self._meta}
+        if new:
+            with self._db.atomic():
+                write_meta(self._db, new)
+            self._meta.update(new)
+
+    def close(self) -> None:
+        """Close the database and release the writer lock (idempotent)."""
+        self._db.close()
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
+
+    def __enter__(self) -> MapStore:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------------- properties
+
+    @property
+    def writable(self) -> bool:
+        """Whether this store holds the writer lock."""
+        return self._lock is not None
+
+    @property
+    def dim(self) -> int:
+        """Length of every stored vector."""
+        return int(self._meta["dim"])
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        """A copy of the `meta` table (the caller's keys and the store's own)."""
+        return dict(self._meta)
+
+    def __len__(self) -> int:
+        return int(self._index.ntotal)
+
+    def info(self) -> dict[str, Any]:
+        """Meta plus the live state: path, exemplar count, index description, writability."""
+        return {
+            **self._meta,
+            "path": str(self.path),
+            "exemplars": len(self),
+            "index": describe(self._index),
+            "writable": self.writable,
+        }
+
+    # ----------------------------------------------------------------------------- changes
+
+    def add(self, records: Sequence[Mapping[str, Any]], vectors: np.ndarray) -> list[int]:
+        """Add exemplars (one record and one row of `vectors` (N, dim) each); return their ids.
+
+        Records hold `name` (unique in the map) and optionally source, sha256, scene, room,
+        x, y, z, yaw_deg, width, height. Nothing changes if any name is already taken.
+        """
+        self._check_writable()
+        rows = check_records(self.path, records)
+        x = self._check_vectors(vectors, len(rows))
+        if not rows:
+            return []
+        names = [row["name"] for row in rows]
+        taken = sorted({n for n, c in Counter(names).items() if c > 1})
+        taken += sorted(row["name"] for row in rows_in(self._db, "name", set(names)))
+        if taken:
+            raise MapError(f"{self.path}: names already in the map or repeated: {_listing(taken)}")
+        first = int(self._meta["next_id"])
+        ids = np.arange(first, first + len(rows), dtype=np.int64)
+        added = _now()
+        for row, i in zip(rows, ids, strict=True):
+            row.update(id=int(i), added=added)
+        updates: dict[str, Any] = {"next_id": first + len(rows)}
+        n_after = len(self) + len(rows)
+        wants_ivf = self._meta["index_type"] == "ivf"
+        if wants_ivf and needs_training(n_after, self._meta.get("trained_n")):
+            old_ids, old_x = all_vectors(self._index)
+            all_x = np.concatenate([old_x, x]) if len(old_x) else x
+            all_ids = np.concatenate([old_ids, ids])
+            index = build_ivf(all_ids, all_x)
+            nprobe = tune_nprobe(index, all_ids, all_x, int(self._meta.get("w", 1)))
+            updates.update(nlist=index.nlist if nprobe else None, nprobe=nprobe, trained_n=n_after)
+            if nprobe is None:  # IVF would not pay off: stay (or become) exact
+                index = new_flat(self.dim)
+                index.add_with_ids(all_x, all_ids)
+        else:
+            index = self._index
+            index.add_with_ids(x, ids)
+        self._commit(index, lambda: self._db.table("exemplars").insert_all(rows), updates)
+        return ids.tolist()
+
+    def remove(self, names: Iterable[str]) -> int:
+        """Remove exemplars by name; return how many. Nothing changes if a name is unknown."""
+        self._check_writable()
+        names = list(dict.fromkeys(names))
+        found = {row["name"]: row["id"] for row in rows_in(self._db, "name", names)}
+        missing = [n for n in names if n not in found]
+        if missing:
+            raise MapError(f"{self.path}: not in the map: {_listing(missing)}")
+        if not names:
+            return 0
+        ids = np.array(sorted(found.values()), dtype=np.int64)
+        self._index.remove_ids(ids)
+
+        def delete() -> None:
+            table = self._db.table("exemplars")
+            for start in range(0, len(ids), 500):
+                part = ids[start : start + 500].tolist()
+                table.delete_where(f"id in ({', '.join('?' * len(part))})", part)
+
+        self._commit(self._index, delete, {})
+        return len(ids)
+
+    def _commit(
+        self, index: faiss.Index, apply_rows: Callable[[], object], updates: dict[str, Any]
+    ) -> None:
+        """Make `index` and the row changes the map's new state, atomically (module docstring)."""
+        generation = int(self._meta["index_generation"]) + 1
+        pending = _pending(self.path, generation)
+        try:
+            sha, size = write_index(index, pending)
+            _fsync_dir(self.path)
+            updates = {
+                **updates,
+                "index_generation": generation,
+                "index_sha256": sha,
+                "index_bytes": size,
+            }
+            with self._db.atomic():
+                apply_rows()
+                write_meta(self._db, updates)
+        except BaseException as e:
+            if self._committed_generation() != generation:
+                pending.unlink(missing_ok=True)
+            self._index, self._meta = self._load(self.path, self._db, writable=True)
+            if isinstance(e, (OSError, sqlite3.Error)):
+                raise MapError(f"{self.path}: change not saved ({e})") from e
+            raise
+        self._index = index
+        self._meta.update(updates)
+        os.replace(pending, self.path / INDEX_NAME)
+        _fsync_dir(self.path)
+
+    def _committed_generation(self) -> int | None:
+        try:
+            return int(read_meta(self._db)["index_generation"])
+        except sqlite3.Error:
+            return None
+
+    def _check_writable(self) -> None:
+        if not self.writable:
+            raise MapError(f"{self.path}: the map is open read-only")
+
+    def _check_vectors(self, vectors: np.ndarray, n: int) -> np.ndarray:
+        x = np.asarray(vectors)
+        if x.shape != (n, self.dim) or not np.issubdtype(x.dtype, np.floating):
+            raise MapError(
+                f"{self.path}: vectors are {x.dtype} {x.shape}, expected float ({n}, {self.dim})"
+            )
+        x = np.ascontiguousarray(x, dtype=np.float32)
+        if not np.isfinite(x).all():
+            raise MapError(f"{self.path}: vectors contain NaN or infinity")
+        return x
+
+    # ----------------------------------------------------------------------------- queries
+
+    def search(self, query_rolls: np.ndarray, k: int = 1) -> list[Hit]:
+        """Top-k exemplars for one query given as its R rolls (R, dim), best first.
+
+        Distance to an exemplar is the minimum over rolls of the L2 distance; `Hit.best_roll`
+        is the roll reaching it (CONVENTIONS.md: times 360 / w gives yaw_e - yaw_q).
+        """
+        q = np.asarray(query_rolls)
+        if q.ndim != 2:
+            raise MapError(
+                f"{self.path}: search takes one query as (R, {self.dim}) rolls, got {q.shape}; "
+                "use search_batch for (B, R, dim)"
+            )
+        return self.search_batch(q[None], k)[0]
+
+    def search_batch(self, queries: np.ndarray, k: int = 1) -> list[list[Hit]]:
+        """`search` for B queries at once: `queries` is (B, R, dim); one list of hits each."""
+        if len(self) == 0:
+            raise MapEmpty(f"{self.path}: the map is empty; add exemplars before searching")
+        q = np.asarray(queries)
+        if q.ndim != 3 or q.shape[2] != self.dim or 0 in q.shape[:2]:
+            raise MapError(f"{self.path}: queries are {q.shape}, expected (B, R, {self.dim})")
+        if not isinstance(k, (int, np.integer)) or k < 1:
+            raise MapError(f"{self.path}: k must be a positive integer, not {k!r}")
+        q = np.ascontiguousarray(q, dtype=np.float32)
+        if not np.isfinite(q).all():
+            raise MapError(f"{self.path}: queries contain NaN or infinity")
+        nprobe = self._meta.get("nprobe") if is_ivf(self._index) else None
+        return search_rolls(self._index, q, int(k), nprobe)
+
+    def get(self, keys: Iterable[int] | Iterable[str]) -> list[dict[str, Any]]:
+        """Rows for the given ids or names, in the same order (`MapError` if one is missing)."""
+        keys = list(keys)
+        if all(isinstance(k, str) for k in keys):
+            column = "name"
+        elif all(isinstance(k, (int, np.integer)) and not isinstance(k, bool) for k in keys):
+            column, keys = "id", [int(k) for k in keys]
+        else:
+            raise MapError(f"{self.path}: get takes either all ids or all names")
+        by_key = {row[column]: row for row in rows_in(self._db, column, set(keys))}
+        missing = [k for k in keys if k not in by_key]
+        if missing:
+            raise MapError(f"{self.path}: not in the map: {_listing(missing)}")
+        return [by_key[k] for k in keys]
+
+    def list(self) -> list[dict[str, Any]]:
+        """Every exemplar row, by id."""
+        return list(self._db.table("exemplars").rows_where(order_by="id"))
+
+    def has_sha256(self, sha256: str) -> bool:
+        """Whether an exemplar with this image sha256 is in the map."""
+        row = self._db.execute("select 1 from exemplars where sha256 = ? limit 1", [sha256])
+        return row.fetchone() is not None
+
+    def verify(self) -> list[str]:
+        """Check the map on disk and in memory; return the problems found (empty if none)."""
+        problems: list[str] = []
+        check = [r[0] for r in self._db.execute("pragma integrity_check")]
+        if check != ["ok"]:
+            problems.append(f"{DB_NAME} integrity check: {'; '.join(check[:3])}")
+        with self._db.atomic():
+            meta = read_meta(self._db)
+            db_ids = self._db_ids(self._db)
+        generation = meta["index_generation"]
+        pending = _pending(self.path, generation)
+        file = pending if pending.exists() else self.path / INDEX_NAME
+        if not file.exists():
+            problems.append(f"{INDEX_NAME} is missing")
+        elif file.stat().st_size != meta["index_bytes"]:
+            problems.append(
+                f"{file.name} has {file.stat().st_size} bytes, expected {meta['index_bytes']}"
+            )
+        elif file_sha256(file) != meta["index_sha256"]:
+            problems.append(f"{file.name} sha256 differs from the one in {DB_NAME}")
+        if generation != self._meta["index_generation"]:
+            problems.append(
+                f"the map changed since it was opened (generation "
+                f"{self._meta['index_generation']} -> {generation}); reopen it"
+            )
+        else:
+            problem = self._compare_ids(index_ids(self._index), db_ids)
+            if problem:
+                problems.append(problem)
+        if self._index.d != meta["dim"]:
+            problems.append(f"index dim {self._index.d} differs from meta dim {meta['dim']}")
+        if len(db_ids) and db_ids[-1] >= meta["next_id"]:
+            problems.append(f"id {db_ids[-1]} is not below next_id {meta['next_id']}")
+        if is_ivf(self._index) and not self._index.is_trained:
+            problems.append("IVF index is not trained")
+        return problems

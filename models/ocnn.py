@@ -1,0 +1,259 @@
+"""O-CNN (paper Sec. III-B): backbone -> w x d column descriptor; roll branching; distances.
+
+Descriptor and roll conventions are those of docs/CONVENTIONS.md: z has shape (w, d) and unit
+Frobenius norm; z_k is z rolled left by k columns; D(q, e) = min_k ||z_k(q) - z_0(e)||_2 and
+the best k * 360 / w is the relative rotation yaw_e - yaw_q. The distance functions take
+tensors or numpy arrays and answer in kind.
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from models.efficientnet import EfficientNetLite0
+from models.inception import GoogLeNet
+
+
+@dataclass(frozen=True)
+class Switches:
+    """What a variant name sets: the loss, the padding kind, and roll branching."""
+
+    loss: str  # "lifted" | "continuous"
+    padding: str  # "zero" | "circular"
+    roll: bool  # False: only k = 0 (no rotation search)
+
+
+VARIANTS: dict[str, Switches] = {
+    "l": Switches("lifted", "zero", False),
+    "lc": Switches("lifted", "circular", False),
+    "lcr": Switches("lifted", "circular", True),
+    "cl": Switches("continuous", "zero", False),
+    "clc": Switches("continuous", "circular", False),
+    "clr": Switches("continuous", "zero", True),
+    "clcr": Switches("continuous", "circular", True),
+}
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything that fixes an O-CNN's architecture (and so its checkpoint's tensors).
+
+    `last_stage` / `output_stride`: backbone truncation and total stride, None = the full
+    backbone at its own stride (see the backbones); `frozen_stages`: leading EfficientNet
+    stages kept at their ImageNet weights during training.
+    """
+
+    variant: str
+    backbone: str = "efficientnet-lite0"
+    input_size: tuple[int, int] = (80, 160)  # (H, W)
+    w: int = 20
+    d: int = 64
+    width: float = 1.0
+    last_stage: int | None = None
+    output_stride: int | None = None
+    frozen_stages: int = 0
+
+    def as_dict(self) -> dict:
+        return {**asdict(self), "input_size": list(self.input_size)}
+
+
+def _depth(config: ModelConfig) -> dict[str, int]:
+    """The truncation and stride a config sets (the backbone's defaults where None)."""
+    names = ("last_stage", "output_stride")
+    return {k: getattr(config, k) for k in names if getattr(config, k) is not None}
+
+
+def _efficientnet(config: ModelConfig, padding: str, pretrained: bool) -> EfficientNetLite0:
+    if config.width != 1.0:
+        raise ValueError("efficientnet-lite0 has fixed channel counts (width must be 1.0)")
+    return EfficientNetLite0(
+        padding, frozen_stages=config.frozen_stages, pretrained=pretrained, **_depth(config)
+    )
+
+
+def _googlenet(config: ModelConfig, padding: str, pretrained: bool) -> GoogLeNet:
+    # No trained GoogLeNet weights exist on the registries: always from scratch, so nothing
+    # to freeze and `pretrained` has no effect.
+    if config.frozen_stages:
+        raise ValueError("googlenet trains from scratch: frozen_stages must be 0")
+    return GoogLeNet(padding, config.width, **_depth(config))
+
+
+# Backbones by name: (config, padding kind, pretrained) -> module with .stride,
+# .out_channels, .mean and .std, mapping (B, 3, H, W) to (B, C, H / stride, W / stride).
+BACKBONES: dict[str, Callable[[ModelConfig, str, bool], nn.Module]] = {
+    "efficientnet-lite0": _efficientnet,
+    "googlenet": _googlenet,
+}
+
+
+# The shipped CPU default: Lite0 through its 80-channel stage 4, run at stride 1 (total
+# stride 8), on 80 x 160 input -> 10 x 20 feature map -> 20 x 64 descriptor; the stem and
+# stages 1-2 stay at their ImageNet weights. Chosen with benchmarks/model.py (2-core CPU):
+# one image ~9 ms, a batch-32 training step ~0.36 s on 2 idle cores (0.7-0.9 s on 1 thread).
+CPU_DEFAULT = ModelConfig(
+    variant="clcr", input_size=(80, 160), d=64, last_stage=4, output_stride=8, frozen_stages=2
+)
+# The paper's backbone on the same budget: GoogLeNet at half width through inception 4e,
+# stride 8 (pool 3 at stride 1), 80 x 160 -> 10 x 20; from scratch (1.2 s a step, 1 thread).
+GOOGLENET_CPU = ModelConfig(
+    variant="lcr", backbone="googlenet", width=0.5, last_stage=4, output_stride=8
+)
+# The paper's setting: full GoogLeNet, 384 x 640 input, stride 32 -> 12 x 20 map.
+PAPER = ModelConfig(variant="clcr", backbone="googlenet", input_size=(384, 640), d=128)
+CONFIGS: dict[str, ModelConfig] = {
+    "cpu-default": CPU_DEFAULT,
+    "googlenet-cpu": GOOGLENET_CPU,
+    "paper": PAPER,
+}
+
+
+class OCNN(nn.Module):
+    """Images (B, 3, H, W) float in [0, 1] -> descriptors z (B, w, d), ||z_b||_F = 1.
+
+    Backbone -> mean over height -> average over w groups of columns -> 1x1 projection to d.
+    With circular padding, rolling the input left by W / w columns rolls z left by one.
+    """
+
+    def __init__(self, config: ModelConfig, pretrained: bool = True) -> None:
+        super().__init__()
+        if config.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {config.variant!r}; choose from {list(VARIANTS)}")
+        if config.backbone not in BACKBONES:
+            raise ValueError(f"unknown backbone {config.backbone!r}; choose from {list(BACKBONES)}")
+        self.config = config
+        self.switches = VARIANTS[config.variant]
+        self.backbone = BACKBONES[config.backbone](config, self.switches.padding, pretrained)
+        height, width = config.input_size
+        step = config.w * self.backbone.stride
+        if width % step or height % self.backbone.stride:
+            raise ValueError(
+                f"input {height}x{width}: W must be a multiple of w * stride = {step} and H of "
+                f"the stride {self.backbone.stride} (exact column groups, exact roll equivariance)"
+            )
+        mean, std = (
+            torch.tensor(v).view(1, 3, 1, 1) for v in (self.backbone.mean, self.backbone.std)
+        )
+        self.register_buffer("mean", mean, persistent=False)
+        self.register_buffer("std", std, persistent=False)
+        self.project = nn.Linear(self.backbone.out_channels, config.d)
+
+    @property
+    def w(self) -> int:
+        return self.config.w
+
+    def forward(self, images: Tensor) -> Tensor:
+        if tuple(images.shape[-2:]) != tuple(self.config.input_size):
+            raise ValueError(
+                f"input {tuple(images.shape[-2:])} != model input size {self.config.input_size}"
+            )
+        features = self.backbone((images - self.mean) / self.std)  # (B, C, h, W')
+        columns = features.mean(dim=2)  # (B, C, W')
+        columns = F.avg_pool1d(columns, columns.shape[-1] // self.w)  # (B, C, w)
+        z = self.project(columns.transpose(1, 2))  # (B, w, d)
+        return F.normalize(z.flatten(1), dim=1).view_as(z)
+
+
+def build_model(
+    variant: str,
+    backbone: str = "efficientnet-lite0",
+    input_size: tuple[int, int] = CPU_DEFAULT.input_size,
+    w: int = 20,
+    d: int = CPU_DEFAULT.d,
+    width: float = 1.0,
+    last_stage: int | None = None,
+    output_stride: int | None = None,
+    frozen_stages: int = 0,
+    pretrained: bool = True,
+) -> OCNN:
+    """An O-CNN for a variant name; `last_stage` / `output_stride` None = the full backbone."""
+    config = ModelConfig(
+        variant=variant,
+        backbone=backbone,
+        input_size=(int(input_size[0]), int(input_size[1])),
+        w=w,
+        d=d,
+        width=width,
+        last_stage=last_stage,
+        output_stride=output_stride,
+        frozen_stages=frozen_stages,
+    )
+    return OCNN(config, pretrained=pretrained)
+
+
+def _accepts_arrays(fn: Callable[..., Tensor]) -> Callable[..., Tensor | np.ndarray]:
+    """Let a tensor function take numpy arrays too, answering in numpy when it did."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        numpy_in = any(isinstance(a, np.ndarray) for a in args)
+        args = tuple(torch.as_tensor(a) if isinstance(a, np.ndarray) else a for a in args)
+        out = fn(*args, **kwargs)
+        return out.detach().numpy() if numpy_in else out
+
+    return wrapper
+
+
+def roll_branches(z: Tensor) -> Tensor:
+    """(B, w, d) -> (B, w, w * d): row k is z rolled left by k columns, flattened.
+
+    The paper's roll-branching output; a query is searched in the map as these w rows.
+    """
+    w = z.shape[1]
+    index = (torch.arange(w)[:, None] + torch.arange(w)[None, :]) % w  # [k, c] = (c + k) % w
+    return z[:, index].flatten(2)
+
+
+def _euclidean(a: Tensor, b: Tensor) -> Tensor:
+    """(B, M), (N, M) -> (B, N) L2 distances; float64 Gram, so exact matches give ~1e-8."""
+    a64, b64 = a.double(), b.double()
+    squared = (a64 * a64).sum(1)[:, None] + (b64 * b64).sum(1)[None, :] - 2 * a64 @ b64.T
+    # The clamp keeps sqrt's gradient finite where a distance is (numerically) zero.
+    return squared.clamp_min(1e-18).sqrt().to(a.dtype)
+
+
+@_accepts_arrays
+def roll_distances(zq: Tensor, ze: Tensor) -> Tensor:
+    """(B, w, d), (N, w, d) -> (B, N, w): entry k = ||roll_left(zq, k) - ze||_2."""
+    batch, w = zq.shape[:2]
+    rolled = roll_branches(zq).flatten(0, 1)  # (B * w, w * d)
+    return _euclidean(rolled, ze.flatten(1)).view(batch, w, -1).transpose(1, 2)
+
+
+@_accepts_arrays
+def feature_distance(zq: Tensor, ze: Tensor, roll: bool = True) -> Tensor:
+    """(B, w, d), (N, w, d) -> (B, N): min over rolls k, or k = 0 only when roll is off."""
+    if roll:
+        return roll_distances(zq, ze).min(dim=2).values
+    return _euclidean(zq.flatten(1), ze.flatten(1))
+
+
+@_accepts_arrays
+def rotation_from_roll_distances(distances: Tensor) -> Tensor:
+    """(..., w) roll distances -> relative rotation in degrees [0, 360), below one bin.
+
+    Best k refined by a parabola through the distances at k - 1, k, k + 1 (circularly).
+    """
+    w = distances.shape[-1]
+    best = distances.argmin(dim=-1, keepdim=True)
+    left = distances.gather(-1, (best - 1) % w)
+    centre = distances.gather(-1, best)
+    right = distances.gather(-1, (best + 1) % w)
+    curvature = left - 2 * centre + right
+    offset = torch.where(
+        curvature > 0, 0.5 * (left - right) / curvature.clamp_min(1e-12), torch.zeros_like(left)
+    ).clamp(-0.5, 0.5)
+    return (((best + offset) * (360.0 / w)) % 360.0).squeeze(-1)
+
+
+@_accepts_arrays
+def relative_rotation_deg(zq: Tensor, ze: Tensor) -> Tensor:
+    """(B, w, d), (N, w, d) -> (B, N) yaw_e - yaw_q in degrees [0, 360)."""
+    return rotation_from_roll_distances(roll_distances(zq, ze))

@@ -1,0 +1,265 @@
+"""Datasets rendered from the virtual world (paper Sec. IV).
+
+A dataset is a directory of PNG panoramas plus one `poses.csv` with the columns
+`name,scene,room,x,y,yaw_deg,stage` and a few stage-specific ones:
+
+- training (`stage=train`): `place` (a global place id), `role` (centre, near or far):
+  for every training scene and room, picked places, 9 samples within `near_radius` of each
+  and 4 farther ones in the same room, random yaw, random query-time appearance;
+- mapping (`stage=mapping`): `step` (order along the path): a serpentine path through
+  every room with an exemplar every `spacing` metres, yaw along the path, canonical look;
+- localization (`stage=localization`): `nearest` (name of the nearest mapping exemplar)
+  and `dist_to_map` (metres): random free positions up to `max_distance` from the path,
+  random yaw, with an appearance change unless turned off.
+
+With `nfov_size > 0` every sample also gets its four NFoV views `<name stem>_v0..v3.png`
+(yaw + 0, 90, 180, 270). Positions are rounded to millimetres and yaws to 0.01 degree before
+rendering, so the CSV is exact. Everything is seeded; the same arguments give the same bytes.
+"""
+
+from __future__ import annotations
+
+import csv
+import zlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ocnn_cli.world.render import Appearance, render_nfov, render_panoramas
+from ocnn_cli.world.scenes import TEST_SCENES, TRAIN_SCENES, Scene, load_scene
+
+Progress = Callable[[int, int], None]  # (done, total) images
+BATCH = 48  # poses rendered at once
+COLUMNS = ("name", "scene", "room", "x", "y", "yaw_deg", "stage")
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One image to render: where, what it shows, and how it looks."""
+
+    name: str
+    scene: str
+    room: int
+    x: float
+    y: float
+    yaw_deg: float
+    stage: str
+    extra: tuple[tuple[str, object], ...] = ()
+    appearance: Appearance | None = None
+
+    def row(self) -> dict[str, object]:
+        return {"name": self.name, "scene": self.scene, "room": self.room, "x": f"{self.x:.3f}",
+                "y": f"{self.y:.3f}", "yaw_deg": f"{self.yaw_deg:.2f}", "stage": self.stage,
+                **dict(self.extra)}
+
+
+def _rng(seed: int, scene_id: str, stage: str) -> np.random.Generator:
+    return np.random.default_rng([seed, zlib.crc32(scene_id.encode()), zlib.crc32(stage.encode())])
+
+
+def _pose(x: float, y: float, yaw: float) -> tuple[float, float, float]:
+    return round(float(x), 3), round(float(y), 3), round(float(yaw) % 360.0, 2) % 360.0
+
+
+def _free_points(scene: Scene, rng: np.random.Generator, n: int,
+                 room: int | None = None) -> np.ndarray:
+    """n free points, already rounded to millimetres (so still free as written)."""
+    out = np.zeros((0, 2))
+    while len(out) < n:
+        pts = np.round(scene.sample_free(rng, n - len(out), room=room), 3)
+        out = np.concatenate([out, pts[scene.is_free(pts)]])
+    return out
+
+
+def _around(scene: Scene, rng: np.random.Generator, centre: np.ndarray, room: int, n: int,
+            radius: float, near: bool) -> np.ndarray:
+    """n free points of `room` within `radius` of centre (near) or farther than it (far)."""
+    out: list[np.ndarray] = []
+    count = 0
+    for _ in range(200):
+        if near:
+            r = radius * np.sqrt(rng.random(4 * n))
+            a = rng.uniform(0, 2 * np.pi, 4 * n)
+            pts = np.round(centre + np.c_[r * np.cos(a), r * np.sin(a)], 3)
+            pts = pts[scene.is_free(pts) & (scene.room_at(pts) == room)]
+        else:
+            pts = _free_points(scene, rng, 4 * n, room)
+            pts = pts[np.linalg.norm(pts - centre, axis=1) > radius]
+        out.append(pts[: n - count])
+        count += len(out[-1])
+        if count >= n:
+            return np.concatenate(out)
+    raise RuntimeError(f"{scene.id}: no free space around {centre} in room {room}")
+
+
+def training_samples(scene: Scene, seed: int = 0, places_per_room: int = 14, near: int = 9,
+                     far: int = 4, near_radius: float = 0.5, first_place: int = 0,
+                     appearance_change: bool = True) -> list[Sample]:
+    """Paper Sec. IV training samples for one scene: places, 9 near, 4 far, per room."""
+    rng = _rng(seed, scene.id, "train")
+    samples: list[Sample] = []
+    place = first_place
+    for room in scene.rooms:
+        centres = _free_points(scene, rng, places_per_room, room.index)
+        for centre in centres:
+            groups = [("centre", centre[None]),
+                      ("near", _around(scene, rng, centre, room.index, near, near_radius, True)),
+                      ("far", _around(scene, rng, centre, room.index, far, 2 * near_radius,
+                                      False))]
+            for role, pts in groups:
+                for x, y in pts:
+                    pose = _pose(x, y, rng.uniform(0, 360))
+                    look = Appearance.random(rng) if appearance_change else None
+                    samples.append(Sample(f"{scene.id}-{len(samples):05d}.png", scene.id,
+                                          room.index, *pose, "train",
+                                          (("place", place), ("role", role)), look))
+            place += 1
+    return samples
+
+
+def mapping_samples(scene: Scene, spacing: float = 0.5, lane_spacing: float = 4.0,
+                    margin: float = 0.3) -> list[Sample]:
+    """A serpentine path through every room: lanes along the room's longer side, evenly
+    spread about `lane_spacing` apart (shifted up to 1 m to pass furniture), an exemplar
+    every `spacing` metres, yaw along the path. The default gives one or two lanes a room,
+    so that queries lie 0 to 3 m from the path, as in the paper's evaluation."""
+    samples: list[Sample] = []
+    for room in scene.rooms:
+        x0, y0, x1, y1 = room.rect
+        along_x = (x1 - x0) >= (y1 - y0)
+        a0, a1, b0, b1 = (x0, x1, y0, y1) if along_x else (y0, y1, x0, x1)
+        n_lanes = max(1, round((b1 - b0) / lane_spacing))
+        lanes = b0 + (np.arange(n_lanes) + 0.5) * (b1 - b0) / n_lanes
+        steps = np.arange(a0 + margin + 0.2, a1 - margin - 0.2 + 1e-9, spacing)
+        for i, nominal in enumerate(lanes):
+            forward = i % 2 == 0
+            ts = steps if forward else steps[::-1]
+            best = None
+            for shift in sorted(np.arange(-1.0, 1.01, 0.25), key=abs):  # dodge furniture
+                other = np.full_like(ts, nominal + shift)
+                pts = np.round(np.c_[ts, other] if along_x else np.c_[other, ts], 3)
+                pts = pts[scene.is_free(pts, margin)]
+                if best is None or len(pts) > len(best):
+                    best = pts
+            yaw = (90.0 if forward else 270.0) if along_x else (0.0 if forward else 180.0)
+            for x, y in best:
+                step = len(samples)
+                samples.append(Sample(f"{step:05d}.png", scene.id, room.index, *_pose(x, y, yaw),
+                                      "mapping", (("step", step),)))
+    return samples
+
+
+def localization_samples(scene: Scene, mapping: Sequence[Sample], count: int = 400,
+                         seed: int = 0, max_distance: float = 3.0,
+                         appearance_change: bool = True) -> list[Sample]:
+    """Random free positions (area-uniform over all rooms) within max_distance of the map."""
+    rng = _rng(seed, scene.id, "localization")
+    exemplars = np.array([(s.x, s.y) for s in mapping])
+    samples: list[Sample] = []
+    while len(samples) < count:
+        for p in _free_points(scene, rng, count - len(samples)):
+            pose = _pose(p[0], p[1], rng.uniform(0, 360))
+            gaps = np.hypot(exemplars[:, 0] - pose[0], exemplars[:, 1] - pose[1])
+            j = int(gaps.argmin())
+            if gaps[j] > max_distance:
+                continue
+            look = Appearance.random(rng) if appearance_change else None
+            room = int(scene.room_at([pose[:2]])[0])
+            samples.append(Sample(f"{len(samples):05d}.png", scene.id, room, *pose,
+                                  "localization", (("nearest", mapping[j].name),
+                                                   ("dist_to_map", f"{gaps[j]:.3f}")), look))
+    return samples
+
+
+def write_dataset(out_dir: Path, samples: Sequence[Sample], size: tuple[int, int] = (128, 256),
+                  nfov_size: int = 0, progress: Progress | None = None, done: int = 0,
+                  total: int | None = None) -> Path:
+    """Render samples (any scenes) into out_dir with their poses.csv; returns the CSV path.
+
+    done/total offset the progress reports when one call is part of a bigger job.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    total = len(samples) if total is None else total
+    extra = [k for k, _ in samples[0].extra] if samples else []
+    for start in range(0, len(samples), BATCH):
+        batch = samples[start:start + BATCH]
+        by_scene: dict[str, list[int]] = {}
+        for i, s in enumerate(batch):
+            by_scene.setdefault(s.scene, []).append(i)
+        for scene_id, idx in by_scene.items():
+            scene = load_scene(scene_id)
+            poses = np.array([(batch[i].x, batch[i].y, batch[i].yaw_deg) for i in idx])
+            looks = [batch[i].appearance for i in idx]
+            panos = render_panoramas(scene, poses, size, looks)
+            views = render_nfov(scene, poses, nfov_size, looks) if nfov_size else None
+            for j, i in enumerate(idx):
+                _write_png(out_dir / batch[i].name, panos[j])
+                if views is not None:
+                    stem = Path(batch[i].name).stem
+                    for v in range(4):
+                        _write_png(out_dir / f"{stem}_v{v}.png", views[j, v])
+        done += len(batch)
+        if progress:
+            progress(done, total)
+    path = out_dir / "poses.csv"
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=[*COLUMNS, *extra])
+        writer.writeheader()
+        writer.writerows(s.row() for s in samples)
+    return path
+
+
+def _write_png(path: Path, rgb: np.ndarray) -> None:
+    # level 1: noisy renders barely compress better at higher levels, and cost 2x the time
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                       [cv2.IMWRITE_PNG_COMPRESSION, 1]):
+        raise OSError(f"cannot write {path}")
+
+
+def read_poses(path: Path) -> list[dict[str, str]]:
+    """The rows of a poses.csv (or of the poses.csv inside a dataset directory)."""
+    path = Path(path)
+    if path.is_dir():
+        path = path / "poses.csv"
+    with path.open(newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def generate_training_set(out_dir: Path, scenes: Sequence[str] = TRAIN_SCENES,
+                          size: tuple[int, int] = (128, 256), seed: int = 0,
+                          places_per_room: int = 14, nfov_size: int = 0,
+                          appearance_change: bool = True,
+                          progress: Progress | None = None) -> Path:
+    """The training set of all `scenes` in one directory; returns its poses.csv."""
+    samples: list[Sample] = []
+    for scene_id in scenes:
+        first = 1 + max((dict(s.extra)["place"] for s in samples), default=-1)
+        samples += training_samples(load_scene(scene_id), seed, places_per_room,
+                                    first_place=first, appearance_change=appearance_change)
+    return write_dataset(Path(out_dir), samples, size, nfov_size, progress)
+
+
+def generate_test_set(out_dir: Path, scenes: Sequence[str] = TEST_SCENES,
+                      size: tuple[int, int] = (128, 256), seed: int = 0, queries: int = 400,
+                      spacing: float = 0.5, lane_spacing: float = 4.0,
+                      appearance_change: bool = True, nfov_size: int = 0,
+                      progress: Progress | None = None) -> list[Path]:
+    """Per scene: `out_dir/<scene>/mapping/` and `out_dir/<scene>/localization/`."""
+    plans = []
+    for scene_id in scenes:
+        scene = load_scene(scene_id)
+        mapping = mapping_samples(scene, spacing, lane_spacing)
+        queries_ = localization_samples(scene, mapping, queries, seed,
+                                        appearance_change=appearance_change)
+        plans += [(Path(out_dir) / scene_id / "mapping", mapping),
+                  (Path(out_dir) / scene_id / "localization", queries_)]
+    total = sum(len(s) for _, s in plans)
+    paths, done = [], 0
+    for path, samples in plans:
+        paths.append(write_dataset(path, samples, size, nfov_size, progress, done, total))
+        done += len(samples)
+    return paths

@@ -1,0 +1,203 @@
+import numpy as np
+import pytest
+import torch
+
+from models.efficientnet import EfficientNetLite0, pretrained_state_dict
+from models.losses import continuous_lifted_loss
+from models.ocnn import (
+    CONFIGS,
+    CPU_DEFAULT,
+    OCNN,
+    VARIANTS,
+    build_model,
+    feature_distance,
+    relative_rotation_deg,
+    roll_branches,
+    roll_distances,
+    rotation_from_roll_distances,
+)
+
+# Tiny but real: Lite0 to stage 4 at stride 8, 32 x 160 input -> 4 x 20 map.
+TINY = dict(input_size=(32, 160), last_stage=4, output_stride=8)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    """Tiny tensors gain nothing from threads, and on shared cores thread barriers stall."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def images():
+    torch.manual_seed(0)
+    return torch.rand(2, 3, 32, 160)
+
+
+def _unit(rng, n, w=20, d=8):
+    z = rng.normal(size=(n, w, d)).astype(np.float32)
+    return z / np.linalg.norm(z.reshape(n, -1), axis=1)[:, None, None]
+
+
+@pytest.mark.parametrize("columns", [1, 3])
+def test_circular_network_is_exactly_roll_equivariant(images, columns):
+    model = build_model("clcr", **TINY).eval()
+    step = images.shape[-1] // model.w
+    with torch.no_grad():
+        z = model(images)
+        turned = model(torch.roll(images, -columns * step, dims=3))
+    assert torch.allclose(turned, torch.roll(z, -columns, dims=1), atol=1e-5)
+    assert (turned - z).abs().max() > 1e-2  # the test can tell
+
+
+def test_zero_padded_network_is_not_required_to_be(images):
+    model = build_model("cl", **TINY).eval()
+    with torch.no_grad():
+        z = model(images)
+        turned = model(torch.roll(images, -8, dims=3))
+    assert (turned - torch.roll(z, -1, dims=1)).abs().max() > 1e-4
+
+
+def test_googlenet_circular_is_roll_equivariant_too():
+    torch.manual_seed(0)
+    model = build_model("lcr", "googlenet", input_size=(64, 640), width=0.125).train()
+    x = torch.rand(2, 3, 64, 640)
+    z, turned = model(x), model(torch.roll(x, -32, dims=3))  # batch-norm statistics too
+    assert torch.allclose(turned, torch.roll(z, -1, dims=1), atol=1e-5)
+
+
+def test_descriptor_shape_and_norm(images):
+    model = build_model("lc", d=16, **TINY).eval()
+    with torch.no_grad():
+        z = model(images)
+    assert z.shape == (2, 20, 16)
+    assert torch.allclose(z.flatten(1).norm(dim=1), torch.ones(2))
+
+
+def test_variants_and_configs():
+    assert set(VARIANTS) == {"l", "lc", "lcr", "cl", "clc", "clr", "clcr"}
+    assert VARIANTS["clcr"].loss == "continuous" and VARIANTS["clcr"].roll
+    assert VARIANTS["clr"].padding == "zero" and VARIANTS["lc"].padding == "circular"
+    assert not VARIANTS["l"].roll and VARIANTS["l"].loss == "lifted"
+    model = build_model("cl", pretrained=False, **TINY)
+    assert model.switches == VARIANTS["cl"] and model.config.variant == "cl"
+    for config in CONFIGS.values():  # each has exact column groups (else OCNN refuses)
+        assert OCNN(config, pretrained=False).config == config
+    assert CPU_DEFAULT.input_size[1] == 2 * CPU_DEFAULT.input_size[0]
+
+
+def test_bad_sizes_and_names_are_refused():
+    with pytest.raises(ValueError, match="multiple"):
+        build_model("clcr", input_size=(32, 150), last_stage=5, output_stride=8)
+    with pytest.raises(ValueError, match="variant"):
+        build_model("xyz", pretrained=False, **TINY)
+    with pytest.raises(ValueError, match="backbone"):
+        build_model("cl", backbone="resnet")
+    model = build_model("cl", pretrained=False, **TINY)
+    with pytest.raises(ValueError, match="input"):
+        model(torch.rand(1, 3, 40, 160))
+
+
+def test_frozen_stages_stay_fixed_in_training(images):
+    model = build_model("clcr", frozen_stages=2, **TINY).train()
+    frozen = model.backbone._blocks[2]
+    assert not frozen._bn1.training and model.backbone._blocks[3]._bn1.training
+    before = frozen._depthwise_conv.weight.clone()
+    optimizer = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=0.1)
+    z = model(images)
+    loss = continuous_lifted_loss(
+        z, torch.tensor([0, 0]), torch.tensor([[0.0, 0], [0.5, 0]]), torch.tensor([0.0, 90])
+    )
+    loss.backward()
+    optimizer.step()
+    assert torch.equal(frozen._depthwise_conv.weight, before)
+    assert model.backbone._blocks[3]._project_conv.weight.grad is not None
+
+
+def test_a_few_steps_lower_the_loss():
+    torch.manual_seed(0)
+    model = build_model("clcr", **TINY).train()
+    images = torch.rand(8, 3, 32, 160)
+    rooms = torch.tensor([0, 0, 0, 0, 1, 1, 1, 1])
+    positions = torch.tensor([[0, 0], [0.3, 0], [2, 0], [2.2, 0]] * 2, dtype=torch.float32)
+    yaws = torch.arange(8, dtype=torch.float32) * 45
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(6):
+        loss = continuous_lifted_loss(model(images), rooms, positions, yaws)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        losses.append(loss.item())
+    assert losses[-1] < losses[0]
+
+
+def test_pretrained_lite0_loads_every_key_and_classifies():
+    from matplotlib import cbook
+    from PIL import Image
+
+    net = EfficientNetLite0("zero", head=True).eval()  # unmodified: TF "same" zero padding
+    assert net.load_pretrained() == ["_fc.bias", "_fc.weight"]  # all else loaded
+    source = pretrained_state_dict()
+    assert set(net.state_dict()) | {"_fc.bias", "_fc.weight"} == set(source)
+    with Image.open(cbook.get_sample_data("grace_hopper.jpg")) as img:
+        pixels = np.asarray(img.convert("RGB").resize((224, 224), Image.BILINEAR))
+    x = torch.from_numpy(pixels.copy()).permute(2, 0, 1)[None].float() / 255
+    with torch.no_grad():
+        features = net(
+            (x - torch.tensor(net.mean)[:, None, None]) / torch.tensor(net.std)[:, None, None]
+        )
+        logits = features.mean((2, 3)) @ source["_fc.weight"].T + source["_fc.bias"]
+    assert logits.argmax().item() == 652  # ImageNet "military uniform"
+
+
+def test_roll_branches_follow_the_convention():
+    z = torch.arange(20 * 2, dtype=torch.float32).view(1, 20, 2)
+    rows = roll_branches(z)
+    for k in (0, 1, 7):
+        assert torch.equal(rows[0, k], torch.roll(z[0], -k, dims=0).flatten())
+
+
+def test_roll_distances_match_loops():
+    rng = np.random.default_rng(0)
+    zq, ze = _unit(rng, 3, w=6, d=4), _unit(rng, 2, w=6, d=4)
+    r = roll_distances(zq, ze)
+    assert isinstance(r, np.ndarray) and r.shape == (3, 2, 6)
+    for b in range(3):
+        for n in range(2):
+            for k in range(6):
+                expected = np.linalg.norm(np.roll(zq[b], -k, axis=0) - ze[n])
+                assert r[b, n, k] == pytest.approx(expected, abs=1e-6)
+    no_roll = feature_distance(zq, ze, roll=False)
+    assert np.allclose(no_roll, r[..., 0], atol=1e-6)
+    assert np.allclose(feature_distance(zq, ze), r.min(axis=2), atol=1e-6)
+
+
+def test_rolled_descriptor_gives_54_degrees_and_zero_distance():
+    rng = np.random.default_rng(1)
+    ze = _unit(rng, 4)
+    zq = np.roll(ze, 3, axis=1)  # rolling the query left by 3 matches the exemplar
+    assert np.allclose(np.diagonal(feature_distance(zq, ze)), 0.0, atol=1e-6)
+    rotation = np.diagonal(relative_rotation_deg(zq, ze))
+    assert np.allclose(rotation, 54.0, atol=1e-4)
+    zt = torch.from_numpy(zq)
+    assert torch.is_tensor(relative_rotation_deg(zt, torch.from_numpy(ze)))
+
+
+def test_rotation_is_refined_below_one_bin_and_wraps():
+    k = torch.arange(20, dtype=torch.float64)
+    parabola = (k - 3.3) ** 2  # exact parabola: its vertex is recovered
+    assert rotation_from_roll_distances(parabola).item() == pytest.approx(3.3 * 18)
+    wrapped = torch.minimum((k + 0.25) ** 2, (k - 19.75) ** 2)  # minimum at -0.25 bins
+    assert rotation_from_roll_distances(wrapped).item() == pytest.approx(360 - 0.25 * 18)
+    plateau = torch.ones(20)
+    plateau[4:7] = 0  # flat bottom: the parabola through bins 3-5 puts its vertex at 4.5
+    assert rotation_from_roll_distances(plateau).item() == pytest.approx(4.5 * 18)
+    assert rotation_from_roll_distances(torch.ones(20)).item() == 0.0  # no curvature
+
+
+def test_ocnn_from_config_equals_build_model():
+    model = OCNN(CPU_DEFAULT, pretrained=False)
+    assert model.config == CPU_DEFAULT and model.backbone.stride == CPU_DEFAULT.output_stride
