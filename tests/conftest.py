@@ -8,6 +8,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
+
+# Two OpenMP threads that spin-wait on each other can run 100x slower on a busy 2-core
+# machine (measured here); one thread keeps the suite's time predictable.
+torch.set_num_threads(1)
 
 ASSETS = Path(__file__).resolve().parents[1] / "ocnn_cli" / "world" / "assets"
 

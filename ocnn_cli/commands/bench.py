@@ -6,7 +6,6 @@ import json
 from pathlib import Path
 
 import typer
-from rich.console import Console
 
 from ocnn_cli.bench.evalset import ensure_test_split
 from ocnn_cli.bench.methods import make_method
@@ -18,9 +17,9 @@ from ocnn_cli.bench.report import (
     recall_tolerance_table,
     write_json,
 )
-from ocnn_cli.commands.common import fail, progress_bar, stderr, user_errors
+from ocnn_cli.commands.common import fail, progress_bar, stderr, stdout_console, user_errors
 
-console = Console(highlight=False)
+console = stdout_console()
 RECALL_METRICS = ("recall-tolerance", "recall-distance")
 
 

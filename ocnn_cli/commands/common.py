@@ -28,6 +28,12 @@ USER_ERRORS: tuple[type[Exception], ...] = (
 stderr = Console(stderr=True, highlight=False, soft_wrap=True)
 
 
+def stdout_console() -> Console:
+    """Tables on stdout: the terminal's width, or wide enough when piped to a file."""
+    probe = Console()
+    return Console(highlight=False, width=None if probe.is_terminal else 160)
+
+
 def fail(message: str, code: int = 2) -> None:
     """Print ``error: message`` on one line of stderr and exit with ``code``."""
     stderr.print(f"error: {message}", markup=False)

@@ -5,15 +5,14 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from ocnn_cli.bench.metrics import TOLERANCES
-from ocnn_cli.commands.common import stderr, user_errors
+from ocnn_cli.commands.common import stderr, stdout_console, user_errors
 from ocnn_cli.demo import DEMO_QUERIES, DEMO_SCENE, run_demo
 from ocnn_cli.descriptors import DEFAULT_MODEL
 
-console = Console(highlight=False)
+console = stdout_console()
 
 
 def demo(

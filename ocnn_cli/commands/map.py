@@ -6,17 +6,16 @@ import json
 from pathlib import Path
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
 from db.store import MapStore
-from ocnn_cli.commands.common import fail, progress_bar, stderr, user_errors
+from ocnn_cli.commands.common import fail, progress_bar, stderr, stdout_console, user_errors
 from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
 from ocnn_cli.localize import default_map_path
 from ocnn_cli.mapping import build_map
 
 app = typer.Typer(help="The exemplar map: build, info, list, remove, verify.", no_args_is_help=True)
-console = Console(highlight=False)
+console = stdout_console()
 
 MapOption = typer.Option(None, "--map", help="Map directory [default: $OCNN_MAP or ./ocnn-map].")
 SKIPPED_EXIT = 3

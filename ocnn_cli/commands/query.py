@@ -6,14 +6,13 @@ import json
 from pathlib import Path
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-from ocnn_cli.commands.common import stderr, user_errors
+from ocnn_cli.commands.common import stderr, stdout_console, user_errors
 from ocnn_cli.localize import Answer, default_map_path, localize_files
 from ocnn_cli.panorama import PanoramaError
 
-console = Console(highlight=False)
+console = stdout_console()
 
 
 def query(

@@ -1,0 +1,96 @@
+"""Query latency by stage, and `map build` throughput, with the shipped default model.
+
+    .venv/bin/python benchmarks/query.py [--model ocnn-clcr] [--queries 200] [--search]
+
+Warm per-query latency is split into decode (read + validate the file), preprocess (resize,
+to tensor), network (one forward pass) and search (FAISS over the w rolls + the answer), on
+the evaluation split's home-11 (generated into ./ocnn-data/ if missing). ``--search`` then
+runs benchmarks/search.py for search latency and recall@1 at 10k-1M synthetic descriptors.
+All times are medians on this machine, measured in one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from db.store import MapStore
+from ocnn_cli.bench.evalset import ensure_test_split
+from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+from ocnn_cli.localize import search
+from ocnn_cli.mapping import build_map
+from ocnn_cli.panorama import list_images, load_panorama
+from ocnn_cli.poses import read_poses
+
+
+def _ms(samples: list[float]) -> str:
+    a = np.asarray(samples) * 1000
+    p10, p90 = np.percentile(a, [10, 90])
+    return f"{np.median(a):7.2f} ms (p10 {p10:.2f}, p90 {p90:.2f})"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default=DEFAULT_MODEL)
+    parser.add_argument("--queries", type=int, default=200)
+    parser.add_argument("--scene", default="home-11")
+    parser.add_argument("--search", action="store_true", help="also run benchmarks/search.py")
+    args = parser.parse_args()
+
+    data = ensure_test_split(None)
+    mapping_dir = data / args.scene / "mapping"
+    queries_dir = data / args.scene / "localization"
+    embedder = load_embedder(args.model)
+    print(f"model {embedder.name} ({embedder.input_size[0]}x{embedder.input_size[1]} input, "
+          f"{embedder.w}x{embedder.d} descriptor), torch threads {torch.get_num_threads()}")
+
+    with tempfile.TemporaryDirectory() as tmp:
+        map_path = Path(tmp) / "map"
+        all_mapping = [d / "mapping" for d in sorted(data.iterdir()) if (d / "mapping").is_dir()]
+        count = sum(len(list_images(d)) for d in all_mapping)
+        start = time.perf_counter()
+        for i, folder in enumerate(all_mapping):
+            build_map(folder, Path(tmp) / f"build{i}", embedder)
+        elapsed = time.perf_counter() - start
+        print(f"map build: {count} panoramas in {elapsed:.1f} s = {count / elapsed:.1f} panoramas/s"
+              " (read, validate, embed in batches of 32, atomic adds)")
+
+        build_map(mapping_dir, map_path, embedder)
+        names = list(read_poses(queries_dir / "poses.csv"))[: args.queries]
+        stages: dict[str, list[float]] = {"decode": [], "preprocess": [], "network": [],
+                                          "search": [], "total": []}
+        with MapStore.open(map_path) as store:
+            for warm, name in enumerate(["warm-up"] * 5 + names):
+                path = queries_dir / (names[0] if name == "warm-up" else name)
+                t0 = time.perf_counter()
+                image = load_panorama(path)
+                t1 = time.perf_counter()
+                batch = embedder.prepare([image])
+                t2 = time.perf_counter()
+                z = embedder.forward(batch)[0]
+                t3 = time.perf_counter()
+                search(store, embedder, z, path.name, top_k=5)
+                t4 = time.perf_counter()
+                if warm >= 5:
+                    for key, value in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
+                        stages[key].append(value)
+            print(f"warm per-query latency over {len(names)} queries, map of {len(store)} "
+                  f"exemplars ({store.info()['index']}):")
+        for key, values in stages.items():
+            print(f"  {key:<10} {_ms(values)}")
+
+    if args.search:
+        here = Path(__file__).resolve().parent
+        subprocess.run([sys.executable, str(here / "search.py"), "--sizes", "10000", "100000",
+                        "1000000"], check=True)
+
+
+if __name__ == "__main__":
+    main()
