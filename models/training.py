@@ -192,15 +192,16 @@ def train(
         optimizer, max_lr=config.lr, total_steps=config.iterations, pct_start=0.05
     )
     start, elapsed, recent = 0, 0.0, []
+    aug_rng = np.random.default_rng(config.seed + 1)
     if state_path.exists():
         state = torch.load(state_path, weights_only=True)
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         sampler.rng.bit_generator.state = json.loads(state["rng"])
+        aug_rng.bit_generator.state = json.loads(state["aug_rng"])
         start, elapsed = int(state["step"]), float(state["elapsed"])
         recent = [float(v) for v in state["recent"]]
-    aug_rng = np.random.default_rng(config.seed + 1 + start)
     model.train()
     last_save = time.monotonic()
     began = time.monotonic() - elapsed
@@ -237,8 +238,8 @@ def train(
             done = step + 1 == config.iterations
             if done or time.monotonic() - last_save > config.checkpoint_every_s:
                 log.flush()
-                _save_state(state_path, model, optimizer, scheduler, sampler, step + 1,
-                            time.monotonic() - began, recent)
+                _save_state(state_path, model, optimizer, scheduler, (sampler.rng, aug_rng),
+                            step + 1, time.monotonic() - began, recent)
                 last_save = time.monotonic()
     model.eval()
     return {
@@ -248,12 +249,14 @@ def train(
     }
 
 
-def _save_state(path, model, optimizer, scheduler, sampler, step, elapsed, recent) -> None:
+def _save_state(path, model, optimizer, scheduler, rngs, step, elapsed, recent) -> None:
+    """Everything a resumed run needs to continue exactly as an uninterrupted one."""
     state = {
         "model": model.state_dict(),
         "optimizer": optimizer.state_dict(),
         "scheduler": scheduler.state_dict(),
-        "rng": json.dumps(sampler.rng.bit_generator.state),
+        "rng": json.dumps(rngs[0].bit_generator.state),
+        "aug_rng": json.dumps(rngs[1].bit_generator.state),
         "step": step,
         "elapsed": elapsed,
         "recent": recent,

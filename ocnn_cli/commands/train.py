@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import shlex
-import sys
 from pathlib import Path
 
 import typer
@@ -47,7 +46,12 @@ def train(
         samples_per_place=SAMPLES_PER_PLACE,
         seed=seed,
     )
-    command = shlex.join(["ocnn", *sys.argv[1:]])
+    # The full command with every setting spelled out, so the card reproduces the run.
+    command = shlex.join(
+        ["ocnn", "train", "--variant", variant, "--data", str(data), "--out", str(out),
+         "--iterations", str(iterations), "--batch", str(batch), "--lr", str(lr),
+         *(["--size", size] if size else []), "--backbone", backbone, "--seed", str(seed)]
+    )
     with user_errors(), progress_bar(f"training {variant}", iterations, quiet) as update:
         card = train_ocnn(
             variant,
