@@ -1,0 +1,51 @@
+"""`ocnn bench` on a small generated evaluation split, through the CLI and the API."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from ocnn_cli.bench.methods import make_method
+from ocnn_cli.bench.recall import evaluate
+from ocnn_cli.cli import app
+from ocnn_cli.world.datasets import generate_test_set
+
+
+@pytest.fixture(scope="module")
+def split(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("split")
+    generate_test_set(folder, scenes=["home-11"], size=(64, 128), queries=30)
+    return folder
+
+
+def test_pixels_recall_is_a_proper_curve(split):
+    result = evaluate(make_method("pixels"), split)
+    recall = np.asarray(result.recall_tolerance)
+    assert result.queries == 30 and len(recall) == 11
+    assert np.all(np.diff(recall) >= 0) and 0 <= recall[0] <= recall[-1] <= 1
+    assert result.mean_recall_tolerance == pytest.approx(recall.mean())
+    assert sum(result.recall_distance_counts) == 30
+    assert result.rotation_within_bin is not None and result.metres_within_half_m is None
+
+
+def test_cli_prints_json_and_writes_figures(split, tmp_path):
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["bench", "--metric", "recall-distance", "--methods",
+                                      "pixels", "--data", str(split), "--out", str(out),
+                                      "--json"])
+    assert result.exit_code == 0, result.output
+    payload = json.loads(result.stdout)
+    assert payload["methods"][0]["name"] == "pixels"
+    assert (out / "results.json").exists() and (out / "recall_tolerance.png").exists()
+    assert (out / "recall_distance.png").stat().st_size > 1000
+
+
+def test_unknown_method_and_metric_are_one_line_errors(split):
+    runner = CliRunner()
+    result = runner.invoke(app, ["bench", "--methods", "nosuch", "--data", str(split)])
+    assert result.exit_code == 2 and "unknown method 'nosuch'" in result.stderr
+    result = runner.invoke(app, ["bench", "--metric", "speedy", "--data", str(split)])
+    assert result.exit_code == 2 and "--metric" in result.stderr
