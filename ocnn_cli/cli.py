@@ -28,7 +28,7 @@ def main(
 
 
 def _mount() -> None:
-    from ocnn_cli.commands import bench, demo, map, query, train, world
+    from ocnn_cli.commands import bench, demo, map, navigate, query, train, world
 
     app.add_typer(world.app, name="world")
     app.add_typer(map.app, name="map")
@@ -36,6 +36,7 @@ def _mount() -> None:
     app.command()(train.train)
     app.command()(bench.bench)
     app.command()(demo.demo)
+    app.command()(navigate.navigate)
 
 
 _mount()

@@ -24,7 +24,8 @@ _STYLE = {  # box kind -> face colour, drawing order
 
 
 def draw_floor_plan(ax, scene: Scene, seed: int = 0, queries: int = 150) -> np.ndarray:
-    """Rooms, walls, doors, furniture, lamps, mapping path and queries; returns the path."""
+    """Rooms, walls, doors, furniture, lamps, mapping path and (unless 0) queries; returns the
+    path."""
     colours = matplotlib.colormaps["Pastel1"]
     for room in scene.rooms:
         x0, y0, x1, y1 = room.rect
@@ -44,10 +45,11 @@ def draw_floor_plan(ax, scene: Scene, seed: int = 0, queries: int = 150) -> np.n
         ax.plot(leg[:, 0], leg[:, 1], "-", color="#1565c0", lw=1.0, zorder=6)
     ax.plot(path[:, 0], path[:, 1], ".", color="#1565c0", ms=4, zorder=6,
             label=f"mapping path ({len(path)} exemplars)")
-    qs = localization_samples(scene, mapping, queries, seed, appearance_change=False)
-    q = np.array([(s.x, s.y) for s in qs])
-    ax.plot(q[:, 0], q[:, 1], "x", color="#2e7d32", ms=4, zorder=6,
-            label=f"localization queries ({len(q)} shown)")
+    if queries:
+        qs = localization_samples(scene, mapping, queries, seed, appearance_change=False)
+        q = np.array([(s.x, s.y) for s in qs])
+        ax.plot(q[:, 0], q[:, 1], "x", color="#2e7d32", ms=4, zorder=6,
+                label=f"localization queries ({len(q)} shown)")
     x0, y0, x1, y1 = scene.bounds
     ax.set_xlim(x0 - 0.3, x1 + 0.3)
     ax.set_ylim(y0 - 0.3, y1 + 0.3)

@@ -1,0 +1,55 @@
+"""The DisLoc baseline on the bench: NFoV views cut from each panorama, SIFT, `DislocIndex`.
+
+Views are cut here with `nfov_views` (cube side faces at yaw 0/90/180/270) rather than read
+from pre-rendered `_v0..v3` files, so any mapping and localization folder of panoramas works.
+Per-query time counts reading the panorama, cutting, SIFT and retrieval; building the index
+over the map is not counted, as for the O-CNN map.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from models.disloc import DislocIndex, DislocSettings, Vocabulary, sift_descriptors
+from ocnn_cli.bench.methods import Method, Predictions
+from ocnn_cli.panorama import load_panorama, nfov_views
+from ocnn_cli.poses import read_poses
+
+VOCABULARY = Path(__file__).resolve().parents[2] / "models" / "weights" / "disloc-vocabulary.npz"
+NFOV_SIZE = 128  # a 90-degree view of a 256-wide panorama holds ~80 px: a little upsampled
+
+
+class DislocMethod(Method):
+    """DisLoc with geometric burstiness; the mode of the four views' answers."""
+
+    name = "disloc"
+    has_rotation = False
+    has_distance = False
+
+    def __init__(self, vocabulary: str | Path = VOCABULARY, nfov_size: int = NFOV_SIZE,
+                 settings: DislocSettings = DislocSettings()) -> None:
+        self.vocabulary = Vocabulary.load(vocabulary)
+        self.nfov_size = nfov_size
+        self.settings = settings
+
+    def views(self, path: Path) -> list[np.ndarray]:
+        """RootSIFT descriptors of the four NFoV views of one panorama."""
+        pano = load_panorama(path)
+        return [sift_descriptors(v) for v in nfov_views(pano, self.nfov_size)]
+
+    def localize(self, mapping_dir: Path, queries_dir: Path) -> Predictions:
+        map_poses = read_poses(Path(mapping_dir) / "poses.csv")
+        names = list(map_poses)
+        exemplars = [np.concatenate(self.views(Path(mapping_dir) / n)) for n in names]
+        positions = np.array([(map_poses[n].x, map_poses[n].y) for n in names])
+        index = DislocIndex(self.vocabulary, exemplars, positions, self.settings)
+        predicted, seconds = [], []
+        for name in read_poses(Path(queries_dir) / "poses.csv"):
+            start = time.perf_counter()
+            predicted.append(names[index.locate(self.views(Path(queries_dir) / name))])
+            seconds.append(time.perf_counter() - start)
+        return Predictions(exemplar=predicted, rotation_deg=None, feature_distance=None,
+                           metres=None, seconds_per_query=seconds)
