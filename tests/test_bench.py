@@ -49,3 +49,12 @@ def test_unknown_method_and_metric_are_one_line_errors(split):
     assert result.exit_code == 2 and "unknown method 'nosuch'" in result.stderr
     result = runner.invoke(app, ["bench", "--metric", "speedy", "--data", str(split)])
     assert result.exit_code == 2 and "--metric" in result.stderr
+
+
+def test_navigation_metric_through_the_cli():
+    result = CliRunner().invoke(app, ["bench", "--metric", "navigation", "--methods", "pixels",
+                                      "--episodes", "1", "--json"])
+    assert result.exit_code == 0, result.output
+    payload = json.loads(result.stdout)
+    assert payload["methods"][0]["name"] == "pixels"
+    assert payload["methods"][0]["episodes"] == 3  # one per evaluation scene

@@ -6,9 +6,11 @@ import json
 from pathlib import Path
 
 import typer
+from rich.table import Table
 
 from ocnn_cli.bench.evalset import ensure_test_split
 from ocnn_cli.bench.methods import make_method
+from ocnn_cli.bench.navigation import run_navigation
 from ocnn_cli.bench.recall import evaluate
 from ocnn_cli.bench.report import (
     plot_recall_distance,
@@ -21,21 +23,25 @@ from ocnn_cli.commands.common import fail, progress_bar, stderr, stdout_console,
 
 console = stdout_console()
 RECALL_METRICS = ("recall-tolerance", "recall-distance")
+METRICS = (*RECALL_METRICS, "navigation")
 
 
 def bench(
-    metric: str = typer.Option("recall-tolerance", help="recall-tolerance | recall-distance."),
+    metric: str = typer.Option(
+        "recall-tolerance", help="recall-tolerance | recall-distance | navigation."
+    ),
     methods: str = typer.Option("ocnn-clcr,pixels", help="Comma-separated method names."),
     data: Path | None = typer.Option(
         None, help="Evaluation split folder [default: generated once under ./ocnn-data/]."
     ),
     out: Path | None = typer.Option(None, help="Write results.json and PNG figures here."),
     as_json: bool = typer.Option(False, "--json", help="Print results as JSON."),
+    episodes: int = typer.Option(10, min=1, help="navigation: episodes per evaluation scene."),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
-    """Run methods on the evaluation scenes and print the paper's recall tables."""
-    if metric not in RECALL_METRICS:
-        fail(f"--metric {metric!r}: choose from {', '.join(RECALL_METRICS)}")
+    """Run methods on the evaluation scenes and print the paper's tables."""
+    if metric not in METRICS:
+        fail(f"--metric {metric!r}: choose from {', '.join(METRICS)}")
     names = [m.strip() for m in methods.split(",") if m.strip()]
     if not names:
         fail("--methods: name at least one method")
@@ -45,6 +51,9 @@ def bench(
             chosen = [make_method(name) for name in names]
         except ValueError as exc:
             fail(str(exc))
+        if metric == "navigation":
+            _navigation(chosen, episodes, out, as_json, quiet)
+            return
         with progress_bar("rendering evaluation split", 0, quiet) as update:
             data = ensure_test_split(data, progress=update)
         results = []
@@ -64,3 +73,28 @@ def bench(
         console.print(recall_tolerance_table(results))
     else:
         console.print(recall_distance_table(results))
+
+
+def _navigation(methods, episodes: int, out: Path | None, as_json: bool, quiet: bool) -> None:
+    """The local-navigation metric for every method that has a feature distance."""
+    results = []
+    for method in methods:
+        embedder = getattr(method, "embedder", None)
+        if embedder is None:
+            fail(f"{method.name}: has no feature distance, so it cannot navigate")
+        with progress_bar(f"navigating with {method.name}", 0, quiet) as update:
+            results.append(run_navigation(embedder, episodes=episodes, progress=update))
+    payload = {"metric": "navigation", "methods": [r.to_dict() for r in results]}
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "navigation.json").write_text(json.dumps(payload, indent=2))
+    if as_json:
+        typer.echo(json.dumps(payload))
+        return
+    table = Table("method", "episodes", "success (%)", "mean steps", "mean path (m)",
+                  title="Local navigation (success: within 0.3 m in 100 steps)",
+                  title_justify="left")
+    for r in results:
+        table.add_row(r.name, str(len(r.episodes)), f"{100 * r.success_rate:.1f}",
+                      f"{r.mean_steps:.2f}", f"{r.mean_path_length:.2f}")
+    console.print(table)
