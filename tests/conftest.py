@@ -47,6 +47,26 @@ def pano_dir(tmp_path: Path) -> Path:
     return folder
 
 
+@pytest.fixture
+def rendered_dir(tmp_path: Path) -> Path:
+    """Eight rendered panoramas of an evaluation scene with their true poses."""
+    from ocnn_cli.world.render import render_panoramas
+    from ocnn_cli.world.scenes import load_scene
+
+    scene = load_scene("home-11")
+    xy = scene.sample_free(np.random.default_rng(3), 8)
+    poses = np.c_[xy, np.zeros(8)]
+    folder = tmp_path / "rendered"
+    folder.mkdir()
+    with (folder / "poses.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["name", "scene", "room", "x", "y", "yaw_deg"])
+        for i, image in enumerate(render_panoramas(scene, poses, (64, 128))):
+            write_rgb(folder / f"p{i}.png", image)
+            writer.writerow([f"p{i}.png", "home-11", "", *poses[i]])
+    return folder
+
+
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory) -> Path:
     """An untrained circular-padded O-CNN (no pretrained weights) saved with a card."""

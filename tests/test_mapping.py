@@ -25,7 +25,7 @@ from ocnn_cli.descriptors import load_embedder
 from ocnn_cli.localize import localize_files
 from ocnn_cli.mapping import BuildError, build_map
 from ocnn_cli.panorama import roll_yaw
-from ocnn_cli.poses import PosesError
+from ocnn_cli.poses import PosesError, read_poses
 
 runner = CliRunner()
 
@@ -38,8 +38,10 @@ def _answers(paths, map_path):
     return list(localize_files(list(paths), map_path, top_k=3))
 
 
+@pytest.mark.parametrize("source", ["pano_dir", "rendered_dir"])
 @pytest.mark.parametrize("model", ["pixels", "tiny"])
-def test_own_image_and_rolled_image_come_back(tmp_path, pano_dir, tiny_checkpoint, model):
+def test_own_image_and_rolled_image_come_back(tmp_path, request, tiny_checkpoint, model, source):
+    pano_dir = request.getfixturevalue(source)
     embedder = load_embedder(str(tiny_checkpoint) if model == "tiny" else "pixels")
     map_path = tmp_path / "map"
     report = build_map(pano_dir, map_path, embedder)
@@ -58,7 +60,7 @@ def test_own_image_and_rolled_image_come_back(tmp_path, pano_dir, tiny_checkpoin
     expected = (-turn) % 360  # yaw_e - yaw_q: turn back left
     error = abs((turned.best.rotation_deg - expected + 180) % 360 - 180)
     assert error <= bin_deg / 2
-    assert same.best.x == 3.0 and same.best.room == "0"
+    assert same.best.x == pytest.approx(float(read_poses(pano_dir / "poses.csv")["p3.png"].x))
 
 
 def test_second_build_adds_only_new_images(tmp_path, pano_dir):
