@@ -135,9 +135,17 @@ def to_tensor(images: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).float().div_(255.0)
 
 
-def batch_loss(model: OCNN, batch: dict[str, torch.Tensor], positive_radius: float) -> torch.Tensor:
-    """The variant's loss on one batch of images and labels."""
-    z = model(batch["images"])
+def batch_loss(
+    model: OCNN, batch: dict[str, torch.Tensor], positive_radius: float, distance_scale: float
+) -> torch.Tensor:
+    """The variant's loss on one batch of images and labels.
+
+    Descriptors have unit norm, so distances lie in [0, 2] and with the paper's alpha = 1
+    every negative pair stays inside the margin: the push terms then sum over all pairs
+    alike. Scaling the descriptors for the loss alone (the map keeps unit norm) lets the
+    margin separate hard negatives from easy ones.
+    """
+    z = model(batch["images"]) * distance_scale
     if model.switches.loss == "lifted":
         return lifted_structured_loss(z, batch["rooms"], roll=model.switches.roll)
     return continuous_lifted_loss(
@@ -159,6 +167,7 @@ class TrainConfig:
     places_per_room: int = 4
     samples_per_place: int = 2
     positive_radius: float = 1.0
+    distance_scale: float = 1.0
     seed: int = 0
     checkpoint_every_s: float = 180.0
 
@@ -215,7 +224,7 @@ def train(
                 "positions": torch.from_numpy(data.positions[index]),
                 "yaws": torch.from_numpy(yaws.astype(np.float32)),
             }
-            loss = batch_loss(model, batch, config.positive_radius)
+            loss = batch_loss(model, batch, config.positive_radius, config.distance_scale)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()

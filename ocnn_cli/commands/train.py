@@ -25,6 +25,9 @@ def train(
     lr: float = typer.Option(3e-4, help="Peak learning rate (one-cycle schedule)."),
     size: str | None = typer.Option(None, help="Model input HxW [default: the CPU default]."),
     backbone: str = typer.Option("efficientnet-lite0", help=f"One of {', '.join(BACKBONES)}."),
+    distance_scale: float = typer.Option(
+        1.0, help="Descriptor scale inside the loss (unit-norm distances are in [0, 2])."
+    ),
     seed: int = typer.Option(0),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
@@ -44,13 +47,15 @@ def train(
         rooms_per_batch=ROOMS_PER_BATCH,
         places_per_room=batch // per_room,
         samples_per_place=SAMPLES_PER_PLACE,
+        distance_scale=distance_scale,
         seed=seed,
     )
     # The full command with every setting spelled out, so the card reproduces the run.
     command = shlex.join(
         ["ocnn", "train", "--variant", variant, "--data", str(data), "--out", str(out),
          "--iterations", str(iterations), "--batch", str(batch), "--lr", str(lr),
-         *(["--size", size] if size else []), "--backbone", backbone, "--seed", str(seed)]
+         *(["--size", size] if size else []), "--backbone", backbone,
+         "--distance-scale", str(distance_scale), "--seed", str(seed)]
     )
     with user_errors(), progress_bar(f"training {variant}", iterations, quiet) as update:
         card = train_ocnn(
