@@ -208,7 +208,8 @@ def train(
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         sampler.rng.bit_generator.state = json.loads(state["rng"])
-        aug_rng.bit_generator.state = json.loads(state["aug_rng"])
+        if "aug_rng" in state:  # states written before it was saved resume approximately
+            aug_rng.bit_generator.state = json.loads(state["aug_rng"])
         start, elapsed = int(state["step"]), float(state["elapsed"])
         recent = [float(v) for v in state["recent"]]
     model.train()
