@@ -87,9 +87,16 @@ def _ocnn(variant: str) -> Callable[[], Method]:
     return lambda: EmbeddingMethod(f"ocnn-{variant}", load_embedder(f"ocnn-{variant}"))
 
 
+def _disloc() -> Method:
+    from ocnn_cli.bench.disloc_method import DislocMethod  # imports methods: loaded on demand
+
+    return DislocMethod()
+
+
 METHODS: dict[str, Callable[[], Method]] = {
     **{f"ocnn-{v}": _ocnn(v) for v in ("clcr", "l", "lc", "lcr", "cl", "clc", "clr")},
     "pixels": lambda: EmbeddingMethod("pixels", load_embedder("pixels")),
+    "disloc": _disloc,
 }
 
 

@@ -1,0 +1,167 @@
+"""DisLoc baseline: Hamming embedding, retrieval, burstiness, places, mode, bench method."""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import replace
+
+import cv2
+import faiss
+import numpy as np
+import pytest
+
+from models.disloc import (
+    BITS,
+    DislocIndex,
+    DislocSettings,
+    Vocabulary,
+    cluster_places,
+    learn_vocabulary,
+    mode_vote,
+    popcount,
+    random_projection,
+    sift_descriptors,
+)
+from ocnn_cli.bench.disloc_method import VOCABULARY, DislocMethod
+from ocnn_cli.world.render import render_nfov, render_panoramas
+from ocnn_cli.world.scenes import load_scene
+
+cv2.setNumThreads(1)
+faiss.omp_set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def rendered() -> tuple[np.ndarray, list[list[np.ndarray]]]:
+    """One pose per room of home-11: positions (R, 2) and each pose's four views' SIFT."""
+    scene = load_scene("home-11")
+    rng = np.random.default_rng(0)
+    xy = np.concatenate([scene.sample_free(rng, 1, room=r.index) for r in scene.rooms])
+    poses = np.c_[xy, rng.uniform(0, 360, len(xy))]
+    views = render_nfov(scene, poses, size=128)
+    return xy, [[sift_descriptors(v) for v in four] for four in views]
+
+
+@pytest.fixture(scope="module")
+def shipped() -> Vocabulary:
+    return Vocabulary.load(VOCABULARY)
+
+
+def test_hamming_embedding_balanced_bits_and_zero_self_distance(rendered):
+    descriptors = np.concatenate([d for four in rendered[1] for d in four])
+    vocab = learn_vocabulary(descriptors, words=8, iterations=5)
+    words = vocab.assign(descriptors)
+    sigs = vocab.embed(descriptors, words)
+    np.testing.assert_array_equal(popcount(sigs ^ vocab.embed(descriptors, words)), 0)
+    assert 0.4 <= popcount(sigs).mean() / BITS <= 0.6
+
+
+def test_shipped_vocabulary(shipped, rendered):
+    assert shipped.centroids.shape == (4096, 128) and shipped.medians.shape == (4096, BITS)
+    np.testing.assert_allclose(shipped.projection @ shipped.projection.T, np.eye(BITS),
+                               atol=1e-5)
+    descriptors = np.concatenate([d for four in rendered[1] for d in four])
+    sigs = shipped.embed(descriptors, shipped.assign(descriptors))
+    assert 0.4 <= popcount(sigs).mean() / BITS <= 0.6  # unseen scene, still balanced
+
+
+def test_vocabulary_round_trip_without_pickle(tmp_path, rendered):
+    descriptors = np.concatenate([d for four in rendered[1] for d in four])
+    vocab = learn_vocabulary(descriptors, words=8, iterations=2, info={"test": 1})
+    vocab.save(tmp_path / "v.npz")
+    again = Vocabulary.load(tmp_path / "v.npz")
+    np.testing.assert_allclose(again.centroids, vocab.centroids, atol=1e-3)  # float16
+    np.testing.assert_array_equal(again.projection, vocab.projection)
+    assert (again.assign(descriptors) == vocab.assign(descriptors)).mean() > 0.99
+    assert again.info == '{"test": 1}'
+    np.savez(tmp_path / "bad.npz", centroids=np.array([{"x": 1}], dtype=object))
+    with pytest.raises(ValueError):
+        Vocabulary.load(tmp_path / "bad.npz")
+
+
+def test_retrieves_each_exemplar_from_its_own_views(shipped, rendered):
+    xy, views = rendered
+    index = DislocIndex(shipped, [np.concatenate(four) for four in views], xy)
+    assert [index.locate(four) for four in views] == list(range(len(views)))
+
+
+def _hand_index(exemplars: list[list[int]], settings: DislocSettings,
+                xs: list[float] | None = None) -> tuple:
+    """Three words, each descriptor one of three fixed vectors; exemplars at x = xs (default
+    10 m apart) on a line."""
+    protos = np.eye(3, 128, dtype=np.float32)
+    vocab = Vocabulary(protos, random_projection(0), np.zeros((3, BITS), np.float32))
+    descs = [protos[np.asarray(e)] for e in exemplars]
+    x = 10.0 * np.arange(len(exemplars)) if xs is None else np.asarray(xs)
+    return DislocIndex(vocab, descs, np.c_[x, np.zeros(len(x))], settings), protos
+
+
+def test_burstiness_lowers_a_repeated_feature():
+    # exemplar 0: feature f nine times; 1: f once and g; 2: g (so f's idf is log(3/2) > 0)
+    on, protos = _hand_index([[0] * 9, [0, 1], [1]], DislocSettings(burstiness=True))
+    off, _ = _hand_index([[0] * 9, [0, 1], [1]], DislocSettings(burstiness=False))
+    f = protos[[0]]
+    # query side: f matches exemplar 0 nine times -> divided by sqrt(9)
+    assert on.retrieve(f)[1][0] == pytest.approx(off.retrieve(f)[1][0] / 3)
+    # database side: four query copies of f match exemplar 1's single f -> by sqrt(4)
+    assert on.retrieve(f[[0] * 4])[1][1] == pytest.approx(off.retrieve(f[[0] * 4])[1][1] / 2)
+    # a feature seen at one place only still scores fully on both sides
+    assert on.retrieve(protos[[1]])[1][2] == pytest.approx(off.retrieve(protos[[1]])[1][2])
+
+
+def test_distinctiveness_removes_a_feature_with_twins_elsewhere():
+    # f at exemplars 0..11 (all 10 m apart): 11 exact twins elsewhere -> delta 0, no vote
+    index, protos = _hand_index([[0, 1]] + [[0]] * 11 + [[1]], DislocSettings())
+    assert (index.delta[index.offsets[0]:index.offsets[1]] == 0).all()
+    assert (index.retrieve(protos[[0]])[1] == 0).all()
+    few = replace(DislocSettings(), k_nearest=20)  # fewer than K confusers: distinctive
+    index, protos = _hand_index([[0, 1]] + [[0]] * 11 + [[1]], few)
+    assert (index.retrieve(protos[[0]])[1][:12] > 0).all()
+
+
+def test_geometric_burstiness_prefers_a_place_specific_feature():
+    # A (x=0) and D (x=0.5) are one place holding f; B and C, two places, both hold g and h.
+    # All words are held by 2 of 4 exemplars (same idf). First stage: B (two matches) beats
+    # A; but g and h each match two places, so re-ranked they count half and A wins.
+    exemplars, xs = [[0], [1, 2], [1, 2], [0]], [0.0, 10.0, 20.0, 0.5]
+    index, protos = _hand_index(exemplars, DislocSettings(), xs)
+    np.testing.assert_array_equal(index.places, [0, 1, 2, 0])
+    answer, base = index.retrieve(protos)
+    assert base[1] > base[0] and answer == 0
+    top_only, _ = _hand_index(exemplars, DislocSettings(shortlist=1), xs)
+    assert top_only.retrieve(protos)[0] == 1
+
+
+def test_places_are_greedy_clusters_not_chains():
+    path = np.c_[np.arange(7) * 0.5, np.zeros(7)]  # 0 .. 3 m, 0.5 m apart
+    np.testing.assert_array_equal(cluster_places(path, 1.0), [0, 0, 0, 1, 1, 1, 2])
+
+
+def test_mode_vote_majority_then_summed_score_then_lowest_index():
+    scores = np.zeros((4, 8))
+    scores[:, 5] = 2.0
+    scores[:, 3] = 1.0
+    assert mode_vote([3, 3, 5, -1], scores) == 3  # majority beats a higher score
+    assert mode_vote([3, 5, 3, 5], scores) == 5  # 2-2 tie: higher summed score
+    assert mode_vote([3, 5, 7, 6], scores) == 5  # all differ: the same rule
+    assert mode_vote([3, 5, -1, -1], np.zeros((4, 8))) == 3  # equal sums: lowest index
+    assert mode_vote([-1, -1, -1, -1], scores) == -1
+
+
+def test_method_localizes_a_folder_against_itself(tmp_path):
+    scene = load_scene("home-11")
+    rng = np.random.default_rng(1)
+    xy = np.concatenate([scene.sample_free(rng, 1, room=r.index) for r in scene.rooms])
+    poses = np.c_[xy, rng.uniform(0, 360, len(xy))]
+    names = [f"{i:05d}.png" for i in range(len(poses))]
+    with (tmp_path / "poses.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["name", "x", "y", "yaw_deg"])
+        for name, pano, (x, y, yaw) in zip(names, render_panoramas(scene, poses), poses):
+            assert cv2.imwrite(str(tmp_path / name), cv2.cvtColor(pano, cv2.COLOR_RGB2BGR))
+            writer.writerow([name, x, y, yaw])
+    method = DislocMethod()
+    result = method.localize(tmp_path, tmp_path)
+    assert result.exemplar == names
+    assert result.rotation_deg is None and result.feature_distance is None
+    assert result.metres is None and len(result.seconds_per_query) == len(names)
+    assert method.name == "disloc" and not method.has_rotation and not method.has_distance
