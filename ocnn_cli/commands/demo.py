@@ -45,7 +45,8 @@ def demo(
     table.add_column("mean", justify="right", style="bold")
     table.add_row(*(f"{100 * r:.1f}" for r in result.recall), f"{100 * result.recall.mean():.1f}")
     console.print(table)
-    console.print(f"relative rotation within 18 deg: {100 * result.rotation_within_bin:.1f}%")
+    console.print(f"relative rotation within 18 deg of the truth, all queries: "
+                  f"{100 * result.rotation_within_bin:.1f}%")
     answers = Table("query", "closest exemplar", "room", "feature dist", "~metres", "turn (deg)",
                     title="A few answers", title_justify="left")
     for a in result.answers[:5]:
