@@ -21,15 +21,6 @@ from models.ocnn import (
 TINY = dict(input_size=(32, 160), last_stage=4, output_stride=8)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    """Tiny tensors gain nothing from threads, and on shared cores thread barriers stall."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def images():
     torch.manual_seed(0)

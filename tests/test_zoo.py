@@ -12,14 +12,6 @@ from models.zoo import CheckpointError, list_models, load_card, load_model, save
 CALIBRATION = {"feature": [0.1, 0.4, 0.9], "metres": [0.2, 1.0, 3.0]}
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def model():
     torch.manual_seed(0)
