@@ -48,12 +48,6 @@ class ModelCard:
     dtype: str = "float32"
     sha256: str = ""
 
-    def metres(self, feature_distance: np.ndarray | float) -> np.ndarray:
-        """Estimated metres for feature distances (clamped to the calibrated range)."""
-        if not self.calibration:
-            raise CheckpointError("this checkpoint has no distance calibration")
-        return np.interp(feature_distance, self.calibration["feature"], self.calibration["metres"])
-
     def to_json(self) -> dict:
         out = {"format": CARD_FORMAT, **self.config.as_dict()}
         out["switches"] = asdict(VARIANTS[self.config.variant])

@@ -1,6 +1,5 @@
 import json
 
-import numpy as np
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
@@ -118,8 +117,11 @@ def test_card_that_does_not_match_the_weights_is_refused(model, tmp_path):
 
 
 def test_calibration_maps_feature_distance_to_metres(model, tmp_path):
+    from ocnn_cli.descriptors import load_embedder
+
     _save(model, tmp_path / "m")
-    card = load_card(tmp_path / "m.safetensors")
-    assert np.allclose(card.metres(np.array([0.0, 0.25, 0.9, 2.0])), [0.2, 0.6, 3.0, 3.0])
+    assert load_card(tmp_path / "m.safetensors").calibration == CALIBRATION
+    embedder = load_embedder(str(tmp_path / "m.safetensors"))
+    assert [embedder.metres(d) for d in (0.0, 0.25, 0.9, 2.0)] == pytest.approx([0.2, 0.6, 3, 3])
     with pytest.raises(ValueError, match="non-decreasing"):
         _save(model, tmp_path / "bad", calibration={"feature": [0.1, 0.2], "metres": [1.0, 0.5]})
