@@ -58,3 +58,12 @@ def test_navigation_metric_through_the_cli():
     payload = json.loads(result.stdout)
     assert payload["methods"][0]["name"] == "pixels"
     assert payload["methods"][0]["episodes"] == 3  # one per evaluation scene
+
+
+def test_speed_metric_reports_ratios(split):
+    result = CliRunner().invoke(app, ["bench", "--metric", "speed", "--methods", "pixels,pixels",
+                                      "--data", str(split), "--json"])
+    assert result.exit_code == 0, result.output
+    rows = json.loads(result.stdout)["methods"]
+    assert rows[0]["ratio_to_first"] == 1.0 and rows[1]["queries"] == 25
+    assert rows[0]["p10_ms"] <= rows[0]["median_ms"] <= rows[0]["p90_ms"]

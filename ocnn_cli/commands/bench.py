@@ -11,7 +11,7 @@ from rich.table import Table
 from ocnn_cli.bench.evalset import ensure_test_split
 from ocnn_cli.bench.methods import make_method
 from ocnn_cli.bench.navigation import run_navigation
-from ocnn_cli.bench.recall import evaluate
+from ocnn_cli.bench.recall import evaluate, scene_dirs
 from ocnn_cli.bench.report import (
     plot_recall_distance,
     plot_recall_tolerance,
@@ -19,16 +19,17 @@ from ocnn_cli.bench.report import (
     recall_tolerance_table,
     write_json,
 )
+from ocnn_cli.bench.speed import measure_speed
 from ocnn_cli.commands.common import fail, progress_bar, stderr, stdout_console, user_errors
 
 console = stdout_console()
 RECALL_METRICS = ("recall-tolerance", "recall-distance")
-METRICS = (*RECALL_METRICS, "navigation")
+METRICS = (*RECALL_METRICS, "navigation", "speed")
 
 
 def bench(
     metric: str = typer.Option(
-        "recall-tolerance", help="recall-tolerance | recall-distance | navigation."
+        "recall-tolerance", help="recall-tolerance | recall-distance | navigation | speed."
     ),
     methods: str = typer.Option("ocnn-clcr,pixels", help="Comma-separated method names."),
     data: Path | None = typer.Option(
@@ -56,6 +57,9 @@ def bench(
             return
         with progress_bar("rendering evaluation split", 0, quiet) as update:
             data = ensure_test_split(data, progress=update)
+        if metric == "speed":
+            _speed(chosen, data, out, as_json)
+            return
         results = []
         for method in chosen:
             if not quiet:
@@ -97,4 +101,24 @@ def _navigation(methods, episodes: int, out: Path | None, as_json: bool, quiet: 
     for r in results:
         table.add_row(r.name, str(len(r.episodes)), f"{100 * r.success_rate:.1f}",
                       f"{r.mean_steps:.2f}", f"{r.mean_path_length:.2f}")
+    console.print(table)
+
+
+def _speed(methods, data: Path, out: Path | None, as_json: bool) -> None:
+    """Per-query time of every method on the first evaluation scene, in one run."""
+    mapping_dir, queries_dir = scene_dirs(data)[0]
+    results = measure_speed(methods, mapping_dir, queries_dir)
+    payload = {"metric": "speed", "scene": mapping_dir.parent.name,
+               "methods": [r.to_dict() for r in results]}
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "speed.json").write_text(json.dumps(payload, indent=2))
+    if as_json:
+        typer.echo(json.dumps(payload))
+        return
+    table = Table("method", "queries", "median ms", "p10-p90 ms", f"x {results[0].name}",
+                  title=f"Warm per-query time on {mapping_dir.parent.name}", title_justify="left")
+    for r in results:
+        table.add_row(r.name, str(r.queries), f"{r.median_ms:.1f}",
+                      f"{r.p10_ms:.1f}-{r.p90_ms:.1f}", f"{r.ratio_to_first:.2f}")
     console.print(table)
