@@ -89,11 +89,7 @@ def _navigation(methods, episodes: int, out: Path | None, as_json: bool, quiet: 
         with progress_bar(f"navigating with {method.name}", 0, quiet) as update:
             results.append(run_navigation(embedder, episodes=episodes, progress=update))
     payload = {"metric": "navigation", "methods": [r.to_dict() for r in results]}
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "navigation.json").write_text(json.dumps(payload, indent=2))
-    if as_json:
-        typer.echo(json.dumps(payload))
+    if _emit(payload, out, "navigation.json", as_json):
         return
     table = Table("method", "episodes", "success (%)", "mean steps", "mean path (m)",
                   title="Local navigation (success: within 0.3 m in 100 steps)",
@@ -110,11 +106,7 @@ def _speed(methods, data: Path, out: Path | None, as_json: bool) -> None:
     results = measure_speed(methods, mapping_dir, queries_dir)
     payload = {"metric": "speed", "scene": mapping_dir.parent.name,
                "methods": [r.to_dict() for r in results]}
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        (out / "speed.json").write_text(json.dumps(payload, indent=2))
-    if as_json:
-        typer.echo(json.dumps(payload))
+    if _emit(payload, out, "speed.json", as_json):
         return
     table = Table("method", "queries", "median ms", "p10-p90 ms", f"x {results[0].name}",
                   title=f"Warm per-query time on {mapping_dir.parent.name}", title_justify="left")
@@ -122,3 +114,13 @@ def _speed(methods, data: Path, out: Path | None, as_json: bool) -> None:
         table.add_row(r.name, str(r.queries), f"{r.median_ms:.1f}",
                       f"{r.p10_ms:.1f}-{r.p90_ms:.1f}", f"{r.ratio_to_first:.2f}")
     console.print(table)
+
+
+def _emit(payload: dict, out: Path | None, filename: str, as_json: bool) -> bool:
+    """Write the payload under ``out`` if given; print it if JSON was asked (then True)."""
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / filename).write_text(json.dumps(payload, indent=2))
+    if as_json:
+        typer.echo(json.dumps(payload))
+    return as_json
