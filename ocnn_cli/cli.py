@@ -33,7 +33,7 @@ def _mount() -> None:
     app.add_typer(world.app, name="world")
     app.add_typer(map.app, name="map")
     app.command()(query.query)
-    app.command()(train.train)
+    app.add_typer(train.app, name="train")
     app.command()(bench.bench)
     app.command()(demo.demo)
     app.command()(navigate.navigate)

@@ -189,3 +189,28 @@ def test_navigate_command_draws_the_episode(tmp_path, home):
         bad = runner.invoke(app, args)
         assert bad.exit_code == 2 and words in bad.output
         assert len(bad.output.strip().splitlines()) == 1
+
+
+class FlatAroundStart(Exact):
+    """True distance, except a flat patch 0.6 m around the start where the start looks best:
+    the fine grid alone cannot see out of it."""
+
+    def distances(self, episode, positions, yaw):
+        self.seen.append(positions)
+        true = np.linalg.norm(positions - episode.target[:2], axis=1)
+        start, here = episode.start[:2], positions[len(positions) // 2]
+        gap = np.linalg.norm(positions - start, axis=1)
+        flat = np.linalg.norm(start - episode.target[:2]) + 1e-3 * (gap > 1e-9)
+        return np.where(gap < 0.6, flat, true) if np.allclose(here, start) else true
+
+
+def test_a_robot_that_stays_put_searches_a_wider_grid_before_giving_up(home):
+    ep = next(e for e in nav.sample_episodes(home, 20, seed=4)
+              if np.linalg.norm(e.start[:2] - e.target[:2]) > 1.5)
+    stuck = nav.navigate(FlatAroundStart(), ep, widen=0)
+    assert stuck.outcome == "stuck" and stuck.steps == 1
+    field = FlatAroundStart()
+    freed = nav.navigate(field, ep)
+    assert freed.outcome == "reached"
+    assert len(field.seen[1]) <= 81 and np.abs(field.seen[1] - ep.start[:2]).max() > 0.6
+    assert freed.steps == len(freed.searches) == len(freed.path)  # one search did not move

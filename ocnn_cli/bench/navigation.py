@@ -8,9 +8,12 @@ yaw stays fixed after the turn. An episode succeeds when the robot is within `to
 target within `max_steps` steps; a step is one search and its move.
 
 Choices the paper leaves open:
-- A stuck robot (the best cell is the one it stands on) ends the episode, a failure unless it
-  is already within the tolerance. Renders are deterministic for a fixed look, so searching
-  again from the same spot gives the same answer: stopping equals waiting out the steps.
+- When the best cell is the one the robot stands on, the next search uses the same 9 x 9
+  grid at twice the spacing (up to `WIDEN` doublings: 0.2 m, then 0.4 m, reaching 1.6 m), so
+  a flat or noisy patch of the field does not end the episode; a move resets the spacing.
+  Each search counts as a step. A robot that stays put at the widest grid is stuck, which
+  ends the episode, a failure unless it is already within the tolerance (renders are
+  deterministic for a fixed look: searching again would give the same answer).
 - The robot's views have one random query-time Appearance per episode (light, tint, camera
   height, sensor noise: the map was made on another day), the target keeps the canonical look.
 - Cells must be free (`Scene.is_free`, 0.3 m from walls and furniture) and reachable in a
@@ -42,6 +45,7 @@ from ocnn_cli.world.scenes import TEST_SCENES, Scene, load_scene
 
 GRID = 9  # cells a side of the local search (paper: 9 x 9)
 SPACING = 0.1  # metres between grid cells
+WIDEN = 2  # doublings of the spacing tried before a robot that stays put is stuck
 MAX_STEPS = 100
 TOLERANCE = 0.3  # metres: success radius (paper)
 START_RANGE = (1.0, 3.0)  # metres from the target to a random start
@@ -171,7 +175,7 @@ def reachable(scene: Scene, here: np.ndarray, cells: np.ndarray) -> np.ndarray:
 
 def navigate(distance_field: DistanceField, episode: Episode, spacing: float = SPACING,
              max_steps: int = MAX_STEPS, tolerance: float = TOLERANCE,
-             progress: Progress | None = None) -> EpisodeResult:
+             progress: Progress | None = None, widen: int = WIDEN) -> EpisodeResult:
     """Run the policy for one episode: turn once, then search-and-move until done."""
     scene, target = episode.scene, np.asarray(episode.target, float)
     x, y, yaw = (float(v) for v in episode.start)
@@ -180,13 +184,12 @@ def navigate(distance_field: DistanceField, episode: Episode, spacing: float = S
     turn = distance_field.rotation(episode, np.array([x, y, yaw]))
     if turn is not None:
         yaw = (yaw + turn) % 360.0
-    offsets = grid_offsets(spacing)
-    centre = len(offsets) // 2
-    here = np.array([x, y])
+    centre = GRID * GRID // 2
+    here, level = np.array([x, y]), 0
     path, searches = [here], []
     outcome = "reached" if np.linalg.norm(here - target[:2]) <= tolerance else "timeout"
     while outcome == "timeout" and len(searches) < max_steps:
-        cells = here + offsets
+        cells = here + grid_offsets(spacing * 2**level)
         keep = np.flatnonzero(reachable(scene, here, cells))
         dist = np.asarray(distance_field.distances(episode, cells[keep], yaw), float)
         searches.append(Search(cells[keep], dist))
@@ -194,9 +197,12 @@ def navigate(distance_field: DistanceField, episode: Episode, spacing: float = S
             progress(len(searches), max_steps)
         best = keep[int(np.argmin(dist))]
         if best == centre:
-            outcome = "stuck"
-            break
-        here = cells[best]
+            if level == widen:
+                outcome = "stuck"
+                break
+            level += 1
+            continue
+        here, level = cells[best], 0
         path.append(here)
         if np.linalg.norm(here - target[:2]) <= tolerance:
             outcome = "reached"
@@ -269,7 +275,7 @@ class NavigationResult:
 def run_navigation(method: Embedder | DistanceField, scenes: Sequence[str] = TEST_SCENES,
                    episodes: int = 10, seed: int = 0, spacing: float = SPACING,
                    max_steps: int = MAX_STEPS, appearance_change: bool = True,
-                   progress: Progress | None = None) -> NavigationResult:
+                   progress: Progress | None = None, widen: int = WIDEN) -> NavigationResult:
     """`episodes` seeded episodes per scene; an Embedder runs through `EmbedderField`."""
     if isinstance(method, Embedder):
         name, distance_field = method.name, EmbedderField(method)
@@ -279,7 +285,8 @@ def run_navigation(method: Embedder | DistanceField, scenes: Sequence[str] = TES
                                                            appearance_change)]
     result = NavigationResult(name)
     for ep in tasks:
-        result.episodes.append(navigate(distance_field, ep, spacing, max_steps))
+        result.episodes.append(navigate(distance_field, ep, spacing, max_steps,
+                                        widen=widen))
         if progress:
             progress(len(result.episodes), len(tasks))
     return result

@@ -1,4 +1,5 @@
-"""`ocnn train`: train an O-CNN variant on a world training set."""
+"""`ocnn train`: train an O-CNN variant on a world training set; `ocnn train netvlad|posenet`
+train the learnt baselines (their commands live beside this one)."""
 
 from __future__ import annotations
 
@@ -15,23 +16,39 @@ from ocnn_cli.commands.common import fail, parse_size, progress_bar, user_errors
 console = Console(highlight=False)
 ROOMS_PER_BATCH, SAMPLES_PER_PLACE = 4, 2
 
+app = typer.Typer(
+    help="Train O-CNN (`ocnn train --variant clcr --data DIR --out PATH`) or a baseline.",
+    add_completion=False,
+)
 
+
+@app.callback(invoke_without_command=True)
 def train(
+    ctx: typer.Context,
     variant: str = typer.Option("clcr", help=f"One of {', '.join(VARIANTS)}."),
-    data: Path = typer.Option(..., help="World training set (ocnn world generate --split train)."),
-    out: Path = typer.Option(..., help="Checkpoint path (.safetensors; a .json card beside it)."),
+    data: Path | None = typer.Option(
+        None, help="World training set (ocnn world generate --split train). Required."
+    ),
+    out: Path | None = typer.Option(
+        None, help="Checkpoint path (.safetensors; a .json card beside it). Required."
+    ),
     iterations: int = typer.Option(3000, min=1),
     batch: int = typer.Option(32, help="Batch size: 4 rooms x (batch/8) places x 2 samples."),
     lr: float = typer.Option(3e-4, help="Peak learning rate (one-cycle schedule)."),
     size: str | None = typer.Option(None, help="Model input HxW [default: the CPU default]."),
     backbone: str = typer.Option("efficientnet-lite0", help=f"One of {', '.join(BACKBONES)}."),
     distance_scale: float = typer.Option(
-        1.0, help="Descriptor scale inside the loss (unit-norm distances are in [0, 2])."
+        8.0, help="Descriptor scale inside the loss (unit-norm distances lie in [0, 2])."
     ),
     seed: int = typer.Option(0),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
-    """Train, calibrate feature distance to metres, and save a checkpoint (resumable)."""
+    """Train an O-CNN variant, calibrate feature distance to metres, save a checkpoint
+    (resumable). `ocnn train netvlad --help` and `ocnn train posenet --help` for the baselines."""
+    if ctx.invoked_subcommand is not None:
+        return
+    if data is None or out is None:
+        fail("ocnn train: --data and --out are required (or name a baseline: netvlad, posenet)")
     if variant not in VARIANTS:
         fail(f"--variant {variant!r}: choose from {', '.join(VARIANTS)}")
     if backbone not in BACKBONES:
