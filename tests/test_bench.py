@@ -67,3 +67,28 @@ def test_speed_metric_reports_ratios(split):
     rows = json.loads(result.stdout)["methods"]
     assert rows[0]["ratio_to_first"] == 1.0 and rows[1]["queries"] == 25
     assert rows[0]["p10_ms"] <= rows[0]["median_ms"] <= rows[0]["p90_ms"]
+
+
+def test_metric_all_writes_every_table_and_figure(split, tmp_path):
+    out = tmp_path / "all"
+    result = CliRunner().invoke(app, ["bench", "--metric", "all", "--methods",
+                                      "ocnn-clcr,pixels", "--data", str(split), "--episodes",
+                                      "1", "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    payload = json.loads(result.stdout)
+    assert [r["name"] for r in payload["recall"]] == ["ocnn-clcr", "pixels"]
+    assert [n["name"] for n in payload["navigation"]] == ["ocnn-clcr"]  # pixels: no navigator
+    assert payload["navigation"][0]["episodes"] == 3
+    speed = {s["name"]: s for s in payload["speed"]}
+    assert speed["ocnn-clcr"]["ratio_to_ocnn"] == 1.0
+    assert speed["pixels"]["p10_ms"] <= speed["pixels"]["median_ms"] <= speed["pixels"]["p90_ms"]
+    assert payload["paper"]["mean_recall_tolerance"]["ocnn-clcr"] == 69.7
+    assert json.loads((out / "results.json").read_text())["recall"] == payload["recall"]
+    for figure in ("recall_tolerance", "recall_distance", "speed", "navigation",
+                   "navigation_episode"):
+        assert (out / f"{figure}.png").stat().st_size > 5000, figure
+
+
+def test_quick_only_with_all(split):
+    result = CliRunner().invoke(app, ["bench", "--quick", "--data", str(split)])
+    assert result.exit_code == 2 and "--quick" in result.stderr

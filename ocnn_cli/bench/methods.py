@@ -93,17 +93,25 @@ def _disloc() -> Method:
     return DislocMethod()
 
 
-METHODS: dict[str, Callable[[], Method]] = {
+def _posenet(**options) -> Method:
+    from ocnn_cli.bench.posenet_method import PoseNetMethod  # trains per map: on demand
+
+    return PoseNetMethod(**options)
+
+
+METHODS: dict[str, Callable[..., Method]] = {
     **{f"ocnn-{v}": _ocnn(v) for v in ("clcr", "l", "lc", "lcr", "cl", "clc", "clr")},
     "pixels": lambda: EmbeddingMethod("pixels", load_embedder("pixels")),
     "disloc": _disloc,
+    "netvlad": lambda: EmbeddingMethod("netvlad", load_embedder("netvlad")),
+    "posenet": _posenet,
 }
 
 
-def make_method(name: str) -> Method:
-    """A method by bench name, or a checkpoint path (an O-CNN trained elsewhere)."""
+def make_method(name: str, **options) -> Method:
+    """A method by bench name (with its constructor's options), or a checkpoint path."""
     if name in METHODS:
-        return METHODS[name]()
+        return METHODS[name](**options)
     if Path(name).exists():
         return EmbeddingMethod(Path(name).stem, load_embedder(name))
     raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)} or a path")

@@ -26,6 +26,7 @@ from ocnn_cli.poses import read_poses
 ROTATION_WITHIN_M = 1.0  # rotation accuracy is judged on queries this close to their place
 METRES_WITHIN_M = 2.0  # the metres estimate is judged on queries this close
 METRES_TOLERANCE = 0.5
+WARM_UP = 5  # a scene's first queries fill caches; their times are not counted
 
 
 @dataclass
@@ -39,6 +40,8 @@ class MethodResult:
     rotation_within_bin: float | None = None
     metres_within_half_m: float | None = None
     ms_per_query_median: float = float("nan")
+    ms_per_query_p10: float = float("nan")
+    ms_per_query_p90: float = float("nan")
 
     def to_dict(self) -> dict:
         return {
@@ -53,6 +56,8 @@ class MethodResult:
             "rotation_within_18deg": self.rotation_within_bin,
             "metres_within_0.5m": self.metres_within_half_m,
             "ms_per_query_median": self.ms_per_query_median,
+            "ms_per_query_p10": self.ms_per_query_p10,
+            "ms_per_query_p90": self.ms_per_query_p90,
         }
 
 
@@ -96,7 +101,7 @@ def evaluate(
         predicted.append(p_xy)
         truth.append(_xy(map_poses, [map_names[i] for i in gt]))
         query_xy.append(q_xy)
-        seconds.extend(result.seconds_per_query)
+        seconds.extend(result.seconds_per_query[WARM_UP:])  # warm: caches filled
         near = np.linalg.norm(q_xy - truth[-1], axis=1)
         if result.rotation_deg is not None:
             close = near <= ROTATION_WITHIN_M
@@ -127,8 +132,16 @@ def evaluate(
         recall_distance_counts=[int(c) for c in counts],
         rotation_within_bin=_pooled(rotation_ok),
         metres_within_half_m=_pooled(metres_ok),
-        ms_per_query_median=float(np.median(seconds) * 1000) if seconds else float("nan"),
+        **_milliseconds(seconds),
     )
+
+
+def _milliseconds(seconds: list[float]) -> dict[str, float]:
+    if not seconds:
+        return {}
+    p10, median, p90 = np.percentile(np.asarray(seconds) * 1000, [10, 50, 90])
+    return {"ms_per_query_median": float(median), "ms_per_query_p10": float(p10),
+            "ms_per_query_p90": float(p90)}
 
 
 def _pooled(shares: list[tuple[float, int]]) -> float | None:

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -89,3 +90,79 @@ def plot_recall_distance(results: list[MethodResult], path: Path, title: str = "
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def _recall_axes(ax, results: list[MethodResult], kind: str, title: str) -> None:
+    if kind == "tolerance":
+        for r in results:
+            ax.plot(TOLERANCES, [100 * v for v in r.recall_tolerance], marker="o", ms=3,
+                    label=f"{r.name} ({100 * r.mean_recall_tolerance:.1f})")
+        ax.set_xlabel("error tolerance e (m)")
+        ax.set_ylabel("recall (%)")
+        ax.legend(fontsize=8, title="method (mean)", title_fontsize=8)
+    else:
+        labels = [f"{low:g}-{high:g}" for low, high in DISTANCE_BINS]
+        for r in results:
+            ax.plot(labels, [100 * v for v in r.recall_distance], marker="o", ms=3, label=r.name)
+        ax.set_xlabel("distance to the true closest place (m)")
+        ax.set_ylabel("recall at e = 0.5 m (%)")
+        ax.legend(fontsize=8)
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+    ax.set_title(title)
+
+
+def plot_recall_panels(baselines: list[MethodResult], ablation: list[MethodResult], path: Path,
+                       kind: str) -> Path:
+    """The paper's figure layout: left O-CNN against the baselines, right the ablation."""
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    name = "Recall-tolerance" if kind == "tolerance" else "Recall-distance"
+    _recall_axes(left, baselines, kind, f"{name}: O-CNN and baselines")
+    _recall_axes(right, ablation, kind, f"{name}: ablation")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_speed(speed: list[dict], path: Path) -> Path:
+    """Median ms per query (bars) with the 10th-90th percentile spread, log scale."""
+    fig, ax = plt.subplots(figsize=(7, 0.35 * len(speed) + 1.4))
+    names = [s["name"] for s in speed]
+    median = np.array([s["median_ms"] for s in speed])
+    spread = np.array([[m - s["p10_ms"], s["p90_ms"] - m] for m, s in zip(median, speed)]).T
+    ax.barh(names, median, xerr=spread, color="tab:blue", alpha=0.8, capsize=3)
+    for y, s in enumerate(speed):
+        ax.text(s["p90_ms"] * 1.1, y, f"{s['median_ms']:.1f} ms ({s['ratio_to_ocnn']:.1f}x)",
+                va="center", fontsize=8)
+    ax.set_xscale("log")
+    ax.set_xlim(right=median.max() * 30)
+    ax.invert_yaxis()
+    ax.set_xlabel("ms per query (median, 10th-90th percentile), this machine's CPU")
+    ax.set_title("Per-query time, one run (ratio to ocnn-clcr)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_navigation_table(results, paper: dict, path: Path) -> Path:
+    """The paper's navigation table, ours beside theirs."""
+    rows = []
+    for r in results:
+        theirs = paper.get(r.name, {})
+        rows.append([r.name, str(len(r.episodes)), f"{100 * r.success_rate:.0f}%",
+                     f"{r.mean_steps:.2f}", f"{r.mean_path_length:.2f} m",
+                     f"{100 * theirs['success_rate']:.0f}%" if theirs else "-",
+                     f"{theirs['mean_steps']:.2f}" if theirs else "-"])
+    fig, ax = plt.subplots(figsize=(9, 0.45 * len(rows) + 1.1))
+    ax.axis("off")
+    table = ax.table(cellText=rows, loc="center", cellLoc="center",
+                     colLabels=["method", "episodes", "success", "avg. steps", "avg. path",
+                                "paper: success", "paper: avg. steps"])
+    table.scale(1, 1.5)
+    ax.set_title("Local navigation: within 0.3 m of the target in 100 steps")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)

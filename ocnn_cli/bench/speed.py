@@ -12,8 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from ocnn_cli.bench.methods import Method
-
-WARM_UP = 5
+from ocnn_cli.bench.recall import WARM_UP
 
 
 @dataclass

@@ -40,6 +40,9 @@ def train(
     distance_scale: float = typer.Option(
         8.0, help="Descriptor scale inside the loss (unit-norm distances lie in [0, 2])."
     ),
+    positive_radius: float = typer.Option(
+        1.0, min=0.0, help="Continuous loss: same-room pairs closer than this (m) are positives."
+    ),
     seed: int = typer.Option(0),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
@@ -65,6 +68,7 @@ def train(
         places_per_room=batch // per_room,
         samples_per_place=SAMPLES_PER_PLACE,
         distance_scale=distance_scale,
+        positive_radius=positive_radius,
         seed=seed,
     )
     # The full command with every setting spelled out, so the card reproduces the run.
@@ -72,7 +76,8 @@ def train(
         ["ocnn", "train", "--variant", variant, "--data", str(data), "--out", str(out),
          "--iterations", str(iterations), "--batch", str(batch), "--lr", str(lr),
          *(["--size", size] if size else []), "--backbone", backbone,
-         "--distance-scale", str(distance_scale), "--seed", str(seed)]
+         "--distance-scale", str(distance_scale), "--positive-radius", str(positive_radius),
+         "--seed", str(seed)]
     )
     with user_errors(), progress_bar(f"training {variant}", iterations, quiet) as update:
         card = train_ocnn(

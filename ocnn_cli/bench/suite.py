@@ -1,0 +1,142 @@
+"""`ocnn bench --metric all`: the paper's whole Section V in one run.
+
+Recall-tolerance and recall-distance for O-CNN's seven variants, the three baselines and
+`pixels`; local navigation for O-CNN and NetVLAD (the paper's table); and per-query time of
+every method, taken from the same recall run (each method localizes the same 1,200 queries,
+one after another, so the times are side by side). `quick` runs the same pipeline on 50
+queries a scene, one navigation episode a scene and short PoseNet training: a smoke run
+whose numbers are not the results.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ocnn_cli import __version__
+from ocnn_cli.bench.evalset import EVAL_QUERIES, ensure_test_split
+from ocnn_cli.bench.methods import make_method
+from ocnn_cli.bench.navigation import NavigationResult, draw_episode, run_navigation
+from ocnn_cli.bench.recall import MethodResult, evaluate
+
+MAIN = "ocnn-clcr"
+BASELINES = (MAIN, "disloc", "netvlad", "posenet", "pixels")
+ABLATION = tuple(f"ocnn-{v}" for v in ("l", "lc", "lcr", "cl", "clc", "clr", "clcr"))
+NAVIGATORS = (MAIN, "netvlad")
+
+# The paper's numbers (Sec. V, virtual world): mean recall-tolerance (%), navigation, ms/query.
+PAPER = {
+    "mean_recall_tolerance": {"ocnn-clcr": 69.7, "disloc": 62.0, "netvlad": 43.8,
+                              "posenet": 2.7},
+    "navigation": {"ocnn-clcr": {"success_rate": 0.84, "mean_steps": 22.01},
+                   "netvlad": {"success_rate": 0.68, "mean_steps": 36.14}},
+    "ms_per_query": {"ocnn-clcr": 123, "netvlad": 128, "disloc": 2439},
+}
+
+
+@dataclass(frozen=True)
+class SuiteSettings:
+    """How much of the evaluation split a run uses."""
+
+    queries: int = EVAL_QUERIES  # localization queries per scene (a split of its own)
+    episodes: int = 10  # navigation episodes per scene
+    method_options: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
+
+
+FULL = SuiteSettings()
+QUICK = SuiteSettings(queries=50, episodes=1,
+                      method_options=(("posenet", (("iterations", 150),)),))
+
+
+@dataclass
+class SuiteResult:
+    data: str
+    settings: SuiteSettings
+    recall: list[MethodResult]
+    navigation: list[NavigationResult]
+
+    def by_name(self) -> dict[str, MethodResult]:
+        return {r.name: r for r in self.recall}
+
+    def speed(self) -> list[dict]:
+        """Median and spread of ms per query, and each method's ratio to O-CNN's median."""
+        main = self.by_name()[MAIN].ms_per_query_median if MAIN in self.by_name() else np.nan
+        return [{"name": r.name, "median_ms": r.ms_per_query_median,
+                 "p10_ms": r.ms_per_query_p10, "p90_ms": r.ms_per_query_p90,
+                 "ratio_to_ocnn": r.ms_per_query_median / main} for r in self.recall]
+
+    def to_dict(self) -> dict:
+        return {
+            "version": __version__,
+            "command": "ocnn bench --metric all" + (" --quick" if self.settings != FULL else ""),
+            "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+            "data": self.data,
+            "settings": {"queries_per_scene": self.settings.queries,
+                         "episodes_per_scene": self.settings.episodes},
+            "recall": [r.to_dict() for r in self.recall],
+            "navigation": [n.to_dict() for n in self.navigation],
+            "speed": self.speed(),
+            "paper": PAPER,
+        }
+
+
+def suite_methods() -> list[str]:
+    """Every method of the run, baselines first, each once."""
+    return list(dict.fromkeys([*BASELINES, *ABLATION]))
+
+
+def run_suite(
+    settings: SuiteSettings = FULL,
+    data: Path | None = None,
+    methods: list[str] | None = None,
+    on_stage: Callable[[str], None] | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> SuiteResult:
+    """Recall for every method, then navigation for the navigators among them."""
+    names = methods or suite_methods()
+    data = ensure_test_split(data, queries=settings.queries, progress=progress)
+    options = {name: dict(opts) for name, opts in settings.method_options}
+    recall, navigation = [], []
+    for name in names:
+        if on_stage:
+            on_stage(f"recall: {name}")
+        recall.append(evaluate(make_method(name, **options.get(name, {})), data))
+    for name in (n for n in NAVIGATORS if n in names):
+        if on_stage:
+            on_stage(f"navigation: {name}")
+        embedder = make_method(name).embedder
+        navigation.append(run_navigation(embedder, episodes=settings.episodes,
+                                         progress=progress))
+    return SuiteResult(str(data), settings, recall, navigation)
+
+
+def write_suite(result: SuiteResult, out: Path) -> list[Path]:
+    """results.json and the figures; returns the files written."""
+    from ocnn_cli.bench import report  # matplotlib: only when figures are drawn
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = [out / "results.json"]
+    written[0].write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+    by_name = result.by_name()
+    baselines = [by_name[n] for n in BASELINES if n in by_name]
+    ablation = [by_name[n] for n in ABLATION if n in by_name]
+    written.append(report.plot_recall_panels(baselines, ablation, out / "recall_tolerance.png",
+                                             "tolerance"))
+    written.append(report.plot_recall_panels(baselines, ablation, out / "recall_distance.png",
+                                             "distance"))
+    written.append(report.plot_speed(result.speed(), out / "speed.png"))
+    if result.navigation:
+        written.append(report.plot_navigation_table(result.navigation, PAPER["navigation"],
+                                                    out / "navigation.png"))
+        main = result.navigation[0]
+        if main.episodes:
+            episode = next((e for e in main.episodes if e.success), main.episodes[0])
+            figure = draw_episode(episode)
+            figure.savefig(out / "navigation_episode.png")
+            written.append(out / "navigation_episode.png")
+    return written
