@@ -84,6 +84,7 @@ def test_metric_all_writes_every_table_and_figure(split, tmp_path):
     assert speed["pixels"]["p10_ms"] <= speed["pixels"]["median_ms"] <= speed["pixels"]["p90_ms"]
     assert payload["paper"]["mean_recall_tolerance"]["ocnn-clcr"] == 69.7
     assert json.loads((out / "results.json").read_text())["recall"] == payload["recall"]
+    assert "| ocnn-clcr |" in (out / "summary.md").read_text()
     for figure in ("recall_tolerance", "recall_distance", "speed", "navigation",
                    "navigation_episode"):
         assert (out / f"{figure}.png").stat().st_size > 5000, figure

@@ -166,3 +166,48 @@ def plot_navigation_table(results, paper: dict, path: Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return Path(path)
+
+
+def _md(value: float | None, digits: int = 1, scale: float = 100.0) -> str:
+    return "-" if value is None or value != value else f"{scale * value:.{digits}f}"
+
+
+def markdown_summary(results: dict) -> str:
+    """The tables of a `--metric all` results.json (as a dict), in Markdown, paper beside ours."""
+    paper = results["paper"]
+    lines = ["| method | mean recall-tolerance (%) | paper | recall at 0.5 m (%) "
+             "| rotation within 18 deg (%) | metres within 0.5 m (%) | ms/query (median) |",
+             "|---|---|---|---|---|---|---|"]
+    for r in results["recall"]:
+        at_half = r["recall_tolerance"][r["tolerances_m"].index(0.5)]
+        theirs = paper["mean_recall_tolerance"].get(r["name"])
+        lines.append(f"| {r['name']} | {_md(r['mean_recall_tolerance'])} | "
+                     f"{'-' if theirs is None else theirs} | {_md(at_half)} | "
+                     f"{_md(r['rotation_within_18deg'])} | {_md(r['metres_within_0.5m'])} | "
+                     f"{r['ms_per_query_median']:.1f} |")
+    bins = [f"{lo:g}-{hi:g} m" for lo, hi in results["recall"][0]["distance_bins_m"]]
+    lines += ["", "| method | " + " | ".join(bins) + " |", "|---" * (len(bins) + 1) + "|"]
+    for r in results["recall"]:
+        lines.append(f"| {r['name']} | " + " | ".join(_md(v) for v in r["recall_distance"])
+                     + " |")
+    lines.append("| (queries) | " + " | ".join(
+        str(c) for c in results["recall"][0]["recall_distance_counts"]) + " |")
+    if results["navigation"]:
+        lines += ["", "| method | episodes | success (%) | mean steps | mean path (m) "
+                  "| reached / stuck / timeout | paper: success | paper: steps |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for n in results["navigation"]:
+            theirs = paper["navigation"].get(n["name"], {})
+            o = n["outcomes"]
+            lines.append(
+                f"| {n['name']} | {n['episodes']} | {_md(n['success_rate'], 0)} | "
+                f"{n['mean_steps']:.2f} | {n['mean_path_length_m']:.2f} | "
+                f"{o['reached']} / {o['stuck']} / {o['timeout']} | "
+                f"{_md(theirs.get('success_rate'), 0)} | {theirs.get('mean_steps', '-')} |")
+    lines += ["", "| method | median ms | p10-p90 ms | x ocnn-clcr | paper ms |",
+              "|---|---|---|---|---|"]
+    for s in results["speed"]:
+        lines.append(f"| {s['name']} | {s['median_ms']:.1f} | {s['p10_ms']:.1f}-"
+                     f"{s['p90_ms']:.1f} | {s['ratio_to_ocnn']:.2f} | "
+                     f"{paper['ms_per_query'].get(s['name'], '-')} |")
+    return "\n".join(lines) + "\n"

@@ -120,8 +120,9 @@ def write_suite(result: SuiteResult, out: Path) -> list[Path]:
     from ocnn_cli.bench import report  # matplotlib: only when figures are drawn
 
     out.mkdir(parents=True, exist_ok=True)
-    written = [out / "results.json"]
+    written = [out / "results.json", out / "summary.md"]
     written[0].write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+    written[1].write_text(report.markdown_summary(result.to_dict()))
     by_name = result.by_name()
     baselines = [by_name[n] for n in BASELINES if n in by_name]
     ablation = [by_name[n] for n in ABLATION if n in by_name]
