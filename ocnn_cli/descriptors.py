@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import torch
 
+from models.netvlad import NetVLADModel, is_netvlad_checkpoint, load_netvlad
 from models.ocnn import OCNN
 from models.zoo import load_model
 from ocnn_cli.panorama import resize
@@ -87,6 +88,35 @@ class PixelEmbedder(Embedder):
         return out
 
 
+@dataclass
+class NetVLADEmbedder(ModelEmbedder):
+    """A NetVLAD checkpoint: one (1, K * D) unit descriptor a panorama, no rotation."""
+
+    model: NetVLADModel | None = None
+
+    @torch.inference_mode()
+    def forward(self, batch: torch.Tensor) -> np.ndarray:
+        return self.model(batch).numpy().astype(np.float32)[:, None, :]
+
+
+def netvlad_embedder(name: str) -> NetVLADEmbedder:
+    """The shipped ``netvlad`` or a NetVLAD checkpoint path (one thread, as below)."""
+    torch.set_num_threads(1)
+    model, card = load_netvlad(name)
+    return NetVLADEmbedder(
+        name=Path(name).stem,
+        sha256=card.sha256,
+        w=1,
+        d=model.dim,
+        roll=False,
+        input_size=tuple(card.config.input_size),
+        calibration=None,
+        meta={"variant": "netvlad", "backbone": card.config.backbone},
+        model=model,
+        source=str(Path(name).resolve()) if Path(name).exists() else name,
+    )
+
+
 def pixel_embedder(height: int = 16, width: int = 32) -> PixelEmbedder:
     return PixelEmbedder(
         name="pixels",
@@ -100,9 +130,11 @@ def pixel_embedder(height: int = 16, width: int = 32) -> PixelEmbedder:
 
 
 def load_embedder(name: str = DEFAULT_MODEL) -> Embedder:
-    """``pixels``, a shipped model's name (``ocnn-clcr``), or a checkpoint path."""
+    """``pixels``, a shipped model's name (``ocnn-clcr``, ``netvlad``), or a checkpoint path."""
     if name == "pixels":
         return pixel_embedder()
+    if is_netvlad_checkpoint(name):
+        return netvlad_embedder(name)
     # One thread: the network is small, and on a shared 2-core machine two threads that
     # spin-wait on each other were measured up to 100x slower per query.
     torch.set_num_threads(1)

@@ -1,0 +1,331 @@
+"""NetVLAD baseline (Arandjelovic et al., CVPR 2016), written from the paper.
+
+The pooling layer: local descriptors x_i (D channels at each of the N = h x w positions of
+a feature map), L2-normalised along channels; a soft assignment of every x_i to K clusters
+by a 1x1 convolution (no bias, the paper's "vladv1" form, w_k = alpha c_k) and a softmax
+over k; then V(k) = sum_i a_k(x_i) (x_i - c_k), intra-normalised (per cluster L2),
+flattened and L2-normalised: a unit vector of K x D.
+
+`NetVLADModel` puts it on the shipped O-CNN default's backbone (EfficientNet-Lite0 to stage
+4 at stride 8, stem and stages 1-2 frozen) with ZERO padding, as the paper's baseline is an
+ordinary CNN: 80 x 160 input -> 10 x 20 x 80 feature map -> 64 x 80 = 5120-D descriptor.
+It has no rotation search: a panorama is one descriptor.
+
+Checkpoints are safetensors with a JSON card (`NETVLAD_CARD_FORMAT`) beside them, checked
+like the O-CNN ones (models/zoo.py): loading never unpickles and refuses a missing,
+mismatched or tampered file with `CheckpointError`.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import importlib.metadata
+import json
+import os
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+from torch import Tensor, nn
+
+from models.efficientnet import EfficientNetLite0
+from models.zoo import WEIGHTS_DIR, CheckpointError, _sha256
+
+NETVLAD_NAME = "netvlad"  # the shipped checkpoint: models/weights/netvlad.safetensors
+NETVLAD_CARD_FORMAT = "ocnn-netvlad-card/1"
+# The paper's triplet ranking loss margin, on squared distances of unit vectors (Sec. 4).
+MARGIN = 0.1
+
+
+class NetVLAD(nn.Module):
+    """(B, D, H, W) local features -> (B, K * D) unit VLAD vectors."""
+
+    def __init__(self, clusters: int = 64, dim: int = 80, alpha: float = 100.0) -> None:
+        super().__init__()
+        self.clusters, self.dim = clusters, dim
+        self.assign = nn.Conv2d(dim, clusters, kernel_size=1, bias=False)
+        self.centroids = nn.Parameter(torch.rand(clusters, dim))
+        with torch.no_grad():  # a usable start before k-means: w_k = alpha * unit c_k
+            self.assign.weight.copy_(
+                alpha * F.normalize(self.centroids, dim=1)[:, :, None, None]
+            )
+
+    def soft_assignment(self, x: Tensor) -> Tensor:
+        """(B, D, H, W) -> (B, K, H * W): softmax over clusters of the normalised features."""
+        x = F.normalize(x, dim=1)
+        return self.assign(x).flatten(2).softmax(dim=1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        if x.shape[1] != self.dim:
+            raise ValueError(f"NetVLAD expects {self.dim} channels, got {x.shape[1]}")
+        x = F.normalize(x, dim=1)
+        a = self.assign(x).flatten(2).softmax(dim=1)  # (B, K, N)
+        x = x.flatten(2)  # (B, D, N)
+        # sum_i a_k(x_i) (x_i - c_k) = sum_i a_k(x_i) x_i - c_k sum_i a_k(x_i)
+        vlad = a @ x.transpose(1, 2) - self.centroids[None] * a.sum(dim=2, keepdim=True)
+        vlad = F.normalize(vlad, dim=2)  # intra-normalisation
+        return F.normalize(vlad.flatten(1), dim=1)
+
+    @torch.no_grad()
+    def init_from_clusters(self, centroids: np.ndarray, descriptors: np.ndarray) -> float:
+        """Centroids from (spherical) k-means; w_k = alpha * c_k / ||c_k||. Returns alpha.
+
+        alpha = -log(0.01) / mean(best dot - second-best dot) over the training descriptors
+        (the pytorch-NetVlad recipe): a descriptor's nearest centroid then gets about 100x
+        the weight of its second, and each centroid's own direction is assigned to it.
+        """
+        centroids = np.asarray(centroids, np.float32)
+        descriptors = np.asarray(descriptors, np.float32)
+        if centroids.shape != (self.clusters, self.dim) or descriptors.shape[1] != self.dim:
+            raise ValueError(
+                f"centroids {centroids.shape} / descriptors {descriptors.shape} do not fit "
+                f"K={self.clusters}, D={self.dim}"
+            )
+        unit = centroids / np.linalg.norm(centroids, axis=1, keepdims=True).clip(1e-12)
+        descriptors = descriptors / np.linalg.norm(descriptors, axis=1, keepdims=True).clip(
+            1e-12
+        )
+        dots = np.sort(unit @ descriptors.T, axis=0)[::-1]  # (K, M), descending per column
+        gap = float(np.mean(dots[0] - dots[1]))
+        alpha = float(-np.log(0.01) / max(gap, 1e-6))
+        self.centroids.copy_(torch.from_numpy(centroids))
+        self.assign.weight.copy_(torch.from_numpy(alpha * unit)[:, :, None, None])
+        return alpha
+
+
+@dataclass(frozen=True)
+class NetVLADConfig:
+    """Everything that fixes a NetVLAD model's architecture (and its checkpoint's tensors)."""
+
+    clusters: int = 64
+    input_size: tuple[int, int] = (80, 160)  # (H, W)
+    backbone: str = "efficientnet-lite0"
+    padding: str = "zero"
+    last_stage: int = 4
+    output_stride: int = 8
+    frozen_stages: int = 2
+
+    def as_dict(self) -> dict:
+        return {**asdict(self), "input_size": list(self.input_size)}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> NetVLADConfig:
+        keys = {f.name for f in fields(cls)}
+        unknown = set(data) - keys
+        if unknown:
+            raise ValueError(f"unknown config keys {sorted(unknown)}")
+        values = dict(data)
+        if "input_size" in values:
+            values["input_size"] = tuple(int(v) for v in values["input_size"])
+        return cls(**values)
+
+
+NETVLAD_DEFAULT = NetVLADConfig()
+
+
+class NetVLADModel(nn.Module):
+    """Images (B, 3, H, W) float in [0, 1] -> (B, K * D) unit NetVLAD descriptors."""
+
+    def __init__(self, config: NetVLADConfig = NETVLAD_DEFAULT, pretrained: bool = True) -> None:
+        super().__init__()
+        if config.backbone != "efficientnet-lite0":
+            raise ValueError(f"unknown backbone {config.backbone!r} (efficientnet-lite0 only)")
+        if config.padding not in ("zero", "circular"):
+            raise ValueError(f"padding must be 'zero' or 'circular', got {config.padding!r}")
+        if config.clusters < 1:
+            raise ValueError(f"clusters must be positive, got {config.clusters}")
+        self.config = config
+        self.backbone = EfficientNetLite0(
+            config.padding,
+            frozen_stages=config.frozen_stages,
+            pretrained=pretrained,
+            last_stage=config.last_stage,
+            output_stride=config.output_stride,
+        )
+        height, width = config.input_size
+        if height % self.backbone.stride or width % self.backbone.stride:
+            raise ValueError(
+                f"input {height}x{width} must be a multiple of the stride {self.backbone.stride}"
+            )
+        mean, std = (
+            torch.tensor(v).view(1, 3, 1, 1) for v in (self.backbone.mean, self.backbone.std)
+        )
+        self.register_buffer("mean", mean, persistent=False)
+        self.register_buffer("std", std, persistent=False)
+        self.pool = NetVLAD(config.clusters, self.backbone.out_channels)
+
+    @property
+    def dim(self) -> int:
+        return self.pool.clusters * self.pool.dim
+
+    def features(self, images: Tensor) -> Tensor:
+        """The backbone's local features (B, D, h, w), before NetVLAD's normalisation."""
+        if tuple(images.shape[-2:]) != tuple(self.config.input_size):
+            raise ValueError(
+                f"input {tuple(images.shape[-2:])} != model input size {self.config.input_size}"
+            )
+        return self.backbone((images - self.mean) / self.std)
+
+    def forward(self, images: Tensor) -> Tensor:
+        return self.pool(self.features(images))
+
+
+def triplet_loss(q: Tensor, pos: Tensor, negs: Tensor, margin: float = MARGIN) -> Tensor:
+    """The paper's weakly supervised triplet ranking loss, averaged over queries.
+
+    q, pos: (B, M); negs: (B, J, M). Per query: sum_j max(0, ||q - p||^2 + m - ||q - n_j||^2)
+    (the best positive is chosen before, by the caller's mining).
+    """
+    d_pos = (q - pos).pow(2).sum(dim=1)  # (B,)
+    d_neg = (q[:, None] - negs).pow(2).sum(dim=2)  # (B, J)
+    return F.relu(d_pos[:, None] + margin - d_neg).sum(dim=1).mean()
+
+
+# --- checkpoints -----------------------------------------------------------------------
+
+
+@dataclass
+class NetVLADCard:
+    """What a NetVLAD checkpoint is and where it came from (the JSON beside the weights)."""
+
+    config: NetVLADConfig
+    command: str = ""  # the exact training command line
+    data_fingerprint: str = ""
+    iterations: int = 0
+    final_loss: float | None = None
+    date: str = ""
+    code_version: str = ""
+    training: dict = field(default_factory=dict)  # mining radii, margin, batch, seconds...
+    dtype: str = "float32"
+    sha256: str = ""
+
+    def to_json(self) -> dict:
+        out = {"format": NETVLAD_CARD_FORMAT, "method": "netvlad", **self.config.as_dict()}
+        out.update({f.name: getattr(self, f.name) for f in fields(self) if f.name != "config"})
+        return out
+
+    @classmethod
+    def from_json(cls, data: dict) -> NetVLADCard:
+        if data.get("format") != NETVLAD_CARD_FORMAT:
+            raise ValueError(f"not an {NETVLAD_CARD_FORMAT} card (format {data.get('format')!r})")
+        config_keys = {f.name for f in fields(NetVLADConfig)}
+        config = NetVLADConfig.from_dict({k: data[k] for k in config_keys if k in data})
+        own = {f.name for f in fields(cls)} - {"config"}
+        return cls(config=config, **{k: data[k] for k in own if k in data})
+
+
+def _weights_path(name_or_path: str | Path) -> Path:
+    """The weights file for the shipped name ("netvlad") or a path (.safetensors or .json)."""
+    if str(name_or_path) == NETVLAD_NAME:
+        return WEIGHTS_DIR / f"{NETVLAD_NAME}.safetensors"
+    return Path(name_or_path).with_suffix(".safetensors")
+
+
+def _card_path(weights: Path) -> Path:
+    return weights.with_suffix(".json")
+
+
+def is_netvlad_checkpoint(name_or_path: str | Path) -> bool:
+    """True for the shipped name, or a path whose card carries the NetVLAD format string."""
+    if str(name_or_path) == NETVLAD_NAME:
+        return True
+    try:
+        card = json.loads(_card_path(_weights_path(name_or_path)).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(card, dict) and card.get("format") == NETVLAD_CARD_FORMAT
+
+
+def save_netvlad(
+    model: NetVLADModel,
+    path: str | Path,
+    *,
+    command: str,
+    data_fingerprint: str,
+    iterations: int,
+    final_loss: float | None,
+    training: dict | None = None,
+    fp16: bool = False,
+    code_version: str | None = None,
+) -> NetVLADCard:
+    """Write PATH.safetensors and PATH.json (both atomically); return the card."""
+    weights = Path(path).with_suffix(".safetensors")
+    weights.parent.mkdir(parents=True, exist_ok=True)
+    dtype = torch.float16 if fp16 else torch.float32
+    tensors = {
+        name: (t.to(dtype) if t.is_floating_point() else t).detach().cpu().contiguous()
+        for name, t in model.state_dict().items()
+    }
+    tmp = weights.with_suffix(".safetensors.tmp")
+    save_file(tensors, str(tmp))
+    os.replace(tmp, weights)
+    card = NetVLADCard(
+        config=model.config,
+        command=command,
+        data_fingerprint=data_fingerprint,
+        iterations=int(iterations),
+        final_loss=None if final_loss is None else float(final_loss),
+        date=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
+        code_version=code_version or importlib.metadata.version("ocnn"),
+        training=dict(training or {}),
+        dtype="float16" if fp16 else "float32",
+        sha256=_sha256(weights),
+    )
+    card_path = _card_path(weights)
+    tmp = card_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(card.to_json(), indent=2) + "\n")
+    os.replace(tmp, card_path)
+    return card
+
+
+def load_netvlad_card(name_or_path: str | Path) -> NetVLADCard:
+    weights = _weights_path(name_or_path)
+    card_path = _card_path(weights)
+    try:
+        return NetVLADCard.from_json(json.loads(card_path.read_text()))
+    except FileNotFoundError as exc:
+        raise CheckpointError(f"{card_path}: NetVLAD model card missing") from exc
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"{card_path}: bad NetVLAD model card: {exc}") from exc
+
+
+def load_netvlad(name_or_path: str | Path = NETVLAD_NAME) -> tuple[NetVLADModel, NetVLADCard]:
+    """The network (eval mode, float32) and its card; refuses weights unlike their card."""
+    weights = _weights_path(name_or_path)
+    card = load_netvlad_card(weights)
+    if not weights.exists():
+        raise CheckpointError(f"{weights}: weights file missing")
+    digest = _sha256(weights)
+    if digest != card.sha256:
+        raise CheckpointError(
+            f"{weights}: sha256 {digest[:12]}... does not match its card's {card.sha256[:12]}..."
+            " (file changed or replaced)"
+        )
+    try:
+        tensors = load_file(str(weights))
+    except SafetensorError as exc:
+        raise CheckpointError(f"{weights}: unreadable safetensors: {exc}") from exc
+    try:
+        model = NetVLADModel(card.config, pretrained=False)
+    except ValueError as exc:
+        raise CheckpointError(f"{_card_path(weights)}: {exc}") from exc
+    expected = model.state_dict()
+    missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
+    if missing or extra:
+        raise CheckpointError(
+            f"{weights}: tensors do not match the card's architecture: "
+            f"missing {missing[:5]}, unexpected {extra[:5]}"
+        )
+    wrong = [k for k in expected if tuple(tensors[k].shape) != tuple(expected[k].shape)]
+    if wrong:
+        k = wrong[0]
+        raise CheckpointError(
+            f"{weights}: {len(wrong)} tensor shape(s) differ from the card's architecture, "
+            f"e.g. {k}: {tuple(tensors[k].shape)} vs {tuple(expected[k].shape)}"
+        )
+    model.load_state_dict(tensors, strict=True)  # copies into float32 parameters
+    return model.eval(), card

@@ -1,0 +1,301 @@
+"""Training the NetVLAD baseline: positional mining, hard negatives, triplet ranking loss.
+
+The paper's weak supervision (Arandjelovic et al., Sec. 4) adapted to the virtual world:
+
+- potential positives of a query: samples of the same scene within POSITIVE_RADIUS metres
+  (the evaluation's largest tolerance); the positive used is the one nearest the query in
+  feature space (the paper's min over positives);
+- negatives: samples of the same scene farther than NEGATIVE_RADIUS, or of any other scene
+  (positions are only comparable within a scene); between the two radii nothing is used;
+- hard negatives: a descriptor cache of the whole training set, recomputed every
+  `cache_every` steps (pytorch-NetVlad recomputes it per epoch); for each query a random
+  pool of `negative_pool` negatives, of which the `negatives` nearest in the cache are used;
+- loss: sum over the negatives of max(0, d^2(q, p) + m - d^2(q, n)), m = 0.1, mean over
+  queries (`models.netvlad.triplet_loss`);
+- centroids: spherical k-means (FAISS) on backbone features of `kmeans_images` random
+  training images, conv weights alpha * c_k (`NetVLAD.init_from_clusters`);
+- every image of a tuple is rolled by a random number of columns (a turned camera).
+
+Batch norm stays in eval mode (ImageNet statistics, trainable affine): a batch is a few
+queries' tuples, far from i.i.d., and the cache is computed in eval mode too.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from models.netvlad import (
+    MARGIN,
+    NETVLAD_DEFAULT,
+    NetVLADCard,
+    NetVLADConfig,
+    NetVLADModel,
+    save_netvlad,
+    triplet_loss,
+)
+from models.training import TrainingSet, augment_rolls, load_training_set, to_tensor
+
+POSITIVE_RADIUS = 1.0  # metres: potential positives (the evaluation's largest tolerance)
+NEGATIVE_RADIUS = 3.0  # metres: same-scene negatives lie beyond this
+
+
+@dataclass
+class NetVLADTrainConfig:
+    """The training settings (the defaults trained the shipped models/weights/netvlad)."""
+
+    iterations: int = 500
+    queries_per_batch: int = 4
+    negatives: int = 10  # hard negatives a query (the paper's 10)
+    negative_pool: int = 1000  # random negatives a query to mine them from
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    margin: float = MARGIN
+    positive_radius: float = POSITIVE_RADIUS
+    negative_radius: float = NEGATIVE_RADIUS
+    clusters: int = 64
+    cache_every: int = 250  # steps between recomputations of the descriptor cache
+    kmeans_images: int = 500
+    kmeans_per_image: int = 100  # local descriptors sampled per image for k-means
+    seed: int = 0
+    checkpoint_every_s: float = 180.0
+    batch_size: int = 64  # images per forward pass when computing the cache
+
+
+def read_scenes(data_dir: Path) -> np.ndarray:
+    """The ``scene`` column of a training set's poses.csv, in row order."""
+    with (Path(data_dir) / "poses.csv").open(newline="") as handle:
+        rows = list(csv.DictReader(handle))
+    if not rows or "scene" not in rows[0]:
+        raise ValueError(f"{data_dir}/poses.csv: no rows, or no 'scene' column")
+    return np.asarray([r["scene"] for r in rows])
+
+
+class Mining:
+    """Positional positives and negatives over a training set (scene-local positions)."""
+
+    def __init__(
+        self,
+        scenes: np.ndarray,
+        positions: np.ndarray,
+        positive_radius: float = POSITIVE_RADIUS,
+        negative_radius: float = NEGATIVE_RADIUS,
+    ) -> None:
+        if negative_radius < positive_radius:
+            raise ValueError("the negative radius must not be below the positive radius")
+        _, self.scene_ids = np.unique(np.asarray(scenes), return_inverse=True)
+        self.positions = np.asarray(positions, np.float64)
+        self.negative_radius = negative_radius
+        self.positives: list[np.ndarray] = [np.zeros(0, np.int64)] * len(self.positions)
+        for scene in np.unique(self.scene_ids):
+            index = np.flatnonzero(self.scene_ids == scene)
+            xy = self.positions[index]
+            near = np.linalg.norm(xy[:, None] - xy[None], axis=2) <= positive_radius
+            np.fill_diagonal(near, False)
+            for row, i in enumerate(index):
+                self.positives[i] = index[near[row]]
+        self.queries = np.asarray([i for i, p in enumerate(self.positives) if len(p)], np.int64)
+        if not len(self.queries):
+            raise ValueError(f"no sample has another within {positive_radius} m of it")
+
+    def negatives(self, query: int) -> np.ndarray:
+        """Other scenes, or the same scene beyond the negative radius."""
+        far = np.linalg.norm(self.positions - self.positions[query], axis=1)
+        other = self.scene_ids != self.scene_ids[query]
+        return np.flatnonzero(other | (far > self.negative_radius))
+
+
+def _eval_bn(model: nn.Module) -> None:
+    for module in model.modules():
+        if isinstance(module, nn.modules.batchnorm._BatchNorm):
+            module.eval()
+
+
+@torch.no_grad()
+def embed_images(model: NetVLADModel, images: np.ndarray, batch_size: int = 64) -> np.ndarray:
+    """(N, K*D) float32 descriptors for uint8 images already at the model's input size."""
+    was_training = model.training
+    model.eval()
+    out = [
+        model(to_tensor(images[i : i + batch_size])).numpy()
+        for i in range(0, len(images), batch_size)
+    ]
+    model.train(was_training)
+    if was_training:
+        _eval_bn(model)
+    return np.concatenate(out).astype(np.float32)
+
+
+@torch.no_grad()
+def kmeans_init(
+    model: NetVLADModel, data: TrainingSet, config: NetVLADTrainConfig, rng: np.random.Generator
+) -> dict:
+    """Spherical FAISS k-means on normalised backbone features; initialise the layer."""
+    import faiss
+
+    model.eval()
+    pick = rng.choice(len(data), size=min(config.kmeans_images, len(data)), replace=False)
+    samples = []
+    for i in range(0, len(pick), config.batch_size):
+        features = model.features(to_tensor(data.images[np.sort(pick[i : i + config.batch_size])]))
+        local = nn.functional.normalize(features, dim=1).flatten(2).transpose(1, 2).numpy()
+        for image in local:  # (positions, D)
+            take = rng.choice(len(image), size=min(config.kmeans_per_image, len(image)),
+                              replace=False)
+            samples.append(image[take])
+    descriptors = np.ascontiguousarray(np.concatenate(samples), np.float32)
+    kmeans = faiss.Kmeans(
+        descriptors.shape[1], model.pool.clusters, niter=100, spherical=True,
+        seed=int(config.seed) + 1234, verbose=False,
+    )
+    kmeans.train(descriptors)
+    alpha = model.pool.init_from_clusters(kmeans.centroids, descriptors)
+    return {"kmeans_descriptors": len(descriptors), "alpha": alpha}
+
+
+def mine(
+    cache: np.ndarray,
+    mining: Mining,
+    queries: np.ndarray,
+    config: NetVLADTrainConfig,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """(Q, 2 + J) tuples [query, best positive, J hardest negatives] from the cache."""
+    tuples = []
+    for q in queries:
+        positives = mining.positives[q]
+        d_pos = ((cache[positives] - cache[q]) ** 2).sum(axis=1)
+        negatives = mining.negatives(q)
+        pool = rng.choice(negatives, size=min(config.negative_pool, len(negatives)),
+                          replace=False)
+        d_neg = ((cache[pool] - cache[q]) ** 2).sum(axis=1)
+        hardest = pool[np.argsort(d_neg, kind="stable")[: config.negatives]]
+        if len(hardest) < config.negatives:
+            raise ValueError(f"sample {q} has only {len(hardest)} negatives")
+        tuples.append([q, positives[int(np.argmin(d_pos))], *hardest])
+    return np.asarray(tuples, np.int64)
+
+
+def _save_state(path: Path, state: dict) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)
+
+
+def train_netvlad(
+    data_dir: Path,
+    out: Path,
+    command: str,
+    config: NetVLADTrainConfig,
+    on_step: Callable[[int, float], None] | None = None,
+    model_config: NetVLADConfig | None = None,
+    pretrained: bool = True,
+    fp16: bool = True,
+) -> NetVLADCard:
+    """Train NetVLAD on a world training set and save OUT.safetensors + OUT.json.
+
+    Resumable: ``OUT.state.pt`` (plain tensors and dicts) is written every
+    ``checkpoint_every_s`` seconds and at the end; ``OUT.log.jsonl`` gets a line a step.
+    """
+    out = Path(out).with_suffix(".safetensors")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    state_path, log_path = out.with_suffix(".state.pt"), out.with_suffix(".log.jsonl")
+    torch.manual_seed(config.seed)
+    began = time.monotonic()
+    model_config = model_config or dataclasses.replace(NETVLAD_DEFAULT, clusters=config.clusters)
+    model = NetVLADModel(model_config, pretrained=pretrained)
+    data = load_training_set(data_dir, model.config.input_size)
+    scenes = read_scenes(data_dir)
+    if len(scenes) != len(data):
+        raise ValueError(f"{data_dir}/poses.csv: {len(scenes)} scenes for {len(data)} images")
+    mining = Mining(scenes, data.positions, config.positive_radius, config.negative_radius)
+    rng = np.random.default_rng(config.seed)  # queries and negative pools
+    aug_rng = np.random.default_rng(config.seed + 1)  # rolls
+    optimizer = torch.optim.AdamW(
+        [p for p in model.parameters() if p.requires_grad],
+        lr=config.lr,
+        weight_decay=config.weight_decay,
+    )
+    start, elapsed, recent, info, cache = 0, 0.0, [], {}, None
+    if state_path.exists():
+        state = torch.load(state_path, weights_only=True)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        rng.bit_generator.state = json.loads(state["rng"])
+        aug_rng.bit_generator.state = json.loads(state["aug_rng"])
+        start, elapsed = int(state["step"]), float(state["elapsed"])
+        recent = [float(v) for v in state["recent"]]
+        info = json.loads(state["info"])
+        cache = state["cache"].numpy()
+        began = time.monotonic() - elapsed
+    else:
+        info = kmeans_init(model, data, config, np.random.default_rng(config.seed + 2))
+    last_save = time.monotonic()
+    with log_path.open("a") as log:
+        if start == 0:
+            log.write(json.dumps({"event": "kmeans", **info,
+                                  "seconds": round(time.monotonic() - began, 2)}) + "\n")
+        model.train()
+        _eval_bn(model)
+        for step in range(start, config.iterations):
+            if step % config.cache_every == 0 or cache is None:
+                cache = embed_images(model, data.images, config.batch_size)
+                log.write(json.dumps({"event": "cache", "step": step,
+                                      "seconds": round(time.monotonic() - began, 2)}) + "\n")
+            queries = rng.choice(mining.queries, size=config.queries_per_batch, replace=False)
+            tuples = mine(cache, mining, queries, config, rng)
+            index = tuples.reshape(-1)
+            images, _ = augment_rolls(data.images[index], data.yaws[index], aug_rng)
+            z = model(to_tensor(images)).view(len(tuples), tuples.shape[1], -1)
+            loss = triplet_loss(z[:, 0], z[:, 1], z[:, 2:], config.margin)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            value = float(loss.detach())
+            recent = (recent + [value])[-50:]
+            log.write(json.dumps({"step": step + 1, "loss": round(value, 6),
+                                  "seconds": round(time.monotonic() - began, 2)}) + "\n")
+            if on_step is not None:
+                on_step(step + 1, value)
+            done = step + 1 == config.iterations
+            if done or time.monotonic() - last_save > config.checkpoint_every_s:
+                log.flush()
+                _save_state(state_path, {
+                    "model": model.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "rng": json.dumps(rng.bit_generator.state),
+                    "aug_rng": json.dumps(aug_rng.bit_generator.state),
+                    "step": step + 1,
+                    "elapsed": time.monotonic() - began,
+                    "recent": recent,
+                    "info": json.dumps(info),
+                    "cache": torch.from_numpy(cache),
+                })
+                last_save = time.monotonic()
+    model.eval()
+    seconds = round(time.monotonic() - began, 1)
+    training = {
+        **{k: v for k, v in dataclasses.asdict(config).items() if k != "checkpoint_every_s"},
+        **info,
+        "seconds": seconds,
+        "threads": torch.get_num_threads(),
+    }
+    return save_netvlad(
+        model,
+        out,
+        command=command,
+        data_fingerprint=data.fingerprint,
+        iterations=config.iterations,
+        final_loss=float(np.mean(recent)) if recent else None,
+        training=training,
+        fp16=fp16,
+    )
