@@ -8,6 +8,7 @@ O-CNN variants and ``pixels`` run through the product's own map and query path
 
 from __future__ import annotations
 
+import dataclasses
 import tempfile
 import time
 from collections.abc import Callable
@@ -93,10 +94,12 @@ def _disloc() -> Method:
     return DislocMethod()
 
 
-def _posenet(**options) -> Method:
+def _posenet(**settings) -> Method:
+    """PoseNet with its default PoseNetConfig, or these settings changed (e.g. iterations)."""
+    from models.posenet import PoseNetConfig
     from ocnn_cli.bench.posenet_method import PoseNetMethod  # trains per map: on demand
 
-    return PoseNetMethod(**options)
+    return PoseNetMethod(config=dataclasses.replace(PoseNetConfig(), **settings))
 
 
 METHODS: dict[str, Callable[..., Method]] = {

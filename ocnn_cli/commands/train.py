@@ -95,3 +95,14 @@ def train(
             f"saved {Path(out).with_suffix('.safetensors')} (variant {variant}, "
             f"{card.iterations} iterations, final loss {card.final_loss:.4f})"
         )
+
+
+def _mount_baselines() -> None:
+    from ocnn_cli.commands.train_netvlad import netvlad
+    from ocnn_cli.commands.train_posenet import posenet
+
+    app.command("netvlad")(netvlad)
+    app.command("posenet")(posenet)
+
+
+_mount_baselines()
