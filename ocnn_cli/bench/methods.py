@@ -104,6 +104,7 @@ def _posenet(**settings) -> Method:
 
 METHODS: dict[str, Callable[..., Method]] = {
     **{f"ocnn-{v}": _ocnn(v) for v in ("clcr", "l", "lc", "lcr", "cl", "clc", "clr")},
+    "ocnn-clcr-ablation": _ocnn("clcr-ablation"),
     "pixels": lambda: EmbeddingMethod("pixels", load_embedder("pixels")),
     "disloc": _disloc,
     "netvlad": lambda: EmbeddingMethod("netvlad", load_embedder("netvlad")),

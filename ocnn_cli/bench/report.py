@@ -93,6 +93,10 @@ def plot_recall_distance(results: list[MethodResult], path: Path, title: str = "
 
 
 def _recall_axes(ax, results: list[MethodResult], kind: str, title: str) -> None:
+    ax.set_title(title)
+    if not results:
+        ax.text(0.5, 0.5, "not run", ha="center", va="center", transform=ax.transAxes)
+        return
     if kind == "tolerance":
         for r in results:
             ax.plot(TOLERANCES, [100 * v for v in r.recall_tolerance], marker="o", ms=3,
@@ -109,7 +113,6 @@ def _recall_axes(ax, results: list[MethodResult], kind: str, title: str) -> None
         ax.legend(fontsize=8)
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
-    ax.set_title(title)
 
 
 def plot_recall_panels(baselines: list[MethodResult], ablation: list[MethodResult], path: Path,

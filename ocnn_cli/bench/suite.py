@@ -26,7 +26,9 @@ from ocnn_cli.bench.recall import MethodResult, evaluate
 
 MAIN = "ocnn-clcr"
 BASELINES = (MAIN, "disloc", "netvlad", "posenet", "pixels")
-ABLATION = tuple(f"ocnn-{v}" for v in ("l", "lc", "lcr", "cl", "clc", "clr", "clcr"))
+# The seven variants with one identical budget; CLCR's copy at that budget is
+# `ocnn-clcr-ablation` (the default `ocnn-clcr` was trained longer, see models/weights/).
+ABLATION = (*(f"ocnn-{v}" for v in ("l", "lc", "lcr", "cl", "clc", "clr")), "ocnn-clcr-ablation")
 NAVIGATORS = (MAIN, "netvlad")
 
 # The paper's numbers (Sec. V, virtual world): mean recall-tolerance (%), navigation, ms/query.
