@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from models.zoo import list_models
 from ocnn_cli.descriptors import Embedder, load_embedder
 from ocnn_cli.localize import localize_files
 from ocnn_cli.mapping import build_map
@@ -116,6 +117,6 @@ def make_method(name: str, **options) -> Method:
     """A method by bench name (with its constructor's options), or a checkpoint path."""
     if name in METHODS:
         return METHODS[name](**options)
-    if Path(name).exists():
+    if Path(name).exists() or name in list_models():  # a checkpoint path or a shipped name
         return EmbeddingMethod(Path(name).stem, load_embedder(name))
     raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)} or a path")

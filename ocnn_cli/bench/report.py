@@ -139,7 +139,7 @@ def plot_speed(speed: list[dict], path: Path) -> Path:
         ax.text(s["p90_ms"] * 1.1, y, f"{s['median_ms']:.1f} ms ({s['ratio_to_ocnn']:.1f}x)",
                 va="center", fontsize=8)
     ax.set_xscale("log")
-    ax.set_xlim(right=median.max() * 30)
+    ax.set_xlim(right=median.max() * 8)
     ax.invert_yaxis()
     ax.set_xlabel("ms per query (median, 10th-90th percentile), this machine's CPU")
     ax.set_title("Per-query time, one run (ratio to ocnn-clcr)")
@@ -163,7 +163,9 @@ def plot_navigation_table(results, paper: dict, path: Path) -> Path:
     table = ax.table(cellText=rows, loc="center", cellLoc="center",
                      colLabels=["method", "episodes", "success", "avg. steps", "avg. path",
                                 "paper: success", "paper: avg. steps"])
-    table.scale(1, 1.5)
+    table.auto_set_font_size(False)
+    table.set_fontsize(10)
+    table.scale(1, 1.6)
     ax.set_title("Local navigation: within 0.3 m of the target in 100 steps")
     fig.tight_layout()
     fig.savefig(path, dpi=120)

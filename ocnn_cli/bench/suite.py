@@ -46,7 +46,7 @@ class SuiteSettings:
     """How much of the evaluation split a run uses."""
 
     queries: int = EVAL_QUERIES  # localization queries per scene (a split of its own)
-    episodes: int = 10  # navigation episodes per scene
+    episodes: int = 20  # navigation episodes per scene (60 in all)
     method_options: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
+from models.zoo import list_models
 from ocnn_cli.bench.evalset import ensure_test_split
 from ocnn_cli.bench.methods import METHODS, make_method
 from ocnn_cli.bench.navigation import run_navigation
@@ -44,7 +45,7 @@ def bench(
     out: Path | None = typer.Option(None, help="Write results.json and PNG figures here."),
     as_json: bool = typer.Option(False, "--json", help="Print results as JSON."),
     episodes: int | None = typer.Option(
-        None, min=1, help="navigation: episodes per evaluation scene [default: 10; quick: 1]."
+        None, min=1, help="Navigation episodes a scene [default: 10; all: 20; quick: 1]."
     ),
     quick: bool = typer.Option(
         False, "--quick", help="all: 50 queries and 1 episode a scene (a 5-minute smoke run)."
@@ -59,7 +60,8 @@ def bench(
     names = [m.strip() for m in (methods or DEFAULT_METHODS).split(",") if m.strip()]
     if not names:
         fail("--methods: name at least one method")
-    unknown = [n for n in names if n not in METHODS and not Path(n).exists()]
+    unknown = [n for n in names
+               if n not in METHODS and n not in list_models() and not Path(n).exists()]
     if unknown:
         fail(f"unknown method {unknown[0]!r}; choose from {', '.join(METHODS)} or a path")
     quiet = quiet or as_json
