@@ -207,10 +207,12 @@ class FlatAroundStart(Exact):
 def test_a_robot_that_stays_put_searches_a_wider_grid_before_giving_up(home):
     ep = next(e for e in nav.sample_episodes(home, 20, seed=4)
               if np.linalg.norm(e.start[:2] - e.target[:2]) > 1.5)
-    stuck = nav.navigate(FlatAroundStart(), ep, widen=0)
-    assert stuck.outcome == "stuck" and stuck.steps == 1
+    stuck = nav.navigate(FlatAroundStart(), ep, scales=(1.0, 0.5))
+    assert stuck.outcome == "stuck" and stuck.steps == 2 and len(stuck.path) == 1
     field = FlatAroundStart()
     freed = nav.navigate(field, ep)
     assert freed.outcome == "reached"
-    assert len(field.seen[1]) <= 81 and np.abs(field.seen[1] - ep.start[:2]).max() > 0.6
-    assert freed.steps == len(freed.searches) == len(freed.path)  # one search did not move
+    finer, wider = field.seen[1], field.seen[2]  # half the spacing, then twice it
+    assert np.abs(finer - ep.start[:2]).max() == pytest.approx(0.2)
+    assert len(wider) <= 81 and np.abs(wider - ep.start[:2]).max() > 0.6
+    assert freed.steps == len(freed.searches) == len(freed.path) + 1  # two did not move

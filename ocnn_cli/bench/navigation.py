@@ -9,11 +9,12 @@ target within `max_steps` steps; a step is one search and its move.
 
 Choices the paper leaves open:
 - When the best cell is the one the robot stands on, the next search uses the same 9 x 9
-  grid at twice the spacing (up to `WIDEN` doublings: 0.2 m, then 0.4 m, reaching 1.6 m), so
-  a flat or noisy patch of the field does not end the episode; a move resets the spacing.
-  Each search counts as a step. A robot that stays put at the widest grid is stuck, which
-  ends the episode, a failure unless it is already within the tolerance (renders are
-  deterministic for a fixed look: searching again would give the same answer).
+  grid at the next spacing of `SCALES` (x 0.5, then x 2 and x 4 the base: 0.05 m to look
+  between the cells, then 0.2 and 0.4 m, reaching 1.6 m, so that a flat or noisy patch of
+  the field does not end the episode); a move resets the spacing. Each search counts as a
+  step. A robot that stays put at every spacing is stuck, which ends the episode, a failure
+  unless it is already within the tolerance (renders are deterministic for a fixed look:
+  searching again would give the same answer).
 - The robot's views have one random query-time Appearance per episode (light, tint, camera
   height, sensor noise: the map was made on another day), the target keeps the canonical look.
 - Cells must be free (`Scene.is_free`, 0.3 m from walls and furniture) and reachable in a
@@ -45,7 +46,7 @@ from ocnn_cli.world.scenes import TEST_SCENES, Scene, load_scene
 
 GRID = 9  # cells a side of the local search (paper: 9 x 9)
 SPACING = 0.1  # metres between grid cells
-WIDEN = 2  # doublings of the spacing tried before a robot that stays put is stuck
+SCALES = (1.0, 0.5, 2.0, 4.0)  # spacings (x SPACING) tried while the robot stays put
 MAX_STEPS = 100
 TOLERANCE = 0.3  # metres: success radius (paper)
 START_RANGE = (1.0, 3.0)  # metres from the target to a random start
@@ -175,7 +176,8 @@ def reachable(scene: Scene, here: np.ndarray, cells: np.ndarray) -> np.ndarray:
 
 def navigate(distance_field: DistanceField, episode: Episode, spacing: float = SPACING,
              max_steps: int = MAX_STEPS, tolerance: float = TOLERANCE,
-             progress: Progress | None = None, widen: int = WIDEN) -> EpisodeResult:
+             progress: Progress | None = None,
+             scales: Sequence[float] = SCALES) -> EpisodeResult:
     """Run the policy for one episode: turn once, then search-and-move until done."""
     scene, target = episode.scene, np.asarray(episode.target, float)
     x, y, yaw = (float(v) for v in episode.start)
@@ -189,7 +191,7 @@ def navigate(distance_field: DistanceField, episode: Episode, spacing: float = S
     path, searches = [here], []
     outcome = "reached" if np.linalg.norm(here - target[:2]) <= tolerance else "timeout"
     while outcome == "timeout" and len(searches) < max_steps:
-        cells = here + grid_offsets(spacing * 2**level)
+        cells = here + grid_offsets(spacing * scales[level])
         keep = np.flatnonzero(reachable(scene, here, cells))
         dist = np.asarray(distance_field.distances(episode, cells[keep], yaw), float)
         searches.append(Search(cells[keep], dist))
@@ -197,7 +199,7 @@ def navigate(distance_field: DistanceField, episode: Episode, spacing: float = S
             progress(len(searches), max_steps)
         best = keep[int(np.argmin(dist))]
         if best == centre:
-            if level == widen:
+            if level == len(scales) - 1:
                 outcome = "stuck"
                 break
             level += 1
@@ -275,7 +277,8 @@ class NavigationResult:
 def run_navigation(method: Embedder | DistanceField, scenes: Sequence[str] = TEST_SCENES,
                    episodes: int = 10, seed: int = 0, spacing: float = SPACING,
                    max_steps: int = MAX_STEPS, appearance_change: bool = True,
-                   progress: Progress | None = None, widen: int = WIDEN) -> NavigationResult:
+                   progress: Progress | None = None,
+                   scales: Sequence[float] = SCALES) -> NavigationResult:
     """`episodes` seeded episodes per scene; an Embedder runs through `EmbedderField`."""
     if isinstance(method, Embedder):
         name, distance_field = method.name, EmbedderField(method)
@@ -286,7 +289,7 @@ def run_navigation(method: Embedder | DistanceField, scenes: Sequence[str] = TES
     result = NavigationResult(name)
     for ep in tasks:
         result.episodes.append(navigate(distance_field, ep, spacing, max_steps,
-                                        widen=widen))
+                                        scales=scales))
         if progress:
             progress(len(result.episodes), len(tasks))
     return result
