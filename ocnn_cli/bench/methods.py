@@ -95,12 +95,14 @@ def _disloc() -> Method:
     return DislocMethod()
 
 
-def _posenet(**settings) -> Method:
-    """PoseNet with its default PoseNetConfig, or these settings changed (e.g. iterations)."""
+def _posenet(progress: Callable[[int, int], None] | None = None, **settings) -> Method:
+    """PoseNet with its default PoseNetConfig, or these settings changed (e.g. iterations);
+    ``progress(step, total)`` follows its per-map training."""
     from models.posenet import PoseNetConfig
     from ocnn_cli.bench.posenet_method import PoseNetMethod  # trains per map: on demand
 
-    return PoseNetMethod(config=dataclasses.replace(PoseNetConfig(), **settings))
+    return PoseNetMethod(config=dataclasses.replace(PoseNetConfig(), **settings),
+                         progress=progress)
 
 
 METHODS: dict[str, Callable[..., Method]] = {

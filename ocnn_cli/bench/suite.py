@@ -103,6 +103,7 @@ def run_suite(
     names = methods or suite_methods()
     data = ensure_test_split(data, queries=settings.queries, progress=progress)
     options = {name: dict(opts) for name, opts in settings.method_options}
+    options.setdefault("posenet", {})["progress"] = progress  # it trains a model per map
     recall, navigation = [], []
     for name in names:
         if on_stage:
