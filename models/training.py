@@ -285,30 +285,44 @@ def embed(model: OCNN, images: np.ndarray, batch_size: int = 64) -> np.ndarray:
     return np.concatenate(out).astype(np.float32)
 
 
+def _best_matches(feature: np.ndarray, allowed: np.ndarray,
+                  positions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For every row with an allowed partner: the least feature distance and its metres."""
+    feature = np.where(allowed, feature, np.inf)
+    best = feature.argmin(axis=1)
+    f = feature[np.arange(len(best)), best]
+    m = np.linalg.norm(positions - positions[best], axis=1)
+    keep = np.isfinite(f)
+    return f[keep], m[keep]
+
+
 def fit_distance_calibration(
     descriptors: np.ndarray,
     rooms: np.ndarray,
     positions: np.ndarray,
     roll: bool,
-    bins: int = 12,
+    places: np.ndarray | None = None,
+    bins: int = 16,
 ) -> dict[str, list[float]]:
     """A monotone map from feature distance to metres, fitted on best-match pairs.
 
-    Each sample is paired with its nearest other sample in feature space within its room,
-    as a query is with the exemplar the map returns; pairs are binned by feature distance,
-    each bin's median metric distance is a knot, made non-decreasing; `np.interp` over the
-    knots gives the estimate. (All same-room pairs instead over-estimate: on the evaluation
-    split 60% of estimates were within 0.5 m, against 70% with best matches.)
+    Each sample is paired with its best match in feature space within its room, as a query
+    is with the exemplar the map returns, in two ways: among all other samples (a dense map:
+    short range), and, with `places`, the samples of odd places among those of even places
+    only (a sparse map whose exemplars are not at the query's place: up to about 2-3 m).
+    The pooled pairs are binned by feature distance, each bin's median metric distance is a
+    knot, made non-decreasing; `np.interp` over the knots gives the estimate. (All same-room
+    pairs instead over-estimate; dense best matches alone stop at about 1.2 m.)
     """
     z = torch.from_numpy(descriptors)
     dist = roll_distances(z, z)
     feature = (dist.min(dim=2).values if roll else dist[..., 0]).numpy().astype(np.float64)
-    same = (rooms[:, None] == rooms[None, :]) & ~np.eye(len(rooms), dtype=bool)
-    feature = np.where(same, feature, np.inf)
-    best = feature.argmin(axis=1)
-    f = feature[np.arange(len(best)), best]
-    m = np.linalg.norm(positions - positions[best], axis=1)
-    f, m = f[np.isfinite(f)], m[np.isfinite(f)]
+    same = rooms[:, None] == rooms[None, :]
+    f, m = _best_matches(feature, same & ~np.eye(len(rooms), dtype=bool), positions)
+    if places is not None:
+        exemplar = places % 2 == 0
+        fs, ms = _best_matches(feature, same & exemplar[None, :] & ~exemplar[:, None], positions)
+        f, m = np.r_[f, fs], np.r_[m, ms]
     edges = np.quantile(f, np.linspace(0, 1, bins + 1))
     knots_f, knots_m = [], []
     for lo, hi in zip(edges[:-1], edges[1:]):
@@ -365,7 +379,7 @@ def train_ocnn(
     pick = rng.choice(len(data), size=min(CALIBRATION_SAMPLES, len(data)), replace=False)
     calibration = fit_distance_calibration(
         embed(model, data.images[pick]), data.rooms[pick], data.positions[pick],
-        roll=model.switches.roll,
+        roll=model.switches.roll, places=data.places[pick],
     )
     return save_checkpoint(
         model,

@@ -111,9 +111,23 @@ def test_calibration_is_monotone_and_roughly_right():
                         np.sin(positions[:, 1:] * np.arange(1, 9))], axis=1)
     z = np.tile(z[:, None, :], (1, 4, 1)).astype(np.float32)
     z /= np.linalg.norm(z.reshape(40, -1), axis=1)[:, None, None]
-    calibration = fit_distance_calibration(z, np.zeros(40, int), positions, roll=True)
-    assert np.all(np.diff(calibration["metres"]) >= 0)
-    assert calibration["metres"][0] < calibration["metres"][-1]
+    dense = fit_distance_calibration(z, np.zeros(40, int), positions, roll=True)
+    assert np.all(np.diff(dense["metres"]) >= 0)
+    assert dense["metres"][0] < dense["metres"][-1]
+
+
+def test_calibration_with_places_reaches_past_the_nearest_sample():
+    # 10 places 1 m apart on a line, 4 samples 1 cm apart at each; descriptors track x
+    places = np.repeat(np.arange(10), 4)
+    x = places + 0.01 * np.tile(np.arange(4), 10)
+    positions = np.c_[x, np.zeros_like(x)].astype(np.float32)
+    z = np.stack([np.cos(x / 10), np.sin(x / 10)], axis=1)[:, None, :].astype(np.float32)
+    rooms = np.zeros(40, int)
+    dense = fit_distance_calibration(z, rooms, positions, roll=False)
+    both = fit_distance_calibration(z, rooms, positions, roll=False, places=places)
+    assert dense["metres"][-1] < 0.05  # every nearest sample is at its own place
+    assert both["metres"][-1] == pytest.approx(1.0, abs=0.05)  # a sparse map: the next place
+    assert np.all(np.diff(both["metres"]) >= 0) and np.all(np.diff(both["feature"]) >= 0)
 
 
 def test_train_command_writes_a_loadable_checkpoint(train_dir, tmp_path, monkeypatch):
