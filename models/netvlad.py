@@ -21,19 +21,25 @@ from __future__ import annotations
 import datetime as dt
 import importlib.metadata
 import json
-import os
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
 from models.efficientnet import EfficientNetLite0
-from models.zoo import WEIGHTS_DIR, CheckpointError, _sha256
+from models.zoo import (
+    WEIGHTS_DIR,
+    CheckpointError,
+    _card_path,
+    _sha256,
+    load_weights_into,
+    read_weights,
+    write_card,
+    write_weights,
+)
 
 NETVLAD_NAME = "netvlad"  # the shipped checkpoint: models/weights/netvlad.safetensors
 NETVLAD_CARD_FORMAT = "ocnn-netvlad-card/1"
@@ -225,10 +231,6 @@ def _weights_path(name_or_path: str | Path) -> Path:
     return Path(name_or_path).with_suffix(".safetensors")
 
 
-def _card_path(weights: Path) -> Path:
-    return weights.with_suffix(".json")
-
-
 def is_netvlad_checkpoint(name_or_path: str | Path) -> bool:
     """True for the shipped name, or a path whose card carries the NetVLAD format string."""
     if str(name_or_path) == NETVLAD_NAME:
@@ -253,16 +255,7 @@ def save_netvlad(
     code_version: str | None = None,
 ) -> NetVLADCard:
     """Write PATH.safetensors and PATH.json (both atomically); return the card."""
-    weights = Path(path).with_suffix(".safetensors")
-    weights.parent.mkdir(parents=True, exist_ok=True)
-    dtype = torch.float16 if fp16 else torch.float32
-    tensors = {
-        name: (t.to(dtype) if t.is_floating_point() else t).detach().cpu().contiguous()
-        for name, t in model.state_dict().items()
-    }
-    tmp = weights.with_suffix(".safetensors.tmp")
-    save_file(tensors, str(tmp))
-    os.replace(tmp, weights)
+    weights = write_weights(model, path, fp16)
     card = NetVLADCard(
         config=model.config,
         command=command,
@@ -275,10 +268,7 @@ def save_netvlad(
         dtype="float16" if fp16 else "float32",
         sha256=_sha256(weights),
     )
-    card_path = _card_path(weights)
-    tmp = card_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(card.to_json(), indent=2) + "\n")
-    os.replace(tmp, card_path)
+    write_card(weights, card.to_json())
     return card
 
 
@@ -297,35 +287,10 @@ def load_netvlad(name_or_path: str | Path = NETVLAD_NAME) -> tuple[NetVLADModel,
     """The network (eval mode, float32) and its card; refuses weights unlike their card."""
     weights = _weights_path(name_or_path)
     card = load_netvlad_card(weights)
-    if not weights.exists():
-        raise CheckpointError(f"{weights}: weights file missing")
-    digest = _sha256(weights)
-    if digest != card.sha256:
-        raise CheckpointError(
-            f"{weights}: sha256 {digest[:12]}... does not match its card's {card.sha256[:12]}..."
-            " (file changed or replaced)"
-        )
-    try:
-        tensors = load_file(str(weights))
-    except SafetensorError as exc:
-        raise CheckpointError(f"{weights}: unreadable safetensors: {exc}") from exc
+    tensors = read_weights(weights, card.sha256)
     try:
         model = NetVLADModel(card.config, pretrained=False)
     except ValueError as exc:
         raise CheckpointError(f"{_card_path(weights)}: {exc}") from exc
-    expected = model.state_dict()
-    missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
-    if missing or extra:
-        raise CheckpointError(
-            f"{weights}: tensors do not match the card's architecture: "
-            f"missing {missing[:5]}, unexpected {extra[:5]}"
-        )
-    wrong = [k for k in expected if tuple(tensors[k].shape) != tuple(expected[k].shape)]
-    if wrong:
-        k = wrong[0]
-        raise CheckpointError(
-            f"{weights}: {len(wrong)} tensor shape(s) differ from the card's architecture, "
-            f"e.g. {k}: {tuple(tensors[k].shape)} vs {tuple(expected[k].shape)}"
-        )
-    model.load_state_dict(tensors, strict=True)  # copies into float32 parameters
+    load_weights_into(model, tensors, weights)
     return model.eval(), card

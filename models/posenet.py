@@ -48,12 +48,18 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
 from models.efficientnet import EfficientNetLite0
-from models.zoo import CheckpointError, _sha256
+from models.zoo import (
+    CheckpointError,
+    _card_path,
+    _sha256,
+    load_weights_into,
+    read_weights,
+    write_card,
+    write_weights,
+)
 
 POSENET_CARD_FORMAT = "ocnn-posenet-card/1"
 # Bump when training or the architecture changes so that cached models are retrained.
@@ -392,10 +398,6 @@ def locate(model: PoseNet, views: np.ndarray, node_positions: np.ndarray) -> int
 # --- checkpoints -------------------------------------------------------------------------
 
 
-def _card_path(weights: Path) -> Path:
-    return weights.with_suffix(".json")
-
-
 def code_version() -> str:
     try:
         package = importlib.metadata.version("ocnn")
@@ -413,12 +415,7 @@ def save_posenet(
     summary: dict | None = None,
 ) -> dict:
     """Write PATH.safetensors and PATH.json (both atomically); return the card."""
-    weights = Path(path).with_suffix(".safetensors")
-    weights.parent.mkdir(parents=True, exist_ok=True)
-    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    tmp = weights.with_suffix(".safetensors.tmp")
-    save_file(tensors, str(tmp))
-    os.replace(tmp, weights)
+    weights = write_weights(model, path)
     card = {
         "format": POSENET_CARD_FORMAT,
         "config": model.config.as_dict(),
@@ -431,10 +428,7 @@ def save_posenet(
         "code_version": code_version(),
         "sha256": _sha256(weights),
     }
-    card_path = _card_path(weights)
-    tmp = card_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(card, indent=2) + "\n")
-    os.replace(tmp, card_path)
+    write_card(weights, card)
     return card
 
 
@@ -460,33 +454,14 @@ def load_posenet(
             f"{card_path}: trained on map {card.get('data_fingerprint')!r}, "
             f"not {data_fingerprint!r}"
         )
-    if not weights.exists():
-        raise CheckpointError(f"{weights}: weights file missing")
-    digest = _sha256(weights)
-    if digest != card.get("sha256"):
-        raise CheckpointError(
-            f"{weights}: sha256 {digest[:12]}... does not match its card's "
-            f"{str(card.get('sha256'))[:12]}... (file changed or replaced)"
-        )
+    tensors = read_weights(weights, card.get("sha256"))
     try:
         config = PoseNetConfig.from_dict(card["config"])
         config.validate()
         model = PoseNet(config, pretrained=False)
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{card_path}: bad PoseNet config: {exc}") from exc
-    try:
-        tensors = load_file(str(weights))
-    except SafetensorError as exc:
-        raise CheckpointError(f"{weights}: unreadable safetensors: {exc}") from exc
-    expected = model.state_dict()
-    missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
-    wrong = [k for k in expected if k in tensors and tensors[k].shape != expected[k].shape]
-    if missing or extra or wrong:
-        raise CheckpointError(
-            f"{weights}: tensors do not match the card's architecture: missing {missing[:3]}, "
-            f"unexpected {extra[:3]}, other shapes {wrong[:3]}"
-        )
-    model.load_state_dict(tensors, strict=True)
+    load_weights_into(model, tensors, weights)
     if not (math.isfinite(float(model.scale)) and float(model.scale) > 0):
         raise CheckpointError(f"{weights}: position scale {float(model.scale)} is not positive")
     return model.eval(), card

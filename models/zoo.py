@@ -96,6 +96,65 @@ def _card_path(weights: Path) -> Path:
     return weights.with_suffix(".json")
 
 
+def write_weights(model: torch.nn.Module, path: str | Path, fp16: bool = False) -> Path:
+    """PATH.safetensors from a module's state dict, atomically (float16 if asked)."""
+    weights = Path(path).with_suffix(".safetensors")
+    weights.parent.mkdir(parents=True, exist_ok=True)
+    dtype = torch.float16 if fp16 else torch.float32
+    tensors = {
+        name: (t.to(dtype) if t.is_floating_point() else t).detach().cpu().contiguous()
+        for name, t in model.state_dict().items()
+    }
+    tmp = weights.with_suffix(".safetensors.tmp")
+    save_file(tensors, str(tmp))
+    os.replace(tmp, weights)
+    return weights
+
+
+def write_card(weights: Path, card: dict) -> None:
+    """The JSON card beside a weights file, atomically."""
+    card_path = _card_path(weights)
+    tmp = card_path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(card, indent=2) + "\n")
+    os.replace(tmp, card_path)
+
+
+def read_weights(weights: Path, sha256: str) -> dict[str, torch.Tensor]:
+    """The tensors of a weights file whose sha256 is the card's; CheckpointError otherwise."""
+    if not weights.exists():
+        raise CheckpointError(f"{weights}: weights file missing")
+    digest = _sha256(weights)
+    if digest != sha256:
+        raise CheckpointError(
+            f"{weights}: sha256 {digest[:12]}... does not match its card's {str(sha256)[:12]}..."
+            " (file changed or replaced)"
+        )
+    try:
+        return load_file(str(weights))
+    except SafetensorError as exc:
+        raise CheckpointError(f"{weights}: unreadable safetensors: {exc}") from exc
+
+
+def load_weights_into(model: torch.nn.Module, tensors: dict[str, torch.Tensor],
+                      weights: Path) -> None:
+    """Copy tensors into a freshly built model, refusing names or shapes it does not have."""
+    expected = model.state_dict()
+    missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
+    if missing or extra:
+        raise CheckpointError(
+            f"{weights}: tensors do not match the card's architecture: "
+            f"missing {missing[:5]}, unexpected {extra[:5]}"
+        )
+    wrong = [k for k in expected if tuple(tensors[k].shape) != tuple(expected[k].shape)]
+    if wrong:
+        k = wrong[0]
+        raise CheckpointError(
+            f"{weights}: {len(wrong)} tensor shape(s) differ from the card's architecture, "
+            f"e.g. {k}: {tuple(tensors[k].shape)} vs {tuple(expected[k].shape)}"
+        )
+    model.load_state_dict(tensors, strict=True)  # copies into the model's own dtype
+
+
 def save_checkpoint(
     model: OCNN,
     path: str | Path,
@@ -109,16 +168,7 @@ def save_checkpoint(
     code_version: str | None = None,
 ) -> ModelCard:
     """Write PATH.safetensors and PATH.json (both atomically); return the card."""
-    weights = Path(path).with_suffix(".safetensors")
-    weights.parent.mkdir(parents=True, exist_ok=True)
-    dtype = torch.float16 if fp16 else torch.float32
-    tensors = {
-        name: (t.to(dtype) if t.is_floating_point() else t).detach().cpu().contiguous()
-        for name, t in model.state_dict().items()
-    }
-    tmp = weights.with_suffix(".safetensors.tmp")
-    save_file(tensors, str(tmp))
-    os.replace(tmp, weights)
+    weights = write_weights(model, path, fp16)
     card = ModelCard(
         config=model.config,
         command=command,
@@ -131,10 +181,7 @@ def save_checkpoint(
         dtype="float16" if fp16 else "float32",
         sha256=_sha256(weights),
     )
-    card_path = _card_path(weights)
-    tmp = card_path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(card.to_json(), indent=2) + "\n")
-    os.replace(tmp, card_path)
+    write_card(weights, card.to_json())
     return card
 
 
@@ -166,37 +213,12 @@ def load_model(name_or_path: str | Path) -> tuple[OCNN, ModelCard]:
     """The network (eval mode, float32) and its card; refuses weights unlike their card."""
     weights = resolve(name_or_path)
     card = load_card(weights)
-    if not weights.exists():
-        raise CheckpointError(f"{weights}: weights file missing")
-    digest = _sha256(weights)
-    if digest != card.sha256:
-        raise CheckpointError(
-            f"{weights}: sha256 {digest[:12]}... does not match its card's {card.sha256[:12]}..."
-            " (file changed or replaced)"
-        )
-    try:
-        tensors = load_file(str(weights))
-    except SafetensorError as exc:
-        raise CheckpointError(f"{weights}: unreadable safetensors: {exc}") from exc
+    tensors = read_weights(weights, card.sha256)
     try:
         model = OCNN(card.config, pretrained=False)
     except ValueError as exc:
         raise CheckpointError(f"{_card_path(weights)}: {exc}") from exc
-    expected = model.state_dict()
-    missing, extra = sorted(set(expected) - set(tensors)), sorted(set(tensors) - set(expected))
-    if missing or extra:
-        raise CheckpointError(
-            f"{weights}: tensors do not match the card's architecture: "
-            f"missing {missing[:5]}, unexpected {extra[:5]}"
-        )
-    wrong = [k for k in expected if tuple(tensors[k].shape) != tuple(expected[k].shape)]
-    if wrong:
-        k = wrong[0]
-        raise CheckpointError(
-            f"{weights}: {len(wrong)} tensor shape(s) differ from the card's architecture, "
-            f"e.g. {k}: {tuple(tensors[k].shape)} vs {tuple(expected[k].shape)}"
-        )
-    model.load_state_dict(tensors, strict=True)  # copies into float32 parameters
+    load_weights_into(model, tensors, weights)
     return model.eval(), card
 
 
