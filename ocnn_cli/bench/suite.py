@@ -75,7 +75,6 @@ class SuiteResult:
     def to_dict(self) -> dict:
         return {
             "version": __version__,
-            "command": "ocnn bench --metric all" + (" --quick" if self.settings != FULL else ""),
             "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
             "data": self.data,
             "settings": {"queries_per_scene": self.settings.queries,
