@@ -115,10 +115,15 @@ METHODS: dict[str, Callable[..., Method]] = {
 }
 
 
+def check_method_name(name: str) -> None:
+    """ValueError unless ``name`` is a bench method, a shipped checkpoint or a path."""
+    if name not in METHODS and name not in list_models() and not Path(name).exists():
+        raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)} or a path")
+
+
 def make_method(name: str, **options) -> Method:
     """A method by bench name (with its constructor's options), or a checkpoint path."""
+    check_method_name(name)
     if name in METHODS:
         return METHODS[name](**options)
-    if Path(name).exists() or name in list_models():  # a checkpoint path or a shipped name
-        return EmbeddingMethod(Path(name).stem, load_embedder(name))
-    raise ValueError(f"unknown method {name!r}; choose from {', '.join(METHODS)} or a path")
+    return EmbeddingMethod(Path(name).stem, load_embedder(name))

@@ -9,9 +9,8 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from models.zoo import list_models
 from ocnn_cli.bench.evalset import ensure_test_split
-from ocnn_cli.bench.methods import METHODS, make_method
+from ocnn_cli.bench.methods import check_method_name, make_method
 from ocnn_cli.bench.navigation import run_navigation
 from ocnn_cli.bench.recall import evaluate, scene_dirs
 from ocnn_cli.bench.report import (
@@ -60,10 +59,11 @@ def bench(
     names = [m.strip() for m in (methods or DEFAULT_METHODS).split(",") if m.strip()]
     if not names:
         fail("--methods: name at least one method")
-    unknown = [n for n in names
-               if n not in METHODS and n not in list_models() and not Path(n).exists()]
-    if unknown:
-        fail(f"unknown method {unknown[0]!r}; choose from {', '.join(METHODS)} or a path")
+    for name in names:
+        try:
+            check_method_name(name)
+        except ValueError as exc:
+            fail(str(exc))
     quiet = quiet or as_json
     if metric == "all":
         settings = QUICK if quick else FULL
@@ -73,10 +73,7 @@ def bench(
             _all(settings, data, names if methods else None, out, as_json, quiet)
         return
     with user_errors():
-        try:
-            chosen = [make_method(name) for name in names]
-        except ValueError as exc:
-            fail(str(exc))
+        chosen = [make_method(name) for name in names]
         if metric == "navigation":
             _navigation(chosen, episodes or 10, out, as_json, quiet)
             return
