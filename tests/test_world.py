@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import csv
+import json
+import os
+import subprocess
+import sys
 from collections import deque
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
+import world_golden
 from typer.testing import CliRunner
 
 from ocnn_cli.cli import app
@@ -19,7 +25,6 @@ from ocnn_cli.world.scenes import (
     SCENE_IDS,
     TEST_SCENES,
     TRAIN_SCENES,
-    _build,
     load_scene,
 )
 
@@ -87,13 +92,42 @@ def test_office_and_home_kinds():
     assert any(r.kind == "open-plan" for s in offices for r in s.rooms)
 
 
-def test_scenes_are_deterministic_and_differ(home):
-    again = _build("home-11")  # a fresh build, not the cache
-    np.testing.assert_array_equal(again.boxes, home.boxes)
-    np.testing.assert_array_equal(again.face_tex, home.face_tex)
-    assert [r.rect for r in again.rooms] == [r.rect for r in home.rooms]
-    assert load_scene("home-12").boxes.shape != home.boxes.shape or not np.array_equal(
-        load_scene("home-12").boxes, home.boxes)
+@pytest.fixture(scope="module")
+def golden():
+    return json.loads(world_golden.GOLDEN.read_text())
+
+
+@pytest.mark.parametrize("scene_id", SCENE_IDS)
+def test_scene_geometry_and_render_match_the_golden_values(golden, scene_id):
+    """A change here moves the world the shipped weights and docs/RESULTS.md were made in."""
+    scene = load_scene(scene_id)
+    want = golden["scenes"][scene_id]
+    assert world_golden.geometry(scene) == want["geometry"]
+    got = world_golden.render(scene)
+    assert got["pose"] == want["render"]["pose"]
+    if got["sha256"] != want["render"]["sha256"]:  # float rounding of another machine
+        np.testing.assert_allclose(got["mean_rgb"], want["render"]["mean_rgb"], atol=0.5)
+        np.testing.assert_allclose(got["block_means"], want["render"]["block_means"], atol=3.0)
+
+
+def test_training_and_sparse_test_poses_match_the_golden_values(golden):
+    assert world_golden.splits_fingerprint() == golden["splits"]
+
+
+def test_scenes_are_deterministic_across_processes_and_differ(golden):
+    """Two fresh interpreters (different hash seeds) build the same scenes, pixel for pixel."""
+    script = Path(world_golden.__file__)
+    runs = []
+    for hash_seed in ("1", "2"):
+        env = {**os.environ, "PYTHONHASHSEED": hash_seed, "PYTHONPATH": str(script.parents[1])}
+        out = subprocess.run([sys.executable, str(script), "--print"], env=env, check=True,
+                             capture_output=True, text=True, timeout=120).stdout
+        runs.append(json.loads(out))
+    assert runs[0] == runs[1]
+    assert {s: f["geometry"] for s, f in runs[0].items()} == {
+        s: f["geometry"] for s, f in golden["scenes"].items()}
+    assert len({f["geometry"]["sha256"] for f in runs[0].values()}) == len(SCENE_IDS)
+    assert len({f["render"]["sha256"] for f in runs[0].values()}) == len(SCENE_IDS)
 
 
 def test_free_space_queries(home):
