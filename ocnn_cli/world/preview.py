@@ -11,8 +11,9 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
 from ocnn_cli.world.datasets import localization_samples, mapping_samples
+from ocnn_cli.world.geometry import BOX_KINDS
 from ocnn_cli.world.render import render_panoramas
-from ocnn_cli.world.scenes import BOX_KINDS, Scene
+from ocnn_cli.world.scenes import Scene
 
 _STYLE = {  # box kind -> face colour, drawing order
     "wall": ("#333333", 3),

@@ -21,7 +21,8 @@ import numpy as np
 import torch
 
 from ocnn_cli.world import textures
-from ocnn_cli.world.scenes import BOX_KINDS, CEILING, Scene
+from ocnn_cli.world.geometry import BOX_KINDS, CEILING
+from ocnn_cli.world.scenes import Scene
 
 CAMERA_HEIGHT = 1.2
 LIGHT_JITTER = (0.1, 0.4)  # Appearance.random: range of the per-lamp spread
