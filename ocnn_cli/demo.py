@@ -22,6 +22,7 @@ from ocnn_cli.mapping import build_map
 from ocnn_cli.poses import read_poses
 from ocnn_cli.world.datasets import generate_test_set
 from ocnn_cli.world.preview import draw_floor_plan
+from ocnn_cli.world.protocol import SPARSE_SPACING, TestSplit
 from ocnn_cli.world.scenes import load_scene
 
 DEMO_SCENE = "home-11"
@@ -54,7 +55,8 @@ def run_demo(
     shutil.rmtree(data, ignore_errors=True)
     report = (lambda stage: (lambda done, total: progress(stage, done, total))) if progress \
         else (lambda stage: None)
-    generate_test_set(data, scenes=[scene_id], queries=queries, progress=report("rendering"))
+    split = TestSplit(spacing=SPARSE_SPACING, queries_per_scene=queries, nfov_size=0)
+    generate_test_set(data, split, [scene_id], progress=report("rendering"))
     mapping_dir, queries_dir = data / scene_id / "mapping", data / scene_id / "localization"
     map_path = out / "map"
     embedder = load_embedder(model)

@@ -12,12 +12,14 @@ from ocnn_cli.bench.methods import make_method
 from ocnn_cli.bench.recall import evaluate
 from ocnn_cli.cli import app
 from ocnn_cli.world.datasets import generate_test_set
+from ocnn_cli.world.protocol import SPARSE_SPACING, TestSplit
 
 
 @pytest.fixture(scope="module")
 def split(tmp_path_factory):
     folder = tmp_path_factory.mktemp("split")
-    generate_test_set(folder, scenes=["home-11"], size=(64, 128), queries=30)
+    split = TestSplit(spacing=SPARSE_SPACING, queries_per_scene=30, nfov_size=0, size=(64, 128))
+    generate_test_set(folder, split, ["home-11"])
     return folder
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import subprocess
 import sys
 from collections import deque
@@ -16,8 +17,13 @@ import pytest
 import world_golden
 from typer.testing import CliRunner
 
+from ocnn_cli.bench.evalset import DATA_DIR, default_test_dir
 from ocnn_cli.cli import app
+from ocnn_cli.nfov import pose_views
 from ocnn_cli.world import datasets
+from ocnn_cli.world.furniture import MOVABLE
+from ocnn_cli.world.protocol import TestSplit
+from ocnn_cli.world.rearrange import rearranged_scene
 from ocnn_cli.world.render import Appearance, render_nfov, render_panoramas
 from ocnn_cli.world.scenes import (
     BOX_KINDS,
@@ -282,7 +288,9 @@ def test_write_dataset(tmp_path, home):
     assert list(rows[0])[:7] == ["name", "scene", "room", "x", "y", "yaw_deg", "stage"]
     image = cv2.imread(str(tmp_path / "m" / rows[0]["name"]))
     assert image.shape == (32, 64, 3)
-    assert cv2.imread(str(tmp_path / "m" / "00000_v3.png")).shape == (16, 16, 3)
+    assert cv2.imread(str(tmp_path / "m" / "nfov" / "00000_v3.jpg")).shape == (16, 16, 3)
+    assert sorted(p.name for p in (tmp_path / "m").iterdir() if p.is_file()) == [
+        *sorted(s.name for s in samples), "poses.csv"]  # views only in nfov/
     pose = np.array([[float(rows[0][k]) for k in ("x", "y", "yaw_deg")]])
     np.testing.assert_array_equal(image[..., ::-1], render_panoramas(home, pose, (32, 64))[0])
 
@@ -330,7 +338,7 @@ def test_cli_bad_input_is_one_line(tmp_path, args, message):
 def test_cli_generate_small(tmp_path):
     result = runner.invoke(app, ["world", "generate", str(tmp_path / "test"), "--split", "test",
                                  "--scene", "office-03", "--queries", "4", "--size", "16x32",
-                                 "--quiet"])
+                                 "--spacing", "0.5", "--nfov-size", "0", "--quiet"])
     assert result.exit_code == 0, result.output
     loc = datasets.read_poses(tmp_path / "test" / "office-03" / "localization")
     assert len(loc) == 4 and {"nearest", "dist_to_map"} <= set(loc[0])
@@ -350,3 +358,114 @@ def test_cli_preview(tmp_path):
     result = runner.invoke(app, ["world", "preview", "office-03", str(out), "--panoramas", "1"])
     assert result.exit_code == 0, result.output
     assert cv2.imread(str(out)).shape[1] > 1000
+
+
+# ---------------------------------------------------------------- the evaluation protocol
+
+
+@pytest.fixture(scope="module")
+def dense_plans():
+    return {(scene, folder): samples for scene, folder, samples in
+            datasets.test_plans(TestSplit(rearranged=True), ["home-11"])}
+
+
+def test_default_split_is_dense_with_500_queries_a_room(home, dense_plans):
+    mapping = dense_plans["home-11", "mapping"]
+    _check_labels(home, mapping)
+    xy = np.array([(s.x, s.y) for s in mapping])
+    rooms = np.array([s.room for s in mapping])
+    gaps = np.linalg.norm(np.diff(xy, axis=0), axis=1)[rooms[1:] == rooms[:-1]]
+    along = gaps[gaps < 1.0]  # steps along a lane (not the turn to the next lane)
+    assert np.isclose(np.median(along), 0.1) and (along <= 0.1 + 1e-6).mean() > 0.9
+    # where furniture leaves a hole in a lane the next exemplar is a whole step further
+    assert np.allclose(np.round(along / 0.1), along / 0.1, atol=0.02)
+    assert len(mapping) > 4 * len(datasets.mapping_samples(home))
+    queries = dense_plans["home-11", "localization"]
+    _check_labels(home, queries)
+    assert np.bincount([q.room for q in queries]).tolist() == [500] * len(home.rooms)
+    d = np.array([float(dict(q.extra)["dist_to_map"]) for q in queries])
+    assert d.max() <= 3.0 and d.min() >= 0.0
+    qxy = np.array([(q.x, q.y) for q in queries])
+    nearest = np.linalg.norm(qxy[:, None] - xy[None], axis=2).min(axis=1)
+    np.testing.assert_allclose(nearest, d, atol=1e-3)
+    assert all(q.appearance is not None for q in queries)
+
+
+def test_rearranged_queries_are_the_same_poses_free_in_both_scenes(dense_plans):
+    queries = dense_plans["home-11", "localization"]
+    assert dense_plans["home-11", datasets.REARRANGED] == queries  # same poses and looks
+    moved = rearranged_scene("home-11")
+    assert moved.is_free(np.array([(q.x, q.y) for q in queries])).all()
+
+
+def test_rearranged_scenes_differ_only_in_movable_furniture():
+    for scene_id in TEST_SCENES:
+        mapped, moved = load_scene(scene_id), rearranged_scene(scene_id)
+        assert moved.rooms == mapped.rooms and moved.doors == mapped.doors
+        furniture = BOX_KINDS.index("furniture")
+        for scene in (mapped, moved):  # every furniture box belongs to one placed item
+            assert ((scene.box_item >= 0) == (scene.box_kind == furniture)).all()
+        fixed = mapped.box_kind != furniture  # walls, lintels, pictures, lamps: unchanged
+        keep = moved.box_kind != furniture
+        np.testing.assert_array_equal(moved.boxes[keep], mapped.boxes[fixed])
+        np.testing.assert_array_equal(moved.face_tex[keep], mapped.face_tex[fixed])
+        before = {(p.name, p.footprint) for p in mapped.furniture}
+        after = {(p.name, p.footprint) for p in moved.furniture}
+        changed = before ^ after
+        assert len(changed) >= 5 and all(name in MOVABLE for name, _ in changed)
+        for i, placed in enumerate(moved.furniture):  # new pieces stand on free floor
+            box = moved.boxes[moved.box_item == i]
+            assert (box[:, 2] >= 0).all() and (box[:, 5] <= 2.2).all()
+            room = mapped.rooms[placed.room].rect
+            x0, y0, x1, y1 = placed.footprint
+            assert room[0] - 1e-6 <= x0 and x1 <= room[2] + 1e-6
+            assert room[1] - 1e-6 <= y0 and y1 <= room[3] + 1e-6
+        if scene_id == "home-11":  # seeded: a fresh build is the same; another seed is not
+            rearranged_scene.cache_clear()
+            np.testing.assert_array_equal(rearranged_scene(scene_id).boxes, moved.boxes)
+            assert not np.array_equal(rearranged_scene(scene_id, seed=1).boxes, moved.boxes)
+
+
+def test_every_split_setting_names_its_own_folder():
+    base = TestSplit()
+    variants = [TestSplit(spacing=0.5), TestSplit(lane_spacing=3.0),
+                TestSplit(queries_per_room=50), TestSplit(queries_per_scene=400),
+                TestSplit(max_distance=2.0), TestSplit(seed=1),
+                TestSplit(appearance_change=False), TestSplit(nfov_size=0),
+                TestSplit(rearranged=True), TestSplit(size=(64, 128))]
+    names = {split.name for split in [base, *variants]}
+    assert len(names) == 1 + len(variants)
+    assert {default_test_dir(s) for s in [base, *variants]} == {
+        DATA_DIR / n for n in names}
+    with pytest.raises(ValueError, match="per room"):
+        TestSplit(queries_per_scene=10, rearranged=True)
+
+
+def test_cli_generate_writes_both_conditions_with_rendered_views(tmp_path):
+    out = tmp_path / "test"
+    result = runner.invoke(app, ["world", "generate", str(out), "--split", "test", "--scene",
+                                 "home-11", "--queries-per-room", "4", "--spacing", "0.5",
+                                 "--size", "16x32", "--nfov-size", "24", "--rearranged",
+                                 "--quiet"])
+    assert result.exit_code == 0, result.output
+    scene = out / "home-11"
+    rooms = len(load_scene("home-11").rooms)
+    for folder in ("mapping", "localization", datasets.REARRANGED):
+        rows = datasets.read_poses(scene / folder)
+        assert len(list((scene / folder / "nfov").iterdir())) == 4 * len(rows)
+    loc = datasets.read_poses(scene / "localization")
+    assert len(loc) == 4 * rooms and loc == datasets.read_poses(scene / datasets.REARRANGED)
+    differ = [not np.array_equal(cv2.imread(str(scene / "localization" / r["name"])),
+                                 cv2.imread(str(scene / datasets.REARRANGED / r["name"])))
+              for r in loc]
+    assert 0 < sum(differ) < len(loc)  # a moved piece is in view of some queries, not all
+    # the baselines' views: the rendered ones where the folder has them, else cut
+    views = pose_views(scene / "localization", loc[0]["name"], cut_size=16)
+    assert views.shape == (4, 24, 24, 3)
+    assert pose_views(scene / "localization", loc[0]["name"], 16, size=12).shape == (4, 12, 12,
+                                                                                     3)
+    shutil.rmtree(scene / "mapping" / "nfov")
+    assert pose_views(scene / "mapping", "00000.png", cut_size=16).shape == (4, 16, 16, 3)
+    result = runner.invoke(app, ["world", "generate", str(out), "--split", "test", "--queries",
+                                 "5", "--rearranged"])
+    assert result.exit_code != 0 and "--queries-per-room" in result.stderr

@@ -1,7 +1,8 @@
-"""The DisLoc baseline on the bench: NFoV views cut from each panorama, SIFT, `DislocIndex`.
+"""The DisLoc baseline on the bench: each image's four NFoV views, SIFT, `DislocIndex`.
 
-Views are cut here with `nfov_views` (cube side faces at yaw 0/90/180/270) rather than read
-from pre-rendered `_v0..v3` files, so any mapping and localization folder of panoramas works.
+Views are the world's rendered 256x256 ones where a folder has them (`ocnn_cli.nfov`), else
+cut from the panorama at `nfov_size` (cube side faces at yaw 0/90/180/270), so any mapping
+and localization folder of panoramas works.
 Per-query time counts reading the panorama, cutting, SIFT and retrieval; building the index
 over the map is not counted, as for the O-CNN map.
 """
@@ -15,7 +16,7 @@ import numpy as np
 
 from models.disloc import DislocIndex, DislocSettings, Vocabulary, sift_descriptors
 from ocnn_cli.bench.methods import Method, Predictions
-from ocnn_cli.panorama import load_panorama, nfov_views
+from ocnn_cli.nfov import pose_views
 from ocnn_cli.poses import read_poses
 
 VOCABULARY = Path(__file__).resolve().parents[2] / "models" / "weights" / "disloc-vocabulary.npz"
@@ -36,9 +37,8 @@ class DislocMethod(Method):
         self.settings = settings
 
     def views(self, path: Path) -> list[np.ndarray]:
-        """RootSIFT descriptors of the four NFoV views of one panorama."""
-        pano = load_panorama(path)
-        return [sift_descriptors(v) for v in nfov_views(pano, self.nfov_size)]
+        """RootSIFT descriptors of the four NFoV views of one image."""
+        return [sift_descriptors(v) for v in pose_views(path.parent, path.name, self.nfov_size)]
 
     def localize(self, mapping_dir: Path, queries_dir: Path) -> Predictions:
         map_poses = read_poses(Path(mapping_dir) / "poses.csv")

@@ -1,4 +1,8 @@
-"""The evaluation split on disk: generated once, then reused by every bench run."""
+"""The evaluation splits on disk: generated once, then reused by every bench run.
+
+A split's folder is named after every setting that decides it (`TestSplit.name`), so a
+changed protocol never silently reuses an old split.
+"""
 
 from __future__ import annotations
 
@@ -7,34 +11,38 @@ from collections.abc import Callable
 from pathlib import Path
 
 from ocnn_cli.world.datasets import generate_test_set
+from ocnn_cli.world.protocol import SPARSE_SPACING, TestSplit
 
-EVAL_SIZE = (128, 256)  # the world default; models resize to their own input size
-EVAL_QUERIES = 400  # localization queries per scene
+DATA_DIR = Path("ocnn-data")
 COMPLETE = ".complete"
+# The paper's protocol, both conditions (`ocnn bench`'s default).
+EVAL_SPLIT = TestSplit(rearranged=True)
+# `bench --metric all --quick`: a small split of its own, sparse lanes, 10 queries a room,
+# views cut from the panoramas (a smoke run, not the results).
+QUICK_SPLIT = TestSplit(spacing=SPARSE_SPACING, queries_per_room=10, nfov_size=0,
+                        rearranged=True)
 
 
-def default_test_dir(size=EVAL_SIZE, seed: int = 0, queries: int = EVAL_QUERIES) -> Path:
-    return Path("ocnn-data") / f"test-{size[0]}x{size[1]}-seed{seed}-q{queries}"
+def default_test_dir(split: TestSplit = EVAL_SPLIT) -> Path:
+    return DATA_DIR / split.name
 
 
 def ensure_test_split(
     data: Path | None,
-    size: tuple[int, int] = EVAL_SIZE,
-    seed: int = 0,
-    queries: int = EVAL_QUERIES,
+    split: TestSplit = EVAL_SPLIT,
     progress: Callable[[int, int], None] | None = None,
 ) -> Path:
-    """``data`` as given, or the default split, rendered into place atomically if missing."""
+    """``data`` as given, or ``split`` rendered into place atomically if missing."""
     if data is not None:
         if not Path(data).is_dir():
             raise FileNotFoundError(f"{data}: no such evaluation folder")
         return Path(data)
-    target = default_test_dir(size, seed, queries)
+    target = default_test_dir(split)
     if (target / COMPLETE).exists():
         return target
     staging = target.with_name(target.name + ".partial")
     shutil.rmtree(staging, ignore_errors=True)
-    generate_test_set(staging, size=size, seed=seed, queries=queries, progress=progress)
+    generate_test_set(staging, split, progress=progress)
     (staging / COMPLETE).touch()
     shutil.rmtree(target, ignore_errors=True)
     staging.rename(target)

@@ -1,7 +1,8 @@
 """The PoseNet baseline on the bench: one PoseNet trained per map, cached, four views a query.
 
-Training data: each mapping panorama's four NFoV views (cube side faces, `nfov_views`, at
-yaw offsets 0/90/180/270), each labelled with the panorama's position and the compass
+Training data: each mapping panorama's four NFoV views (rendered ones where the folder has
+them, resized to `nfov_size`, else cut from the panorama: `ocnn_cli.nfov`; yaw offsets
+0/90/180/270), each labelled with the panorama's position and the compass
 heading of its optical axis, ``yaw + offset`` (docs/CONVENTIONS.md: column c of a panorama
 with yaw Y looks at heading Y + c * 360 / W, and `nfov_maps` centres the view at column
 offset / 360 * W). A panorama without a yaw is taken to have yaw 0.
@@ -39,7 +40,8 @@ from models.posenet import (
 )
 from models.zoo import CheckpointError
 from ocnn_cli.bench.methods import Method, Predictions
-from ocnn_cli.panorama import NFOV_YAWS, load_panorama, nfov_views
+from ocnn_cli.nfov import pose_views, rendered_views
+from ocnn_cli.panorama import NFOV_YAWS
 from ocnn_cli.poses import read_poses
 
 CACHE_DIR = Path("ocnn-data") / "posenet-cache"
@@ -65,7 +67,10 @@ def view_headings(yaw_deg: float, offsets: tuple[float, ...] = NFOV_YAWS) -> np.
 
 
 def map_fingerprint(mapping_dir: Path) -> str:
-    return hashlib.sha256((Path(mapping_dir) / "poses.csv").read_bytes()).hexdigest()
+    """sha256 of the mapping poses.csv (and of the view source, where views are rendered)."""
+    data = (Path(mapping_dir) / "poses.csv").read_bytes()
+    return hashlib.sha256(data + (b"\nrendered-nfov" if rendered_views(mapping_dir)
+                                  else b"")).hexdigest()
 
 
 def exemplar_views(mapping_dir: Path, nfov_size: int) -> MapViews:
@@ -78,7 +83,7 @@ def exemplar_views(mapping_dir: Path, nfov_size: int) -> MapViews:
     views, positions, headings = [], [], []
     for name in names:
         pose = poses[name]
-        views.append(nfov_views(load_panorama(mapping_dir / name), nfov_size))
+        views.append(pose_views(mapping_dir, name, nfov_size, nfov_size))
         positions.extend([(pose.x, pose.y)] * len(NFOV_YAWS))
         headings.extend(view_headings(pose.yaw_deg or 0.0))
     return MapViews(
@@ -189,7 +194,7 @@ class PoseNetMethod(Method):
         predicted, seconds = [], []
         for name in read_poses(queries_dir / "poses.csv"):
             start = time.perf_counter()
-            views = nfov_views(load_panorama(queries_dir / name), self.config.nfov_size)
+            views = pose_views(queries_dir, name, self.config.nfov_size, self.config.nfov_size)
             predicted.append(names[locate(model, views, nodes)])
             seconds.append(time.perf_counter() - start)
         return Predictions(exemplar=predicted, rotation_deg=None, feature_distance=None,

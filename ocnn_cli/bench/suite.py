@@ -2,10 +2,10 @@
 
 Recall-tolerance and recall-distance for O-CNN's seven variants, the three baselines and
 `pixels`; local navigation for O-CNN and NetVLAD (the paper's table); and per-query time of
-every method, taken from the same recall run (each method localizes the same 1,200 queries,
-one after another, so the times are side by side). `quick` runs the same pipeline on 50
-queries a scene, one navigation episode a scene and short PoseNet training: a smoke run
-whose numbers are not the results.
+every method, taken from the same recall run (each method localizes the same queries, one
+after another, so the times are side by side). `quick` runs the same pipeline on a small
+split of its own (`evalset.QUICK_SPLIT`), one navigation episode a scene and short PoseNet
+training: a smoke run whose numbers are not the results.
 """
 
 from __future__ import annotations
@@ -19,10 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from ocnn_cli import __version__
-from ocnn_cli.bench.evalset import EVAL_QUERIES, ensure_test_split
+from ocnn_cli.bench.evalset import EVAL_SPLIT, QUICK_SPLIT, ensure_test_split
 from ocnn_cli.bench.methods import make_method
 from ocnn_cli.bench.navigation import NavigationResult, draw_episode, run_navigation
 from ocnn_cli.bench.recall import MethodResult, evaluate
+from ocnn_cli.world.protocol import TestSplit
 
 MAIN = "ocnn-clcr"
 BASELINES = (MAIN, "disloc", "netvlad", "posenet", "pixels")
@@ -45,13 +46,13 @@ PAPER = {
 class SuiteSettings:
     """How much of the evaluation split a run uses."""
 
-    queries: int = EVAL_QUERIES  # localization queries per scene (a split of its own)
+    split: TestSplit = EVAL_SPLIT  # the evaluation split (each one cached on its own)
     episodes: int = 20  # navigation episodes per scene (60 in all)
     method_options: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
 
 
 FULL = SuiteSettings()
-QUICK = SuiteSettings(queries=50, episodes=1,
+QUICK = SuiteSettings(split=QUICK_SPLIT, episodes=1,
                       method_options=(("posenet", (("iterations", 150),)),))
 
 
@@ -77,7 +78,7 @@ class SuiteResult:
             "version": __version__,
             "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
             "data": self.data,
-            "settings": {"queries_per_scene": self.settings.queries,
+            "settings": {"split": self.settings.split.to_dict(),
                          "episodes_per_scene": self.settings.episodes},
             "recall": [r.to_dict() for r in self.recall],
             "navigation": [n.to_dict() for n in self.navigation],
@@ -100,7 +101,7 @@ def run_suite(
 ) -> SuiteResult:
     """Recall for every method, then navigation for the navigators among them."""
     names = methods or suite_methods()
-    data = ensure_test_split(data, queries=settings.queries, progress=progress)
+    data = ensure_test_split(data, settings.split, progress=progress)
     options = {name: dict(opts) for name, opts in settings.method_options}
     options.setdefault("posenet", {})["progress"] = progress  # it trains a model per map
     recall, navigation = [], []

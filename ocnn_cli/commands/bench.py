@@ -47,7 +47,8 @@ def bench(
         None, min=1, help="Navigation episodes a scene [default: 10; all: 20; quick: 1]."
     ),
     quick: bool = typer.Option(
-        False, "--quick", help="all: 50 queries and 1 episode a scene (a 5-minute smoke run)."
+        False, "--quick",
+        help="all: a small split of its own and 1 episode a scene (a 5-minute smoke run).",
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:

@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.table import Table
 
 from ocnn_cli.commands.common import fail, parse_size, progress_bar
+from ocnn_cli.world.protocol import DENSE_SPACING, NFOV_SIZE, QUERIES_PER_ROOM, TestSplit
 from ocnn_cli.world.scenes import SCENE_IDS, TEST_SCENES, TRAIN_SCENES, Scene, load_scene
 
 app = typer.Typer(help="The virtual world: scenes, renders, datasets, previews.",
@@ -95,15 +96,26 @@ def generate(
     size: str = typer.Option("128x256", "--size", help="Panorama HxW."),
     seed: int = typer.Option(0, "--seed", help="Seed of positions, yaws and appearances."),
     places: int = typer.Option(14, "--places", help="train: picked places per room."),
-    queries: int = typer.Option(400, "--queries", help="test: localization queries per scene."),
-    spacing: float = typer.Option(0.5, "--spacing", help="test: metres between exemplars."),
+    queries_per_room: int = typer.Option(QUERIES_PER_ROOM, "--queries-per-room",
+                                         help="test: localization queries in every room."),
+    queries: int = typer.Option(0, "--queries",
+                                help="test: queries per scene instead, area-uniform (the "
+                                     "sparse split of earlier runs: --spacing 0.5 --queries "
+                                     "400 --nfov-size 0)."),
+    spacing: float = typer.Option(DENSE_SPACING, "--spacing",
+                                  help="test: metres between exemplars along the path."),
     lane_spacing: float = typer.Option(4.0, "--lane-spacing",
                                        help="test: metres between the path's lanes."),
+    rearranged: bool = typer.Option(False, "--rearranged",
+                                    help="test: also render the queries after some movable "
+                                         "furniture is moved, removed or added "
+                                         "(<scene>/localization-rearranged/)."),
     appearance_change: bool = typer.Option(True, "--appearance-change/--no-appearance-change",
                                            help="Vary light, tint, height, noise (training "
                                                 "samples and queries)."),
-    nfov_size: int = typer.Option(0, "--nfov-size",
-                                  help="Also write each sample's four NFoV views at this size."),
+    nfov_size: int = typer.Option(None, "--nfov-size",
+                                  help="Also render each image's four NFoV views at this size "
+                                       "into nfov/ (0: none) [default: test 256, train 0]."),
     scenes: list[str] = typer.Option(None, "--scene", help="Only these scenes (repeatable)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
@@ -112,10 +124,11 @@ def generate(
     train: one folder, all training scenes (home-01..10, office-01..02); extra columns place
     and role (centre / near / far): 9 near samples (< 0.5 m) and 4 far ones per place.
 
-    test: OUT_DIR/<scene>/mapping/ (a serpentine path, exemplars every --spacing m, canonical
-    look; extra column step) and OUT_DIR/<scene>/localization/ (random free positions
-    0-3 m from the path, appearance change; extra columns nearest and dist_to_map), for
-    home-11, home-12 and office-03.
+    test (the paper's protocol): OUT_DIR/<scene>/mapping/ (a serpentine path, an exemplar
+    every --spacing m, canonical look; extra column step) and OUT_DIR/<scene>/localization/
+    (--queries-per-room random free positions in every room, 0-3 m from the path, appearance
+    change; extra columns nearest and dist_to_map), each with nfov/ (the four 90-degree
+    views of every image, JPEG), for home-11, home-12 and office-03.
     """
     from ocnn_cli.world import datasets
 
@@ -129,16 +142,21 @@ def generate(
     wrong = [s for s in chosen if s not in allowed]
     if wrong:
         fail(f"--scene {wrong[0]!r} is not a {split} scene; {split} scenes: {', '.join(allowed)}")
-    if min(places, queries, nfov_size + 1) < 0 or spacing <= 0 or lane_spacing <= 0:
+    nfov = (NFOV_SIZE if split == "test" else 0) if nfov_size is None else nfov_size
+    if min(places, queries, queries_per_room, nfov) < 0 or spacing <= 0 or lane_spacing <= 0:
         fail("counts must be >= 0 and spacings > 0")
+    if split == "test" and rearranged and queries:
+        fail("--rearranged: needs queries per room (--queries-per-room), not --queries")
     with progress_bar(f"rendering {split}", 1, quiet) as update:
-        common = {"scenes": chosen, "size": shape, "seed": seed, "nfov_size": nfov_size,
-                  "appearance_change": appearance_change, "progress": update}
         if split == "train":
-            paths = [datasets.generate_training_set(out_dir, places_per_room=places, **common)]
+            paths = [datasets.generate_training_set(
+                out_dir, chosen, shape, seed, places, nfov, appearance_change, update)]
         else:
-            paths = datasets.generate_test_set(out_dir, queries=queries, spacing=spacing,
-                                               lane_spacing=lane_spacing, **common)
+            test_split = TestSplit(
+                spacing=spacing, lane_spacing=lane_spacing, queries_per_room=queries_per_room,
+                queries_per_scene=queries, seed=seed, appearance_change=appearance_change,
+                nfov_size=nfov, rearranged=rearranged, size=shape)
+            paths = datasets.generate_test_set(out_dir, test_split, chosen, update)
     if not quiet:
         for path in paths:
             typer.echo(f"{path}: {sum(1 for _ in path.open()) - 1} images")

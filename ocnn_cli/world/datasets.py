@@ -12,9 +12,13 @@ A dataset is a directory of PNG panoramas plus one `poses.csv` with the columns
   and `dist_to_map` (metres): random free positions up to `max_distance` from the path,
   random yaw, with an appearance change unless turned off.
 
-With `nfov_size > 0` every sample also gets its four NFoV views `<name stem>_v0..v3.png`
-(yaw + 0, 90, 180, 270). Positions are rounded to millimetres and yaws to 0.01 degree before
-rendering, so the CSV is exact. Everything is seeded; the same arguments give the same bytes.
+A test split (`TestSplit`, paper Sec. IV) is, per scene, `mapping/` and `localization/`, and
+for the rearranged condition `localization-rearranged/`: the same query poses and looks
+rendered in `rearrange.rearranged_scene` (queries are drawn free in both scenes). With
+`nfov_size > 0` every image also gets its four NFoV views (yaw + 0, 90, 180, 270), rendered,
+in `nfov/<name stem>_v0..v3.jpg` beside it, a folder `ocnn map build` never looks into.
+Positions are rounded to millimetres and yaws to 0.01 degree before rendering, so the CSV is
+exact. Everything is seeded; the same arguments give the same bytes.
 """
 
 from __future__ import annotations
@@ -28,6 +32,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ocnn_cli.world.protocol import (
+    NFOV_DIR,
+    NFOV_QUALITY,
+    QUERIES_PER_ROOM,
+    REARRANGED,
+    SPARSE_SPACING,
+    TestSplit,
+    nfov_paths,
+)
+from ocnn_cli.world.rearrange import rearranged_scene
 from ocnn_cli.world.render import Appearance, render_nfov, render_panoramas
 from ocnn_cli.world.scenes import TEST_SCENES, TRAIN_SCENES, Scene, load_scene
 
@@ -120,7 +134,7 @@ def training_samples(scene: Scene, seed: int = 0, places_per_room: int = 14, nea
     return samples
 
 
-def mapping_samples(scene: Scene, spacing: float = 0.5, lane_spacing: float = 4.0,
+def mapping_samples(scene: Scene, spacing: float = SPARSE_SPACING, lane_spacing: float = 4.0,
                     margin: float = 0.3) -> list[Sample]:
     """A serpentine path through every room: lanes along the room's longer side, evenly
     spread about `lane_spacing` apart (shifted up to 1 m to pass furniture), an exemplar
@@ -174,15 +188,50 @@ def localization_samples(scene: Scene, mapping: Sequence[Sample], count: int = 4
     return samples
 
 
+def room_queries(scene: Scene, mapping: Sequence[Sample], per_room: int = QUERIES_PER_ROOM,
+                 seed: int = 0, max_distance: float = 3.0, appearance_change: bool = True,
+                 also_free_in: Scene | None = None) -> list[Sample]:
+    """`per_room` random free positions in every room within max_distance of the map (and
+    free in `also_free_in` too, so that one set of queries serves both conditions)."""
+    rng = _rng(seed, scene.id, "room-queries")
+    exemplars = np.array([(s.x, s.y) for s in mapping])
+    samples: list[Sample] = []
+    for room in scene.rooms:
+        got, tries = 0, 0
+        while got < per_room:
+            tries += 1
+            if tries > 1000:
+                raise RuntimeError(f"{scene.id}: too few free places in room {room.index} "
+                                   f"within {max_distance} m of the map")
+            points = _free_points(scene, rng, per_room - got, room.index)
+            if also_free_in is not None:
+                points = points[also_free_in.is_free(points)]
+            for p in points:
+                pose = _pose(p[0], p[1], rng.uniform(0, 360))
+                gaps = np.hypot(exemplars[:, 0] - pose[0], exemplars[:, 1] - pose[1])
+                j = int(gaps.argmin())
+                if gaps[j] > max_distance:
+                    continue
+                look = Appearance.random(rng) if appearance_change else None
+                samples.append(Sample(f"{len(samples):05d}.png", scene.id, room.index, *pose,
+                                      "localization", (("nearest", mapping[j].name),
+                                                       ("dist_to_map", f"{gaps[j]:.3f}")), look))
+                got += 1
+    return samples
+
+
 def write_dataset(out_dir: Path, samples: Sequence[Sample], size: tuple[int, int] = (128, 256),
                   nfov_size: int = 0, progress: Progress | None = None, done: int = 0,
-                  total: int | None = None) -> Path:
+                  total: int | None = None,
+                  scene_of: Callable[[str], Scene] = load_scene) -> Path:
     """Render samples (any scenes) into out_dir with their poses.csv; returns the CSV path.
 
-    done/total offset the progress reports when one call is part of a bigger job.
+    scene_of gives the scene a sample's scene id is rendered in (the rearranged condition
+    passes its own); done/total offset the progress reports when one call is part of a
+    bigger job.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / NFOV_DIR if nfov_size else out_dir).mkdir(parents=True, exist_ok=True)
     total = len(samples) if total is None else total
     extra = [k for k, _ in samples[0].extra] if samples else []
     for start in range(0, len(samples), BATCH):
@@ -191,7 +240,7 @@ def write_dataset(out_dir: Path, samples: Sequence[Sample], size: tuple[int, int
         for i, s in enumerate(batch):
             by_scene.setdefault(s.scene, []).append(i)
         for scene_id, idx in by_scene.items():
-            scene = load_scene(scene_id)
+            scene = scene_of(scene_id)
             poses = np.array([(batch[i].x, batch[i].y, batch[i].yaw_deg) for i in idx])
             looks = [batch[i].appearance for i in idx]
             panos = render_panoramas(scene, poses, size, looks)
@@ -199,9 +248,8 @@ def write_dataset(out_dir: Path, samples: Sequence[Sample], size: tuple[int, int
             for j, i in enumerate(idx):
                 _write_png(out_dir / batch[i].name, panos[j])
                 if views is not None:
-                    stem = Path(batch[i].name).stem
-                    for v in range(4):
-                        _write_png(out_dir / f"{stem}_v{v}.png", views[j, v])
+                    for v, path in enumerate(nfov_paths(out_dir, batch[i].name)):
+                        _write_jpeg(path, views[j, v])
         done += len(batch)
         if progress:
             progress(done, total)
@@ -211,6 +259,12 @@ def write_dataset(out_dir: Path, samples: Sequence[Sample], size: tuple[int, int
         writer.writeheader()
         writer.writerows(s.row() for s in samples)
     return path
+
+
+def _write_jpeg(path: Path, rgb: np.ndarray) -> None:
+    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                       [cv2.IMWRITE_JPEG_QUALITY, NFOV_QUALITY]):
+        raise OSError(f"cannot write {path}")
 
 
 def _write_png(path: Path, rgb: np.ndarray) -> None:
@@ -243,23 +297,38 @@ def generate_training_set(out_dir: Path, scenes: Sequence[str] = TRAIN_SCENES,
     return write_dataset(Path(out_dir), samples, size, nfov_size, progress)
 
 
-def generate_test_set(out_dir: Path, scenes: Sequence[str] = TEST_SCENES,
-                      size: tuple[int, int] = (128, 256), seed: int = 0, queries: int = 400,
-                      spacing: float = 0.5, lane_spacing: float = 4.0,
-                      appearance_change: bool = True, nfov_size: int = 0,
-                      progress: Progress | None = None) -> list[Path]:
-    """Per scene: `out_dir/<scene>/mapping/` and `out_dir/<scene>/localization/`."""
+def test_plans(split: TestSplit, scenes: Sequence[str] = TEST_SCENES
+               ) -> list[tuple[str, str, list[Sample]]]:
+    """(scene, folder, samples) of every folder of the split, before rendering."""
     plans = []
     for scene_id in scenes:
         scene = load_scene(scene_id)
-        mapping = mapping_samples(scene, spacing, lane_spacing)
-        queries_ = localization_samples(scene, mapping, queries, seed,
-                                        appearance_change=appearance_change)
-        plans += [(Path(out_dir) / scene_id / "mapping", mapping),
-                  (Path(out_dir) / scene_id / "localization", queries_)]
-    total = sum(len(s) for _, s in plans)
+        mapping = mapping_samples(scene, split.spacing, split.lane_spacing)
+        if split.queries_per_scene:
+            queries = localization_samples(scene, mapping, split.queries_per_scene, split.seed,
+                                           split.max_distance, split.appearance_change)
+        else:
+            queries = room_queries(scene, mapping, split.queries_per_room, split.seed,
+                                   split.max_distance, split.appearance_change,
+                                   rearranged_scene(scene_id, split.seed))
+        plans += [(scene_id, "mapping", mapping), (scene_id, "localization", queries)]
+        if split.rearranged:
+            plans.append((scene_id, REARRANGED, queries))
+    return plans
+
+
+def generate_test_set(out_dir: Path, split: TestSplit = TestSplit(),
+                      scenes: Sequence[str] = TEST_SCENES,
+                      progress: Progress | None = None) -> list[Path]:
+    """Per scene: `out_dir/<scene>/mapping/`, `.../localization/` and, for the rearranged
+    condition, `.../localization-rearranged/`; returns their poses.csv paths."""
+    plans = test_plans(split, scenes)
+    total = sum(len(s) for _, _, s in plans)
     paths, done = [], 0
-    for path, samples in plans:
-        paths.append(write_dataset(path, samples, size, nfov_size, progress, done, total))
+    for scene_id, folder, samples in plans:
+        scene_of = ((lambda sid: rearranged_scene(sid, split.seed)) if folder == REARRANGED
+                    else load_scene)
+        paths.append(write_dataset(Path(out_dir) / scene_id / folder, samples, split.size,
+                                   split.nfov_size, progress, done, total, scene_of))
         done += len(samples)
     return paths
