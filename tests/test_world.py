@@ -366,7 +366,7 @@ def test_cli_preview(tmp_path):
 @pytest.fixture(scope="module")
 def dense_plans():
     return {(scene, folder): samples for scene, folder, samples in
-            datasets.test_plans(TestSplit(rearranged=True), ["home-11"])}
+            datasets.split_plans(TestSplit(rearranged=True), ["home-11"])}
 
 
 def test_default_split_is_dense_with_500_queries_a_room(home, dense_plans):

@@ -297,7 +297,7 @@ def generate_training_set(out_dir: Path, scenes: Sequence[str] = TRAIN_SCENES,
     return write_dataset(Path(out_dir), samples, size, nfov_size, progress)
 
 
-def test_plans(split: TestSplit, scenes: Sequence[str] = TEST_SCENES
+def split_plans(split: TestSplit, scenes: Sequence[str] = TEST_SCENES
                ) -> list[tuple[str, str, list[Sample]]]:
     """(scene, folder, samples) of every folder of the split, before rendering."""
     plans = []
@@ -322,7 +322,7 @@ def generate_test_set(out_dir: Path, split: TestSplit = TestSplit(),
                       progress: Progress | None = None) -> list[Path]:
     """Per scene: `out_dir/<scene>/mapping/`, `.../localization/` and, for the rearranged
     condition, `.../localization-rearranged/`; returns their poses.csv paths."""
-    plans = test_plans(split, scenes)
+    plans = split_plans(split, scenes)
     total = sum(len(s) for _, _, s in plans)
     paths, done = [], 0
     for scene_id, folder, samples in plans:
