@@ -26,7 +26,7 @@ What the paper's PoseNet is, and what is kept or changed here:
   gets there in minutes on a CPU), seeded; light brightness/contrast jitter.
 
 `train_posenet` takes NFoV views already cut and labelled (the caller cuts them from the
-map's panoramas: ocnn_cli/bench/posenet_method.py); this module never imports ocnn_cli.
+map's panoramas: ocnn_cli/posenet_maps.py); this module never imports ocnn_cli.
 Checkpoints are safetensors + a JSON card (format POSENET_CARD_FORMAT); loading never
 unpickles and refuses weights unlike their card.
 """

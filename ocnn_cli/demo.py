@@ -15,11 +15,13 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from ocnn_cli.bench.metrics import angle_error_deg, ground_truth_places, recall_tolerance
+from ocnn_cli.bench.method import Predictions
+from ocnn_cli.bench.metrics import DISTANCE_TOLERANCE, correct_within
+from ocnn_cli.bench.recall import MethodResult, score_scene
 from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
 from ocnn_cli.localize import Answer, localize_files
 from ocnn_cli.mapping import build_map
-from ocnn_cli.poses import read_poses
+from ocnn_cli.poses import Pose, read_poses
 from ocnn_cli.world.datasets import generate_test_set
 from ocnn_cli.world.preview import draw_floor_plan
 from ocnn_cli.world.scenes import load_scene
@@ -34,8 +36,7 @@ class DemoResult:
     map_path: Path
     exemplars: int
     answers: list[Answer]
-    recall: np.ndarray  # at metrics.TOLERANCES
-    rotation_within_bin: float
+    scores: MethodResult  # the bench's scoring of the answers (recall, rotation)
     figure: Path
 
 
@@ -68,39 +69,40 @@ def run_demo(
         if on_query:
             on_query(i, len(paths))
     map_poses = read_poses(mapping_dir / "poses.csv")
-    map_names = list(map_poses)
-    map_xy = np.array([[map_poses[n].x, map_poses[n].y] for n in map_names])
-    query_xy = np.array([[p.x, p.y] for p in query_poses.values()])
-    predicted_xy = np.array([[a.best.x, a.best.y] for a in answers])
-    truth_xy = map_xy[ground_truth_places(query_xy, map_xy)]
-    recall = recall_tolerance(predicted_xy, truth_xy)
-    true_rotation = np.array(
-        [(map_poses[a.best.name].yaw_deg - p.yaw_deg) % 360
-         for a, p in zip(answers, query_poses.values())]
+    rotation = [a.best.rotation_deg for a in answers]
+    predictions = Predictions(
+        exemplar=[a.best.name for a in answers],
+        rotation_deg=None if None in rotation else np.asarray(rotation, float),
+        feature_distance=np.asarray([a.best.feature_distance for a in answers]),
+        metres=np.asarray([np.nan if a.metres is None else a.metres for a in answers]),
+        seconds_per_query=[],
     )
-    rotations = np.array([a.best.rotation_deg for a in answers])
-    within_bin = float((angle_error_deg(rotations, true_rotation) <= 18.0).mean())
+    scores = score_scene(model, scene_id, map_poses, query_poses, predictions)
     figure = out / "demo-answers.png"
-    draw_answers(scene_id, map_xy, query_xy, predicted_xy, truth_xy, recall, figure)
-    return DemoResult(scene_id, map_path, len(map_names), answers, recall, within_bin, figure)
+    draw_answers(scene_id, map_poses, query_poses, scores, figure)
+    return DemoResult(scene_id, map_path, len(map_poses), answers, scores, figure)
 
 
-def draw_answers(scene_id, map_xy, query_xy, predicted_xy, truth_xy, recall, path: Path) -> None:
+def draw_answers(scene_id: str, map_poses: dict[str, Pose], query_poses: dict[str, Pose],
+                 scores: MethodResult, path: Path) -> None:
     """Queries joined to the exemplar the map answered: green within 0.5 m, red otherwise."""
     fig = Figure(figsize=(10, 8), dpi=110)
     ax = fig.add_subplot()
     draw_floor_plan(ax, load_scene(scene_id), queries=0)
-    good = np.linalg.norm(predicted_xy - truth_xy, axis=1) <= 0.5 + 1e-6
-    for ok, colour, label in ((True, "#2e7d32", "answer within 0.5 m"),
+    query_xy = np.array([[p.x, p.y] for p in query_poses.values()])
+    predicted_xy = np.array([[map_poses[n].x, map_poses[n].y] for n in scores.predicted])
+    good = correct_within(scores.error_m, (DISTANCE_TOLERANCE,))[:, 0]
+    for ok, colour, label in ((True, "#2e7d32", f"answer within {DISTANCE_TOLERANCE:g} m"),
                               (False, "#c62828", "answer farther")):
         chosen = good == ok
         for q, p in zip(query_xy[chosen], predicted_xy[chosen]):
             ax.plot([q[0], p[0]], [q[1], p[1]], "-", color=colour, lw=0.8, zorder=11)
         ax.plot(query_xy[chosen, 0], query_xy[chosen, 1], "o", color=colour, ms=3, zorder=12,
                 label=f"query, {label} ({int(chosen.sum())})")
-    mean = 100 * recall.mean()
-    ax.set_title(f"{scene_id}: {len(query_xy)} queries against {len(map_xy)} exemplars; "
-                 f"recall {100 * recall[5]:.0f}% at 0.5 m, mean over e=0..1 m {mean:.1f}%")
+    ax.set_title(f"{scene_id}: {len(query_xy)} queries against {len(map_poses)} exemplars; "
+                 f"recall {100 * scores.recall_at(DISTANCE_TOLERANCE):.0f}% at "
+                 f"{DISTANCE_TOLERANCE:g} m, mean over e=0..1 m "
+                 f"{100 * scores.mean_recall_tolerance:.1f}%")
     ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()
     fig.savefig(path)

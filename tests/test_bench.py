@@ -10,6 +10,8 @@ from typer.testing import CliRunner
 
 from ocnn_cli.bench.methods import make_method
 from ocnn_cli.bench.recall import evaluate
+from ocnn_cli.bench.speed import WARM_UP
+from ocnn_cli.bench.suite import paper_numbers
 from ocnn_cli.cli import app
 from ocnn_cli.world.datasets import generate_test_set
 
@@ -60,31 +62,43 @@ def test_navigation_metric_through_the_cli():
     assert payload["methods"][0]["episodes"] == 3  # one per evaluation scene
 
 
-def test_speed_metric_reports_ratios(split):
-    result = CliRunner().invoke(app, ["bench", "--metric", "speed", "--methods", "pixels,pixels",
-                                      "--data", str(split), "--json"])
+def test_speed_metric_reports_ratios_to_the_reference_method(split):
+    result = CliRunner().invoke(app, ["bench", "--metric", "speed", "--methods",
+                                      "pixels,ocnn-clcr", "--data", str(split), "--json"])
     assert result.exit_code == 0, result.output
-    rows = json.loads(result.stdout)["methods"]
-    assert rows[0]["ratio_to_first"] == 1.0 and rows[1]["queries"] == 25
-    assert rows[0]["p10_ms"] <= rows[0]["median_ms"] <= rows[0]["p90_ms"]
+    pixels, ocnn = json.loads(result.stdout)["methods"]
+    assert pixels["reference"] == ocnn["reference"] == "ocnn-clcr"  # the first O-CNN, not first
+    assert pixels["queries"] == ocnn["queries"] == 30 - WARM_UP
+    assert pixels["ratio_to_reference"] == pytest.approx(pixels["median_ms"] / ocnn["median_ms"])
+    assert pixels["ratio_to_reference"] < 1.0  # a 16 x 32 thumbnail against a CNN
+    assert pixels["p10_ms"] <= pixels["median_ms"] <= pixels["p90_ms"]
 
 
 def test_metric_all_writes_every_table_and_figure(split, tmp_path):
     out = tmp_path / "all"
     result = CliRunner().invoke(app, ["bench", "--metric", "all", "--methods",
-                                      "ocnn-clcr,pixels", "--data", str(split), "--episodes",
+                                      "pixels,ocnn-clcr", "--data", str(split), "--episodes",
                                       "1", "--out", str(out), "--json"])
     assert result.exit_code == 0, result.output
     payload = json.loads(result.stdout)
-    assert [r["name"] for r in payload["recall"]] == ["ocnn-clcr", "pixels"]
+    assert [r["name"] for r in payload["recall"]] == ["pixels", "ocnn-clcr"]
     assert [n["name"] for n in payload["navigation"]] == ["ocnn-clcr"]  # pixels: no navigator
     assert payload["navigation"][0]["episodes"] == 3
     speed = {s["name"]: s for s in payload["speed"]}
-    assert speed["ocnn-clcr"]["ratio_to_ocnn"] == 1.0
-    assert speed["pixels"]["p10_ms"] <= speed["pixels"]["median_ms"] <= speed["pixels"]["p90_ms"]
-    assert payload["paper"]["mean_recall_tolerance"]["ocnn-clcr"] == 69.7
+    assert payload["reference"] == "ocnn-clcr" == speed["pixels"]["reference"]
+    assert speed["pixels"]["ratio_to_reference"] == pytest.approx(
+        speed["pixels"]["median_ms"] / speed["ocnn-clcr"]["median_ms"])
+    for r in payload["recall"]:  # the times of the recall run itself: its warm queries
+        assert r["speed"]["median_ms"] == speed[r["name"]]["median_ms"]
+        assert speed[r["name"]]["queries"] == 30 - WARM_UP
+    assert payload["paper"] == paper_numbers() and paper_numbers()["navigation"]
     assert json.loads((out / "results.json").read_text())["recall"] == payload["recall"]
-    assert "| ocnn-clcr |" in (out / "summary.md").read_text()
+    summary = (out / "summary.md").read_text()
+    for r in payload["recall"]:  # the summary shows this run's numbers, the paper's beside
+        theirs = payload["paper"]["mean_recall_tolerance"].get(r["name"], "-")
+        at_half = r["recall_tolerance"][5]
+        assert (f"| {r['name']} | {100 * r['mean_recall_tolerance']:.1f} | {theirs} | "
+                f"{100 * at_half:.1f} |") in summary
     for figure in ("recall_tolerance", "recall_distance", "speed", "navigation",
                    "navigation_episode"):
         assert (out / f"{figure}.png").stat().st_size > 5000, figure

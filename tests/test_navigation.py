@@ -9,9 +9,11 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from ocnn_cli.bench import navigation as nav
+from ocnn_cli.bench import navigation as metric
 from ocnn_cli.commands.navigate import navigate as navigate_command
 from ocnn_cli.descriptors import pixel_embedder
+from ocnn_cli.navigation import field as embedder_field
+from ocnn_cli.navigation import policy as nav
 from ocnn_cli.world.datasets import mapping_samples
 from ocnn_cli.world.scenes import BOX_KINDS, load_scene
 
@@ -64,8 +66,8 @@ class Dither:
 
 
 def test_episodes_are_seeded_and_start_near_the_target(home):
-    episodes = nav.sample_episodes(home, 12, seed=3)
-    again = nav.sample_episodes(home, 12, seed=3)
+    episodes = metric.sample_episodes(home, 12, seed=3)
+    again = metric.sample_episodes(home, 12, seed=3)
     exemplars = {(s.x, s.y, s.yaw_deg): s.room for s in mapping_samples(home)}
     for ep, twin in zip(episodes, again):
         np.testing.assert_array_equal(ep.start, twin.start)
@@ -79,7 +81,7 @@ def test_episodes_are_seeded_and_start_near_the_target(home):
 
 
 def test_exact_field_reaches_the_target():
-    result = nav.run_navigation(Exact(), ["home-11"], episodes=10, seed=0)
+    result = metric.run_navigation("exact", Exact(), ["home-11"], episodes=10, seed=0)
     assert result.success_rate >= 0.9
     won = [e for e in result.episodes if e.success]
     for e in won:
@@ -96,7 +98,7 @@ def test_exact_field_reaches_the_target():
 
 
 def test_gives_up_after_max_steps_and_skips_the_turn_without_rotation(home):
-    ep = next(e for e in nav.sample_episodes(home, 20, seed=1)
+    ep = next(e for e in metric.sample_episodes(home, 20, seed=1)
               if home.is_free(e.start[None, :2] + [0.1, 0.0])[0])
     field = Dither(ep.start[:2], ep.start[:2] + [0.1, 0.0])
     result = nav.navigate(field, ep, max_steps=100)
@@ -136,7 +138,7 @@ def test_moves_never_cross_walls(home):
 def test_orientation_turns_by_the_estimated_rotation(home):
     spot = home.sample_free(np.random.default_rng(5), 1)[0]
     ep = nav.Episode(home, np.r_[spot, 0.0], np.r_[spot, 270.0])  # a quarter turn left of it
-    field = nav.EmbedderField(pixel_embedder(), size=SMALL)
+    field = embedder_field.EmbedderField(pixel_embedder(), size=SMALL)
     result = nav.navigate(field, ep)
     assert result.turn_deg == pytest.approx(90.0, abs=360 / 32 / 2)
     assert abs(result.heading_error_deg) < 360 / 32 / 2
@@ -145,16 +147,16 @@ def test_orientation_turns_by_the_estimated_rotation(home):
 
 def test_embedder_field_batches_renders_and_forward_passes(home, monkeypatch):
     renders, embeds = [], []
-    render = nav.render_panoramas
-    monkeypatch.setattr(nav, "render_panoramas",
+    render = embedder_field.render_panoramas
+    monkeypatch.setattr(embedder_field, "render_panoramas",
                         lambda scene, poses, *a: renders.append(len(poses)) or render(
                             scene, poses, *a))
     embedder = pixel_embedder()
     embed = embedder.embed
     monkeypatch.setattr(embedder, "embed", lambda images: embeds.append(len(images)) or embed(
         images))
-    ep = nav.sample_episodes(home, 1, seed=2)[0]
-    result = nav.navigate(nav.EmbedderField(embedder, size=SMALL), ep, max_steps=3)
+    ep = metric.sample_episodes(home, 1, seed=2)[0]
+    result = nav.navigate(embedder_field.EmbedderField(embedder, size=SMALL), ep, max_steps=3)
     searched = [len(s.cells) for s in result.searches]
     assert 1 <= result.steps <= 3 and all(8 < n <= 81 for n in searched)
     assert sorted(renders) == sorted(embeds) == sorted([1, 1, *searched])  # target, view, grids
@@ -163,17 +165,36 @@ def test_embedder_field_batches_renders_and_forward_passes(home, monkeypatch):
     assert result.turn_deg is not None
 
 
-def test_run_navigation_with_an_embedder():
-    result = nav.run_navigation(pixel_embedder(), ["home-11"], episodes=1, seed=0, max_steps=2)
+def test_every_method_drives_the_same_episodes(home):
+    """Paired episodes: the starts, targets and looks depend on the scene and seed only."""
+    exact = metric.run_navigation("exact", Exact(), ["home-11"], episodes=6, seed=7)
+    blind = metric.run_navigation("dither", Dither([0, 0], [1, 1]), ["home-11"], episodes=6,
+                                  seed=7, max_steps=3)
+    for a, b in zip(exact.episodes, blind.episodes, strict=True):
+        np.testing.assert_array_equal(a.episode.start, b.episode.start)
+        np.testing.assert_array_equal(a.episode.target, b.episode.target)
+        assert a.episode.look == b.episode.look
+    assert exact.success_rate > blind.success_rate == 0.0  # one field reaches, one never does
+    outcomes = exact.to_dict()["outcomes"]
+    assert exact.success_rate == outcomes["reached"] / 6
+
+
+def test_run_navigation_drives_each_sampled_episode_with_the_field(home):
+    result = metric.run_navigation("pixels", embedder_field.EmbedderField(pixel_embedder(),
+                                   size=SMALL), ["home-11"], episodes=1, seed=0, max_steps=2)
+    alone = nav.navigate(embedder_field.EmbedderField(pixel_embedder(), size=SMALL),
+                         metric.sample_episodes(home, 1, seed=0)[0], max_steps=2)
     assert result.name == "pixels" and len(result.episodes) == 1
-    assert result.episodes[0].steps <= 2 and 0.0 <= result.success_rate <= 1.0
+    run = result.episodes[0]
+    assert (run.outcome, run.steps, run.turn_deg) == (alone.outcome, alone.steps, alone.turn_deg)
+    np.testing.assert_array_equal(run.path, alone.path)
 
 
 def test_navigate_command_draws_the_episode(tmp_path, home):
     app = typer.Typer()
     app.command()(navigate_command)
     runner = CliRunner()
-    ep = nav.sample_episodes(home, 1, seed=4)[0]
+    ep = metric.sample_episodes(home, 1, seed=4)[0]
     start, goal = ",".join(f"{v:.3f}" for v in ep.start), f"{ep.target[0]},{ep.target[1]}"
     out = tmp_path / "nav.png"
     done = runner.invoke(app, ["home-11", "--start", start, "--target", goal, "--out", str(out),
@@ -183,6 +204,8 @@ def test_navigate_command_draws_the_episode(tmp_path, home):
     for args, words in ((["home-99", "--start", "1,1"], "unknown scene"),
                         (["home-11", "--start", "1;1"], "X,Y"),
                         (["home-11", "--start", "0,0"], "not free"),
+                        (["home-11", "--start", "7.25,6.5", "--target", "3.8,3.06"],
+                         "never leaves its room"),
                         (["home-11", "--start", start, "--target", "99999"], "exemplar")):
         args = [*args, *(["--target", goal] if "--target" not in args else []), "--out",
                 str(tmp_path / "x.png")]
@@ -205,7 +228,7 @@ class FlatAroundStart(Exact):
 
 
 def test_a_robot_that_stays_put_searches_a_wider_grid_before_giving_up(home):
-    ep = next(e for e in nav.sample_episodes(home, 20, seed=4)
+    ep = next(e for e in metric.sample_episodes(home, 20, seed=4)
               if np.linalg.norm(e.start[:2] - e.target[:2]) > 1.5)
     stuck = nav.navigate(FlatAroundStart(), ep, scales=(1.0, 0.5))
     assert stuck.outcome == "stuck" and stuck.steps == 2 and len(stuck.path) == 1

@@ -27,8 +27,9 @@ from models.posenet import (
     vector_heading,
 )
 from models.zoo import CheckpointError
-from ocnn_cli.bench.posenet_method import PoseNetMethod, exemplar_views, view_headings
+from ocnn_cli.bench.posenet_method import PoseNetMethod
 from ocnn_cli.commands.train_posenet import posenet
+from ocnn_cli.posenet_maps import exemplar_views, view_headings
 from ocnn_cli.world.render import render_nfov, render_panoramas
 from ocnn_cli.world.scenes import load_scene
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from models.disloc import DislocIndex, DislocSettings, Vocabulary, sift_descriptors
-from ocnn_cli.bench.methods import Method, Predictions
+from ocnn_cli.bench.method import Method, Predictions
 from ocnn_cli.panorama import load_panorama, nfov_views
 from ocnn_cli.poses import read_poses
 

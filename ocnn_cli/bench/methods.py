@@ -1,7 +1,5 @@
-"""One interface over every method the bench compares.
+"""The bench's methods by name (O-CNN variants, baselines, checkpoint paths).
 
-A method gets an evaluation scene's mapping folder and localization folder (world format:
-images + poses.csv) and predicts, for each query, the mapping exemplar it believes closest.
 O-CNN variants and ``pixels`` run through the product's own map and query path
 (`build_map`, `localize_files`), so the bench measures what a user gets.
 """
@@ -12,40 +10,22 @@ import dataclasses
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from models.posenet import PoseNetConfig
 from models.zoo import list_models
+from ocnn_cli.bench.disloc_method import DislocMethod
+from ocnn_cli.bench.method import Method, Predictions
+from ocnn_cli.bench.posenet_method import PoseNetMethod
 from ocnn_cli.descriptors import Embedder, load_embedder
 from ocnn_cli.localize import localize_files
 from ocnn_cli.mapping import build_map
+from ocnn_cli.navigation.field import EmbedderField
+from ocnn_cli.navigation.policy import DistanceField
 from ocnn_cli.panorama import PanoramaError
 from ocnn_cli.poses import read_poses
-
-
-@dataclass
-class Predictions:
-    """Per query (in the order of the localization poses.csv): the predicted exemplar name,
-    and where the method has them, rotation, feature distance and metres estimate."""
-
-    exemplar: list[str]
-    rotation_deg: np.ndarray | None
-    feature_distance: np.ndarray | None
-    metres: np.ndarray | None
-    seconds_per_query: list[float]
-
-
-class Method:
-    """Base: ``localize(mapping_dir, queries_dir) -> Predictions``."""
-
-    name: str = ""
-    has_rotation: bool = False
-    has_distance: bool = False
-
-    def localize(self, mapping_dir: Path, queries_dir: Path) -> Predictions:
-        raise NotImplementedError
 
 
 class EmbeddingMethod(Method):
@@ -57,6 +37,9 @@ class EmbeddingMethod(Method):
         self.name = name
         self.embedder = embedder
         self.has_rotation = embedder.roll
+
+    def navigator(self) -> DistanceField:
+        return EmbedderField(self.embedder)
 
     def localize(self, mapping_dir: Path, queries_dir: Path) -> Predictions:
         names = list(read_poses(queries_dir / "poses.csv"))
@@ -89,18 +72,9 @@ def _ocnn(variant: str) -> Callable[[], Method]:
     return lambda: EmbeddingMethod(f"ocnn-{variant}", load_embedder(f"ocnn-{variant}"))
 
 
-def _disloc() -> Method:
-    from ocnn_cli.bench.disloc_method import DislocMethod  # imports methods: loaded on demand
-
-    return DislocMethod()
-
-
 def _posenet(progress: Callable[[int, int], None] | None = None, **settings) -> Method:
     """PoseNet with its default PoseNetConfig, or these settings changed (e.g. iterations);
     ``progress(step, total)`` follows its per-map training."""
-    from models.posenet import PoseNetConfig
-    from ocnn_cli.bench.posenet_method import PoseNetMethod  # trains per map: on demand
-
     return PoseNetMethod(config=dataclasses.replace(PoseNetConfig(), **settings),
                          progress=progress)
 
@@ -109,7 +83,7 @@ METHODS: dict[str, Callable[..., Method]] = {
     **{f"ocnn-{v}": _ocnn(v) for v in ("clcr", "l", "lc", "lcr", "cl", "clc", "clr")},
     "ocnn-clcr-ablation": _ocnn("clcr-ablation"),
     "pixels": lambda: EmbeddingMethod("pixels", load_embedder("pixels")),
-    "disloc": _disloc,
+    "disloc": DislocMethod,
     "netvlad": lambda: EmbeddingMethod("netvlad", load_embedder("netvlad")),
     "posenet": _posenet,
 }

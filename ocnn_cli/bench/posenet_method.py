@@ -1,10 +1,7 @@
 """The PoseNet baseline on the bench: one PoseNet trained per map, cached, four views a query.
 
-Training data: each mapping panorama's four NFoV views (cube side faces, `nfov_views`, at
-yaw offsets 0/90/180/270), each labelled with the panorama's position and the compass
-heading of its optical axis, ``yaw + offset`` (docs/CONVENTIONS.md: column c of a panorama
-with yaw Y looks at heading Y + c * 360 / W, and `nfov_maps` centres the view at column
-offset / 360 * W). A panorama without a yaw is taken to have yaw 0.
+Training (`ocnn_cli.posenet_maps`): each mapping panorama's four NFoV views, labelled with
+the panorama's position and each view's heading.
 
 A query's four views each predict a position; each prediction is assigned the nearest map
 node and the mode of the four nodes is the answer (`models.posenet.mode_of_nodes`).
@@ -20,114 +17,25 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shlex
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
-from models.posenet import (
-    PoseNet,
-    PoseNetConfig,
-    code_version,
-    load_posenet,
-    locate,
-    save_posenet,
-    train_posenet,
-)
+from models.posenet import PoseNet, PoseNetConfig, code_version, load_posenet, locate
 from models.zoo import CheckpointError
-from ocnn_cli.bench.methods import Method, Predictions
-from ocnn_cli.panorama import NFOV_YAWS, load_panorama, nfov_views
+from ocnn_cli.bench.method import Method, Predictions
+from ocnn_cli.panorama import load_panorama, nfov_views
+from ocnn_cli.posenet_maps import (
+    exemplar_views,
+    map_fingerprint,
+    posenet_command,
+    train_map_posenet,
+)
 from ocnn_cli.poses import read_poses
 
 CACHE_DIR = Path("ocnn-data") / "posenet-cache"
-# The settings `ocnn train posenet` exposes; the others keep their PoseNetConfig defaults.
-CLI_SETTINGS = ("iterations", "batch", "lr", "nfov_size", "seed")
-
-
-@dataclass
-class MapViews:
-    """A map's training views with their labels, and its nodes."""
-
-    views: np.ndarray  # (4N, S, S, 3) uint8, panorama i's views at 4i .. 4i + 3
-    positions: np.ndarray  # (4N, 2) metres
-    headings: np.ndarray  # (4N,) degrees, each view's optical axis
-    names: list[str]  # (N,) exemplar names, in poses.csv order
-    nodes: np.ndarray  # (N, 2) exemplar positions
-    fingerprint: str  # sha256 of the mapping poses.csv
-
-
-def view_headings(yaw_deg: float, offsets: tuple[float, ...] = NFOV_YAWS) -> np.ndarray:
-    """The compass headings of `nfov_views`'s views of a panorama taken at ``yaw_deg``."""
-    return (float(yaw_deg) + np.asarray(offsets, np.float64)) % 360.0
-
-
-def map_fingerprint(mapping_dir: Path) -> str:
-    return hashlib.sha256((Path(mapping_dir) / "poses.csv").read_bytes()).hexdigest()
-
-
-def exemplar_views(mapping_dir: Path, nfov_size: int) -> MapViews:
-    """Read a mapping folder (panoramas + poses.csv) and cut every panorama's four views."""
-    mapping_dir = Path(mapping_dir)
-    poses = read_poses(mapping_dir / "poses.csv")
-    if not poses:
-        raise FileNotFoundError(f"{mapping_dir / 'poses.csv'}: no exemplars")
-    names = list(poses)
-    views, positions, headings = [], [], []
-    for name in names:
-        pose = poses[name]
-        views.append(nfov_views(load_panorama(mapping_dir / name), nfov_size))
-        positions.extend([(pose.x, pose.y)] * len(NFOV_YAWS))
-        headings.extend(view_headings(pose.yaw_deg or 0.0))
-    return MapViews(
-        views=np.concatenate(views),
-        positions=np.asarray(positions, np.float32),
-        headings=np.asarray(headings, np.float32),
-        names=names,
-        nodes=np.asarray([(poses[n].x, poses[n].y) for n in names], np.float64),
-        fingerprint=map_fingerprint(mapping_dir),
-    )
-
-
-def posenet_command(map_data: Path, out: Path, config: PoseNetConfig) -> str:
-    """The `ocnn train posenet` command line that trains ``config`` on ``map_data``.
-
-    Settings the command has no option for are recorded in the card's config; when they
-    differ from the defaults the line says so, so a card never claims a command it was not.
-    """
-    line = shlex.join(
-        ["ocnn", "train", "posenet", "--map-data", str(map_data), "--out", str(out),
-         "--iterations", str(config.iterations), "--batch", str(config.batch),
-         "--lr", str(config.lr), "--nfov-size", str(config.nfov_size),
-         "--seed", str(config.seed)]
-    )
-    default = PoseNetConfig()
-    others = {f.name: getattr(config, f.name) for f in fields(config)
-              if f.name not in CLI_SETTINGS and getattr(config, f.name) != getattr(default, f.name)}
-    return line + (f"  # with {json.dumps(others, sort_keys=True)}" if others else "")
-
-
-def train_map_posenet(
-    mapping_dir: Path,
-    out: Path,
-    config: PoseNetConfig,
-    command: str,
-    on_step: Callable[[int, float], None] | None = None,
-    data: MapViews | None = None,
-) -> tuple[PoseNet, dict]:
-    """Train a PoseNet on a mapping folder's views, save it at ``out``; return it and its card."""
-    data = data or exemplar_views(mapping_dir, config.nfov_size)
-    out = Path(out).with_suffix(".safetensors")
-    model, summary = train_posenet(
-        data.views, data.positions, data.headings, config, on_step=on_step,
-        state_path=out.with_suffix(".state.pt"),
-    )
-    card = save_posenet(model, out, command=command, data_fingerprint=data.fingerprint,
-                        summary=summary)
-    out.with_suffix(".state.pt").unlink(missing_ok=True)
-    return model, card
 
 
 class PoseNetMethod(Method):

@@ -1,64 +1,132 @@
 """The recall experiments (paper Sec. V-A/B) over the evaluation split, per method.
 
 Each evaluation scene has its own map (its mapping stage) and its own queries (its
-localization stage); the queries of all scenes are pooled for the metrics.
+localization stage); the queries of all scenes are pooled for the metrics. A result keeps
+every query's outcome (its scene, answer, true place and errors), so that every figure, and
+any interval over queries, is computed from the same per-query record.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from ocnn_cli.bench.methods import Method
+from ocnn_cli.bench.method import Method, Predictions
 from ocnn_cli.bench.metrics import (
     DISTANCE_BINS,
+    DISTANCE_TOLERANCE,
     TOLERANCES,
+    correct_within,
+    distance_bin,
     ground_truth_places,
-    recall_distance,
-    recall_tolerance,
-    rotation_accuracy,
+    place_errors,
+    rotation_correct,
 )
-from ocnn_cli.poses import read_poses
+from ocnn_cli.bench.speed import WARM_UP, speed_of
+from ocnn_cli.poses import Pose, read_poses
 
 ROTATION_WITHIN_M = 1.0  # rotation accuracy is judged on queries this close to their place
 METRES_WITHIN_M = 2.0  # the metres estimate is judged on queries this close
 METRES_TOLERANCE = 0.5
-WARM_UP = 5  # a scene's first queries fill caches; their times are not counted
 
 
 @dataclass
 class MethodResult:
+    """One method's outcome on every query (pooled over scenes, in split order).
+
+    ``rotation_ok`` / ``metres_ok``: 1.0 or 0.0 where the extra is judged, NaN where not (too
+    far from the place, or the method has no such estimate); None when never judged.
+    """
+
     name: str
-    queries: int = 0
-    recall_tolerance: list[float] = field(default_factory=list)
-    mean_recall_tolerance: float = float("nan")
-    recall_distance: list[float] = field(default_factory=list)
-    recall_distance_counts: list[int] = field(default_factory=list)
-    rotation_within_bin: float | None = None
-    metres_within_half_m: float | None = None
-    ms_per_query_median: float = float("nan")
-    ms_per_query_p10: float = float("nan")
-    ms_per_query_p90: float = float("nan")
+    scene: np.ndarray  # (N,) scene id of each query
+    query: list[str]
+    predicted: list[str]  # the answered exemplar
+    truth: list[str]  # the ground-truth (nearest) exemplar
+    error_m: np.ndarray  # (N,) metres from the answered to the true exemplar
+    distance_m: np.ndarray  # (N,) metres from the query to its true exemplar
+    rotation_ok: np.ndarray | None
+    metres_ok: np.ndarray | None
+    seconds: np.ndarray  # warm per-query seconds
+
+    @property
+    def queries(self) -> int:
+        return len(self.query)
+
+    @property
+    def correct(self) -> np.ndarray:
+        """(N, len(TOLERANCES)) bool: the answer is within e of the true place."""
+        return correct_within(self.error_m, TOLERANCES)
+
+    @property
+    def recall_tolerance(self) -> np.ndarray:
+        return self.correct.mean(axis=0)
+
+    @property
+    def mean_recall_tolerance(self) -> float:
+        return float(self.recall_tolerance.mean())
+
+    def recall_at(self, tolerance: float) -> float:
+        return float(correct_within(self.error_m, (tolerance,)).mean())
+
+    @property
+    def distance_bin(self) -> np.ndarray:
+        """(N,) index into DISTANCE_BINS of each query's distance to its place."""
+        return distance_bin(self.distance_m, DISTANCE_BINS)
+
+    @property
+    def recall_distance_counts(self) -> np.ndarray:
+        return np.bincount(self.distance_bin[self.distance_bin >= 0],
+                           minlength=len(DISTANCE_BINS))
+
+    @property
+    def recall_distance(self) -> np.ndarray:
+        """Recall at e = DISTANCE_TOLERANCE in each distance bin (NaN: an empty bin)."""
+        ok = correct_within(self.error_m, (DISTANCE_TOLERANCE,))[:, 0]
+        return np.asarray([ok[self.distance_bin == i].mean() if n else np.nan
+                           for i, n in enumerate(self.recall_distance_counts)])
+
+    @property
+    def rotation_within_bin(self) -> float | None:
+        return _judged_share(self.rotation_ok)
+
+    @property
+    def metres_within_half_m(self) -> float | None:
+        return _judged_share(self.metres_ok)
 
     def to_dict(self) -> dict:
         return {
             "name": self.name,
             "queries": self.queries,
             "tolerances_m": list(TOLERANCES),
-            "recall_tolerance": self.recall_tolerance,
+            "recall_tolerance": [float(v) for v in self.recall_tolerance],
             "mean_recall_tolerance": self.mean_recall_tolerance,
             "distance_bins_m": [list(b) for b in DISTANCE_BINS],
-            "recall_distance": self.recall_distance,
-            "recall_distance_counts": self.recall_distance_counts,
+            "recall_distance": [float(v) for v in self.recall_distance],
+            "recall_distance_counts": [int(c) for c in self.recall_distance_counts],
             "rotation_within_18deg": self.rotation_within_bin,
             "metres_within_0.5m": self.metres_within_half_m,
-            "ms_per_query_median": self.ms_per_query_median,
-            "ms_per_query_p10": self.ms_per_query_p10,
-            "ms_per_query_p90": self.ms_per_query_p90,
+            "speed": speed_of(self.name, self.seconds).to_dict(),
+            "per_query": self.per_query(),
         }
+
+    def per_query(self) -> dict:
+        """Column-wise: enough to recompute every figure (correct at e: error_m <= e)."""
+        extras = {k: None if v is None else [None if np.isnan(x) else bool(x) for x in v]
+                  for k, v in (("rotation_ok", self.rotation_ok), ("metres_ok", self.metres_ok))}
+        return {"scene": [str(s) for s in self.scene], "query": self.query,
+                "predicted": self.predicted, "truth": self.truth,
+                "error_m": [round(float(v), 4) for v in self.error_m],
+                "distance_m": [round(float(v), 4) for v in self.distance_m], **extras}
+
+
+def _judged_share(ok: np.ndarray | None) -> float | None:
+    if ok is None or np.isnan(ok).all():
+        return None
+    return float(np.nanmean(ok))
 
 
 def scene_dirs(data_dir: Path) -> list[tuple[Path, Path]]:
@@ -74,77 +142,70 @@ def scene_dirs(data_dir: Path) -> list[tuple[Path, Path]]:
     return pairs
 
 
-def _xy(poses, names) -> np.ndarray:
-    return np.asarray([[poses[n].x, poses[n].y] for n in names], np.float64)
+def _xy(poses: dict[str, Pose], names) -> np.ndarray:
+    return np.asarray([[poses[n].x, poses[n].y] for n in names], np.float64).reshape(-1, 2)
 
 
-def _yaw(poses, names) -> np.ndarray:
+def _yaw(poses: dict[str, Pose], names) -> np.ndarray:
     return np.asarray([poses[n].yaw_deg for n in names], np.float64)
+
+
+def score_scene(name: str, scene: str, map_poses: dict[str, Pose],
+                query_poses: dict[str, Pose], predictions: Predictions) -> MethodResult:
+    """One scene's queries scored against its map: the answers in ``predictions``."""
+    map_names, query_names = list(map_poses), list(query_poses)
+    q_xy = _xy(query_poses, query_names)
+    truth = [map_names[i] for i in ground_truth_places(q_xy, _xy(map_poses, map_names))]
+    p_xy, t_xy = _xy(map_poses, predictions.exemplar), _xy(map_poses, truth)
+    near = np.linalg.norm(q_xy - t_xy, axis=1)
+    rotation_ok = metres_ok = None
+    if predictions.rotation_deg is not None:
+        ok = rotation_correct(predictions.rotation_deg, _yaw(query_poses, query_names),
+                              _yaw(map_poses, predictions.exemplar))
+        rotation_ok = np.where(near <= ROTATION_WITHIN_M, ok, np.nan)
+    if predictions.metres is not None and np.isfinite(predictions.metres).any():
+        ok = np.abs(predictions.metres - np.linalg.norm(q_xy - p_xy, axis=1)) <= METRES_TOLERANCE
+        metres_ok = np.where(near < METRES_WITHIN_M, ok, np.nan)
+    return MethodResult(
+        name=name, scene=np.full(len(query_names), scene, dtype=object), query=query_names,
+        predicted=list(predictions.exemplar), truth=truth,
+        error_m=place_errors(p_xy, t_xy), distance_m=near,
+        rotation_ok=rotation_ok, metres_ok=metres_ok,
+        seconds=np.asarray(predictions.seconds_per_query[WARM_UP:], float),
+    )
+
+
+def pooled(name: str, parts: list[MethodResult]) -> MethodResult:
+    """Scenes' results as one, in order."""
+
+    def extra(key: str) -> np.ndarray | None:
+        if all(getattr(p, key) is None for p in parts):
+            return None
+        return np.concatenate([np.full(p.queries, np.nan) if getattr(p, key) is None
+                               else getattr(p, key) for p in parts])
+
+    return MethodResult(
+        name=name, scene=np.concatenate([p.scene for p in parts]),
+        query=[q for p in parts for q in p.query],
+        predicted=[q for p in parts for q in p.predicted],
+        truth=[q for p in parts for q in p.truth],
+        error_m=np.concatenate([p.error_m for p in parts]),
+        distance_m=np.concatenate([p.distance_m for p in parts]),
+        rotation_ok=extra("rotation_ok"), metres_ok=extra("metres_ok"),
+        seconds=np.concatenate([p.seconds for p in parts]),
+    )
 
 
 def evaluate(
     method: Method, data_dir: Path, on_scene: Callable[[str], None] | None = None
 ) -> MethodResult:
     """Run one method over every evaluation scene and score the pooled queries."""
-    predicted, truth, query_xy = [], [], []
-    rotation_ok, metres_ok, seconds = [], [], []
+    parts = []
     for mapping_dir, queries_dir in scene_dirs(data_dir):
+        scene = mapping_dir.parent.name
         if on_scene is not None:
-            on_scene(mapping_dir.parent.name)
-        map_poses = read_poses(mapping_dir / "poses.csv")
-        query_poses = read_poses(queries_dir / "poses.csv")
-        map_names, query_names = list(map_poses), list(query_poses)
-        result = method.localize(mapping_dir, queries_dir)
-        q_xy = _xy(query_poses, query_names)
-        gt = ground_truth_places(q_xy, _xy(map_poses, map_names))
-        p_xy = _xy(map_poses, result.exemplar)
-        predicted.append(p_xy)
-        truth.append(_xy(map_poses, [map_names[i] for i in gt]))
-        query_xy.append(q_xy)
-        seconds.extend(result.seconds_per_query[WARM_UP:])  # warm: caches filled
-        near = np.linalg.norm(q_xy - truth[-1], axis=1)
-        if result.rotation_deg is not None:
-            close = near <= ROTATION_WITHIN_M
-            rotation_ok.append(
-                (
-                    rotation_accuracy(
-                        result.rotation_deg[close],
-                        _yaw(query_poses, query_names)[close],
-                        _yaw(map_poses, result.exemplar)[close],
-                    ),
-                    int(close.sum()),
-                )
-            )
-        if result.metres is not None and np.isfinite(result.metres).any():
-            close = near < METRES_WITHIN_M
-            true_metres = np.linalg.norm(q_xy - p_xy, axis=1)
-            ok = np.abs(result.metres - true_metres) <= METRES_TOLERANCE
-            metres_ok.append((float(ok[close].mean()) if close.any() else 0.0, int(close.sum())))
-    predicted_xy, truth_xy, q_xy = map(np.concatenate, (predicted, truth, query_xy))
-    recalls = recall_tolerance(predicted_xy, truth_xy)
-    by_distance, counts = recall_distance(predicted_xy, truth_xy, q_xy)
-    return MethodResult(
-        name=method.name,
-        queries=len(q_xy),
-        recall_tolerance=[float(v) for v in recalls],
-        mean_recall_tolerance=float(recalls.mean()),
-        recall_distance=[float(v) for v in by_distance],
-        recall_distance_counts=[int(c) for c in counts],
-        rotation_within_bin=_pooled(rotation_ok),
-        metres_within_half_m=_pooled(metres_ok),
-        **_milliseconds(seconds),
-    )
-
-
-def _milliseconds(seconds: list[float]) -> dict[str, float]:
-    if not seconds:
-        return {}
-    p10, median, p90 = np.percentile(np.asarray(seconds) * 1000, [10, 50, 90])
-    return {"ms_per_query_median": float(median), "ms_per_query_p10": float(p10),
-            "ms_per_query_p90": float(p90)}
-
-
-def _pooled(shares: list[tuple[float, int]]) -> float | None:
-    """Weighted mean of per-scene shares by their counts."""
-    total = sum(n for _, n in shares)
-    return None if not total else sum(s * n for s, n in shares) / total
+            on_scene(scene)
+        predictions = method.localize(mapping_dir, queries_dir)
+        parts.append(score_scene(method.name, scene, read_poses(mapping_dir / "poses.csv"),
+                                 read_poses(queries_dir / "poses.csv"), predictions))
+    return pooled(method.name, parts)

@@ -5,7 +5,8 @@ Recall-tolerance and recall-distance for O-CNN's seven variants, the three basel
 every method, taken from the same recall run (each method localizes the same 1,200 queries,
 one after another, so the times are side by side). `quick` runs the same pipeline on 50
 queries a scene, one navigation episode a scene and short PoseNet training: a smoke run
-whose numbers are not the results.
+whose numbers are not the results. The paper's numbers come from `paper.json` beside this
+module.
 """
 
 from __future__ import annotations
@@ -16,13 +17,13 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 from ocnn_cli import __version__
 from ocnn_cli.bench.evalset import EVAL_QUERIES, ensure_test_split
+from ocnn_cli.bench.method import reference_method
 from ocnn_cli.bench.methods import make_method
-from ocnn_cli.bench.navigation import NavigationResult, draw_episode, run_navigation
+from ocnn_cli.bench.navigation import NavigationResult, run_navigation
 from ocnn_cli.bench.recall import MethodResult, evaluate
+from ocnn_cli.bench.speed import SpeedResult, speed_of, with_ratios
 
 MAIN = "ocnn-clcr"
 BASELINES = (MAIN, "disloc", "netvlad", "posenet", "pixels")
@@ -30,15 +31,12 @@ BASELINES = (MAIN, "disloc", "netvlad", "posenet", "pixels")
 # `ocnn-clcr-ablation` (the default `ocnn-clcr` was trained longer, see models/weights/).
 ABLATION = (*(f"ocnn-{v}" for v in ("l", "lc", "lcr", "cl", "clc", "clr")), "ocnn-clcr-ablation")
 NAVIGATORS = (MAIN, "netvlad")
+PAPER_FILE = Path(__file__).with_name("paper.json")
 
-# The paper's numbers (Sec. V, virtual world): mean recall-tolerance (%), navigation, ms/query.
-PAPER = {
-    "mean_recall_tolerance": {"ocnn-clcr": 69.7, "disloc": 62.0, "netvlad": 43.8,
-                              "posenet": 2.7},
-    "navigation": {"ocnn-clcr": {"success_rate": 0.84, "mean_steps": 22.01},
-                   "netvlad": {"success_rate": 0.68, "mean_steps": 36.14}},
-    "ms_per_query": {"ocnn-clcr": 123, "netvlad": 128, "disloc": 2439},
-}
+
+def paper_numbers() -> dict:
+    """The paper's reference numbers: mean recall-tolerance (%), navigation, ms/query."""
+    return json.loads(PAPER_FILE.read_text())
 
 
 @dataclass(frozen=True)
@@ -65,12 +63,14 @@ class SuiteResult:
     def by_name(self) -> dict[str, MethodResult]:
         return {r.name: r for r in self.recall}
 
-    def speed(self) -> list[dict]:
-        """Median and spread of ms per query, and each method's ratio to O-CNN's median."""
-        main = self.by_name()[MAIN].ms_per_query_median if MAIN in self.by_name() else np.nan
-        return [{"name": r.name, "median_ms": r.ms_per_query_median,
-                 "p10_ms": r.ms_per_query_p10, "p90_ms": r.ms_per_query_p90,
-                 "ratio_to_ocnn": r.ms_per_query_median / main} for r in self.recall]
+    @property
+    def reference(self) -> str:
+        return reference_method([r.name for r in self.recall])
+
+    def speed(self) -> list[SpeedResult]:
+        """Each method's warm per-query time in the recall run, with its ratio to the
+        reference method's."""
+        return with_ratios([speed_of(r.name, r.seconds) for r in self.recall], self.reference)
 
     def to_dict(self) -> dict:
         return {
@@ -79,10 +79,11 @@ class SuiteResult:
             "data": self.data,
             "settings": {"queries_per_scene": self.settings.queries,
                          "episodes_per_scene": self.settings.episodes},
+            "reference": self.reference,
             "recall": [r.to_dict() for r in self.recall],
             "navigation": [n.to_dict() for n in self.navigation],
-            "speed": self.speed(),
-            "paper": PAPER,
+            "speed": [s.to_dict() for s in self.speed()],
+            "paper": paper_numbers(),
         }
 
 
@@ -111,35 +112,34 @@ def run_suite(
     for name in (n for n in NAVIGATORS if n in names):
         if on_stage:
             on_stage(f"navigation: {name}")
-        embedder = make_method(name).embedder
-        navigation.append(run_navigation(embedder, episodes=settings.episodes,
-                                         progress=progress))
+        navigation.append(run_navigation(name, make_method(name).navigator(),
+                                         episodes=settings.episodes, progress=progress))
     return SuiteResult(str(data), settings, recall, navigation)
 
 
 def write_suite(result: SuiteResult, out: Path) -> list[Path]:
-    """results.json and the figures; returns the files written."""
-    from ocnn_cli.bench import report  # matplotlib: only when figures are drawn
+    """results.json, summary.md and the figures; returns the files written."""
+    from ocnn_cli.bench import figures, report  # matplotlib: only when figures are drawn
+    from ocnn_cli.navigation.drawing import draw_episode
 
     out.mkdir(parents=True, exist_ok=True)
+    payload = result.to_dict()
     written = [out / "results.json", out / "summary.md"]
-    written[0].write_text(json.dumps(result.to_dict(), indent=2) + "\n")
-    written[1].write_text(report.markdown_summary(result.to_dict()))
+    written[0].write_text(json.dumps(payload, indent=2) + "\n")
+    written[1].write_text(report.markdown_summary(payload))
     by_name = result.by_name()
     baselines = [by_name[n] for n in BASELINES if n in by_name]
     ablation = [by_name[n] for n in ABLATION if n in by_name]
-    written.append(report.plot_recall_panels(baselines, ablation, out / "recall_tolerance.png",
-                                             "tolerance"))
-    written.append(report.plot_recall_panels(baselines, ablation, out / "recall_distance.png",
-                                             "distance"))
-    written.append(report.plot_speed(result.speed(), out / "speed.png"))
+    for kind in ("tolerance", "distance"):
+        written.append(figures.plot_recall_panels(baselines, ablation,
+                                                  out / f"recall_{kind}.png", kind))
+    written.append(figures.plot_speed(result.speed(), out / "speed.png"))
     if result.navigation:
-        written.append(report.plot_navigation_table(result.navigation, PAPER["navigation"],
-                                                    out / "navigation.png"))
+        written.append(figures.plot_navigation_table(result.navigation, payload["paper"],
+                                                     out / "navigation.png"))
         main = result.navigation[0]
         if main.episodes:
             episode = next((e for e in main.episodes if e.success), main.episodes[0])
-            figure = draw_episode(episode)
-            figure.savefig(out / "navigation_episode.png")
+            draw_episode(episode).savefig(out / "navigation_episode.png")
             written.append(out / "navigation_episode.png")
     return written

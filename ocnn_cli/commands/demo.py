@@ -7,7 +7,8 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from ocnn_cli.bench.metrics import TOLERANCES
+from ocnn_cli.bench.metrics import ROTATION_BIN_DEG, TOLERANCES
+from ocnn_cli.bench.recall import ROTATION_WITHIN_M
 from ocnn_cli.commands.common import stderr, stdout_console, user_errors
 from ocnn_cli.demo import DEMO_QUERIES, DEMO_SCENE, run_demo
 from ocnn_cli.descriptors import DEFAULT_MODEL
@@ -43,16 +44,20 @@ def demo(
     for e in TOLERANCES:
         table.add_column(f"{e:.1f}", justify="right")
     table.add_column("mean", justify="right", style="bold")
-    table.add_row(*(f"{100 * r:.1f}" for r in result.recall), f"{100 * result.recall.mean():.1f}")
+    scores = result.scores
+    table.add_row(*(f"{100 * r:.1f}" for r in scores.recall_tolerance),
+                  f"{100 * scores.mean_recall_tolerance:.1f}")
     console.print(table)
-    console.print(f"relative rotation within 18 deg of the truth, all queries: "
-                  f"{100 * result.rotation_within_bin:.1f}%")
+    if scores.rotation_within_bin is not None:
+        console.print(f"relative rotation within {ROTATION_BIN_DEG:g} deg of the truth, queries "
+                      f"within {ROTATION_WITHIN_M:g} m of their place: "
+                      f"{100 * scores.rotation_within_bin:.1f}%")
     answers = Table("query", "closest exemplar", "room", "feature dist", "~metres", "turn (deg)",
                     title="A few answers", title_justify="left")
     for a in result.answers[:5]:
         answers.add_row(a.query, a.best.name, a.best.room or "", f"{a.best.feature_distance:.3f}",
                         "?" if a.metres is None else f"{a.metres:.2f}",
-                        f"{a.best.rotation_deg:.1f}")
+                        "-" if a.best.rotation_deg is None else f"{a.best.rotation_deg:.1f}")
     console.print(answers)
     console.print(f"map: {result.map_path} ({result.exemplars} exemplars); "
                   f"figure: {result.figure}")

@@ -9,6 +9,7 @@ import typer
 
 from ocnn_cli.commands.common import fail, progress_bar, user_errors
 from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+from ocnn_cli.navigation.policy import MAX_STEPS, SPACING
 from ocnn_cli.world.datasets import mapping_samples
 from ocnn_cli.world.scenes import Scene, load_scene
 
@@ -45,13 +46,17 @@ def navigate(
     ),
     out: Path = typer.Option(..., "--out", help="Output PNG: the path on the floor plan."),
     model: str = typer.Option(DEFAULT_MODEL, "--model", help="pixels, a model or a checkpoint."),
-    spacing: float = typer.Option(0.1, "--spacing", min=0.01, help="Search grid spacing (m)."),
-    max_steps: int = typer.Option(100, "--max-steps", min=1, help="Give up after this many."),
+    spacing: float = typer.Option(SPACING, "--spacing", min=0.01,
+                                  help="Search grid spacing (m)."),
+    max_steps: int = typer.Option(MAX_STEPS, "--max-steps", min=1,
+                                  help="Give up after this many searches."),
     seed: int = typer.Option(0, "--seed", help="Seed of the robot's query-time look."),
 ) -> None:
     """Drive a robot to a target exemplar with the local gradient-based heuristic policy."""
-    from ocnn_cli.bench.navigation import EmbedderField, Episode, draw_episode
-    from ocnn_cli.bench.navigation import navigate as run_episode
+    from ocnn_cli.navigation.drawing import draw_episode
+    from ocnn_cli.navigation.field import EmbedderField
+    from ocnn_cli.navigation.policy import Episode
+    from ocnn_cli.navigation.policy import navigate as run_episode
     from ocnn_cli.world.render import Appearance
 
     if out.suffix.lower() != ".png":

@@ -12,8 +12,8 @@ import typer
 from rich.console import Console
 
 from models.posenet import PoseNetConfig
-from ocnn_cli.bench.posenet_method import exemplar_views, posenet_command, train_map_posenet
 from ocnn_cli.commands.common import fail, progress_bar, user_errors
+from ocnn_cli.posenet_maps import exemplar_views, posenet_command, train_map_posenet
 
 console = Console(highlight=False)
 DEFAULT = PoseNetConfig()

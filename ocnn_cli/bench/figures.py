@@ -1,0 +1,110 @@
+"""Bench results as PNG figures shaped like the paper's (matplotlib, no global backend)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+from ocnn_cli.bench.metrics import DISTANCE_BINS, TOLERANCES  # noqa: E402
+from ocnn_cli.bench.navigation import NavigationResult  # noqa: E402
+from ocnn_cli.bench.recall import MethodResult  # noqa: E402
+from ocnn_cli.bench.speed import SpeedResult  # noqa: E402
+from ocnn_cli.navigation.policy import MAX_STEPS, TOLERANCE  # noqa: E402
+
+KINDS = ("tolerance", "distance")
+
+
+def _recall_axes(ax, results: list[MethodResult], kind: str, title: str) -> None:
+    """Recall curves of ``kind`` (tolerance: over e; distance: over distance bins)."""
+    ax.set_title(title)
+    if not results:
+        ax.text(0.5, 0.5, "not run", ha="center", va="center", transform=ax.transAxes)
+        return
+    if kind == "tolerance":
+        for r in results:
+            ax.plot(TOLERANCES, 100 * r.recall_tolerance, marker="o", ms=3,
+                    label=f"{r.name} ({100 * r.mean_recall_tolerance:.1f})")
+        ax.set_xlabel("error tolerance e (m)")
+        ax.set_ylabel("recall (%)")
+        ax.legend(fontsize=8, title="method (mean)", title_fontsize=8)
+    else:
+        labels = [f"{low:g}-{high:g}" for low, high in DISTANCE_BINS]
+        for r in results:
+            ax.plot(labels, 100 * r.recall_distance, marker="o", ms=3, label=r.name)
+        ax.set_xlabel("distance to the true closest place (m)")
+        ax.set_ylabel("recall at e = 0.5 m (%)")
+        ax.legend(fontsize=8)
+    ax.set_ylim(0, 100)
+    ax.grid(alpha=0.3)
+
+
+def plot_recall(results: list[MethodResult], path: Path, kind: str) -> Path:
+    """One panel of recall curves (``kind``: tolerance or distance)."""
+    fig, ax = plt.subplots(figsize=(5.5, 4))
+    _recall_axes(ax, results, kind, f"Recall-{kind}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_recall_panels(baselines: list[MethodResult], ablation: list[MethodResult], path: Path,
+                       kind: str) -> Path:
+    """The paper's figure layout: left O-CNN against the baselines, right the ablation."""
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
+    _recall_axes(left, baselines, kind, f"Recall-{kind}: O-CNN and baselines")
+    _recall_axes(right, ablation, kind, f"Recall-{kind}: ablation")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_speed(speed: list[SpeedResult], path: Path) -> Path:
+    """Median ms per query (bars) with the 10th-90th percentile spread, log scale."""
+    fig, ax = plt.subplots(figsize=(7, 0.35 * len(speed) + 1.4))
+    names = [s.name for s in speed]
+    median = np.array([s.median_ms for s in speed])
+    spread = np.array([[s.median_ms - s.p10_ms, s.p90_ms - s.median_ms] for s in speed]).T
+    ax.barh(names, median, xerr=spread, color="tab:blue", alpha=0.8, capsize=3)
+    for y, s in enumerate(speed):
+        ax.text(s.p90_ms * 1.1, y, f"{s.median_ms:.1f} ms ({s.ratio_to_reference:.1f}x)",
+                va="center", fontsize=8)
+    ax.set_xscale("log")
+    ax.set_xlim(right=median.max() * 8)
+    ax.invert_yaxis()
+    ax.set_xlabel("ms per query (median, 10th-90th percentile), this machine's CPU")
+    ax.set_title(f"Per-query time, one run (ratio to {speed[0].reference})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
+def plot_navigation_table(results: list[NavigationResult], paper: dict, path: Path) -> Path:
+    """The paper's navigation table, ours beside theirs (``paper``: paper.json)."""
+    rows = []
+    for r in results:
+        theirs = paper["navigation"].get(r.name, {})
+        rows.append([r.name, str(len(r.episodes)), f"{100 * r.success_rate:.0f}%",
+                     f"{r.mean_steps:.2f}", f"{r.mean_path_length:.2f} m",
+                     f"{100 * theirs['success_rate']:.0f}%" if theirs else "-",
+                     f"{theirs['mean_steps']:.2f}" if theirs else "-"])
+    fig, ax = plt.subplots(figsize=(9, 0.45 * len(rows) + 1.1))
+    ax.axis("off")
+    table = ax.table(cellText=rows, loc="center", cellLoc="center",
+                     colLabels=["method", "episodes", "success", "avg. steps", "avg. path",
+                                "paper: success", "paper: avg. steps"])
+    table.auto_set_font_size(False)
+    table.set_fontsize(10)
+    table.scale(1, 1.6)
+    ax.set_title(f"Local navigation: within {TOLERANCE:g} m of the target in {MAX_STEPS} steps")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)

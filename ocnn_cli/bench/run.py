@@ -1,0 +1,184 @@
+"""The bench's one entry point: ``run(metric, methods, settings)``, for the CLI and the API.
+
+`METRICS` is the table of metric name -> function; each function takes the method names
+(None: its default) and the settings, and returns a `BenchReport`. A new metric is one
+function and one row (its heavy imports inside it, so that `ocnn --help` stays fast).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from enum import Enum
+from pathlib import Path
+from typing import Any
+
+DEFAULT_METHODS = ("ocnn-clcr", "pixels")
+DEFAULT_EPISODES = 10  # navigation episodes a scene for --metric navigation
+
+
+class BenchError(ValueError):
+    """Settings or methods a metric cannot run with (a user mistake)."""
+
+
+@dataclass(frozen=True)
+class BenchSettings:
+    """What a run uses besides its metric and methods."""
+
+    data: Path | None = None  # evaluation split folder; None: the default, rendered once
+    episodes: int | None = None  # navigation episodes a scene; None: the metric's default
+    quick: bool = False  # --metric all only: a small smoke run
+    progress: Callable[[int, int], None] | None = field(default=None, compare=False)
+    on_stage: Callable[[str], None] | None = field(default=None, compare=False)
+
+    def stage(self, text: str) -> None:
+        if self.on_stage is not None:
+            self.on_stage(text)
+
+
+@dataclass
+class BenchReport:
+    """A run's results: ``payload`` (JSON), ``tables`` (rich renderables for people), and
+    ``write(out)``, which writes its files under ``out`` and returns their paths."""
+
+    metric: str
+    payload: dict
+    tables: list[Any]
+    write: Callable[[Path], list[Path]]
+
+
+def _write_json(payload: dict, filename: str) -> Callable[[Path], list[Path]]:
+    def write(out: Path) -> list[Path]:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / filename).write_text(json.dumps(payload, indent=2) + "\n")
+        return [out / filename]
+
+    return write
+
+
+def _methods(names: list[str], **options) -> list:
+    from ocnn_cli.bench.methods import make_method
+
+    return [make_method(name, **options.get(name, {})) for name in names]
+
+
+def _split(settings: BenchSettings) -> Path:
+    from ocnn_cli.bench.evalset import ensure_test_split
+
+    return ensure_test_split(settings.data, progress=settings.progress)
+
+
+def _recall(metric: str, names: list[str], settings: BenchSettings) -> BenchReport:
+    from ocnn_cli.bench import report
+    from ocnn_cli.bench.recall import evaluate
+
+    data = _split(settings)
+    results = []
+    for method in _methods(names):
+        settings.stage(f"{metric}: {method.name}")
+        results.append(evaluate(method, data))
+    payload = {"metric": metric, "data": str(data), "methods": [r.to_dict() for r in results]}
+    table = (report.recall_tolerance_table if metric == "recall-tolerance"
+             else report.recall_distance_table)(results)
+
+    def write(out: Path) -> list[Path]:
+        from ocnn_cli.bench import figures
+
+        written = _write_json(payload, "results.json")(out)
+        return written + [figures.plot_recall(results, out / f"recall_{kind}.png", kind)
+                          for kind in figures.KINDS]
+
+    return BenchReport(metric, payload, [table], write)
+
+
+def _navigation(names: list[str], settings: BenchSettings) -> BenchReport:
+    from ocnn_cli.bench import report
+    from ocnn_cli.bench.navigation import run_navigation
+
+    methods = _methods(names)
+    fields = {m.name: m.navigator() for m in methods}
+    for name, navigator in fields.items():
+        if navigator is None:
+            raise BenchError(f"{name}: has no feature distance, so it cannot navigate")
+    results = []
+    for name, navigator in fields.items():
+        settings.stage(f"navigation: {name}")
+        results.append(run_navigation(name, navigator,
+                                      episodes=settings.episodes or DEFAULT_EPISODES,
+                                      progress=settings.progress))
+    payload = {"metric": "navigation", "methods": [r.to_dict() for r in results]}
+    return BenchReport("navigation", payload, [report.navigation_table(results)],
+                       _write_json(payload, "navigation.json"))
+
+
+def _speed(names: list[str], settings: BenchSettings) -> BenchReport:
+    """Per-query time of every method on the first evaluation scene, in one run."""
+    from ocnn_cli.bench import report
+    from ocnn_cli.bench.method import reference_method
+    from ocnn_cli.bench.recall import scene_dirs
+    from ocnn_cli.bench.speed import measure_speed
+
+    mapping_dir, queries_dir = scene_dirs(_split(settings))[0]
+    scene = mapping_dir.parent.name
+    settings.stage(f"speed on {scene}")
+    results = measure_speed(_methods(names), mapping_dir, queries_dir, reference_method(names))
+    payload = {"metric": "speed", "scene": scene, "methods": [r.to_dict() for r in results]}
+    table = report.speed_table(results, f"Warm per-query time on {scene}")
+    return BenchReport("speed", payload, [table], _write_json(payload, "speed.json"))
+
+
+def _all(names: list[str] | None, settings: BenchSettings) -> BenchReport:
+    """Every metric for every method; results.json, summary.md and the figures."""
+    from ocnn_cli.bench import report
+    from ocnn_cli.bench.suite import FULL, QUICK, run_suite, write_suite
+
+    suite = QUICK if settings.quick else FULL
+    if settings.episodes is not None:
+        suite = dataclasses.replace(suite, episodes=settings.episodes)
+    result = run_suite(suite, settings.data, names, on_stage=settings.on_stage,
+                       progress=settings.progress)
+    tables = [report.recall_tolerance_table(result.recall),
+              report.recall_distance_table(result.recall)]
+    if result.navigation:
+        tables.append(report.navigation_table(result.navigation))
+    tables.append(report.speed_table(result.speed(), "Warm per-query time (same run)"))
+    return BenchReport("all", result.to_dict(), tables, lambda out: write_suite(result, out))
+
+
+MetricFunction = Callable[[list[str] | None, BenchSettings], BenchReport]
+METRICS: dict[str, MetricFunction] = {
+    "recall-tolerance": functools.partial(_recall, "recall-tolerance"),
+    "recall-distance": functools.partial(_recall, "recall-distance"),
+    "navigation": _navigation,
+    "speed": _speed,
+    "all": _all,
+}
+# The metric choices of `ocnn bench --metric` (a Typer enum), one per row of METRICS.
+Metric = Enum("Metric", {name.replace("-", "_"): name for name in METRICS}, type=str)
+
+
+def run(metric: str, methods: list[str] | None = None,
+        settings: BenchSettings = BenchSettings()) -> BenchReport:
+    """Run ``metric`` on ``methods`` (None: the metric's default methods)."""
+    from ocnn_cli.bench.methods import check_method_name
+
+    try:
+        metric = Metric(metric).value
+    except ValueError:
+        raise BenchError(f"unknown metric {metric!r}; choose from {', '.join(METRICS)}") from None
+    if settings.quick and metric != "all":
+        raise BenchError("--quick: only with --metric all")
+    if methods is not None:
+        if not methods:
+            raise BenchError("--methods: name at least one method")
+        for name in methods:
+            try:
+                check_method_name(name)
+            except ValueError as exc:
+                raise BenchError(str(exc)) from None
+    if metric != "all" and methods is None:
+        methods = list(DEFAULT_METHODS)
+    return METRICS[metric](methods, settings)
