@@ -10,6 +10,7 @@ from typer.testing import CliRunner
 
 from ocnn_cli.bench.methods import make_method
 from ocnn_cli.bench.recall import evaluate
+from ocnn_cli.bench.run import BenchError, BenchSettings, run
 from ocnn_cli.bench.speed import WARM_UP
 from ocnn_cli.bench.suite import paper_numbers
 from ocnn_cli.cli import app
@@ -107,3 +108,16 @@ def test_metric_all_writes_every_table_and_figure(split, tmp_path):
 def test_quick_only_with_all(split):
     result = CliRunner().invoke(app, ["bench", "--quick", "--data", str(split)])
     assert result.exit_code == 2 and "--quick" in result.stderr
+
+
+def test_run_is_the_api_of_the_command(split):
+    report = run("recall-distance", ["pixels"], BenchSettings(data=split))
+    method = report.payload["methods"][0]
+    assert report.metric == "recall-distance" and sum(method["recall_distance_counts"]) == 30
+    assert len(method["per_query"]["error_m"]) == 30
+    for metric, settings in (("recall-tolerance", BenchSettings(data=split, quick=True)),
+                             ("precision", BenchSettings(data=split))):
+        with pytest.raises(BenchError):
+            run(metric, ["pixels"], settings)
+    with pytest.raises(BenchError, match="cannot navigate"):
+        run("navigation", ["disloc"], BenchSettings())
