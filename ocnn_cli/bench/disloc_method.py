@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from models.disloc import DislocIndex, DislocSettings, Vocabulary, sift_descriptors
-from ocnn_cli.bench.methods import Method, Predictions
+from ocnn_cli.bench.method import Method, Predictions
 from ocnn_cli.nfov import pose_views
 from ocnn_cli.poses import read_poses
 
@@ -37,7 +37,7 @@ class DislocMethod(Method):
         self.settings = settings
 
     def views(self, path: Path) -> list[np.ndarray]:
-        """RootSIFT descriptors of the four NFoV views of one image."""
+        """RootSIFT descriptors of the four NFoV views of one panorama."""
         return [sift_descriptors(v) for v in pose_views(path.parent, path.name, self.nfov_size)]
 
     def localize(self, mapping_dir: Path, queries_dir: Path) -> Predictions:
