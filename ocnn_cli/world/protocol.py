@@ -13,7 +13,7 @@ DENSE_SPACING = 0.1  # metres: the paper's maps, a robot recording at 5 Hz
 QUERIES_PER_ROOM = 500  # the paper: 830 a room on average
 NFOV_SIZE = 256  # side of the rendered NFoV views
 NFOV_DIR = "nfov"  # the NFoV views' subfolder of a mapping or localization folder
-NFOV_QUALITY = 90  # JPEG quality of the NFoV views
+NFOV_QUALITY = 85  # JPEG quality of the NFoV views (as many SIFT keypoints as 95, half the bytes)
 REARRANGED = "localization-rearranged"  # the rearranged condition's query folder
 
 
