@@ -1,0 +1,155 @@
+"""The shipped recipes' losses, bit for bit: training code may be restructured, not changed.
+
+`training_golden.json` holds the losses every step of each shipped recipe (O-CNN `clcr`
+default, NetVLAD, PoseNet) gives on a small training set this file builds itself from the
+shipped photographs (not the world renderer, so that a change of the world does not move
+them). They were recorded on the training code before it shared one loop skeleton (commit
+6ae31c7, one thread: `OCNN_RECORD_GOLDEN=1 pytest tests/test_training_golden.py -m ''`).
+A mismatch means a refactor changed what training computes, and so what a rerun of a
+shipped recipe would give. The 50-step runs are `slow`; the 3-step runs are in `make test`.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+GOLDEN = Path(__file__).with_name("training_golden.json")
+ASSETS = Path(__file__).resolve().parents[1] / "ocnn_cli" / "world" / "assets"
+RECORD = os.environ.get("OCNN_RECORD_GOLDEN") == "1"
+SIZE = (80, 160)  # the shipped O-CNN and NetVLAD input: the loader resizes nothing
+
+
+def _panorama(photos: list[np.ndarray], scene: int, room: int, place: int, sample: int,
+              rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """A panorama of four photographs chosen by room and place, turned by a random yaw."""
+    height, width = SIZE
+    first = 3 * scene + room + 2 * place
+    tiles = [cv2.resize(photos[(first + k) % len(photos)], (width // 4, height),
+                        interpolation=cv2.INTER_AREA) for k in range(4)]
+    image = np.concatenate(tiles, axis=1).astype(np.float32)
+    image = image * (0.8 + 0.1 * sample) + rng.normal(0, 4, image.shape)
+    shift = int(rng.integers(0, width))
+    return np.roll(image.clip(0, 255).astype(np.uint8), -shift, axis=1), shift * 360.0 / width
+
+
+@pytest.fixture(scope="module")
+def train_dir(tmp_path_factory) -> Path:
+    """2 scenes x 4 rooms x 4 places x 3 samples (96 panoramas, 80x160) with a poses.csv."""
+    folder = tmp_path_factory.mktemp("golden-train")
+    photos = [cv2.imread(str(p))[..., ::-1] for p in sorted(ASSETS.glob("*.jpg"))]
+    rng = np.random.default_rng(0)
+    with (folder / "poses.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["name", "scene", "room", "x", "y", "yaw_deg", "place"])
+        place_id = 0
+        for scene in range(2):
+            for room in range(4):
+                for place in range(4):
+                    centre = np.array([6.0 * room + 1.5 * place, 1.0 + place % 2])
+                    for sample in range(3):
+                        image, yaw = _panorama(photos, scene, room, place, sample, rng)
+                        name = f"s{scene}-{place_id:03d}-{sample}.png"
+                        assert cv2.imwrite(str(folder / name), image[..., ::-1])
+                        x, y = centre + rng.uniform(-0.3, 0.3, 2)
+                        writer.writerow([name, f"scene-{scene}", room, f"{x:.3f}", f"{y:.3f}",
+                                         f"{yaw:.3f}", place_id])
+                    place_id += 1
+    return folder
+
+
+def ocnn_losses(data_dir: Path, out: Path, iterations: int) -> list[float]:
+    """The shipped default's recipe (ocnn-clcr): its model and training settings."""
+    from models.ocnn import CPU_DEFAULT, OCNN
+    from models.training import TrainConfig, load_training_set, train
+
+    torch.manual_seed(0)
+    model = OCNN(dataclasses.replace(CPU_DEFAULT, variant="clcr"), pretrained=True)
+    data = load_training_set(data_dir, model.config.input_size)
+    config = TrainConfig(iterations=iterations, lr=3e-4, rooms_per_batch=4, places_per_room=4,
+                         samples_per_place=2, positive_radius=3.0, distance_scale=8.0, seed=0)
+    losses: list[float] = []
+    train(model, data, config, out.with_suffix(".state.pt"), out.with_suffix(".log.jsonl"),
+          on_step=lambda step, loss: losses.append(loss))
+    return losses
+
+
+def netvlad_losses(data_dir: Path, out: Path, iterations: int) -> list[float]:
+    """The shipped netvlad's recipe (NetVLADTrainConfig's defaults)."""
+    from models.netvlad_training import NetVLADTrainConfig, train_netvlad
+
+    torch.manual_seed(0)
+    losses: list[float] = []
+    train_netvlad(data_dir, out, "golden", NetVLADTrainConfig(iterations=iterations),
+                  on_step=lambda step, loss: losses.append(loss))
+    return losses
+
+
+def posenet_losses(data_dir: Path, out: Path, iterations: int) -> list[float]:
+    """The bench's PoseNet recipe (PoseNetConfig's defaults) on four square views a panorama."""
+    from models.posenet import PoseNetConfig, train_posenet
+
+    config = PoseNetConfig(iterations=iterations)
+    size = config.nfov_size
+    views, positions, yaws = [], [], []
+    with (data_dir / "poses.csv").open(newline="") as handle:
+        for row in csv.DictReader(handle):
+            image = cv2.imread(str(data_dir / row["name"]))[..., ::-1]
+            quarter = image.shape[1] // 4
+            for k in range(4):
+                crop = image[:, k * quarter : (k + 1) * quarter]
+                views.append(cv2.resize(crop, (size, size), interpolation=cv2.INTER_AREA))
+                positions.append((float(row["x"]), float(row["y"])))
+                yaws.append((float(row["yaw_deg"]) + 90.0 * k) % 360.0)
+    torch.manual_seed(0)
+    losses: list[float] = []
+    train_posenet(np.stack(views), np.asarray(positions, np.float32),
+                  np.asarray(yaws, np.float32), config,
+                  on_step=lambda step, loss: losses.append(loss),
+                  state_path=out.with_suffix(".state.pt"))
+    return losses
+
+
+RECIPES = {"ocnn-clcr": ocnn_losses, "netvlad": netvlad_losses, "posenet": posenet_losses}
+
+
+@pytest.fixture
+def one_thread():
+    """The golden values were recorded on one thread (another count sums in another order)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def _check(recipe: str, iterations: int, train_dir: Path, tmp_path: Path) -> None:
+    losses = RECIPES[recipe](train_dir, tmp_path / recipe, iterations)
+    assert len(losses) == iterations
+    key = f"{recipe}/{iterations}"
+    if RECORD:
+        golden = json.loads(GOLDEN.read_text()) if GOLDEN.exists() else {}
+        golden[key] = losses
+        GOLDEN.write_text(json.dumps(golden, indent=1, sort_keys=True) + "\n")
+    expected = json.loads(GOLDEN.read_text())[key]
+    assert losses == expected  # exact float equality: bit for bit
+
+
+@pytest.mark.parametrize("recipe", sorted(RECIPES))
+def test_three_steps_of_each_shipped_recipe_give_the_recorded_losses(recipe, train_dir,
+                                                                     tmp_path, one_thread):
+    _check(recipe, 3, train_dir, tmp_path)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("recipe", sorted(RECIPES))
+def test_fifty_steps_of_each_shipped_recipe_give_the_recorded_losses(recipe, train_dir,
+                                                                     tmp_path, one_thread):
+    _check(recipe, 50, train_dir, tmp_path)
