@@ -11,18 +11,13 @@ flattened and L2-normalised: a unit vector of K x D.
 ordinary CNN: 80 x 160 input -> 10 x 20 x 80 feature map -> 64 x 80 = 5120-D descriptor.
 It has no rotation search: a panorama is one descriptor.
 
-Checkpoints are safetensors with a JSON card (`NETVLAD_CARD_FORMAT`) beside them, checked
-like the O-CNN ones (models/zoo.py): loading never unpickles and refuses a missing,
-mismatched or tampered file with `CheckpointError`.
+Checkpoints are those of models/zoo.py, with a `NetVLADCard` (the shipped one:
+models/weights/netvlad).
 """
 
 from __future__ import annotations
 
-import datetime as dt
-import importlib.metadata
-import json
 from dataclasses import asdict, dataclass, field, fields
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -30,19 +25,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.efficientnet import EfficientNetLite0
-from models.zoo import (
-    WEIGHTS_DIR,
-    CheckpointError,
-    _card_path,
-    _sha256,
-    load_weights_into,
-    read_weights,
-    write_card,
-    write_weights,
-)
+from models.zoo import Card, register
 
-NETVLAD_NAME = "netvlad"  # the shipped checkpoint: models/weights/netvlad.safetensors
-NETVLAD_CARD_FORMAT = "ocnn-netvlad-card/1"
 # The paper's triplet ranking loss margin, on squared distances of unit vectors (Sec. 4).
 MARGIN = 0.1
 
@@ -195,102 +179,32 @@ def triplet_loss(q: Tensor, pos: Tensor, negs: Tensor, margin: float = MARGIN) -
 
 
 @dataclass
-class NetVLADCard:
-    """What a NetVLAD checkpoint is and where it came from (the JSON beside the weights)."""
+class NetVLADCard(Card):
+    """A NetVLAD checkpoint's card: the config flat at the top level, the training settings."""
+
+    FORMAT = "ocnn-netvlad-card/1"
 
     config: NetVLADConfig
-    command: str = ""  # the exact training command line
-    data_fingerprint: str = ""
     iterations: int = 0
     final_loss: float | None = None
-    date: str = ""
-    code_version: str = ""
     training: dict = field(default_factory=dict)  # mining radii, margin, batch, seconds...
-    dtype: str = "float32"
-    sha256: str = ""
+
+    def __post_init__(self) -> None:
+        self.iterations = int(self.iterations)
+        self.final_loss = None if self.final_loss is None else float(self.final_loss)
+
+    def build_model(self) -> NetVLADModel:
+        return NetVLADModel(self.config, pretrained=False)
 
     def to_json(self) -> dict:
-        out = {"format": NETVLAD_CARD_FORMAT, "method": "netvlad", **self.config.as_dict()}
-        out.update({f.name: getattr(self, f.name) for f in fields(self) if f.name != "config"})
-        return out
+        return {"format": self.FORMAT, "method": "netvlad", **self.config.as_dict(),
+                **self.fields_json()}
 
     @classmethod
     def from_json(cls, data: dict) -> NetVLADCard:
-        if data.get("format") != NETVLAD_CARD_FORMAT:
-            raise ValueError(f"not an {NETVLAD_CARD_FORMAT} card (format {data.get('format')!r})")
-        config_keys = {f.name for f in fields(NetVLADConfig)}
-        config = NetVLADConfig.from_dict({k: data[k] for k in config_keys if k in data})
-        own = {f.name for f in fields(cls)} - {"config"}
-        return cls(config=config, **{k: data[k] for k in own if k in data})
+        keys = {f.name for f in fields(NetVLADConfig)}
+        config = NetVLADConfig.from_dict({k: data[k] for k in keys if k in data})
+        return cls(config=config, **cls.fields_from_json(data))
 
 
-def _weights_path(name_or_path: str | Path) -> Path:
-    """The weights file for the shipped name ("netvlad") or a path (.safetensors or .json)."""
-    if str(name_or_path) == NETVLAD_NAME:
-        return WEIGHTS_DIR / f"{NETVLAD_NAME}.safetensors"
-    return Path(name_or_path).with_suffix(".safetensors")
-
-
-def is_netvlad_checkpoint(name_or_path: str | Path) -> bool:
-    """True for the shipped name, or a path whose card carries the NetVLAD format string."""
-    if str(name_or_path) == NETVLAD_NAME:
-        return True
-    try:
-        card = json.loads(_card_path(_weights_path(name_or_path)).read_text())
-    except (OSError, ValueError):
-        return False
-    return isinstance(card, dict) and card.get("format") == NETVLAD_CARD_FORMAT
-
-
-def save_netvlad(
-    model: NetVLADModel,
-    path: str | Path,
-    *,
-    command: str,
-    data_fingerprint: str,
-    iterations: int,
-    final_loss: float | None,
-    training: dict | None = None,
-    fp16: bool = False,
-    code_version: str | None = None,
-) -> NetVLADCard:
-    """Write PATH.safetensors and PATH.json (both atomically); return the card."""
-    weights = write_weights(model, path, fp16)
-    card = NetVLADCard(
-        config=model.config,
-        command=command,
-        data_fingerprint=data_fingerprint,
-        iterations=int(iterations),
-        final_loss=None if final_loss is None else float(final_loss),
-        date=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        code_version=code_version or importlib.metadata.version("ocnn"),
-        training=dict(training or {}),
-        dtype="float16" if fp16 else "float32",
-        sha256=_sha256(weights),
-    )
-    write_card(weights, card.to_json())
-    return card
-
-
-def load_netvlad_card(name_or_path: str | Path) -> NetVLADCard:
-    weights = _weights_path(name_or_path)
-    card_path = _card_path(weights)
-    try:
-        return NetVLADCard.from_json(json.loads(card_path.read_text()))
-    except FileNotFoundError as exc:
-        raise CheckpointError(f"{card_path}: NetVLAD model card missing") from exc
-    except (ValueError, KeyError, TypeError) as exc:
-        raise CheckpointError(f"{card_path}: bad NetVLAD model card: {exc}") from exc
-
-
-def load_netvlad(name_or_path: str | Path = NETVLAD_NAME) -> tuple[NetVLADModel, NetVLADCard]:
-    """The network (eval mode, float32) and its card; refuses weights unlike their card."""
-    weights = _weights_path(name_or_path)
-    card = load_netvlad_card(weights)
-    tensors = read_weights(weights, card.sha256)
-    try:
-        model = NetVLADModel(card.config, pretrained=False)
-    except ValueError as exc:
-        raise CheckpointError(f"{_card_path(weights)}: {exc}") from exc
-    load_weights_into(model, tensors, weights)
-    return model.eval(), card
+register(NetVLADCard, NetVLADModel)

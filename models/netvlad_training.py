@@ -40,10 +40,10 @@ from models.netvlad import (
     NetVLADCard,
     NetVLADConfig,
     NetVLADModel,
-    save_netvlad,
     triplet_loss,
 )
 from models.training import TrainingSet, augment_rolls, load_training_set, to_tensor
+from models.zoo import save_checkpoint
 
 POSITIVE_RADIUS = 1.0  # metres: potential positives (the evaluation's largest tolerance)
 NEGATIVE_RADIUS = 3.0  # metres: same-scene negatives lie beyond this
@@ -69,6 +69,19 @@ class NetVLADTrainConfig:
     seed: int = 0
     checkpoint_every_s: float = 180.0
     batch_size: int = 64  # images per forward pass when computing the cache
+
+    def validate(self) -> None:
+        """ValueError naming the first setting out of its range."""
+        for name in ("iterations", "queries_per_batch", "negatives", "cache_every",
+                     "kmeans_images", "kmeans_per_image", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.clusters < 2:
+            raise ValueError(f"clusters must be at least 2, got {self.clusters}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr}")
+        if self.negative_pool < self.negatives:
+            raise ValueError(f"negative_pool {self.negative_pool} < negatives {self.negatives}")
 
 
 def read_scenes(data_dir: Path) -> np.ndarray:
@@ -206,6 +219,7 @@ def train_netvlad(
     Resumable: ``OUT.state.pt`` (plain tensors and dicts) is written every
     ``checkpoint_every_s`` seconds and at the end; ``OUT.log.jsonl`` gets a line a step.
     """
+    config.validate()
     out = Path(out).with_suffix(".safetensors")
     out.parent.mkdir(parents=True, exist_ok=True)
     state_path, log_path = out.with_suffix(".state.pt"), out.with_suffix(".log.jsonl")
@@ -289,7 +303,7 @@ def train_netvlad(
         "seconds": seconds,
         "threads": torch.get_num_threads(),
     }
-    return save_netvlad(
+    return save_checkpoint(
         model,
         out,
         command=command,

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, fields
 
 import numpy as np
 import torch
@@ -19,6 +19,7 @@ from torch import Tensor, nn
 
 from models.efficientnet import EfficientNetLite0
 from models.inception import GoogLeNet
+from models.zoo import Card, register
 
 
 @dataclass(frozen=True)
@@ -186,6 +187,58 @@ def build_model(
         frozen_stages=frozen_stages,
     )
     return OCNN(config, pretrained=pretrained)
+
+
+def _check_calibration(calibration: dict[str, list[float]]) -> dict[str, list[float]]:
+    if not calibration:
+        return {}
+    feature = np.asarray(calibration["feature"], float)
+    metres = np.asarray(calibration["metres"], float)
+    if feature.shape != metres.shape or feature.ndim != 1 or len(feature) < 2:
+        raise ValueError("calibration needs equal-length 'feature' and 'metres' lists (>= 2)")
+    if np.any(np.diff(feature) < 0) or np.any(np.diff(metres) < 0):
+        raise ValueError("calibration must be non-decreasing in both feature and metres")
+    return {"feature": feature.tolist(), "metres": metres.tolist()}
+
+
+@dataclass
+class OCNNCard(Card):
+    """An O-CNN checkpoint's card: the config flat at the top level, its variant's switches,
+    and a monotone piecewise-linear calibration from feature distance to metres."""
+
+    FORMAT = "ocnn-model-card/1"
+
+    config: ModelConfig
+    iterations: int = 0
+    final_loss: float | None = None
+    # Monotone piecewise-linear map: feature distance knots -> metres knots.
+    calibration: dict[str, list[float]] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        self.iterations = int(self.iterations)
+        self.final_loss = None if self.final_loss is None else float(self.final_loss)
+        self.calibration = _check_calibration(self.calibration or {})
+
+    def build_model(self) -> OCNN:
+        return OCNN(self.config, pretrained=False)
+
+    def to_json(self) -> dict:
+        return {"format": self.FORMAT, **self.config.as_dict(),
+                "switches": asdict(VARIANTS[self.config.variant]), **self.fields_json()}
+
+    @classmethod
+    def from_json(cls, data: dict) -> OCNNCard:
+        config = {k.name: data[k.name] for k in fields(ModelConfig) if k.name in data}
+        config["input_size"] = tuple(config["input_size"])
+        card = cls(config=ModelConfig(**config), **cls.fields_from_json(data))
+        if "switches" in data and data["switches"] != asdict(VARIANTS[card.config.variant]):
+            raise ValueError(
+                f"switches {data['switches']} do not match variant {card.config.variant}"
+            )
+        return card
+
+
+register(OCNNCard, OCNN)
 
 
 def _accepts_arrays(fn: Callable[..., Tensor]) -> Callable[..., Tensor | np.ndarray]:

@@ -27,16 +27,13 @@ What the paper's PoseNet is, and what is kept or changed here:
 
 `train_posenet` takes NFoV views already cut and labelled (the caller cuts them from the
 map's panoramas: ocnn_cli/bench/posenet_method.py); this module never imports ocnn_cli.
-Checkpoints are safetensors + a JSON card (format POSENET_CARD_FORMAT); loading never
-unpickles and refuses weights unlike their card.
+Checkpoints are those of models/zoo.py, with a `PoseNetCard`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import datetime as dt
 import functools
-import importlib.metadata
 import json
 import math
 import os
@@ -51,17 +48,8 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.efficientnet import EfficientNetLite0
-from models.zoo import (
-    CheckpointError,
-    _card_path,
-    _sha256,
-    load_weights_into,
-    read_weights,
-    write_card,
-    write_weights,
-)
+from models.zoo import Card, CheckpointError, package_version, register
 
-POSENET_CARD_FORMAT = "ocnn-posenet-card/1"
 # Bump when training or the architecture changes so that cached models are retrained.
 POSENET_CODE_VERSION = "1"
 STATE_EVERY_S = 120.0  # how often training saves its resumable state
@@ -399,69 +387,39 @@ def locate(model: PoseNet, views: np.ndarray, node_positions: np.ndarray) -> int
 
 
 def code_version() -> str:
-    try:
-        package = importlib.metadata.version("ocnn")
-    except importlib.metadata.PackageNotFoundError:
-        package = "unknown"
-    return f"{package}+posenet{POSENET_CODE_VERSION}"
+    return f"{package_version()}+posenet{POSENET_CODE_VERSION}"
 
 
-def save_posenet(
-    model: PoseNet,
-    path: str | Path,
-    *,
-    command: str,
-    data_fingerprint: str,
-    summary: dict | None = None,
-) -> dict:
-    """Write PATH.safetensors and PATH.json (both atomically); return the card."""
-    weights = write_weights(model, path)
-    card = {
-        "format": POSENET_CARD_FORMAT,
-        "config": model.config.as_dict(),
-        "centre": [float(v) for v in model.centre],
-        "scale": float(model.scale),
-        "command": command,
-        "data_fingerprint": data_fingerprint,
-        "summary": summary or {},
-        "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "code_version": code_version(),
-        "sha256": _sha256(weights),
-    }
-    write_card(weights, card)
-    return card
+@dataclass
+class PoseNetCard(Card):
+    """A PoseNet checkpoint's card: the config nested, the map frame, a training summary."""
+
+    FORMAT = "ocnn-posenet-card/1"
+
+    config: PoseNetConfig
+    centre: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0])
+    scale: float = 1.0
+    summary: dict = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def for_model(cls, model: PoseNet, **values) -> PoseNetCard:
+        return cls(config=model.config, centre=[float(v) for v in model.centre],
+                   scale=float(model.scale), **values)
+
+    @classmethod
+    def default_code_version(cls) -> str:
+        return code_version()
+
+    def build_model(self) -> PoseNet:
+        self.config.validate()
+        return PoseNet(self.config, self.centre, self.scale, pretrained=False)
+
+    def to_json(self) -> dict:
+        return {"format": self.FORMAT, "config": self.config.as_dict(), **self.fields_json()}
+
+    @classmethod
+    def from_json(cls, data: dict) -> PoseNetCard:
+        return cls(config=PoseNetConfig.from_dict(data["config"]), **cls.fields_from_json(data))
 
 
-def load_posenet(
-    path: str | Path, data_fingerprint: str | None = None
-) -> tuple[PoseNet, dict]:
-    """The network (eval mode) and its card. Refuses (CheckpointError) a card of another
-    format, weights whose sha256 or tensors differ from the card, and, when
-    ``data_fingerprint`` is given, a model trained on another map."""
-    weights = Path(path).with_suffix(".safetensors")
-    card_path = _card_path(weights)
-    try:
-        card = json.loads(card_path.read_text())
-    except FileNotFoundError as exc:
-        raise CheckpointError(f"{card_path}: model card missing") from exc
-    except (ValueError, OSError) as exc:
-        raise CheckpointError(f"{card_path}: unreadable model card: {exc}") from exc
-    if not isinstance(card, dict) or card.get("format") != POSENET_CARD_FORMAT:
-        found = card.get("format") if isinstance(card, dict) else None
-        raise CheckpointError(f"{card_path}: not an {POSENET_CARD_FORMAT} card ({found!r})")
-    if data_fingerprint is not None and card.get("data_fingerprint") != data_fingerprint:
-        raise CheckpointError(
-            f"{card_path}: trained on map {card.get('data_fingerprint')!r}, "
-            f"not {data_fingerprint!r}"
-        )
-    tensors = read_weights(weights, card.get("sha256"))
-    try:
-        config = PoseNetConfig.from_dict(card["config"])
-        config.validate()
-        model = PoseNet(config, pretrained=False)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{card_path}: bad PoseNet config: {exc}") from exc
-    load_weights_into(model, tensors, weights)
-    if not (math.isfinite(float(model.scale)) and float(model.scale) > 0):
-        raise CheckpointError(f"{weights}: position scale {float(model.scale)} is not positive")
-    return model.eval(), card
+register(PoseNetCard, PoseNet)

@@ -21,8 +21,8 @@ import numpy as np
 import torch
 
 from models.losses import continuous_lifted_loss, lifted_structured_loss
-from models.ocnn import CONFIGS, OCNN, roll_distances
-from models.zoo import ModelCard, save_checkpoint
+from models.ocnn import CONFIGS, OCNN, OCNNCard, roll_distances
+from models.zoo import save_checkpoint
 
 
 @dataclass
@@ -349,7 +349,7 @@ def train_ocnn(
     d: int | None = None,
     fp16: bool = True,
     on_step: Callable[[int, float], None] | None = None,
-) -> ModelCard:
+) -> OCNNCard:
     """Train a variant on a world training set, calibrate metres, save the checkpoint.
 
     Progress and resume state live beside ``out``: ``OUT.log.jsonl`` and ``OUT.state.pt``.

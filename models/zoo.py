@@ -1,99 +1,135 @@
-"""Checkpoints: safetensors weights with a JSON model card beside them; the shipped defaults.
+"""Checkpoints of every kind of model: safetensors weights with a JSON card beside them.
 
 `NAME.safetensors` holds the tensors (float32, or float16 to halve the size) and `NAME.json`
-says what they are: the architecture (enough to rebuild the network), how it was trained,
-a feature-distance-to-metres calibration, and the sha256 of the weights file. Loading never
-unpickles, and refuses (CheckpointError, naming the file) weights that do not match their
-card. `load_model("ocnn-clcr")` looks in models/weights/; a path loads that file.
+says what they are: the card's ``format`` names the kind of model (O-CNN, NetVLAD, PoseNet),
+then the architecture (enough to rebuild the network), how it was trained, and the sha256
+of the weights file. Loading never unpickles, and refuses (CheckpointError, naming the file)
+weights that do not match their card. `load_model("ocnn-clcr")` looks in models/weights/; a
+path loads that file.
+
+Kinds register themselves (timm-style): a model module defines a `Card` subclass with its
+``FORMAT`` and `build_model`, and calls `register(CardClass, ModelClass)`. The modules that
+do are `MODEL_MODULES`; the zoo imports them when it first needs to know the kinds.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import datetime as dt
 import hashlib
+import importlib
 import importlib.metadata
 import json
 import os
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Any, ClassVar
 
-import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from models.ocnn import OCNN, VARIANTS, ModelConfig
-
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-CARD_FORMAT = "ocnn-model-card/1"
+# Modules that register a kind of checkpoint when imported.
+MODEL_MODULES = ("models.ocnn", "models.netvlad", "models.posenet")
 
 
 class CheckpointError(Exception):
     """A checkpoint that cannot be found, read, or trusted."""
 
 
-@dataclass
-class ModelCard:
-    """What a checkpoint is and where it came from (the JSON beside the weights)."""
+def package_version() -> str:
+    try:
+        return importlib.metadata.version("ocnn")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
 
-    config: ModelConfig
+
+@dataclass
+class Card:
+    """What a checkpoint is and where it came from: the fields every kind's card has.
+
+    A kind's subclass sets ``FORMAT``, the type of ``config``, its own fields, and how the
+    card reads and writes its JSON (the layouts of shipped cards are kept as they are).
+    """
+
+    FORMAT: ClassVar[str] = ""
+
+    config: Any
     command: str = ""  # the exact training command line
+    recipe: str = ""  # the named recipe it was trained with (models/recipes.py), if any
     data_fingerprint: str = ""
-    iterations: int = 0
-    final_loss: float | None = None
     date: str = ""
     code_version: str = ""
-    # Monotone piecewise-linear map: feature distance knots -> metres knots.
-    calibration: dict[str, list[float]] = field(default_factory=dict)
     dtype: str = "float32"
     sha256: str = ""
 
-    def to_json(self) -> dict:
-        out = {"format": CARD_FORMAT, **self.config.as_dict()}
-        out["switches"] = asdict(VARIANTS[self.config.variant])
-        out.update({f.name: getattr(self, f.name) for f in fields(self) if f.name != "config"})
-        return out
+    @classmethod
+    def for_model(cls, model: torch.nn.Module, **values: Any) -> Card:
+        """A card for a trained model: its config, and the given fields."""
+        return cls(config=model.config, **values)
 
     @classmethod
-    def from_json(cls, data: dict) -> ModelCard:
-        if data.get("format") != CARD_FORMAT:
-            raise ValueError(f"not an {CARD_FORMAT} card (format {data.get('format')!r})")
-        config_keys = {f.name for f in fields(ModelConfig)}
-        config = {k: data[k] for k in config_keys if k in data}
-        config["input_size"] = tuple(config["input_size"])
-        card = cls(
-            config=ModelConfig(**config),
-            **{k: data[k] for k in {f.name for f in fields(cls)} - {"config"} if k in data},
-        )
-        if "switches" in data and data["switches"] != card.to_json()["switches"]:
-            raise ValueError(
-                f"switches {data['switches']} do not match variant {card.config.variant}"
-            )
-        return card
+    def default_code_version(cls) -> str:
+        return package_version()
+
+    def build_model(self) -> torch.nn.Module:
+        """A fresh, untrained model of the card's architecture (ValueError if it has none)."""
+        raise NotImplementedError
+
+    def fields_json(self) -> dict:
+        """The card's own fields (not the config) as JSON values."""
+        return {f.name: getattr(self, f.name) for f in fields(self) if f.name != "config"}
+
+    @classmethod
+    def fields_from_json(cls, data: dict) -> dict:
+        """The card's own fields present in ``data``."""
+        own = {f.name for f in fields(cls)} - {"config"}
+        return {k: data[k] for k in own if k in data}
+
+    def to_json(self) -> dict:
+        raise NotImplementedError
+
+    @classmethod
+    def from_json(cls, data: dict) -> Card:
+        raise NotImplementedError
 
 
-def _check_calibration(calibration: dict[str, list[float]]) -> dict[str, list[float]]:
-    if not calibration:
-        return {}
-    feature = np.asarray(calibration["feature"], float)
-    metres = np.asarray(calibration["metres"], float)
-    if feature.shape != metres.shape or feature.ndim != 1 or len(feature) < 2:
-        raise ValueError("calibration needs equal-length 'feature' and 'metres' lists (>= 2)")
-    if np.any(np.diff(feature) < 0) or np.any(np.diff(metres) < 0):
-        raise ValueError("calibration must be non-decreasing in both feature and metres")
-    return {"feature": feature.tolist(), "metres": metres.tolist()}
+# format -> card class, and model class -> card class (filled by `register`).
+_CARDS: dict[str, type[Card]] = {}
+_BY_MODEL: dict[type, type[Card]] = {}
 
 
-def _sha256(path: Path) -> str:
+def register(card: type[Card], model: type) -> None:
+    """Make a kind of checkpoint known: cards of ``card.FORMAT`` rebuild ``model``s."""
+    _CARDS[card.FORMAT] = card
+    _BY_MODEL[model] = card
+
+
+def _kinds() -> dict[str, type[Card]]:
+    for module in MODEL_MODULES:
+        importlib.import_module(module)
+    return _CARDS
+
+
+def card_class(model: torch.nn.Module) -> type[Card]:
+    _kinds()
+    for cls in type(model).__mro__:
+        if cls in _BY_MODEL:
+            return _BY_MODEL[cls]
+    raise TypeError(f"no checkpoint kind is registered for {type(model).__name__}")
+
+
+def sha256_of(path: Path) -> str:
     digest = hashlib.sha256()
-    with path.open("rb") as handle:
+    with Path(path).open("rb") as handle:
         for chunk in iter(lambda: handle.read(1 << 20), b""):
             digest.update(chunk)
     return digest.hexdigest()
 
 
-def _card_path(weights: Path) -> Path:
-    return weights.with_suffix(".json")
+def card_path(weights: Path) -> Path:
+    return Path(weights).with_suffix(".json")
 
 
 def write_weights(model: torch.nn.Module, path: str | Path, fp16: bool = False) -> Path:
@@ -113,17 +149,17 @@ def write_weights(model: torch.nn.Module, path: str | Path, fp16: bool = False) 
 
 def write_card(weights: Path, card: dict) -> None:
     """The JSON card beside a weights file, atomically."""
-    card_path = _card_path(weights)
-    tmp = card_path.with_suffix(".json.tmp")
+    path = card_path(weights)
+    tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(card, indent=2) + "\n")
-    os.replace(tmp, card_path)
+    os.replace(tmp, path)
 
 
 def read_weights(weights: Path, sha256: str) -> dict[str, torch.Tensor]:
     """The tensors of a weights file whose sha256 is the card's; CheckpointError otherwise."""
     if not weights.exists():
         raise CheckpointError(f"{weights}: weights file missing")
-    digest = _sha256(weights)
+    digest = sha256_of(weights)
     if digest != sha256:
         raise CheckpointError(
             f"{weights}: sha256 {digest[:12]}... does not match its card's {str(sha256)[:12]}..."
@@ -155,31 +191,22 @@ def load_weights_into(model: torch.nn.Module, tensors: dict[str, torch.Tensor],
     model.load_state_dict(tensors, strict=True)  # copies into the model's own dtype
 
 
-def save_checkpoint(
-    model: OCNN,
-    path: str | Path,
-    *,
-    command: str,
-    data_fingerprint: str,
-    iterations: int,
-    final_loss: float | None,
-    calibration: dict[str, list[float]] | None = None,
-    fp16: bool = False,
-    code_version: str | None = None,
-) -> ModelCard:
-    """Write PATH.safetensors and PATH.json (both atomically); return the card."""
+def save_checkpoint(model: torch.nn.Module, path: str | Path, *, fp16: bool = False,
+                    **values: Any) -> Card:
+    """Write PATH.safetensors and PATH.json (both atomically); return the card.
+
+    ``values`` are the card's fields (command, data_fingerprint, ...) for the model's kind;
+    the date, dtype, sha256 and (unless given) code version are filled in here.
+    """
+    cls = card_class(model)
+    card = cls.for_model(model, **values)
     weights = write_weights(model, path, fp16)
-    card = ModelCard(
-        config=model.config,
-        command=command,
-        data_fingerprint=data_fingerprint,
-        iterations=int(iterations),
-        final_loss=None if final_loss is None else float(final_loss),
+    card = dataclasses.replace(
+        card,
         date=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        code_version=code_version or importlib.metadata.version("ocnn"),
-        calibration=_check_calibration(calibration or {}),
+        code_version=card.code_version or cls.default_code_version(),
         dtype="float16" if fp16 else "float32",
-        sha256=_sha256(weights),
+        sha256=sha256_of(weights),
     )
     write_card(weights, card.to_json())
     return card
@@ -197,32 +224,56 @@ def resolve(name_or_path: str | Path) -> Path:
     return weights
 
 
-def load_card(name_or_path: str | Path) -> ModelCard:
-    """Read and parse a checkpoint's model card."""
-    weights = resolve(name_or_path)
-    card_path = _card_path(weights)
+def load_card(name_or_path: str | Path) -> Card:
+    """Read and parse a checkpoint's card, as the class its ``format`` names."""
+    path = card_path(resolve(name_or_path))
     try:
-        return ModelCard.from_json(json.loads(card_path.read_text()))
+        data = json.loads(path.read_text())
     except FileNotFoundError as exc:
-        raise CheckpointError(f"{card_path}: model card missing") from exc
+        raise CheckpointError(f"{path}: model card missing") from exc
+    except (ValueError, OSError) as exc:
+        raise CheckpointError(f"{path}: unreadable model card: {exc}") from exc
+    kinds = _kinds()
+    found = data.get("format") if isinstance(data, dict) else None
+    if found not in kinds:
+        raise CheckpointError(
+            f"{path}: unknown card format {found!r} (known: {', '.join(sorted(kinds))})"
+        )
+    try:
+        return kinds[found].from_json(data)
     except (ValueError, KeyError, TypeError) as exc:
-        raise CheckpointError(f"{card_path}: bad model card: {exc}") from exc
+        raise CheckpointError(f"{path}: bad model card: {exc}") from exc
 
 
-def load_model(name_or_path: str | Path) -> tuple[OCNN, ModelCard]:
-    """The network (eval mode, float32) and its card; refuses weights unlike their card."""
+def load_model(name_or_path: str | Path,
+               data_fingerprint: str | None = None) -> tuple[torch.nn.Module, Card]:
+    """The network (eval mode, float32) and its card; refuses weights unlike their card and,
+    when ``data_fingerprint`` is given, a model trained on other data."""
     weights = resolve(name_or_path)
     card = load_card(weights)
+    if data_fingerprint is not None and card.data_fingerprint != data_fingerprint:
+        raise CheckpointError(
+            f"{card_path(weights)}: trained on data {card.data_fingerprint!r}, "
+            f"not {data_fingerprint!r}"
+        )
     tensors = read_weights(weights, card.sha256)
     try:
-        model = OCNN(card.config, pretrained=False)
+        model = card.build_model()
     except ValueError as exc:
-        raise CheckpointError(f"{_card_path(weights)}: {exc}") from exc
+        raise CheckpointError(f"{card_path(weights)}: {exc}") from exc
     load_weights_into(model, tensors, weights)
     return model.eval(), card
 
 
+def _loadable_card(weights: Path) -> bool:
+    try:
+        load_card(weights)
+    except CheckpointError:
+        return False
+    return True
+
+
 def list_models(directory: str | Path | None = None) -> list[str]:
-    """Names of the checkpoints (weights with a card) in a directory, default the shipped."""
+    """Names of the checkpoints `load_model` can load in a directory, default the shipped."""
     folder = WEIGHTS_DIR if directory is None else Path(directory)
-    return sorted(p.stem for p in folder.glob("*.safetensors") if _card_path(p).exists())
+    return sorted(p.stem for p in folder.glob("*.safetensors") if _loadable_card(p))

@@ -6,6 +6,7 @@ The map and the query path only see this interface, so the O-CNN checkpoints and
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -13,9 +14,9 @@ import cv2
 import numpy as np
 import torch
 
-from models.netvlad import NetVLADModel, is_netvlad_checkpoint, load_netvlad
-from models.ocnn import OCNN
-from models.zoo import load_model
+from models.netvlad import NetVLADCard, NetVLADModel
+from models.ocnn import OCNN, OCNNCard
+from models.zoo import CheckpointError, load_model
 from ocnn_cli.panorama import resize
 
 DEFAULT_MODEL = "ocnn-clcr"
@@ -99,24 +100,6 @@ class NetVLADEmbedder(ModelEmbedder):
         return self.model(batch).numpy().astype(np.float32)[:, None, :]
 
 
-def netvlad_embedder(name: str) -> NetVLADEmbedder:
-    """The shipped ``netvlad`` or a NetVLAD checkpoint path (one thread, as below)."""
-    torch.set_num_threads(1)
-    model, card = load_netvlad(name)
-    return NetVLADEmbedder(
-        name=Path(name).stem,
-        sha256=card.sha256,
-        w=1,
-        d=model.dim,
-        roll=False,
-        input_size=tuple(card.config.input_size),
-        calibration=None,
-        meta={"variant": "netvlad", "backbone": card.config.backbone},
-        model=model,
-        source=str(Path(name).resolve()) if Path(name).exists() else name,
-    )
-
-
 def pixel_embedder(height: int = 16, width: int = 32) -> PixelEmbedder:
     return PixelEmbedder(
         name="pixels",
@@ -129,19 +112,9 @@ def pixel_embedder(height: int = 16, width: int = 32) -> PixelEmbedder:
     )
 
 
-def load_embedder(name: str = DEFAULT_MODEL) -> Embedder:
-    """``pixels``, a shipped model's name (``ocnn-clcr``, ``netvlad``), or a checkpoint path."""
-    if name == "pixels":
-        return pixel_embedder()
-    if is_netvlad_checkpoint(name):
-        return netvlad_embedder(name)
-    # One thread: the network is small, and on a shared 2-core machine two threads that
-    # spin-wait on each other were measured up to 100x slower per query.
-    torch.set_num_threads(1)
-    model, card = load_model(name)
+def _ocnn_embedder(model: OCNN, card: OCNNCard, **names: str) -> ModelEmbedder:
     config = card.config
     return ModelEmbedder(
-        name=Path(name).stem,
         sha256=card.sha256,
         w=config.w,
         d=config.d,
@@ -150,5 +123,42 @@ def load_embedder(name: str = DEFAULT_MODEL) -> Embedder:
         calibration=card.calibration or None,
         meta={"variant": config.variant, "backbone": config.backbone},
         model=model,
-        source=str(Path(name).resolve()) if Path(name).exists() else name,
+        **names,
     )
+
+
+def _netvlad_embedder(model: NetVLADModel, card: NetVLADCard, **names: str) -> NetVLADEmbedder:
+    return NetVLADEmbedder(
+        sha256=card.sha256,
+        w=1,
+        d=model.dim,
+        roll=False,
+        input_size=tuple(card.config.input_size),
+        calibration=None,
+        meta={"variant": "netvlad", "backbone": card.config.backbone},
+        model=model,
+        **names,
+    )
+
+
+# Embedders without a checkpoint, by name; and those of checkpoints, by their card's format.
+UNTRAINED: dict[str, Callable[[], Embedder]] = {"pixels": pixel_embedder}
+BY_FORMAT: dict[str, Callable[..., Embedder]] = {
+    OCNNCard.FORMAT: _ocnn_embedder,
+    NetVLADCard.FORMAT: _netvlad_embedder,
+}
+
+
+def load_embedder(name: str = DEFAULT_MODEL) -> Embedder:
+    """``pixels``, a shipped model's name (``ocnn-clcr``, ``netvlad``), or a checkpoint path.
+
+    The checkpoint's card says which kind of embedder it is; one that is not an embedder
+    (a PoseNet) is refused with CheckpointError.
+    """
+    if name in UNTRAINED:
+        return UNTRAINED[name]()
+    model, card = load_model(name)
+    if card.FORMAT not in BY_FORMAT:
+        raise CheckpointError(f"{name}: a {card.FORMAT} checkpoint is not an embedder")
+    source = str(Path(name).resolve()) if Path(name).exists() else name
+    return BY_FORMAT[card.FORMAT](model, card, name=Path(name).stem, source=source)

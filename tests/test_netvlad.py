@@ -8,18 +8,9 @@ import torch.nn.functional as F
 from conftest import photo_panorama, write_rgb
 from typer.testing import CliRunner
 
-from models.netvlad import (
-    NETVLAD_CARD_FORMAT,
-    NetVLAD,
-    NetVLADConfig,
-    NetVLADModel,
-    is_netvlad_checkpoint,
-    load_netvlad,
-    save_netvlad,
-    triplet_loss,
-)
+from models.netvlad import NetVLAD, NetVLADCard, NetVLADConfig, NetVLADModel, triplet_loss
 from models.netvlad_training import Mining, NetVLADTrainConfig, mine, train_netvlad
-from models.zoo import CheckpointError
+from models.zoo import CheckpointError, load_model, save_checkpoint
 from ocnn_cli.descriptors import NetVLADEmbedder, load_embedder
 
 SMALL = NetVLADConfig(clusters=8, input_size=(32, 64), last_stage=3)  # 40-D features
@@ -101,23 +92,23 @@ def test_mining_positives_and_negatives():
 def _save(model, path, **kw):
     args = dict(command="ocnn train netvlad --iterations 3", data_fingerprint="abc",
                 iterations=3, final_loss=0.5)
-    return save_netvlad(model, path, **{**args, **kw})
+    return save_checkpoint(model, path, **{**args, **kw})
 
 
 def test_checkpoint_round_trip(model, tmp_path):
     card = _save(model, tmp_path / "nv")
     images = torch.rand(2, 3, 32, 64)
-    loaded, loaded_card = load_netvlad(tmp_path / "nv.safetensors")
+    loaded, loaded_card = load_model(tmp_path / "nv.safetensors")
     with torch.no_grad():
         assert torch.equal(loaded(images), model(images))
     assert loaded_card == card and loaded_card.config == SMALL
     data = json.loads((tmp_path / "nv.json").read_text())
-    assert data["format"] == NETVLAD_CARD_FORMAT and data["sha256"] == card.sha256
+    assert data["format"] == NetVLADCard.FORMAT and data["sha256"] == card.sha256
     for key in ("clusters", "input_size", "command", "data_fingerprint", "date", "dtype"):
         assert key in data
-    assert is_netvlad_checkpoint(tmp_path / "nv") and not is_netvlad_checkpoint(tmp_path / "x")
+    assert isinstance(loaded, NetVLADModel) and isinstance(loaded_card, NetVLADCard)
     _save(model, tmp_path / "half", fp16=True)
-    half, half_card = load_netvlad(tmp_path / "half.safetensors")
+    half, half_card = load_model(tmp_path / "half.safetensors")
     assert half_card.dtype == "float16"
     with torch.no_grad():
         assert torch.allclose(half(images), model(images), atol=2e-2)
@@ -130,12 +121,12 @@ def test_tampered_or_missing_weights_are_refused(model, tmp_path):
     blob[-1] ^= 0xFF
     weights.write_bytes(bytes(blob))
     with pytest.raises(CheckpointError, match="nv.safetensors.*sha256"):
-        load_netvlad(weights)
+        load_model(weights)
     weights.unlink()
     with pytest.raises(CheckpointError, match="weights file missing"):
-        load_netvlad(weights)
+        load_model(weights)
     with pytest.raises(CheckpointError, match="card missing"):
-        load_netvlad(tmp_path / "absent.safetensors")
+        load_model(tmp_path / "absent.safetensors")
 
 
 def test_load_embedder_on_a_netvlad_checkpoint(model, tmp_path):

@@ -190,5 +190,19 @@ def test_rotation_is_refined_below_one_bin_and_wraps():
 
 
 def test_ocnn_from_config_equals_build_model():
-    model = OCNN(CPU_DEFAULT, pretrained=False)
-    assert model.config == CPU_DEFAULT and model.backbone.stride == CPU_DEFAULT.output_stride
+    """build_model's keyword arguments reach the config: the same network, weight for weight."""
+    torch.manual_seed(0)
+    from_config = OCNN(CPU_DEFAULT, pretrained=False).eval()
+    torch.manual_seed(0)
+    built = build_model("clcr", input_size=(80, 160), d=64, last_stage=4, output_stride=8,
+                        frozen_stages=2, pretrained=False).eval()
+    assert built.config == from_config.config == CPU_DEFAULT
+    assert built.backbone.stride == CPU_DEFAULT.output_stride
+    ours, theirs = from_config.state_dict(), built.state_dict()
+    assert list(ours) == list(theirs) and all(torch.equal(ours[k], theirs[k]) for k in ours)
+    frozen = [n for n, p in built.named_parameters() if not p.requires_grad]
+    assert frozen == [n for n, p in from_config.named_parameters() if not p.requires_grad]
+    assert frozen  # frozen_stages=2 reached the backbone
+    images = torch.rand(2, 3, 80, 160)
+    with torch.no_grad():
+        assert torch.equal(from_config(images), built(images))

@@ -14,19 +14,17 @@ import typer
 from typer.testing import CliRunner
 
 from models.posenet import (
-    POSENET_CARD_FORMAT,
     PoseNet,
+    PoseNetCard,
     PoseNetConfig,
     heading_vector,
-    load_posenet,
     mode_of_nodes,
     nearest_nodes,
     posenet_loss,
-    save_posenet,
     train_posenet,
     vector_heading,
 )
-from models.zoo import CheckpointError
+from models.zoo import CheckpointError, load_model, save_checkpoint
 from ocnn_cli.bench.posenet_method import PoseNetMethod, exemplar_views, view_headings
 from ocnn_cli.commands.train_posenet import posenet
 from ocnn_cli.world.render import render_nfov, render_panoramas
@@ -171,21 +169,31 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
     model = PoseNet(TINY, centre=(2.0, -1.0), scale=4.0, pretrained=False).eval()
     views, _, _ = synthetic_views()
     before = model.predict(views)
-    card = save_posenet(model, tmp_path / "pn", command="ocnn train posenet --test",
-                        data_fingerprint="abc", summary={"iterations": 0})
-    assert card["format"] == POSENET_CARD_FORMAT and card["scale"] == 4.0
-    loaded, loaded_card = load_posenet(tmp_path / "pn.safetensors", data_fingerprint="abc")
+    card = save_checkpoint(model, tmp_path / "pn", command="ocnn train posenet --test",
+                           data_fingerprint="abc", summary={"iterations": 0})
+    assert isinstance(card, PoseNetCard) and card.scale == 4.0 and card.centre == [2.0, -1.0]
+    assert json.loads((tmp_path / "pn.json").read_text())["format"] == PoseNetCard.FORMAT
+    loaded, loaded_card = load_model(tmp_path / "pn.safetensors", data_fingerprint="abc")
     after = loaded.predict(views)
     assert np.array_equal(before[0], after[0]) and np.array_equal(before[1], after[1])
-    assert loaded_card["command"] == "ocnn train posenet --test"
-    with pytest.raises(CheckpointError, match="trained on map"):
-        load_posenet(tmp_path / "pn", data_fingerprint="other")
-    # a card of another format
+    assert loaded_card == card and isinstance(loaded, PoseNet)
+    # a card as the bench's cache wrote them before the zoo was generic still loads
+    card_path = tmp_path / "pn.json"
+    old = {k: v for k, v in json.loads(card_path.read_text()).items()
+           if k not in ("recipe", "dtype")}
+    card_path.write_text(json.dumps(old))
+    assert load_model(tmp_path / "pn")[1].summary == {"iterations": 0}
+    with pytest.raises(CheckpointError, match="trained on data"):
+        load_model(tmp_path / "pn", data_fingerprint="other")
+    # a card of an unknown format, and a card of another kind than its weights
     card_path = tmp_path / "pn.json"
     good = card_path.read_text()
+    card_path.write_text(json.dumps({**json.loads(good), "format": "ocnn-unknown/1"}))
+    with pytest.raises(CheckpointError, match="unknown card format 'ocnn-unknown/1'"):
+        load_model(tmp_path / "pn")
     card_path.write_text(json.dumps({**json.loads(good), "format": "ocnn-model-card/1"}))
-    with pytest.raises(CheckpointError, match="not an"):
-        load_posenet(tmp_path / "pn")
+    with pytest.raises(CheckpointError, match="bad model card"):
+        load_model(tmp_path / "pn")
     card_path.write_text(good)
     # tampered weights: one byte flipped
     weights = tmp_path / "pn.safetensors"
@@ -193,7 +201,7 @@ def test_checkpoint_round_trip_and_refusals(tmp_path):
     data[-3] ^= 0xFF
     weights.write_bytes(bytes(data))
     with pytest.raises(CheckpointError, match="sha256"):
-        load_posenet(weights)
+        load_model(weights)
 
 
 def write_map(folder, scene_id="home-11", count=6, seed=2, size=(64, 128)):
@@ -246,12 +254,12 @@ def test_cli_trains_and_records_its_command(tmp_path):
                                  "--iterations", "2", "--batch", "4", "--nfov-size", "16",
                                  "--quiet"])
     assert result.exit_code == 0, result.output
-    _, card = load_posenet(out)
-    assert card["command"] == (
+    _, card = load_model(out)
+    assert card.command == (
         f"ocnn train posenet --map-data {mapping} --out {out} --iterations 2 --batch 4 "
         f"--lr 0.001 --nfov-size 16 --seed 0"
     )
-    assert card["summary"]["views"] == 12
+    assert card.summary["views"] == 12
     bad = runner.invoke(app, ["--map-data", str(tmp_path), "--out", str(out)])
     assert bad.exit_code == 2 and "no poses.csv" in bad.output
     assert runner.invoke(app, ["--map-data", str(mapping), "--out", str(out),

@@ -84,7 +84,7 @@ def _rewrite(weights, tensors):
     save_file(tensors, str(weights))
     card_path = weights.with_suffix(".json")
     data = json.loads(card_path.read_text())
-    data["sha256"] = zoo._sha256(weights)
+    data["sha256"] = zoo.sha256_of(weights)
     card_path.write_text(json.dumps(data))
 
 
@@ -125,3 +125,37 @@ def test_calibration_maps_feature_distance_to_metres(model, tmp_path):
     assert [embedder.metres(d) for d in (0.0, 0.25, 0.9, 2.0)] == pytest.approx([0.2, 0.6, 3, 3])
     with pytest.raises(ValueError, match="non-decreasing"):
         _save(model, tmp_path / "bad", calibration={"feature": [0.1, 0.2], "metres": [1.0, 0.5]})
+
+
+def test_every_listed_model_loads_as_its_cards_kind():
+    """list_models and load_model agree: every shipped name loads, each as its format's kind."""
+    from models.netvlad import NetVLADCard, NetVLADModel
+    from models.ocnn import OCNN, OCNNCard
+
+    names = list_models()
+    assert "ocnn-clcr" in names and "netvlad" in names
+    for name in names:
+        model, card = load_model(name)
+        assert card.sha256 == zoo.sha256_of(zoo.WEIGHTS_DIR / f"{name}.safetensors")
+        kind = {OCNNCard: OCNN, NetVLADCard: NetVLADModel}[type(card)]
+        assert isinstance(model, kind) and not model.training
+
+
+def test_a_card_of_unknown_format_is_neither_listed_nor_loaded(model, tmp_path):
+    _save(model, tmp_path / "m")
+    _save(model, tmp_path / "other")
+    card_path = tmp_path / "other.json"
+    card_path.write_text(json.dumps({**json.loads(card_path.read_text()), "format": "x/1"}))
+    assert list_models(tmp_path) == ["m"]
+    with pytest.raises(CheckpointError, match="unknown card format 'x/1'"):
+        load_model(tmp_path / "other")
+
+
+def test_load_embedder_refuses_a_checkpoint_that_is_not_an_embedder(tmp_path):
+    from models.posenet import PoseNet, PoseNetConfig
+    from ocnn_cli.descriptors import load_embedder
+
+    config = PoseNetConfig(nfov_size=32, last_stage=2, output_stride=8, frozen_stages=0)
+    save_checkpoint(PoseNet(config, pretrained=False), tmp_path / "pn", command="x")
+    with pytest.raises(CheckpointError, match="ocnn-posenet-card/1 checkpoint is not an embedder"):
+        load_embedder(str(tmp_path / "pn"))

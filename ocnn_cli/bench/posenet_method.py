@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shlex
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, fields
@@ -28,17 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from models.posenet import (
-    PoseNet,
-    PoseNetConfig,
-    code_version,
-    load_posenet,
-    locate,
-    save_posenet,
-    train_posenet,
-)
-from models.zoo import CheckpointError
+from models.posenet import PoseNet, PoseNetCard, PoseNetConfig, code_version, locate, train_posenet
+from models.zoo import CheckpointError, load_model, save_checkpoint
 from ocnn_cli.bench.methods import Method, Predictions
+from ocnn_cli.command_line import command_line
 from ocnn_cli.panorama import NFOV_YAWS, load_panorama, nfov_views
 from ocnn_cli.poses import read_poses
 
@@ -97,12 +89,8 @@ def posenet_command(map_data: Path, out: Path, config: PoseNetConfig) -> str:
     Settings the command has no option for are recorded in the card's config; when they
     differ from the defaults the line says so, so a card never claims a command it was not.
     """
-    line = shlex.join(
-        ["ocnn", "train", "posenet", "--map-data", str(map_data), "--out", str(out),
-         "--iterations", str(config.iterations), "--batch", str(config.batch),
-         "--lr", str(config.lr), "--nfov-size", str(config.nfov_size),
-         "--seed", str(config.seed)]
-    )
+    line = command_line(["train", "posenet"], {"map_data": map_data, "out": out,
+                        **{name: getattr(config, name) for name in CLI_SETTINGS}})
     default = PoseNetConfig()
     others = {f.name: getattr(config, f.name) for f in fields(config)
               if f.name not in CLI_SETTINGS and getattr(config, f.name) != getattr(default, f.name)}
@@ -116,7 +104,7 @@ def train_map_posenet(
     command: str,
     on_step: Callable[[int, float], None] | None = None,
     data: MapViews | None = None,
-) -> tuple[PoseNet, dict]:
+) -> tuple[PoseNet, PoseNetCard]:
     """Train a PoseNet on a mapping folder's views, save it at ``out``; return it and its card."""
     data = data or exemplar_views(mapping_dir, config.nfov_size)
     out = Path(out).with_suffix(".safetensors")
@@ -124,8 +112,8 @@ def train_map_posenet(
         data.views, data.positions, data.headings, config, on_step=on_step,
         state_path=out.with_suffix(".state.pt"),
     )
-    card = save_posenet(model, out, command=command, data_fingerprint=data.fingerprint,
-                        summary=summary)
+    card = save_checkpoint(model, out, command=command, data_fingerprint=data.fingerprint,
+                           summary=summary)
     out.with_suffix(".state.pt").unlink(missing_ok=True)
     return model, card
 
@@ -160,13 +148,15 @@ class PoseNetMethod(Method):
         ).hexdigest()[:24]
         return self.cache_dir / f"posenet-{key}.safetensors"
 
-    def model_for(self, mapping_dir: Path) -> tuple[PoseNet, dict]:
+    def model_for(self, mapping_dir: Path) -> tuple[PoseNet, PoseNetCard]:
         """The map's PoseNet from the cache, or trained now and cached."""
         path = self.cache_path(mapping_dir)
         fingerprint = map_fingerprint(mapping_dir)
         if path.exists() and path.with_suffix(".json").exists():
             try:
-                return load_posenet(path, data_fingerprint=fingerprint)
+                model, card = load_model(path, data_fingerprint=fingerprint)
+                if isinstance(card, PoseNetCard):
+                    return model, card
             except CheckpointError:
                 pass  # a damaged or foreign entry: retrain over it
         data = exemplar_views(mapping_dir, self.config.nfov_size)
@@ -182,7 +172,7 @@ class PoseNetMethod(Method):
     def localize(self, mapping_dir: Path, queries_dir: Path) -> Predictions:
         mapping_dir, queries_dir = Path(mapping_dir), Path(queries_dir)
         model, card = self.model_for(mapping_dir)
-        self.training_seconds[str(mapping_dir)] = float(card.get("summary", {}).get("seconds", 0))
+        self.training_seconds[str(mapping_dir)] = float(card.summary.get("seconds", 0))
         map_poses = read_poses(mapping_dir / "poses.csv")
         names = list(map_poses)
         nodes = np.asarray([(map_poses[n].x, map_poses[n].y) for n in names], np.float64)

@@ -3,7 +3,6 @@ train the learnt baselines (their commands live beside this one)."""
 
 from __future__ import annotations
 
-import shlex
 from pathlib import Path
 
 import typer
@@ -11,6 +10,7 @@ from rich.console import Console
 
 from models.ocnn import BACKBONES, VARIANTS
 from models.training import TrainConfig, train_ocnn
+from ocnn_cli.command_line import command_line, parsed_settings
 from ocnn_cli.commands.common import fail, parse_size, progress_bar, user_errors
 
 console = Console(highlight=False)
@@ -71,14 +71,7 @@ def train(
         positive_radius=positive_radius,
         seed=seed,
     )
-    # The full command with every setting spelled out, so the card reproduces the run.
-    command = shlex.join(
-        ["ocnn", "train", "--variant", variant, "--data", str(data), "--out", str(out),
-         "--iterations", str(iterations), "--batch", str(batch), "--lr", str(lr),
-         *(["--size", size] if size else []), "--backbone", backbone,
-         "--distance-scale", str(distance_scale), "--positive-radius", str(positive_radius),
-         "--seed", str(seed)]
-    )
+    command = command_line(["train"], parsed_settings(ctx))
     with user_errors(), progress_bar(f"training {variant}", iterations, quiet) as update:
         card = train_ocnn(
             variant,

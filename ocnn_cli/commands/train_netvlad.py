@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import shlex
 from pathlib import Path
 
 import typer
 from rich.console import Console
 
 from models.netvlad_training import NetVLADTrainConfig, train_netvlad
+from ocnn_cli.command_line import command_line, parsed_settings
 from ocnn_cli.commands.common import fail, progress_bar, user_errors
 
 console = Console(highlight=False)
@@ -16,6 +16,7 @@ DEFAULTS = NetVLADTrainConfig()  # the shipped models/weights/netvlad was traine
 
 
 def netvlad(
+    ctx: typer.Context,
     data: Path = typer.Option(..., help="World training set (ocnn world generate --split train)."),
     out: Path = typer.Option(..., help="Checkpoint path (.safetensors; a .json card beside it)."),
     iterations: int = typer.Option(DEFAULTS.iterations, help="Training steps."),
@@ -29,16 +30,6 @@ def netvlad(
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Train NetVLAD (triplet ranking loss, positional hard-negative mining); resumable."""
-    if iterations < 1:
-        fail(f"--iterations {iterations}: must be at least 1")
-    if queries_per_batch < 1:
-        fail(f"--queries-per-batch {queries_per_batch}: must be at least 1")
-    if not lr > 0:
-        fail(f"--lr {lr}: must be positive")
-    if clusters < 2:
-        fail(f"--clusters {clusters}: must be at least 2")
-    if not (data / "poses.csv").exists():
-        fail(f"{data}: no poses.csv (make one with `ocnn world generate DIR --split train`)")
     config = NetVLADTrainConfig(
         iterations=iterations,
         queries_per_batch=queries_per_batch,
@@ -46,12 +37,13 @@ def netvlad(
         clusters=clusters,
         seed=seed,
     )
-    # The full command with every setting spelled out, so the card reproduces the run.
-    command = shlex.join(
-        ["ocnn", "train", "netvlad", "--data", str(data), "--out", str(out),
-         "--iterations", str(iterations), "--queries-per-batch", str(queries_per_batch),
-         "--lr", str(lr), "--clusters", str(clusters), "--seed", str(seed)]
-    )
+    try:
+        config.validate()  # the settings' ranges: one rule, the library's
+    except ValueError as exc:
+        fail(f"invalid settings: {exc}")
+    if not (data / "poses.csv").exists():
+        fail(f"{data}: no poses.csv (make one with `ocnn world generate DIR --split train`)")
+    command = command_line(["train", "netvlad"], parsed_settings(ctx))
     with user_errors(), progress_bar("training netvlad", iterations, quiet) as update:
         try:
             card = train_netvlad(

@@ -32,21 +32,17 @@ def posenet(
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Train PoseNet (pose regression from NFoV views) on a map and save a checkpoint."""
-    if iterations < 1:
-        fail(f"--iterations {iterations}: must be at least 1")
-    if batch < 2:
-        fail(f"--batch {batch}: must be at least 2")
-    if not lr > 0:
-        fail(f"--lr {lr}: must be positive")
-    if nfov_size < 16:
-        fail(f"--nfov-size {nfov_size}: must be at least 16")
+    config = PoseNetConfig(
+        iterations=iterations, batch=batch, lr=lr, nfov_size=nfov_size, seed=seed
+    )
+    try:
+        config.validate()  # the settings' ranges: one rule, the library's
+    except ValueError as exc:
+        fail(f"invalid settings: {exc}")
     if not map_data.is_dir():
         fail(f"--map-data {map_data}: no such folder")
     if not (map_data / "poses.csv").exists():
         fail(f"--map-data {map_data}: no poses.csv (a mapping folder: panoramas + poses.csv)")
-    config = PoseNetConfig(
-        iterations=iterations, batch=batch, lr=lr, nfov_size=nfov_size, seed=seed
-    )
     command = posenet_command(map_data, out, config)
     with user_errors():
         data = exemplar_views(map_data, nfov_size)
@@ -58,7 +54,7 @@ def posenet(
                 on_step=lambda step, loss: update(step, iterations), data=data,
             )
     if not quiet:
-        summary = card["summary"]
+        summary = card.summary
         console.print(
             f"saved {Path(out).with_suffix('.safetensors')} (posenet, {len(data.names)} "
             f"exemplars x 4 views, {summary['iterations']} iterations in "

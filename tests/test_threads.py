@@ -1,0 +1,36 @@
+"""Thread count is the caller's: `ocnn --threads N` (or OCNN_THREADS) sets it once at start-up,
+and loading a model leaves it alone."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from ocnn_cli.cli import app
+
+
+@pytest.fixture
+def restore_threads():
+    before = torch.get_num_threads()
+    yield
+    torch.set_num_threads(before)
+
+
+def test_threads_option_and_environment_set_the_count(restore_threads):
+    runner = CliRunner()
+    assert runner.invoke(app, ["--threads", "2", "world", "list"]).exit_code == 0
+    assert torch.get_num_threads() == 2
+    assert runner.invoke(app, ["world", "list"], env={"OCNN_THREADS": "3"}).exit_code == 0
+    assert torch.get_num_threads() == 3
+    bad = runner.invoke(app, ["--threads", "0", "world", "list"])
+    assert bad.exit_code == 2 and "--threads" in bad.output
+
+
+def test_loading_an_embedder_leaves_the_thread_count_alone(restore_threads):
+    from ocnn_cli.descriptors import load_embedder
+
+    torch.set_num_threads(2)
+    load_embedder("ocnn-clcr")
+    load_embedder("netvlad")
+    assert torch.get_num_threads() == 2
