@@ -25,7 +25,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import json
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -43,6 +42,8 @@ from models.netvlad import (
     triplet_loss,
 )
 from models.training import TrainingSet, augment_rolls, load_training_set, to_tensor
+from models.training_loop import Loop, TrainingLog
+from models.training_loop import run as run_loop
 from models.zoo import save_checkpoint
 
 POSITIVE_RADIUS = 1.0  # metres: potential positives (the evaluation's largest tolerance)
@@ -127,6 +128,12 @@ class Mining:
         return np.flatnonzero(other | (far > self.negative_radius))
 
 
+def _train_with_frozen_bn(model: nn.Module) -> None:
+    """Training mode, batch norms kept in eval mode (see the module docstring)."""
+    model.train()
+    _eval_bn(model)
+
+
 def _eval_bn(model: nn.Module) -> None:
     for module in model.modules():
         if isinstance(module, nn.modules.batchnorm._BatchNorm):
@@ -198,12 +205,6 @@ def mine(
     return np.asarray(tuples, np.int64)
 
 
-def _save_state(path: Path, state: dict) -> None:
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
-
-
 def train_netvlad(
     data_dir: Path,
     out: Path,
@@ -224,7 +225,6 @@ def train_netvlad(
     out.parent.mkdir(parents=True, exist_ok=True)
     state_path, log_path = out.with_suffix(".state.pt"), out.with_suffix(".log.jsonl")
     torch.manual_seed(config.seed)
-    began = time.monotonic()
     model_config = model_config or dataclasses.replace(NETVLAD_DEFAULT, clusters=config.clusters)
     model = NetVLADModel(model_config, pretrained=pretrained)
     data = load_training_set(data_dir, model.config.input_size)
@@ -239,68 +239,39 @@ def train_netvlad(
         lr=config.lr,
         weight_decay=config.weight_decay,
     )
-    start, elapsed, recent, info, cache = 0, 0.0, [], {}, None
-    if state_path.exists():
-        state = torch.load(state_path, weights_only=True)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        rng.bit_generator.state = json.loads(state["rng"])
-        aug_rng.bit_generator.state = json.loads(state["aug_rng"])
-        start, elapsed = int(state["step"]), float(state["elapsed"])
-        recent = [float(v) for v in state["recent"]]
-        info = json.loads(state["info"])
-        cache = state["cache"].numpy()
-        began = time.monotonic() - elapsed
-    else:
-        info = kmeans_init(model, data, config, np.random.default_rng(config.seed + 2))
-    last_save = time.monotonic()
-    with log_path.open("a") as log:
-        if start == 0:
-            log.write(json.dumps({"event": "kmeans", **info,
-                                  "seconds": round(time.monotonic() - began, 2)}) + "\n")
-        model.train()
-        _eval_bn(model)
-        for step in range(start, config.iterations):
-            if step % config.cache_every == 0 or cache is None:
-                cache = embed_images(model, data.images, config.batch_size)
-                log.write(json.dumps({"event": "cache", "step": step,
-                                      "seconds": round(time.monotonic() - began, 2)}) + "\n")
-            queries = rng.choice(mining.queries, size=config.queries_per_batch, replace=False)
-            tuples = mine(cache, mining, queries, config, rng)
-            index = tuples.reshape(-1)
-            images, _ = augment_rolls(data.images[index], data.yaws[index], aug_rng)
-            z = model(to_tensor(images)).view(len(tuples), tuples.shape[1], -1)
-            loss = triplet_loss(z[:, 0], z[:, 1], z[:, 2:], config.margin)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            value = float(loss.detach())
-            recent = (recent + [value])[-50:]
-            log.write(json.dumps({"step": step + 1, "loss": round(value, 6),
-                                  "seconds": round(time.monotonic() - began, 2)}) + "\n")
-            if on_step is not None:
-                on_step(step + 1, value)
-            done = step + 1 == config.iterations
-            if done or time.monotonic() - last_save > config.checkpoint_every_s:
-                log.flush()
-                _save_state(state_path, {
-                    "model": model.state_dict(),
-                    "optimizer": optimizer.state_dict(),
-                    "rng": json.dumps(rng.bit_generator.state),
-                    "aug_rng": json.dumps(aug_rng.bit_generator.state),
-                    "step": step + 1,
-                    "elapsed": time.monotonic() - began,
-                    "recent": recent,
-                    "info": json.dumps(info),
-                    "cache": torch.from_numpy(cache),
-                })
-                last_save = time.monotonic()
-    model.eval()
-    seconds = round(time.monotonic() - began, 1)
+    run: dict = {"info": {}, "cache": None}  # k-means facts; the hard-negative cache
+    log = TrainingLog(log_path)
+
+    def loss(step: int) -> torch.Tensor:
+        if step % config.cache_every == 0 or run["cache"] is None:
+            run["cache"] = embed_images(model, data.images, config.batch_size)
+            log.write(event="cache", step=step)
+        queries = rng.choice(mining.queries, size=config.queries_per_batch, replace=False)
+        tuples = mine(run["cache"], mining, queries, config, rng)
+        index = tuples.reshape(-1)
+        images, _ = augment_rolls(data.images[index], data.yaws[index], aug_rng)
+        z = model(to_tensor(images)).view(len(tuples), tuples.shape[1], -1)
+        return triplet_loss(z[:, 0], z[:, 1], z[:, 2:], config.margin)
+
+    def restore(state: dict) -> None:
+        run["info"], run["cache"] = json.loads(state["info"]), state["cache"].numpy()
+
+    loop = Loop(
+        model, optimizer, loss, generators={"rng": rng, "aug_rng": aug_rng},
+        extra_state=lambda: {"info": json.dumps(run["info"]),
+                             "cache": torch.from_numpy(run["cache"])},
+        restore_extra=restore, train_mode=_train_with_frozen_bn,
+    )
+    with log:
+        if not state_path.exists():
+            run["info"] = kmeans_init(model, data, config, np.random.default_rng(config.seed + 2))
+            log.write(event="kmeans", **run["info"])
+        summary = run_loop(loop, config.iterations, state_path, log, config.checkpoint_every_s,
+                           on_step)
     training = {
         **{k: v for k, v in dataclasses.asdict(config).items() if k != "checkpoint_every_s"},
-        **info,
-        "seconds": seconds,
+        **run["info"],
+        "seconds": summary["seconds"],
         "threads": torch.get_num_threads(),
     }
     return save_checkpoint(
@@ -309,7 +280,7 @@ def train_netvlad(
         command=command,
         data_fingerprint=data.fingerprint,
         iterations=config.iterations,
-        final_loss=float(np.mean(recent)) if recent else None,
+        final_loss=summary["final_loss"],
         training=training,
         fp16=fp16,
     )

@@ -34,10 +34,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import math
-import os
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -48,7 +45,9 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.efficientnet import EfficientNetLite0
-from models.zoo import Card, CheckpointError, package_version, register
+from models.training_loop import Loop, TrainingLog
+from models.training_loop import run as run_loop
+from models.zoo import Card, package_version, register
 
 # Bump when training or the architecture changes so that cached models are retrained.
 POSENET_CODE_VERSION = "1"
@@ -219,12 +218,14 @@ def train_posenet(
     on_step: Callable[[int, float], None] | None = None,
     state_path: Path | None = None,
     pretrained: bool = True,
+    log_path: Path | None = None,
 ) -> tuple[PoseNet, dict]:
     """Train a PoseNet on labelled NFoV views; return it (eval mode) and a summary.
 
     images: (N, S, S, 3) uint8 views at ``config.nfov_size``; positions: (N, 2) metres of
     the camera; yaws: (N,) compass heading of each view's optical axis in degrees.
-    ``state_path``: where to keep a resumable training state (None: not resumable).
+    ``state_path``: where to keep a resumable training state (None: not resumable);
+    ``log_path``: a JSON line a step (None: no log).
     """
     config.validate()
     images = np.asarray(images)
@@ -249,60 +250,36 @@ def train_posenet(
     )
     rng = np.random.default_rng(config.seed)
     generator = torch.Generator().manual_seed(config.seed + 1)
-    start, elapsed, recent = 0, 0.0, []
-    state_path = None if state_path is None else Path(state_path)
-    if state_path is not None and state_path.exists():
-        state = torch.load(state_path, weights_only=True)
-        if state.get("config") != json.dumps(config.as_dict(), sort_keys=True):
-            raise CheckpointError(f"{state_path}: training state of other settings")
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        rng.bit_generator.state = json.loads(state["rng"])
-        generator.set_state(state["generator"])
-        torch.set_rng_state(state["torch_rng"])
-        order, cursor = state["order"].numpy(), int(state["cursor"])
-        start, elapsed = int(state["step"]), float(state["elapsed"])
-        recent = [float(v) for v in state["recent"]]
-    else:
-        order, cursor = np.zeros(0, np.int64), 0
+    epoch = {"order": np.zeros(0, np.int64), "cursor": 0}  # a seeded permutation, and where
     all_xy = torch.from_numpy(positions)
     all_u = heading_vector(yaws)
-    began = time.monotonic() - elapsed
-    last_save = time.monotonic()
-    model.train()
-    for step in range(start, config.iterations):
+
+    def loss(step: int) -> Tensor:
         # Epochs of a seeded permutation: every view once an epoch.
-        if cursor + config.batch > len(order):
-            order, cursor = rng.permutation(len(images)), 0
-        index = order[cursor : cursor + config.batch]
-        cursor += config.batch
+        if epoch["cursor"] + config.batch > len(epoch["order"]):
+            epoch["order"], epoch["cursor"] = rng.permutation(len(images)), 0
+        index = epoch["order"][epoch["cursor"] : epoch["cursor"] + config.batch]
+        epoch["cursor"] += config.batch
         batch = jitter(to_tensor(images[index]), config.jitter, generator)
         out = model(batch)
-        loss = posenet_loss(
+        return posenet_loss(
             model.to_metres(out[:, :2]), out[:, 2:], all_xy[index], all_u[index], config.beta
         )
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        scheduler.step()
-        value = float(loss.detach())
-        recent = (recent + [value])[-50:]
-        if on_step is not None:
-            on_step(step + 1, value)
-        done = step + 1 == config.iterations
-        if state_path is not None and (done or time.monotonic() - last_save >= STATE_EVERY_S):
-            _save_state(state_path, config, model, optimizer, scheduler, (rng, generator),
-                        (order, cursor), step + 1, time.monotonic() - began, recent)
-            last_save = time.monotonic()
+
+    def restore(state: dict) -> None:
+        epoch["order"], epoch["cursor"] = state["order"].numpy(), int(state["cursor"])
+
+    loop = Loop(
+        model, optimizer, loss, generators={"rng": rng, "generator": generator},
+        scheduler=scheduler, settings=config.as_dict(),
+        extra_state=lambda: {"order": torch.from_numpy(np.asarray(epoch["order"], np.int64)),
+                             "cursor": epoch["cursor"]},
+        restore_extra=restore,
+    )
+    with TrainingLog(log_path) as log:
+        summary = run_loop(loop, config.iterations, state_path, log, STATE_EVERY_S, on_step)
     recalibrate_batchnorm(model, images)  # leaves eval mode
-    summary = {
-        "iterations": config.iterations,
-        "views": int(len(images)),
-        "final_loss": float(np.mean(recent)) if recent else float("nan"),
-        "seconds": round(time.monotonic() - began, 1),
-    }
-    return model, summary
+    return model, {**summary, "views": int(len(images))}
 
 
 @torch.no_grad()
@@ -324,30 +301,6 @@ def recalibrate_batchnorm(model: PoseNet, images: np.ndarray, batch_size: int = 
     for m, momentum in zip(norms, momenta):
         m.momentum = momentum
     model.eval()
-
-
-def _save_state(path, config, model, optimizer, scheduler, rngs, epoch, step, elapsed,
-                recent) -> None:
-    """Everything a resumed run needs to continue as an uninterrupted one (tensors only)."""
-    rng, generator = rngs
-    state = {
-        "config": json.dumps(config.as_dict(), sort_keys=True),
-        "model": model.state_dict(),
-        "optimizer": optimizer.state_dict(),
-        "scheduler": scheduler.state_dict(),
-        "rng": json.dumps(rng.bit_generator.state),
-        "generator": generator.get_state(),
-        "torch_rng": torch.get_rng_state(),
-        "order": torch.from_numpy(np.asarray(epoch[0], np.int64)),
-        "cursor": epoch[1],
-        "step": step,
-        "elapsed": elapsed,
-        "recent": recent,
-    }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
 
 
 def mode_of_nodes(nodes: Sequence[int], scores: np.ndarray) -> int:

@@ -10,8 +10,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import hashlib
-import json
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,6 +20,8 @@ import torch
 
 from models.losses import continuous_lifted_loss, lifted_structured_loss
 from models.ocnn import CONFIGS, OCNN, OCNNCard, roll_distances
+from models.training_loop import Loop, TrainingLog
+from models.training_loop import run as run_loop
 from models.zoo import save_checkpoint
 
 
@@ -172,6 +172,15 @@ class TrainConfig:
     checkpoint_every_s: float = 180.0
 
 
+def one_cycle_warmup(iterations: int) -> float:
+    """The one-cycle schedule's warm-up fraction: 5% of the run, and at least 1.5 steps.
+
+    OneCycleLR divides by the warm-up's length in steps less one (pct * total - 1), which is
+    zero for a 20-step run at 5%; from 30 steps on this is exactly 5%.
+    """
+    return max(0.05, min(1.5 / iterations, 0.75))
+
+
 def train(
     model: OCNN,
     data: TrainingSet,
@@ -198,82 +207,27 @@ def train(
         weight_decay=config.weight_decay,
     )
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
-        optimizer, max_lr=config.lr, total_steps=config.iterations, pct_start=0.05
+        optimizer, max_lr=config.lr, total_steps=config.iterations,
+        pct_start=one_cycle_warmup(config.iterations),
     )
-    start, elapsed, recent = 0, 0.0, []
     aug_rng = np.random.default_rng(config.seed + 1)
-    if state_path.exists():
-        state = torch.load(state_path, weights_only=True)
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        sampler.rng.bit_generator.state = json.loads(state["rng"])
-        if "aug_rng" in state:  # states written before it was saved resume approximately
-            aug_rng.bit_generator.state = json.loads(state["aug_rng"])
-        start, elapsed = int(state["step"]), float(state["elapsed"])
-        recent = [float(v) for v in state["recent"]]
-    model.train()
-    last_save = time.monotonic()
-    began = time.monotonic() - elapsed
-    with log_path.open("a") as log:
-        for step in range(start, config.iterations):
-            index = sampler.sample()
-            images, yaws = augment_rolls(data.images[index], data.yaws[index], aug_rng)
-            batch = {
-                "images": to_tensor(images),
-                "rooms": torch.from_numpy(data.rooms[index]),
-                "positions": torch.from_numpy(data.positions[index]),
-                "yaws": torch.from_numpy(yaws.astype(np.float32)),
-            }
-            loss = batch_loss(model, batch, config.positive_radius, config.distance_scale)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            scheduler.step()
-            value = float(loss.detach())
-            recent = (recent + [value])[-50:]
-            log.write(
-                json.dumps(
-                    {
-                        "step": step + 1,
-                        "loss": round(value, 6),
-                        "lr": scheduler.get_last_lr()[0],
-                        "seconds": round(time.monotonic() - began, 2),
-                    }
-                )
-                + "\n"
-            )
-            if on_step is not None:
-                on_step(step + 1, value)
-            done = step + 1 == config.iterations
-            if done or time.monotonic() - last_save > config.checkpoint_every_s:
-                log.flush()
-                _save_state(state_path, model, optimizer, scheduler, (sampler.rng, aug_rng),
-                            step + 1, time.monotonic() - began, recent)
-                last_save = time.monotonic()
-    model.eval()
-    return {
-        "iterations": config.iterations,
-        "final_loss": float(np.mean(recent)) if recent else float("nan"),
-        "seconds": round(time.monotonic() - began, 1),
-    }
 
+    def loss(step: int) -> torch.Tensor:
+        index = sampler.sample()
+        images, yaws = augment_rolls(data.images[index], data.yaws[index], aug_rng)
+        batch = {
+            "images": to_tensor(images),
+            "rooms": torch.from_numpy(data.rooms[index]),
+            "positions": torch.from_numpy(data.positions[index]),
+            "yaws": torch.from_numpy(yaws.astype(np.float32)),
+        }
+        return batch_loss(model, batch, config.positive_radius, config.distance_scale)
 
-def _save_state(path, model, optimizer, scheduler, rngs, step, elapsed, recent) -> None:
-    """Everything a resumed run needs to continue exactly as an uninterrupted one."""
-    state = {
-        "model": model.state_dict(),
-        "optimizer": optimizer.state_dict(),
-        "scheduler": scheduler.state_dict(),
-        "rng": json.dumps(rngs[0].bit_generator.state),
-        "aug_rng": json.dumps(rngs[1].bit_generator.state),
-        "step": step,
-        "elapsed": elapsed,
-        "recent": recent,
-    }
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(state, tmp)
-    tmp.replace(path)
+    loop = Loop(model, optimizer, loss, generators={"rng": sampler.rng, "aug_rng": aug_rng},
+                scheduler=scheduler)
+    with TrainingLog(log_path) as log:
+        return run_loop(loop, config.iterations, state_path, log, config.checkpoint_every_s,
+                        on_step)
 
 
 @torch.no_grad()

@@ -110,7 +110,7 @@ def train_map_posenet(
     out = Path(out).with_suffix(".safetensors")
     model, summary = train_posenet(
         data.views, data.positions, data.headings, config, on_step=on_step,
-        state_path=out.with_suffix(".state.pt"),
+        state_path=out.with_suffix(".state.pt"), log_path=out.with_suffix(".log.jsonl"),
     )
     card = save_checkpoint(model, out, command=command, data_fingerprint=data.fingerprint,
                            summary=summary)
