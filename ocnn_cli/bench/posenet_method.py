@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
-from models.posenet import PoseNet, PoseNetConfig, code_version, load_posenet, locate
-from models.zoo import CheckpointError
+from models.posenet import PoseNet, PoseNetCard, PoseNetConfig, code_version, locate
+from models.zoo import CheckpointError, load_model
 from ocnn_cli.bench.method import Method, Predictions
 from ocnn_cli.nfov import pose_views
 from ocnn_cli.posenet_maps import (
@@ -68,13 +68,15 @@ class PoseNetMethod(Method):
         ).hexdigest()[:24]
         return self.cache_dir / f"posenet-{key}.safetensors"
 
-    def model_for(self, mapping_dir: Path) -> tuple[PoseNet, dict]:
+    def model_for(self, mapping_dir: Path) -> tuple[PoseNet, PoseNetCard]:
         """The map's PoseNet from the cache, or trained now and cached."""
         path = self.cache_path(mapping_dir)
         fingerprint = map_fingerprint(mapping_dir)
         if path.exists() and path.with_suffix(".json").exists():
             try:
-                return load_posenet(path, data_fingerprint=fingerprint)
+                model, card = load_model(path, data_fingerprint=fingerprint)
+                if isinstance(card, PoseNetCard):
+                    return model, card
             except CheckpointError:
                 pass  # a damaged or foreign entry: retrain over it
         data = exemplar_views(mapping_dir, self.config.nfov_size)
@@ -90,7 +92,7 @@ class PoseNetMethod(Method):
     def localize(self, mapping_dir: Path, queries_dir: Path) -> Predictions:
         mapping_dir, queries_dir = Path(mapping_dir), Path(queries_dir)
         model, card = self.model_for(mapping_dir)
-        self.training_seconds[str(mapping_dir)] = float(card.get("summary", {}).get("seconds", 0))
+        self.training_seconds[str(mapping_dir)] = float(card.summary.get("seconds", 0))
         map_poses = read_poses(mapping_dir / "poses.csv")
         names = list(map_poses)
         nodes = np.asarray([(map_poses[n].x, map_poses[n].y) for n in names], np.float64)
