@@ -118,6 +118,11 @@ def test_scene_geometry_and_render_match_the_golden_values(golden, scene_id):
 
 def test_training_and_sparse_test_poses_match_the_golden_values(golden):
     assert world_golden.splits_fingerprint() == golden["splits"]
+    # the flags of the sparse split give it back, image for image
+    sparse = TestSplit(spacing=0.5, queries_per_scene=400, nfov_size=0)
+    for scene_id, folder, samples in datasets.split_plans(sparse):
+        digest = world_golden.samples_digest(samples)
+        assert digest == golden["splits"][f"{scene_id}/sparse-{folder}"]
 
 
 def test_scenes_are_deterministic_across_processes_and_differ(golden):

@@ -17,9 +17,10 @@ DATA_DIR = Path("ocnn-data")
 COMPLETE = ".complete"
 # The paper's protocol, both conditions (`ocnn bench`'s default).
 EVAL_SPLIT = TestSplit(rearranged=True)
-# `bench --metric all --quick`: a small split of its own, sparse lanes, 10 queries a room,
-# views cut from the panoramas (a smoke run, not the results).
-QUICK_SPLIT = TestSplit(spacing=SPARSE_SPACING, queries_per_room=10, nfov_size=0,
+# `bench --metric all --quick`: a small split of its own, sparse lanes, 8 queries a room
+# (152 in all, as many as the 50 a scene it had before), views cut from the panoramas (a
+# smoke run, not the results).
+QUICK_SPLIT = TestSplit(spacing=SPARSE_SPACING, queries_per_room=8, nfov_size=0,
                         rearranged=True)
 
 
