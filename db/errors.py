@@ -13,3 +13,11 @@ class MapLocked(MapError):
 
 class MapEmpty(MapError):
     """The map holds no exemplars, so it cannot be searched."""
+
+
+class UnknownExemplar(MapError):
+    """A name or id that the map does not hold."""
+
+
+class NameTaken(MapError):
+    """An exemplar name that the map already holds (for another image)."""

@@ -18,7 +18,9 @@ map only when its finished `map.db` is renamed into place.
 
 Concurrency: one writer at a time (`map.lock`, flock, non-blocking: a second writer gets
 `MapLocked`); any number of readers, each working on the snapshot it opened (a reader that
-catches a writer mid-change simply retries). Every change rewrites the index file, so add
+catches a writer mid-change simply retries); `generation()` tells a long-lived reader that
+a newer snapshot was committed. A store may be used from several threads, one at a time
+(its caller serialises them). Every change rewrites the index file, so add
 exemplars in batches.
 """
 
@@ -38,7 +40,7 @@ import faiss
 import numpy as np
 from sqlite_utils import Database
 
-from db.errors import MapEmpty, MapError, MapLocked
+from db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
 from db.index import (
     Hit,
     all_vectors,
@@ -66,7 +68,9 @@ from db.schema import (
     write_meta,
 )
 
-__all__ = ["Hit", "MapEmpty", "MapError", "MapLocked", "MapStore"]
+__all__ = [
+    "Hit", "MapEmpty", "MapError", "MapLocked", "MapStore", "NameTaken", "UnknownExemplar"
+]
 
 DB_NAME = "map.db"
 INDEX_NAME = "index.faiss"
@@ -233,9 +237,11 @@ class MapStore:
         can_write = writable or (os.access(path, os.W_OK) and os.access(file, os.W_OK))
         try:
             if can_write:  # lets SQLite roll back a journal left by a crashed writer
-                conn = sqlite3.connect(file)
+                conn = sqlite3.connect(file, check_same_thread=False)
             else:
-                conn = sqlite3.connect(f"{file.resolve().as_uri()}?mode=ro", uri=True)
+                conn = sqlite3.connect(
+                    f"{file.resolve().as_uri()}?mode=ro", uri=True, check_same_thread=False
+                )
             db = Database(conn)
             if not is_map_db(db):
                 db.close()
@@ -389,7 +395,9 @@ class MapStore:
         taken = sorted({n for n, c in Counter(names).items() if c > 1})
         taken += sorted(row["name"] for row in rows_in(self._db, "name", set(names)))
         if taken:
-            raise MapError(f"{self.path}: names already in the map or repeated: {_listing(taken)}")
+            raise NameTaken(
+                f"{self.path}: names already in the map or repeated: {_listing(taken)}"
+            )
         first = int(self._meta["next_id"])
         ids = np.arange(first, first + len(rows), dtype=np.int64)
         added = _now()
@@ -421,7 +429,7 @@ class MapStore:
         found = {row["name"]: row["id"] for row in rows_in(self._db, "name", names)}
         missing = [n for n in names if n not in found]
         if missing:
-            raise MapError(f"{self.path}: not in the map: {_listing(missing)}")
+            raise UnknownExemplar(f"{self.path}: not in the map: {_listing(missing)}")
         if not names:
             return 0
         ids = np.array(sorted(found.values()), dtype=np.int64)
@@ -468,9 +476,20 @@ class MapStore:
 
     def _committed_generation(self) -> int | None:
         try:
-            return int(read_meta(self._db)["index_generation"])
+            return self.generation()
         except sqlite3.Error:
             return None
+
+    def generation(self) -> int:
+        """The index generation last committed to map.db (by any process): one indexed read.
+
+        It differs from `meta["index_generation"]` once another process has changed the
+        map, telling a long-lived reader to reopen it.
+        """
+        row = self._db.execute(
+            "select value from meta where key = 'index_generation'"
+        ).fetchone()
+        return int(row[0])
 
     def _check_writable(self) -> None:
         if not self.writable:
@@ -530,7 +549,7 @@ class MapStore:
         by_key = {row[column]: row for row in rows_in(self._db, column, set(keys))}
         missing = [k for k in keys if k not in by_key]
         if missing:
-            raise MapError(f"{self.path}: not in the map: {_listing(missing)}")
+            raise UnknownExemplar(f"{self.path}: not in the map: {_listing(missing)}")
         return [by_key[k] for k in keys]
 
     def list(self) -> list[dict[str, Any]]:

@@ -1,26 +1,58 @@
-"""The query path: image -> descriptor -> map search -> answer.
+"""The Localizer: the one path for queries and changes to a map (CLI, HTTP service, bench).
 
 A query descriptor is searched as its w rolls in one batch (docs/CONVENTIONS.md); the best
 roll, refined below one bin from the exact per-roll distances, is the relative rotation.
+
+The Localizer keeps the model and a read-only snapshot of the map (index and rows) in
+memory. Before each query it compares the generation that map.db last committed (one
+indexed SQLite read) and map.db's inode (one stat, for a `--rebuild` that swapped the
+directory) with its snapshot's, and reopens the map when either changed, so a change made by
+another process is seen by the next query and a half-written change never is. Changes take
+the map's writer lock for their duration (`MapLocked` while another process holds it).
 """
 
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+import sqlite3
+import threading
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from types import TracebackType
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
-from db.errors import MapError
-from db.store import MapStore
-from models.ocnn import roll_branches, rotation_from_roll_distances
-from ocnn_cli.descriptors import Embedder, load_embedder
-from ocnn_cli.panorama import PanoramaError, list_images, load_panorama
+from db.errors import MapError, NameTaken
+from db.store import DB_NAME, Hit, MapStore
+from ocnn_cli.exemplars import (
+    BuildReport,
+    Source,
+    add_sources,
+    check_model,
+    check_name,
+    map_meta,
+    sha256_of,
+)
+from ocnn_cli.panorama import (
+    PanoramaError,
+    check_equirectangular,
+    decode_image,
+    list_images,
+    read_image,
+)
+from ocnn_cli.poses import Pose
+from ocnn_cli.video import DEFAULT_EVERY, is_video, read_frames
+
+if TYPE_CHECKING:  # descriptors imports torch: loaded when a model is, not with this module
+    from ocnn_cli.descriptors import Embedder
 
 DEFAULT_MAP = "ocnn-map"
+KEPT_IMAGES = "images"  # inside the map directory: panoramas added through the API
+
+# A panorama: a JPEG/PNG file path, encoded JPEG/PNG bytes, or RGB uint8 pixels (H, W, 3).
+ImageInput = str | os.PathLike | bytes | np.ndarray
 
 
 def default_map_path() -> Path:
@@ -42,12 +74,16 @@ class Match:
 
 @dataclass
 class Answer:
+    """Where a query was taken: its best match first in ``top``. `to_dict` is the JSON schema
+    of `ocnn query --json` and `POST /v1/query` (docs/API.md)."""
+
     query: str
     best: Match
     metres: float | None
     top: list[Match] = field(default_factory=list)
+    time_s: float | None = None  # a video frame's time
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {
             "query": self.query,
             "exemplar": self.best.name,
@@ -59,19 +95,25 @@ class Answer:
             "rotation_deg": None
             if self.best.rotation_deg is None
             else round(self.best.rotation_deg, 2),
+            "time_s": None if self.time_s is None else round(self.time_s, 3),
             "top": [asdict(m) for m in self.top],
         }
 
 
 def query_rolls(z: np.ndarray, roll: bool) -> np.ndarray:
     """The (w, w*d) rolls z_0 .. z_{w-1} of one descriptor (CONVENTIONS.md), or just z_0."""
+    import torch
+
+    from models.ocnn import roll_branches
+
     rolls = roll_branches(torch.from_numpy(z[None]))[0].numpy()
     return rolls if roll else rolls[:1]
 
 
-def search(store: MapStore, embedder: Embedder, z: np.ndarray, name: str, top_k: int) -> Answer:
-    """Answer one query descriptor ``z`` (w, d) against ``store``."""
-    hits = store.search(query_rolls(z, embedder.roll), k=top_k)
+def answer(store: MapStore, embedder: Embedder, hits: list[Hit], name: str) -> Answer:
+    """The answer to one query from its search hits, best first."""
+    from models.ocnn import rotation_from_roll_distances
+
     rows = {row["id"]: row for row in store.get([h.id for h in hits])}
     matches = []
     for hit in hits:
@@ -95,15 +137,281 @@ def search(store: MapStore, embedder: Embedder, z: np.ndarray, name: str, top_k:
     return Answer(query=name, best=best, metres=embedder.metres(best.feature_distance), top=matches)
 
 
-def embedder_for(store: MapStore, map_path: Path, model: str | None = None) -> Embedder:
-    """The embedder that built the map (or ``model``), refused if its weights differ."""
-    embedder = load_embedder(model or store.meta.get("model_source") or store.meta["model"])
-    if embedder.sha256 != store.meta.get("model_sha256"):
-        raise MapError(
-            f"{map_path}: built with model {store.meta.get('model')!r}, which differs from "
-            f"{embedder.name!r} ({embedder.sha256[:12]}); rebuild the map with this model"
-        )
-    return embedder
+def search(store: MapStore, embedder: Embedder, z: np.ndarray, name: str, top_k: int) -> Answer:
+    """Answer one query descriptor ``z`` (w, d) against ``store``."""
+    return answer(store, embedder, store.search(query_rolls(z, embedder.roll), k=top_k), name)
+
+
+class Localizer:
+    """A map and the model that built it, open for queries and changes.
+
+    >>> with Localizer.open("ocnn-map") as loc:
+    ...     loc.query("now.jpg").to_dict()
+
+    Safe to share between threads: searches are serialised (they take about a millisecond),
+    embedding is not. The model loads on the first query or add (or `embedder`).
+    """
+
+    def __init__(self, path: Path, store: MapStore, model: str | Embedder | None) -> None:
+        self.path = path
+        self._store = store
+        self._generation = int(store.meta["index_generation"])
+        self._db_key = self._stat_db()
+        self._model = model
+        self._embedder: Embedder | None = None if _is_model_name(model) else model
+        self._lock = threading.Lock()  # the snapshot and its SQLite connection
+        self._model_lock = threading.Lock()
+        self._write_lock = threading.Lock()  # this process's changes, one at a time
+
+    # ------------------------------------------------------------------ opening, closing
+
+    @classmethod
+    def open(
+        cls,
+        map_dir: str | os.PathLike,
+        model: str | Embedder | None = None,
+        *,
+        create: bool = False,
+        index_type: str = "flat",
+    ) -> Localizer:
+        """Open the map at ``map_dir``; ``model`` (a name, a checkpoint path or an `Embedder`)
+        defaults to the one that built the map and must match it (`BuildError` otherwise).
+
+        With ``create``, a missing map is created empty for ``model`` (default ocnn-clcr)
+        with a ``flat`` (exact) or ``ivf`` (approximate) index.
+        """
+        from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+
+        path = Path(map_dir)
+        if create and not (path / DB_NAME).exists():
+            embedder = load_embedder(model or DEFAULT_MODEL) if _is_model_name(model) else model
+            MapStore.create(path, map_meta(embedder), dim=embedder.dim,
+                            index_type=index_type, exist_ok=True).close()
+            model = embedder
+        localizer = cls(path, MapStore.open(path), model)
+        if localizer._embedder is not None:
+            check_model(localizer._store, localizer._embedder)
+        return localizer
+
+    def close(self) -> None:
+        with self._lock:
+            self._store.close()
+
+    def __enter__(self) -> Localizer:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    @property
+    def embedder(self) -> Embedder:
+        """The model (loaded on first use), checked against the one that built the map."""
+        from ocnn_cli.descriptors import load_embedder
+
+        with self._model_lock:
+            if self._embedder is None:
+                meta = self._store.meta
+                embedder = load_embedder(
+                    self._model or meta.get("model_source") or meta["model"]
+                )
+                check_model(self._store, embedder)
+                self._embedder = embedder
+            return self._embedder
+
+    # ---------------------------------------------------------------------------- queries
+
+    def query(
+        self, image: ImageInput, top_k: int = 5, *, name: str | None = None, force: bool = False
+    ) -> Answer:
+        """Where was this panorama taken? ``name`` labels the answer (default: the file name)."""
+        return self.query_many([image], top_k, names=None if name is None else [name],
+                               force=force)[0]
+
+    def query_many(
+        self,
+        images: Sequence[ImageInput],
+        top_k: int = 5,
+        *,
+        names: Sequence[str] | None = None,
+        force: bool = False,
+    ) -> list[Answer]:
+        """`query` for several panoramas in one forward pass; any bad image raises."""
+        embedder = self.embedder
+        labels = list(names) if names is not None else [_label(im, i) for i, im in
+                                                        enumerate(images)]
+        pixels = [self._pixels(im, label, force) for im, label in zip(images, labels)]
+        z = embedder.embed(pixels)
+        rolls = np.stack([query_rolls(zi, embedder.roll) for zi in z])
+        with self._lock:
+            store = self._fresh_store()
+            hits = store.search_batch(rolls, k=top_k)
+            return [answer(store, embedder, h, label) for h, label in zip(hits, labels)]
+
+    def query_video(
+        self, path: str | os.PathLike, every: float = DEFAULT_EVERY, top_k: int = 5,
+        force: bool = False,
+    ) -> Iterator[Answer]:
+        """One answer for each frame sampled every ``every`` seconds, with its ``time_s``."""
+        for frame in read_frames(path, every, force):
+            result = self.query(frame.image, top_k, name=frame.name)
+            result.time_s = frame.time_s
+            yield result
+
+    def info(self) -> dict[str, Any]:
+        """What `ocnn map info --json` says: meta, path, exemplar count, index."""
+        with self._lock:
+            return self._fresh_store().info()
+
+    def list(self) -> list[dict[str, Any]]:
+        """Every exemplar row, by id."""
+        with self._lock:
+            return self._fresh_store().list()
+
+    # ---------------------------------------------------------------------------- changes
+
+    def add(
+        self, image: ImageInput, name: str, pose: Pose | None = None, *, force: bool = False
+    ) -> bool:
+        """Add one panorama as exemplar ``name``; False if the map already holds this image.
+
+        The image is kept inside the map directory (``images/<sha256>.jpg|png``), so the map
+        can be rebuilt with another model. A name the map holds for another image raises
+        `NameTaken`; a bad image `PanoramaError`; another writer `MapLocked`.
+        """
+        check_name(name)
+        embedder = self.embedder
+        data = _encoded(image, name)
+        pixels = decode_image(data, name, at_least=embedder.input_size)
+        check_equirectangular(pixels, name, force)
+        sha = sha256_of(data)
+        with self._write_lock, MapStore.open(self.path, writable=True) as store:
+            check_model(store, embedder)
+            if store.has_sha256(sha):
+                return False
+            if any(row["name"] == name for row in store.list()):
+                raise NameTaken(f"{self.path}: {name!r} is already in the map (another image)")
+            kept = self._keep(data, sha)
+            add_sources(store, embedder, [Source(name=name, source=kept, pose=pose,
+                                                 data=data, image=pixels)], 1, force)
+        return True
+
+    def add_many(
+        self,
+        sources: Iterable[Source],
+        total: int = 0,
+        force: bool = False,
+        progress: Callable[[int, int], None] | None = None,
+    ) -> BuildReport:
+        """Add every source the map does not hold yet (by sha256), in atomic batches; bad
+        images and names taken by other images are skipped and reported, not raised."""
+        embedder = self.embedder
+        with self._write_lock, MapStore.open(self.path, writable=True) as store:
+            check_model(store, embedder)
+            return add_sources(store, embedder, sources, total, force, progress)
+
+    def remove(self, names: str | Iterable[str]) -> int:
+        """Remove exemplars by name (`UnknownExemplar` if one is not there; then none goes)."""
+        names = [names] if isinstance(names, str) else list(names)
+        with self._write_lock, MapStore.open(self.path, writable=True) as store:
+            return store.remove(names)
+
+    # --------------------------------------------------------------------------- internals
+
+    def _pixels(self, image: ImageInput, label: str, force: bool) -> np.ndarray:
+        at_least = self.embedder.input_size
+        if isinstance(image, np.ndarray):
+            pixels = _checked_array(image, label)
+        elif isinstance(image, bytes):
+            pixels = decode_image(image, label, at_least=at_least)
+        else:
+            pixels = read_image(image, at_least=at_least)
+        check_equirectangular(pixels, label, force)
+        return pixels
+
+    def _keep(self, data: bytes, sha: str) -> str:
+        """Write the image into the map directory (atomically); its path relative to it."""
+        folder = self.path / KEPT_IMAGES
+        folder.mkdir(exist_ok=True)
+        suffix = "png" if data.startswith(b"\x89PNG") else "jpg"
+        relative = f"{KEPT_IMAGES}/{sha}.{suffix}"
+        target = self.path / relative
+        if not target.exists():
+            partial = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+            with open(partial, "wb") as handle:
+                handle.write(data)
+                handle.flush()
+                os.fsync(handle.fileno())
+            os.replace(partial, target)
+        return relative
+
+    def _stat_db(self) -> tuple[int, int] | None:
+        try:
+            st = os.stat(self.path / DB_NAME)
+        except OSError:
+            return None
+        return st.st_dev, st.st_ino
+
+    def _fresh_store(self) -> MapStore:
+        """The newest committed snapshot (call with ``_lock`` held); see the module docstring."""
+        key = self._stat_db()
+        if key is None:  # a rebuild is swapping the directory: keep the last snapshot
+            return self._store
+        if key == self._db_key:
+            try:
+                if self._store.generation() == self._generation:
+                    return self._store
+            except sqlite3.Error:  # a writer holds the database: the snapshot stays valid
+                return self._store
+        try:
+            store = MapStore.open(self.path)
+        except MapError:  # caught between a rename and the next: retry at the next query
+            return self._store
+        old, self._store = self._store, store
+        old.close()
+        self._generation = int(store.meta["index_generation"])
+        self._db_key = key
+        if self._embedder is not None and self._embedder.sha256 != store.meta.get(
+                "model_sha256"):
+            self._embedder = None  # rebuilt with another model: load that one next
+        return store
+
+
+def _is_model_name(model: str | os.PathLike | Embedder | None) -> bool:
+    return model is None or isinstance(model, (str, os.PathLike))
+
+
+def _label(image: ImageInput, index: int) -> str:
+    if isinstance(image, (str, os.PathLike)):
+        return Path(image).name
+    return f"image-{index}"
+
+
+def _encoded(image: ImageInput, name: str) -> bytes:
+    """JPEG/PNG bytes of an image given as a path, bytes or pixels (pixels become PNG)."""
+    if isinstance(image, bytes):
+        return image
+    if isinstance(image, np.ndarray):
+        import cv2
+
+        ok, png = cv2.imencode(".png", cv2.cvtColor(_checked_array(image, name),
+                                                    cv2.COLOR_RGB2BGR))
+        return png.tobytes()
+    try:
+        return Path(image).read_bytes()
+    except OSError as exc:
+        raise PanoramaError(f"{image}: cannot read ({exc.strerror or exc})") from None
+
+
+def _checked_array(image: np.ndarray, name: str) -> np.ndarray:
+    if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
+        raise PanoramaError(f"{name}: pixels must be RGB uint8 (H, W, 3), not "
+                            f"{image.dtype} {image.shape}")
+    return image
 
 
 def expand_queries(paths: list[Path]) -> list[Path]:
@@ -115,16 +423,20 @@ def expand_queries(paths: list[Path]) -> list[Path]:
 
 
 def localize_files(
-    paths: list[Path], map_path: Path, top_k: int = 5, force: bool = False
+    paths: list[Path],
+    map_path: Path,
+    top_k: int = 5,
+    force: bool = False,
+    every: float = DEFAULT_EVERY,
 ) -> Iterator[Answer | PanoramaError]:
-    """Answer each query image in turn; a bad image yields its error and the rest go on."""
-    with MapStore.open(map_path) as store:
-        embedder = embedder_for(store, map_path)
+    """Answer each query image (and each sampled frame of a video) in turn; a bad image or
+    video yields its error and the rest go on."""
+    with Localizer.open(map_path) as localizer:
         for path in expand_queries(paths):
             try:
-                image = load_panorama(path, force)
+                if is_video(path):
+                    yield from localizer.query_video(path, every, top_k, force)
+                else:
+                    yield localizer.query(path, top_k, force=force)
             except PanoramaError as exc:
                 yield exc
-                continue
-            z = embedder.embed([image])[0]
-            yield search(store, embedder, z, path.name, top_k)

@@ -1,68 +1,69 @@
-"""Building a map from a folder of panoramas: validate, embed in batches, add atomically.
+"""`map build`: a map from a folder of panoramas or a 360 video, through the Localizer.
 
-Each batch is one atomic `MapStore.add`, so a build killed halfway leaves a valid map holding
-the batches before the kill; a rerun skips what is there (by sha256) and adds the rest.
+A rerun adds only what the map does not hold (by sha256). ``rebuild`` builds a fresh map
+beside the old one and swaps it in only when done, so a failed rebuild leaves the old map.
 """
 
 from __future__ import annotations
 
-import hashlib
+import itertools
 import shutil
 import tempfile
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
+from ocnn_cli.exemplars import BuildError, BuildReport, Source
+from ocnn_cli.localize import Localizer
+from ocnn_cli.panorama import list_images
+from ocnn_cli.poses import read_poses
+from ocnn_cli.video import DEFAULT_EVERY, TimedPoses, is_video, read_frames
 
-from db.store import MapStore
-from ocnn_cli.descriptors import Embedder
-from ocnn_cli.panorama import PanoramaError, check_equirectangular, decode_image, list_images
-from ocnn_cli.poses import Pose, read_poses
+if TYPE_CHECKING:
+    from ocnn_cli.descriptors import Embedder
 
-BATCH = 32
-
-
-class BuildError(ValueError):
-    """The build as a whole cannot start (no images, bad poses, wrong model); nothing changed."""
-
-
-@dataclass
-class BuildReport:
-    map_path: Path
-    added: list[str] = field(default_factory=list)
-    already: list[str] = field(default_factory=list)
-    skipped: list[tuple[str, str]] = field(default_factory=list)  # (file, reason)
-    total: int = 0
+__all__ = ["BuildError", "BuildReport", "build_map", "map_sources"]
 
 
-def map_meta(embedder: Embedder) -> dict:
-    """What the map records about the model that made its descriptors."""
-    return {
-        "model": embedder.name,
-        "model_source": embedder.source,
-        "model_sha256": embedder.sha256,
-        "variant": embedder.meta.get("variant", embedder.name),
-        "input_size": list(embedder.input_size),
-        "w": embedder.w,
-        "d": embedder.d,
-        "roll": embedder.roll,
-    }
+def map_sources(
+    source: Path,
+    poses_path: Path | None = None,
+    every: float = DEFAULT_EVERY,
+    force: bool = False,
+) -> tuple[Iterator[Source], int]:
+    """The panoramas of a folder (with its poses.csv) or of a video (frames every ``every``
+    seconds, posed from a ``time_s,x,y`` CSV), and how many there are (0: unknown)."""
+    source = Path(source)
+    if is_video(source):
+        poses = TimedPoses(poses_path) if poses_path else None
+        video = str(source.resolve())
+        decoded = read_frames(source, every, force)
+        first = next(decoded)  # a video that cannot be used fails here, before any change
 
+        def frames() -> Iterator[Source]:
+            for frame in itertools.chain([first], decoded):
+                pose = poses.at(frame.time_s, every / 2) if poses else None
+                yield Source(name=frame.name, source=f"{video}@{frame.time_s:.2f}",
+                             pose=pose, image=frame.image)
 
-def check_model(store: MapStore, embedder: Embedder, map_path: Path) -> None:
-    """Refuse a map that was built with another model: its descriptors are not comparable."""
-    built_with = store.meta.get("model_sha256")
-    if built_with != embedder.sha256:
-        raise BuildError(
-            f"{map_path}: built with model {store.meta.get('model')!r} "
-            f"({str(built_with)[:12]}), not {embedder.name!r} ({embedder.sha256[:12]}); "
-            "use that model or --rebuild"
-        )
+        return frames(), 0
+    if not source.is_dir():
+        raise BuildError(f"{source}: not a directory or a video file")
+    files = list_images(source)
+    if not files:
+        raise BuildError(f"{source}: no JPEG or PNG images")
+    if poses_path is None and (source / "poses.csv").exists():
+        poses_path = source / "poses.csv"
+    poses = read_poses(poses_path) if poses_path else {}
+    return (
+        (Source(name=p.name, source=str(p.resolve()), pose=poses.get(p.name), read=p.read_bytes)
+         for p in files),
+        len(files),
+    )
 
 
 def build_map(
-    directory: Path,
+    source: Path,
     map_path: Path,
     embedder: Embedder,
     poses_path: Path | None = None,
@@ -70,24 +71,19 @@ def build_map(
     rebuild: bool = False,
     force: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    every: float = DEFAULT_EVERY,
 ) -> BuildReport:
-    """Embed every JPEG/PNG in ``directory`` into the map at ``map_path`` (created if missing).
-
-    ``--rebuild`` builds a fresh map beside the old one and swaps it in only when done, so a
-    failed rebuild leaves the old map as it was.
-    """
-    directory, map_path = Path(directory), Path(map_path)
-    if not directory.is_dir():
-        raise BuildError(f"{directory}: not a directory")
-    files = list_images(directory)
-    if not files:
-        raise BuildError(f"{directory}: no JPEG or PNG images")
-    poses_path = poses_path or (directory / "poses.csv" if (directory / "poses.csv").exists()
-                                else None)
-    poses = read_poses(poses_path) if poses_path else {}
+    """Embed every panorama of ``source`` (a folder or a video) into the map at ``map_path``
+    (created if missing) with ``embedder``; see the module docstring."""
+    source, map_path = Path(source), Path(map_path)
+    sources, total = map_sources(source, poses_path, every, force)
     if rebuild and map_path.exists():
         staging = Path(tempfile.mkdtemp(prefix=f".{map_path.name}.rebuild-", dir=map_path.parent))
-        report = _build_into(staging, files, embedder, poses, index_type, force, progress, True)
+        try:
+            report = _add(staging, embedder, index_type, sources, total, force, progress)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
         old = map_path.with_name(f".{map_path.name}.old")
         shutil.rmtree(old, ignore_errors=True)
         map_path.rename(old)
@@ -95,81 +91,9 @@ def build_map(
         shutil.rmtree(old, ignore_errors=True)
         report.map_path = map_path
         return report
-    return _build_into(map_path, files, embedder, poses, index_type, force, progress,
-                       not map_path.exists())
+    return _add(map_path, embedder, index_type, sources, total, force, progress)
 
 
-def _build_into(
-    map_path: Path,
-    files: list[Path],
-    embedder: Embedder,
-    poses: dict[str, Pose],
-    index_type: str,
-    force: bool,
-    progress: Callable[[int, int], None] | None,
-    create: bool,
-) -> BuildReport:
-    if create:
-        store = MapStore.create(map_path, map_meta(embedder), dim=embedder.dim,
-                                index_type=index_type, exist_ok=True)
-    else:
-        store = MapStore.open(map_path, writable=True)
-        check_model(store, embedder, map_path)
-    report = BuildReport(map_path=map_path, total=len(files))
-    with store:
-        pending: list[tuple[dict, np.ndarray]] = []
-        names_in_map = {row["name"] for row in store.list()}
-        for done, path in enumerate(files, start=1):
-            entry = _prepare(path, store, names_in_map, poses, force, report)
-            if entry is not None:
-                pending.append(entry)
-                names_in_map.add(entry[0]["name"])
-            if len(pending) == BATCH or (done == len(files) and pending):
-                _add_batch(store, embedder, pending, report)
-                pending = []
-            if progress is not None:
-                progress(done, len(files))
-    return report
-
-
-def _prepare(path, store, names_in_map, poses, force, report) -> tuple[dict, np.ndarray] | None:
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        report.skipped.append((str(path), f"cannot read ({exc.strerror or exc})"))
-        return None
-    sha = hashlib.sha256(data).hexdigest()
-    if store.has_sha256(sha):
-        report.already.append(path.name)
-        return None
-    if path.name in names_in_map:
-        report.skipped.append((str(path), "a different image of this name is already in the map"))
-        return None
-    try:
-        image = decode_image(data, str(path))
-        check_equirectangular(image, str(path), force)
-    except PanoramaError as exc:
-        report.skipped.append((str(path), str(exc).removeprefix(f"{path}: ")))
-        return None
-    pose = poses.get(path.name)
-    record = {
-        "name": path.name,
-        "source": str(path.resolve()),
-        "sha256": sha,
-        "scene": pose.scene if pose else None,
-        "room": pose.room if pose else None,
-        "x": pose.x if pose else None,
-        "y": pose.y if pose else None,
-        "z": pose.z if pose else None,
-        "yaw_deg": pose.yaw_deg if pose else None,
-        "width": image.shape[1],
-        "height": image.shape[0],
-    }
-    return record, image
-
-
-def _add_batch(store: MapStore, embedder: Embedder, pending, report: BuildReport) -> None:
-    records = [record for record, _ in pending]
-    vectors = embedder.embed([image for _, image in pending]).reshape(len(pending), -1)
-    store.add(records, vectors)
-    report.added.extend(r["name"] for r in records)
+def _add(map_path, embedder, index_type, sources, total, force, progress) -> BuildReport:
+    with Localizer.open(map_path, embedder, create=True, index_type=index_type) as localizer:
+        return localizer.add_many(sources, total, force, progress)

@@ -18,6 +18,11 @@ MAX_PIXELS = 100_000_000  # refuse by header before decoding: ~300 MB of RGB
 MIN_SIDE = 8
 ASPECT_TOLERANCE = 0.01
 NFOV_YAWS = (0.0, 90.0, 180.0, 270.0)
+REDUCED_JPEG = (
+    (8, cv2.IMREAD_REDUCED_COLOR_8),
+    (4, cv2.IMREAD_REDUCED_COLOR_4),
+    (2, cv2.IMREAD_REDUCED_COLOR_2),
+)
 
 
 class PanoramaError(ValueError):
@@ -32,7 +37,9 @@ def _sniff_format(data: bytes) -> str | None:
     return None
 
 
-def read_image(path: str | Path, max_pixels: int = MAX_PIXELS) -> np.ndarray:
+def read_image(
+    path: str | Path, max_pixels: int = MAX_PIXELS, at_least: tuple[int, int] | None = None
+) -> np.ndarray:
     """Read an 8-bit JPEG or PNG as RGB uint8 (H, W, 3); grayscale becomes 3 channels.
 
     The size is checked from the header before decoding, so a huge image is refused without
@@ -45,11 +52,11 @@ def read_image(path: str | Path, max_pixels: int = MAX_PIXELS) -> np.ndarray:
         raise PanoramaError(f"{path}: is a directory, not an image") from None
     except OSError as exc:
         raise PanoramaError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    return decode_image(data, str(path), max_pixels)
+    return decode_image(data, str(path), max_pixels, at_least)
 
 
-def decode_image(data: bytes, name: str, max_pixels: int = MAX_PIXELS) -> np.ndarray:
-    """Decode image bytes (see `read_image`); ``name`` is used in error messages."""
+def image_header(data: bytes, name: str, max_pixels: int = MAX_PIXELS) -> tuple[str, int, int]:
+    """(format, width, height) of JPEG/PNG bytes, checked without decoding the pixels."""
     fmt = _sniff_format(data)
     if fmt is None:
         raise PanoramaError(f"{name}: not a JPEG or PNG image")
@@ -74,7 +81,28 @@ def decode_image(data: bytes, name: str, max_pixels: int = MAX_PIXELS) -> np.nda
         raise PanoramaError(f"{name}: truncated JPEG (no end-of-image marker)")
     if fmt == "png" and b"IEND" not in data[-32:]:
         raise PanoramaError(f"{name}: truncated PNG (no IEND chunk)")
+    return fmt, width, height
+
+
+def decode_image(
+    data: bytes,
+    name: str,
+    max_pixels: int = MAX_PIXELS,
+    at_least: tuple[int, int] | None = None,
+) -> np.ndarray:
+    """Decode image bytes (see `read_image`); ``name`` is used in error messages.
+
+    With ``at_least`` = (H, W), a JPEG at least twice that size in both sides is decoded at
+    1/2, 1/4 or 1/8 scale (libjpeg's DCT scaling, several times faster than a full decode
+    and a resize), never below (H, W): a 1920x960 query for a 128x256 model decodes at 1/4.
+    """
+    fmt, width, height = image_header(data, name, max_pixels)
     flags = cv2.IMREAD_UNCHANGED
+    if fmt == "jpeg" and at_least is not None:
+        for factor, reduced in REDUCED_JPEG:
+            if height // factor >= at_least[0] and width // factor >= at_least[1]:
+                flags = reduced
+                break
     decoded = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if decoded is None:
         raise PanoramaError(f"{name}: corrupt {fmt.upper()} data")

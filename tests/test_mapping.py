@@ -256,7 +256,7 @@ def test_build_killed_halfway_then_verify_and_rerun(tmp_path, pano_dir):
     map_path = tmp_path / "map"
     script = textwrap.dedent(
         f"""
-        import ocnn_cli.mapping as m
+        import ocnn_cli.exemplars as m
         from ocnn_cli.descriptors import load_embedder
         real = m._add_batch
         calls = []
@@ -267,7 +267,8 @@ def test_build_killed_halfway_then_verify_and_rerun(tmp_path, pano_dir):
                 print("two batches", flush=True)
                 import time; time.sleep(60)
         m._add_batch = slow
-        m.build_map({str(pano_dir)!r}, {str(map_path)!r}, load_embedder("pixels"))
+        from ocnn_cli.mapping import build_map
+        build_map({str(pano_dir)!r}, {str(map_path)!r}, load_embedder("pixels"))
         """
     )
     child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)

@@ -1,4 +1,8 @@
-"""What every command shares: one-line user errors, progress bars, size options."""
+"""What every command shares: one-line user errors, progress bars, size options.
+
+Light on purpose (typer and rich only): every command module imports it, and `ocnn --help`
+must not pay for torch, FAISS or OpenCV. The library's error types load when a command runs.
+"""
 
 from __future__ import annotations
 
@@ -9,21 +13,6 @@ from contextlib import contextmanager
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-from db.errors import MapError
-from models.zoo import CheckpointError
-from ocnn_cli.mapping import BuildError
-from ocnn_cli.panorama import PanoramaError
-from ocnn_cli.poses import PosesError
-
-USER_ERRORS: tuple[type[Exception], ...] = (
-    PanoramaError,
-    PosesError,
-    BuildError,
-    MapError,
-    CheckpointError,
-    FileNotFoundError,
-)
 
 stderr = Console(stderr=True, highlight=False, soft_wrap=True)
 
@@ -40,12 +29,30 @@ def fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+USER_ERRORS = (  # (module, class): the library's errors that are the user's to fix
+    ("db.errors", "MapError"),
+    ("models.zoo", "CheckpointError"),
+    ("ocnn_cli.exemplars", "BuildError"),
+    ("ocnn_cli.exemplars", "ExemplarNameError"),
+    ("ocnn_cli.panorama", "PanoramaError"),
+    ("ocnn_cli.poses", "PosesError"),
+)
+
+
+def user_error_types() -> tuple[type[Exception], ...]:
+    """The user-error classes whose modules are loaded (an error can only come from a loaded
+    module), so that catching them imports nothing."""
+    loaded = [getattr(sys.modules[module], name) for module, name in USER_ERRORS
+              if module in sys.modules]
+    return (*loaded, FileNotFoundError)
+
+
 @contextmanager
 def user_errors() -> Iterator[None]:
     """Turn the library's user-facing errors into one line and a non-zero exit."""
     try:
         yield
-    except USER_ERRORS as exc:
+    except user_error_types() as exc:
         fail(" ".join(str(exc).split()) or type(exc).__name__)
     except KeyboardInterrupt:
         fail("interrupted", 130)

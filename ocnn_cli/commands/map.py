@@ -3,16 +3,12 @@
 from __future__ import annotations
 
 import json
+from enum import Enum
 from pathlib import Path
 
 import typer
-from rich.table import Table
 
-from db.store import MapStore
-from ocnn_cli.commands.common import fail, progress_bar, stderr, stdout_console, user_errors
-from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
-from ocnn_cli.localize import default_map_path
-from ocnn_cli.mapping import build_map
+from ocnn_cli.commands.common import progress_bar, stderr, stdout_console, user_errors
 
 app = typer.Typer(help="The exemplar map: build, info, list, remove, verify.", no_args_is_help=True)
 console = stdout_console()
@@ -21,28 +17,54 @@ MapOption = typer.Option(None, "--map", help="Map directory [default: $OCNN_MAP 
 SKIPPED_EXIT = 3
 
 
+class IndexKind(str, Enum):
+    flat = "flat"
+    ivf = "ivf"
+
+
+def _map_path(map_path: Path | None) -> Path:
+    from ocnn_cli.localize import default_map_path
+
+    return map_path or default_map_path()
+
+
 @app.command()
 def build(
-    directory: Path = typer.Argument(..., help="Folder of equirectangular JPEG/PNG panoramas."),
+    source: Path = typer.Argument(
+        ..., help="Folder of equirectangular JPEG/PNG panoramas, or a 360 video."
+    ),
     map_path: Path | None = MapOption,
-    model: str = typer.Option(DEFAULT_MODEL, help="Shipped model name or checkpoint path."),
-    poses: Path | None = typer.Option(None, help="poses.csv [default: DIR/poses.csv if present]."),
-    index: str = typer.Option("flat", help="flat (exact) or ivf (approximate, for 100k+)."),
+    model: str | None = typer.Option(
+        None, help="Shipped model name or checkpoint path [default: ocnn-clcr]."
+    ),
+    poses: Path | None = typer.Option(
+        None, help="poses.csv [default: DIR/poses.csv if present]; for a video a CSV "
+        "time_s,x,y[,yaw_deg,room]."
+    ),
+    every: float = typer.Option(
+        0.5, "--every", min=0.001, help="Seconds between the frames taken from a video."
+    ),
+    index: IndexKind = typer.Option(
+        IndexKind.flat, help="flat (exact) or ivf (approximate, for 100k+)."
+    ),
     rebuild: bool = typer.Option(False, "--rebuild", help="Start the map over."),
     force: bool = typer.Option(False, "--force", help="Accept panoramas that are not 2:1."),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
-    """Embed every panorama in DIR into the map; a rerun adds only new images.
+    """Embed every panorama in SOURCE into the map; a rerun adds only new images.
 
+    A video gives one exemplar every --every seconds, named VIDEO@TIME (walk.mp4@12.40).
     Exit status 3 when some files were skipped (each is listed with its reason).
     """
-    if index not in ("flat", "ivf"):
-        fail(f"--index {index!r}: choose flat or ivf")
-    map_path = map_path or default_map_path()
+    map_path = _map_path(map_path)
     with user_errors():
-        embedder = load_embedder(model)
+        from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+        from ocnn_cli.mapping import build_map
+
+        embedder = load_embedder(model or DEFAULT_MODEL)
         with progress_bar("embedding", 0, quiet) as update:
-            report = build_map(directory, map_path, embedder, poses, index, rebuild, force, update)
+            report = build_map(source, map_path, embedder, poses, index.value, rebuild, force,
+                               update, every)
     for path, reason in report.skipped:
         stderr.print(f"skipped: {path}: {reason}", markup=False)
     if not quiet:
@@ -57,11 +79,15 @@ def build(
 @app.command()
 def info(map_path: Path | None = MapOption, as_json: bool = typer.Option(False, "--json")) -> None:
     """What the map holds and which model built it."""
-    with user_errors(), MapStore.open(map_path or default_map_path()) as store:
-        details = store.info()
+    from ocnn_cli.localize import Localizer
+
+    with user_errors(), Localizer.open(_map_path(map_path)) as localizer:
+        details = localizer.info()
     if as_json:
         typer.echo(json.dumps(details, default=str))
         return
+    from rich.table import Table
+
     table = Table(show_header=False, box=None)
     for key, value in details.items():
         table.add_row(str(key), str(value))
@@ -71,12 +97,16 @@ def info(map_path: Path | None = MapOption, as_json: bool = typer.Option(False, 
 @app.command("list")
 def list_(map_path: Path | None = MapOption, as_json: bool = typer.Option(False, "--json")) -> None:
     """Every exemplar: name, scene, room, position, yaw."""
-    with user_errors(), MapStore.open(map_path or default_map_path()) as store:
-        rows = store.list()
+    from ocnn_cli.localize import Localizer
+
+    with user_errors(), Localizer.open(_map_path(map_path)) as localizer:
+        rows = localizer.list()
     if as_json:
         for row in rows:
             typer.echo(json.dumps(row, default=str))
         return
+    from rich.table import Table
+
     table = Table("id", "name", "scene", "room", "x", "y", "yaw")
     for row in rows:
         table.add_row(
@@ -89,15 +119,19 @@ def list_(map_path: Path | None = MapOption, as_json: bool = typer.Option(False,
 @app.command()
 def remove(names: list[str], map_path: Path | None = MapOption) -> None:
     """Remove exemplars by name."""
-    with user_errors(), MapStore.open(map_path or default_map_path(), writable=True) as store:
-        removed = store.remove(names)
+    from ocnn_cli.localize import Localizer
+
+    with user_errors(), Localizer.open(_map_path(map_path)) as localizer:
+        removed = localizer.remove(names)
     console.print(f"removed {removed} exemplar(s)")
 
 
 @app.command()
 def verify(map_path: Path | None = MapOption) -> None:
     """Check the index and the database against each other; exit 1 on any problem."""
-    path = map_path or default_map_path()
+    from db.store import MapStore
+
+    path = _map_path(map_path)
     with user_errors(), MapStore.open(path) as store:
         problems = store.verify()
     for problem in problems:

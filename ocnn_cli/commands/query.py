@@ -1,33 +1,47 @@
-"""`ocnn query`: where was this panorama taken?"""
+"""`ocnn query`: where was this panorama (or each sampled frame of this video) taken?"""
 
 from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
-from rich.table import Table
 
 from ocnn_cli.commands.common import stderr, stdout_console, user_errors
-from ocnn_cli.localize import Answer, default_map_path, localize_files
-from ocnn_cli.panorama import PanoramaError
+
+if TYPE_CHECKING:
+    from rich.table import Table
+
+    from ocnn_cli.localize import Answer
 
 console = stdout_console()
 
 
 def query(
-    images: list[Path] = typer.Argument(..., help="Panoramas, or folders of them."),
+    images: list[Path] = typer.Argument(
+        ..., help="Panoramas, folders of them, or equirectangular videos."
+    ),
     map_path: Path | None = typer.Option(
         None, "--map", help="Map directory [default: $OCNN_MAP or ./ocnn-map]."
     ),
     top_k: int = typer.Option(5, "--top-k", min=1, help="How many exemplars to list."),
-    as_json: bool = typer.Option(False, "--json", help="One JSON object a query (NDJSON)."),
+    every: float = typer.Option(
+        0.5, "--every", min=0.001, help="Seconds between the frames sampled from a video."
+    ),
+    as_json: bool = typer.Option(
+        False, "--json", help="One JSON object a query or video frame (NDJSON)."
+    ),
     force: bool = typer.Option(False, "--force", help="Accept panoramas that are not 2:1."),
 ) -> None:
     """The closest exemplar, feature distance, metres and relative rotation of each image."""
+    from ocnn_cli.localize import default_map_path, localize_files
+    from ocnn_cli.panorama import PanoramaError
+
     failed = 0
     with user_errors():
-        for result in localize_files(images, map_path or default_map_path(), top_k, force):
+        results = localize_files(images, map_path or default_map_path(), top_k, force, every)
+        for result in results:
             if isinstance(result, PanoramaError):
                 failed += 1
                 stderr.print(f"error: {result}", markup=False)
@@ -44,6 +58,8 @@ def _fmt(value: float | None, digits: int = 2, unit: str = "") -> str:
 
 
 def _table(answer: Answer) -> Table:
+    from rich.table import Table
+
     best = answer.best
     title = (
         f"{answer.query} -> {best.name}  (room {best.room or '?'}, "
