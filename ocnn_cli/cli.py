@@ -28,11 +28,12 @@ def main(
 
 
 def _mount() -> None:
-    from ocnn_cli.commands import bench, demo, map, navigate, query, train, world
+    from ocnn_cli.commands import bench, demo, map, navigate, query, serve, train, world
 
     app.add_typer(world.app, name="world")
     app.add_typer(map.app, name="map")
     app.command()(query.query)
+    app.command()(serve.serve)
     app.add_typer(train.app, name="train")
     app.command()(bench.bench)
     app.command()(demo.demo)

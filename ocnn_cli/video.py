@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 import math
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,8 +17,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ocnn_cli.panorama import MAX_PIXELS, PanoramaError, check_equirectangular
+from ocnn_cli.panorama import ASPECT_TOLERANCE, MAX_PIXELS, PanoramaError
 from ocnn_cli.poses import Pose, PosesError
+
+# FFmpeg's own log lines ("moov atom not found") would follow our one-line error: quiet them.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm")
 DEFAULT_EVERY = 0.5
@@ -66,7 +70,9 @@ def read_frames(path: str | Path, every: float = DEFAULT_EVERY, force: bool = Fa
             raise VideoError(f"{path}: cannot be decoded as a video (no frame rate or size)")
         if width * height > MAX_PIXELS:
             raise VideoError(f"{path}: {width}x{height} frames are too large")
-        check_equirectangular(np.empty((height, width, 0), np.uint8), str(path), force)
+        if abs(width / height - 2.0) / 2.0 > ASPECT_TOLERANCE and not force:
+            raise VideoError(f"{path}: {width}x{height} frames (ratio {width / height:.2f}) are "
+                             "not equirectangular 2:1; pass --force to resize them anyway")
         yield from _sample(capture, path, fps, every)
     finally:
         capture.release()

@@ -1,0 +1,344 @@
+"""`ocnn serve`'s HTTP face of the Localizer: a FastAPI app factory (docs/API.md).
+
+Every endpoint calls the same `Localizer` as the CLI and answers the same JSON. Errors are
+one-line JSON objects ``{"error": "..."}`` with a 4xx status for the caller's mistakes.
+The model and the map stay in memory; the Localizer sees changes made by other processes
+at the next query. Request bodies are limited (413) before the endpoint reads them, and with
+a token every request, docs included, must carry ``Authorization: Bearer <token>``.
+"""
+
+from __future__ import annotations
+
+import hmac
+import json
+import os
+from collections.abc import Awaitable, Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from fastapi import Depends, FastAPI, File, HTTPException, Query, Request, UploadFile
+from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.docs import get_swagger_ui_html
+from fastapi.responses import HTMLResponse, JSONResponse
+from pydantic import BaseModel, ConfigDict
+from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
+from ocnn_cli import __version__
+from ocnn_cli.exemplars import BuildError, ExemplarNameError
+from ocnn_cli.localize import Localizer
+from ocnn_cli.panorama import PanoramaError
+from ocnn_cli.poses import Pose
+
+DEFAULT_MAX_BODY = 32 * 1024 * 1024
+RETRY_AFTER_S = 2  # a map build adds a batch in about that time
+ENV_MAP = "OCNN_SERVE_MAP"
+ENV_TOKEN_FILE = "OCNN_SERVE_TOKEN_FILE"
+ENV_MAX_BODY = "OCNN_SERVE_MAX_BODY"
+IMAGE_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {"image/*": {"schema": {"type": "string", "format": "binary"}}},
+    }
+}
+
+
+# ---------------------------------------------------------------------- response schemas
+# `extra="allow"`: fields the Answer gains later (e.g. open-set ones) pass through unchanged.
+
+
+class MatchModel(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    name: str
+    feature_distance: float
+    rotation_deg: float | None
+    scene: str | None
+    room: str | None
+    x: float | None
+    y: float | None
+    yaw_deg: float | None
+
+
+class AnswerModel(BaseModel):
+    """One query's answer: `Answer.to_dict()`, as printed by `ocnn query --json`."""
+
+    model_config = ConfigDict(extra="allow")
+    query: str
+    exemplar: str
+    scene: str | None
+    room: str | None
+    position: list[float] | None
+    feature_distance: float
+    metres: float | None
+    rotation_deg: float | None
+    time_s: float | None
+    top: list[MatchModel]
+
+
+class BatchModel(BaseModel):
+    answers: list[AnswerModel]
+
+
+class AddedModel(BaseModel):
+    name: str
+    added: bool  # false: the map already held this image (by sha256)
+
+
+class RemovedModel(BaseModel):
+    name: str
+    removed: int
+
+
+class HealthModel(BaseModel):
+    status: str
+    exemplars: int
+    index_generation: int
+
+
+class ErrorModel(BaseModel):
+    error: str
+
+
+# ---------------------------------------------------------------------- errors and limits
+
+
+def _error(status: int, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse({"error": " ".join(str(message).split())}, status, headers=headers)
+
+
+# (error class, HTTP status), most specific first
+ERROR_STATUS: tuple[tuple[type[Exception], int], ...] = (
+    (PanoramaError, 422),
+    (ExemplarNameError, 400),
+    (NameTaken, 409),
+    (UnknownExemplar, 404),
+    (MapEmpty, 409),
+    (BuildError, 503),
+    (MapError, 503),
+)
+
+
+def _library_error(request: Request, exc: Exception) -> JSONResponse:
+    if isinstance(exc, MapLocked):
+        return _error(409, exc, {"Retry-After": str(RETRY_AFTER_S)})
+    status = next(code for kind, code in ERROR_STATUS if isinstance(exc, kind))
+    return _error(status, exc)
+
+
+def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+    first = exc.errors()[0]
+    where = ".".join(str(p) for p in first.get("loc", ())[1:]) or "request"
+    return _error(422, f"{where}: {first.get('msg', 'invalid')}")
+
+
+def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    return _error(exc.status_code, exc.detail, getattr(exc, "headers", None))
+
+
+class _BodyTooLarge(Exception):
+    pass
+
+
+class BodyLimit:
+    """ASGI middleware: 413 for a body over ``limit`` bytes, by its Content-Length or, for
+    a chunked body, as soon as the bytes received pass it (nothing more is read)."""
+
+    def __init__(self, app: Callable[..., Awaitable[None]], limit: int) -> None:
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        length = dict(scope.get("headers", ())).get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > self.limit:
+            await self._refuse(send)
+            return
+        received = 0
+
+        async def limited() -> dict:
+            nonlocal received
+            message = await receive()
+            received += len(message.get("body", b""))
+            if received > self.limit:
+                raise _BodyTooLarge
+            return message
+
+        try:
+            await self.app(scope, limited, send)
+        except _BodyTooLarge:
+            await self._refuse(send)
+
+    async def _refuse(self, send: Callable) -> None:
+        mb = self.limit / 1024 / 1024
+        body = json.dumps({"error": f"request body is over the limit ({mb:g} MB)"}).encode()
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", b"application/json"),
+                                (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})
+        await send({"type": "http.response.body", "body": body})
+
+
+def _bearer(token: str) -> Callable[[Request], Awaitable[None]]:
+    expected = f"Bearer {token}".encode()
+
+    async def require_token(request: Request) -> None:
+        given = request.headers.get("authorization", "").encode()
+        if not hmac.compare_digest(given, expected):
+            raise HTTPException(401, "missing or wrong bearer token (Authorization: Bearer ...)",
+                                headers={"WWW-Authenticate": "Bearer"})
+
+    return require_token
+
+
+async def _image_body(request: Request) -> bytes:
+    kind = request.headers.get("content-type", "")
+    if not kind.startswith("image/"):
+        raise HTTPException(415, f"Content-Type is {kind or 'missing'!r}; send image/jpeg or "
+                                 "image/png bytes")
+    data = await request.body()
+    if not data:
+        raise HTTPException(422, "request body is empty; send the image bytes")
+    return data
+
+
+# ---------------------------------------------------------------------------- the app
+
+
+def create_app(
+    localizer: Localizer, token: str | None = None, max_body: int = DEFAULT_MAX_BODY
+) -> FastAPI:
+    """The service over ``localizer``; with ``token`` every request needs it as a Bearer."""
+    auth = [Depends(_bearer(token))] if token else []
+    app = FastAPI(title="ocnn", version=__version__, docs_url=None, redoc_url=None,
+                  openapi_url=None, dependencies=auth,
+                  description="Place recognition for 360-degree cameras (O-CNN).")
+    app.add_middleware(BodyLimit, limit=max_body)
+    for kind, _ in ERROR_STATUS:
+        app.add_exception_handler(kind, _library_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    errors = {code: {"model": ErrorModel} for code in (400, 401, 404, 409, 413, 415, 422, 503)}
+
+    @app.post("/v1/query", response_model=AnswerModel, responses=errors,
+              openapi_extra=IMAGE_BODY)
+    async def query(
+        request: Request,
+        top_k: int = Query(5, ge=1, le=1000),
+        name: str = Query("upload", description="The answer's `query` label."),
+        force: bool = Query(False, description="Accept a panorama that is not 2:1."),
+    ) -> dict[str, Any]:
+        """Where was this panorama (JPEG/PNG bytes) taken?"""
+        data = await _image_body(request)
+        result = await run_in_threadpool(localizer.query, data, top_k, name=name, force=force)
+        return result.to_dict()
+
+    @app.post("/v1/query/batch", response_model=BatchModel, responses=errors)
+    async def query_batch(
+        images: list[UploadFile] = File(..., description="Panoramas (multipart files)."),
+        top_k: int = Query(5, ge=1, le=1000),
+        force: bool = Query(False),
+    ) -> dict[str, Any]:
+        """Several panoramas in one forward pass; each answer is labelled by its file name."""
+        datas = [await image.read() for image in images]
+        names = [image.filename or f"image-{i}" for i, image in enumerate(images)]
+        results = await run_in_threadpool(localizer.query_many, datas, top_k, names=names,
+                                          force=force)
+        return {"answers": [r.to_dict() for r in results]}
+
+    @app.post("/v1/exemplars", response_model=AddedModel, status_code=201, responses=errors,
+              openapi_extra=IMAGE_BODY)
+    async def add_exemplar(
+        request: Request,
+        name: str = Query(..., description="The exemplar's name, unique in the map."),
+        x: float | None = Query(None),
+        y: float | None = Query(None),
+        yaw_deg: float | None = Query(None),
+        room: str | None = Query(None),
+        scene: str | None = Query(None),
+        force: bool = Query(False),
+    ) -> Any:
+        """Add a panorama to the map (kept inside the map directory); 409 while another
+        process writes the map (retry after `Retry-After` seconds)."""
+        if (x is None) != (y is None):
+            raise HTTPException(422, "give both x and y, or neither")
+        pose = None if x is None else Pose(name=name, x=x, y=y, yaw_deg=yaw_deg, room=room,
+                                             scene=scene)
+        data = await _image_body(request)
+        added = await run_in_threadpool(localizer.add, data, name, pose, force=force)
+        body = {"name": name, "added": added}
+        return body if added else JSONResponse(body, 200)
+
+    @app.delete("/v1/exemplars/{name}", response_model=RemovedModel, responses=errors)
+    async def remove_exemplar(name: str) -> dict[str, Any]:
+        """Remove an exemplar by name."""
+        removed = await run_in_threadpool(localizer.remove, [name])
+        return {"name": name, "removed": removed}
+
+    @app.get("/v1/map", responses=errors)
+    async def map_info() -> JSONResponse:
+        """What `ocnn map info --json` says."""
+        info = await run_in_threadpool(localizer.info)
+        return JSONResponse(json.loads(json.dumps(info, default=str)))
+
+    @app.get("/healthz", response_model=HealthModel)
+    async def health() -> dict[str, Any]:
+        info = await run_in_threadpool(localizer.info)
+        return {"status": "ok", "exemplars": info["exemplars"],
+                "index_generation": info["index_generation"]}
+
+    @app.get("/openapi.json", include_in_schema=False)
+    async def openapi() -> JSONResponse:
+        return JSONResponse(app.openapi())
+
+    @app.get("/docs", include_in_schema=False)
+    async def docs() -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url="/openapi.json", title="ocnn API")
+
+    return app
+
+
+# ------------------------------------------------------------- the process `ocnn serve` runs
+
+
+@dataclass(frozen=True)
+class ServeSettings:
+    """What `ocnn serve` hands each uvicorn worker (through the environment)."""
+
+    map_path: Path
+    token_file: Path | None = None
+    max_body: int = DEFAULT_MAX_BODY
+
+    def to_env(self) -> dict[str, str]:
+        return {ENV_MAP: str(self.map_path), ENV_TOKEN_FILE: str(self.token_file or ""),
+                ENV_MAX_BODY: str(self.max_body)}
+
+    @classmethod
+    def from_env(cls) -> ServeSettings:
+        token_file = os.environ.get(ENV_TOKEN_FILE) or None
+        return cls(Path(os.environ[ENV_MAP]), Path(token_file) if token_file else None,
+                   int(os.environ.get(ENV_MAX_BODY, DEFAULT_MAX_BODY)))
+
+
+def read_token(path: Path) -> str:
+    """The token in ``path`` (whitespace stripped); ValueError if unreadable or empty."""
+    try:
+        token = path.read_text(encoding="utf-8").strip()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: cannot read the token file ({exc})") from None
+    if not token or any(c.isspace() for c in token):
+        raise ValueError(f"{path}: the token file must hold one token (no spaces)")
+    return token
+
+
+def app_from_env() -> FastAPI:
+    """uvicorn's app factory: the map opened, the model loaded and warmed, per worker."""
+    settings = ServeSettings.from_env()
+    localizer = Localizer.open(settings.map_path)
+    embedder = localizer.embedder
+    embedder.embed([np.zeros((*embedder.input_size, 3), np.uint8)])  # first query at speed
+    token = read_token(settings.token_file) if settings.token_file else None
+    return create_app(localizer, token, settings.max_body)

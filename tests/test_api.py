@@ -1,0 +1,125 @@
+"""The Python API (`from ocnn_cli import Localizer`), against the CLI that goes through it."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import photo_panorama, write_rgb
+from typer.testing import CliRunner
+
+from db.errors import MapLocked, NameTaken, UnknownExemplar
+from db.store import MapStore
+from ocnn_cli.cli import app
+from ocnn_cli.exemplars import ExemplarNameError
+from ocnn_cli.panorama import PanoramaError
+from ocnn_cli.poses import Pose
+
+ROOT = Path(__file__).resolve().parents[1]
+runner = CliRunner()
+
+
+def _cli_json(*args: str) -> list[dict]:
+    result = runner.invoke(app, [*args, "--json"])
+    assert result.exit_code == 0, result.output
+    return [json.loads(line) for line in result.stdout.splitlines()]
+
+
+@pytest.fixture
+def built(tmp_path, pano_dir, tiny_checkpoint):
+    map_path = tmp_path / "map"
+    result = runner.invoke(app, ["map", "build", str(pano_dir), "--map", str(map_path),
+                                 "--model", str(tiny_checkpoint), "-q"])
+    assert result.exit_code == 0, result.output
+    return map_path
+
+
+def test_importing_the_api_loads_no_torch():
+    code = ("import sys; from ocnn_cli import Localizer; import ocnn_cli.commands.query, "
+            "ocnn_cli.commands.map, ocnn_cli.commands.serve; "
+            "print(sorted(m for m in ('torch', 'matplotlib', 'fastapi') if m in sys.modules))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={"PYTHONPATH": str(ROOT)}, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "[]"
+
+
+def test_query_and_query_many_equal_the_cli(built, pano_dir):
+    from ocnn_cli import Localizer
+
+    cli = _cli_json("query", str(pano_dir / "p2.png"), str(pano_dir / "p6.png"), "--map",
+                    str(built), "--top-k", "3")
+    with Localizer.open(built) as localizer:
+        one = localizer.query(pano_dir / "p2.png", top_k=3)
+        data = (pano_dir / "p6.png").read_bytes()
+        pixels = cv2.imread(str(pano_dir / "p6.png"))[..., ::-1].copy()
+        many = localizer.query_many([data, pixels], top_k=3, names=["p6.png", "p6.png"])
+        info = localizer.info()
+    assert one.to_dict() == cli[0]
+    assert many[0].to_dict() == cli[1]
+    assert many[1].best.name == "p6.png" and many[1].best.feature_distance < 1e-3
+    assert info["exemplars"] == 8 and info == json.loads(runner.invoke(
+        app, ["map", "info", "--map", str(built), "--json"]).stdout)
+
+
+def test_add_remove_and_their_errors(built, pano_dir):
+    from ocnn_cli import Localizer
+
+    new = photo_panorama(21)[::-1].copy()
+    with Localizer.open(built) as localizer:
+        assert localizer.add(new, "hall", Pose(name="hall", x=3.0, y=4.0, room="hall"))
+        assert not localizer.add(new, "hall again")  # the same pixels: already held
+        answer = localizer.query(new, top_k=1)
+        assert answer.best.name == "hall" and (answer.best.x, answer.best.room) == (3.0, "hall")
+        with pytest.raises(NameTaken):
+            localizer.add(photo_panorama(22), "hall")
+        for bad in ("", "a/b", "..", "tab\there", "x" * 300):
+            with pytest.raises(ExemplarNameError):
+                localizer.add(photo_panorama(23), bad)
+        with pytest.raises(PanoramaError, match="2:1"):
+            localizer.add(np.zeros((64, 64, 3), np.uint8), "square")
+        with pytest.raises(PanoramaError, match="not a JPEG or PNG"):
+            localizer.query(b"GIF89a....")
+        with MapStore.open(built, writable=True), pytest.raises(MapLocked):
+            localizer.add(photo_panorama(24), "while locked")
+        assert localizer.remove("hall") == 1
+        with pytest.raises(UnknownExemplar):
+            localizer.remove(["p1.png", "nope"])
+        assert localizer.info()["exemplars"] == 8  # nothing removed by the refused call
+        kept = list((built / "images").iterdir())
+    assert len(kept) == 1 and kept[0].suffix == ".png"
+
+
+def test_sees_another_process_changes_without_reopening(built, pano_dir, tmp_path):
+    from ocnn_cli import Localizer
+
+    more = tmp_path / "more"
+    more.mkdir()
+    write_rgb(more / "late.png", photo_panorama(30)[::-1].copy())
+    with Localizer.open(built) as localizer:
+        assert localizer.query(more / "late.png", top_k=1).best.name != "late.png"
+        assert runner.invoke(app, ["map", "build", str(more), "--map", str(built),
+                                   "-q"]).exit_code == 2  # the default model is not the map's
+        model = MapStore.open(built).meta["model_source"]
+        assert runner.invoke(app, ["map", "build", str(more), "--map", str(built), "--model",
+                                   model, "-q"]).exit_code == 0
+        assert localizer.query(more / "late.png", top_k=1).best.name == "late.png"
+        assert runner.invoke(app, ["map", "remove", "late.png", "--map",
+                                   str(built)]).exit_code == 0
+        assert localizer.query(more / "late.png", top_k=1).best.name != "late.png"
+        rebuilt = runner.invoke(app, ["map", "build", str(more), "--map", str(built), "--model",
+                                      model, "--rebuild", "-q"])
+        assert rebuilt.exit_code == 0  # the directory is swapped for a new one
+        assert localizer.info()["exemplars"] == 1
+        assert localizer.query(pano_dir / "p3.png", top_k=1).best.name == "late.png"
+
+
+def test_index_option_is_a_choice(tmp_path, pano_dir):
+    result = runner.invoke(app, ["map", "build", str(pano_dir), "--map", str(tmp_path / "m"),
+                                 "--index", "hnsw", "--model", "pixels"])
+    assert result.exit_code == 2 and "flat" in result.output and "ivf" in result.output

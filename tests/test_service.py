@@ -1,0 +1,288 @@
+"""`ocnn serve`: a real server process on an ephemeral loopback port, a real HTTP client."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import zlib
+from contextlib import contextmanager
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+from conftest import photo_panorama, write_rgb
+
+from db.store import MapStore
+from ocnn_cli.descriptors import load_embedder
+from ocnn_cli.mapping import build_map
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+
+
+def _ocnn(*args: str, **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "ocnn_cli", *args], capture_output=True,
+                          text=True, env=_env(), timeout=300, **kwargs)
+
+
+@contextmanager
+def running_server(map_path: Path, *extra: str):
+    """`ocnn serve` on 127.0.0.1 and a free port; yields (base URL, process); stops it."""
+    port = _free_port()
+    process = subprocess.Popen(
+        [sys.executable, "-m", "ocnn_cli", "serve", "--map", str(map_path), "--port", str(port),
+         *extra], env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            assert process.poll() is None, process.stdout.read()
+            try:
+                if httpx.get(f"{url}/healthz", timeout=2, headers=_auth(extra)).status_code \
+                        in (200, 401):
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline, "server did not start"
+            time.sleep(0.2)
+        yield url, process
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGTERM)
+            try:
+                process.wait(20)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+
+
+def _auth(extra: tuple[str, ...]) -> dict[str, str]:
+    if "--token-file" not in extra:
+        return {}
+    token = Path(extra[extra.index("--token-file") + 1]).read_text().strip()
+    return {"Authorization": f"Bearer {token}"}
+
+
+def _post_image(url: str, path_or_bytes, **params) -> httpx.Response:
+    data = path_or_bytes if isinstance(path_or_bytes, bytes) else Path(path_or_bytes).read_bytes()
+    kind = "image/png" if data.startswith(b"\x89PNG") else "image/jpeg"
+    return httpx.post(f"{url}/v1/query", params=params, content=data,
+                      headers={"Content-Type": kind}, timeout=60)
+
+
+def _add(url: str, data: bytes, **params) -> httpx.Response:
+    return httpx.post(f"{url}/v1/exemplars", params=params, content=data,
+                      headers={"Content-Type": "image/png"}, timeout=60)
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory, tiny_checkpoint):
+    """A server over an 8-exemplar map built with the tiny O-CNN (the CLI's query path)."""
+    root = tmp_path_factory.mktemp("served")
+    panos = root / "panos"
+    panos.mkdir()
+    rows = ["name,scene,room,x,y,yaw_deg"]
+    for i in range(8):
+        write_rgb(panos / f"p{i}.png", photo_panorama(i, (80, 160)))
+        rows.append(f"p{i}.png,test,{i // 4},{float(i)},0,0")
+    (panos / "poses.csv").write_text("\n".join(rows) + "\n")
+    map_path = root / "map"
+    build_map(panos, map_path, load_embedder(str(tiny_checkpoint)))
+    with running_server(map_path, "--max-body-mb", "1") as (url, _):
+        yield url, map_path, panos
+
+
+def test_query_equals_cli_json(served):
+    url, map_path, panos = served
+    cli = _ocnn("query", str(panos / "p3.png"), "--map", str(map_path), "--json", "--top-k", "3")
+    assert cli.returncode == 0, cli.stderr
+    expected = json.loads(cli.stdout)
+    response = _post_image(url, panos / "p3.png", top_k=3, name="p3.png")
+    assert response.status_code == 200, response.text
+    assert response.json() == expected
+    assert expected["exemplar"] == "p3.png" and expected["position"] == [3.0, 0.0]
+
+
+def test_batch_answers_each_image(served):
+    url, _, panos = served
+    files = [("images", (f"p{i}.png", (panos / f"p{i}.png").read_bytes(), "image/png"))
+             for i in (1, 6)]
+    response = httpx.post(f"{url}/v1/query/batch", params={"top_k": 1}, files=files, timeout=60)
+    assert response.status_code == 200, response.text
+    assert [a["exemplar"] for a in response.json()["answers"]] == ["p1.png", "p6.png"]
+
+
+def test_add_then_query_finds_it_and_delete_removes_it(served):
+    url, map_path, _ = served
+    new = photo_panorama(13, (80, 160))[::-1].copy()  # upside down: unlike any exemplar
+    ok, png = cv2.imencode(".png", new[..., ::-1])
+    response = _add(url, png.tobytes(), name="kitchen door", x=4.5, y=2.0, room="kitchen")
+    assert response.status_code == 201, response.text
+    answer = _post_image(url, png.tobytes(), top_k=1).json()
+    assert answer["exemplar"] == "kitchen door" and answer["position"] == [4.5, 2.0]
+    assert answer["feature_distance"] < 1e-4
+    kept = [row["source"] for row in MapStore.open(map_path).list() if row["name"] ==
+            "kitchen door"]
+    assert kept[0].startswith("images/") and (map_path / kept[0]).read_bytes() == png.tobytes()
+    again = _add(url, png.tobytes(), name="another name")  # the same image: already held
+    assert again.status_code == 200 and again.json() == {"name": "another name", "added": False}
+    taken = _add(url, cv2.imencode(".png", new[:, ::-1, ::-1])[1].tobytes(), name="kitchen door")
+    assert taken.status_code == 409 and "already in the map" in taken.json()["error"]
+    gone = httpx.delete(f"{url}/v1/exemplars/kitchen door", timeout=60)
+    assert gone.status_code == 200 and gone.json()["removed"] == 1
+    assert _post_image(url, png.tobytes(), top_k=1).json()["exemplar"] != "kitchen door"
+    assert httpx.get(f"{url}/v1/map").json()["exemplars"] == 8
+
+
+def _huge_png(panos: Path) -> bytes:
+    data = bytearray((panos / "p0.png").read_bytes())
+    data[16:24] = (200_000).to_bytes(4, "big") + (100_000).to_bytes(4, "big")  # IHDR size
+    data[29:33] = zlib.crc32(bytes(data[12:29])).to_bytes(4, "big")
+    return bytes(data)
+
+
+def test_bad_inputs_get_their_status_and_a_json_error(served):
+    url, map_path, panos = served
+    before = MapStore.open(map_path).info()["index_generation"]
+    good = (panos / "p0.png").read_bytes()
+    wide = cv2.imencode(".jpg", np.zeros((64, 200, 3), np.uint8))[1].tobytes()
+    jpeg = cv2.imencode(".jpg", photo_panorama(1, (80, 160)))[1].tobytes()
+    cases = [
+        (_post_image(url, b"hello, not an image"), 422, "not a JPEG or PNG"),
+        (_post_image(url, jpeg[: len(jpeg) // 2]), 422, "truncated"),
+        (_post_image(url, wide), 422, "2:1"),
+        (_post_image(url, _huge_png(panos)), 422, "too large"),
+        (httpx.post(f"{url}/v1/query", content=good, headers={"Content-Type": "text/plain"}),
+         415, "Content-Type"),
+        (_post_image(url, b"\xff\xd8" + os.urandom(2 * 1024 * 1024)), 413, "over the limit"),
+        (_post_image(url, good, top_k="many"), 422, "top_k"),
+        (_add(url, good, name="../../outside.png"), 400, "must not contain"),
+        (_add(url, good, name="p0 copy", x=1), 422, "both x and y"),
+        (_add(url, wide, name="wide"), 422, "2:1"),
+        (httpx.delete(f"{url}/v1/exemplars/nothing-here"), 404, "not in the map"),
+        (httpx.get(f"{url}/v1/nowhere"), 404, "Not Found"),
+    ]
+    for response, status, words in cases:
+        assert response.status_code == status, (words, response.text)
+        body = response.json()
+        assert set(body) == {"error"} and words in body["error"], body
+        assert "\n" not in body["error"] and "Traceback" not in body["error"]
+    chunked = httpx.post(f"{url}/v1/query", headers={"Content-Type": "image/jpeg"},
+                         content=iter([b"\xff\xd8" + b"\0" * 600_000] * 3))  # no length
+    assert chunked.status_code == 413
+    assert MapStore.open(map_path).info()["index_generation"] == before
+    assert not list(map_path.rglob("outside.png")) and not (map_path.parent /
+                                                            "outside.png").exists()
+
+
+def test_add_while_another_process_writes_gets_409_and_queries_go_on(served):
+    url, map_path, panos = served
+    with MapStore.open(map_path, writable=True):  # what a running `ocnn map build` holds
+        locked = _add(url, cv2.imencode(".png", photo_panorama(20, (80, 160)))[1].tobytes(),
+                      name="late")
+        assert _post_image(url, panos / "p2.png", top_k=1).json()["exemplar"] == "p2.png"
+    assert locked.status_code == 409 and int(locked.headers["Retry-After"]) > 0
+    assert "being written by another process" in locked.json()["error"]
+
+
+def test_openapi_and_health(served):
+    url, _, _ = served
+    assert httpx.get(f"{url}/healthz").json()["exemplars"] == 8
+    paths = httpx.get(f"{url}/openapi.json").json()["paths"]
+    assert {"/v1/query", "/v1/query/batch", "/v1/exemplars", "/v1/map"} <= set(paths)
+    assert httpx.get(f"{url}/docs").status_code == 200
+
+
+@pytest.mark.slow
+def test_concurrent_map_build_loses_nothing_and_no_query_fails(tmp_path, pano_dir):
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    more = tmp_path / "more"
+    more.mkdir()
+    for i in range(8, 80):  # three batches of adds; noise keeps them unlike the others' rolls
+        noise = np.random.default_rng(i).normal(0, 30, (64, 128, 3))
+        write_rgb(more / f"n{i}.png", np.clip(photo_panorama(i) + noise, 0, 255).astype(np.uint8))
+    with running_server(map_path) as (url, _):
+        builder = subprocess.Popen(
+            [sys.executable, "-m", "ocnn_cli", "map", "build", str(more), "--map", str(map_path),
+             "--model", "pixels", "-q"], env=_env(), stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE, text=True)
+        statuses, seen = [], set()
+        with httpx.Client(base_url=url, timeout=60) as client:
+            for k in range(50):
+                query = pano_dir / f"p{k % 8}.png"
+                response = client.post("/v1/query", params={"top_k": 1},
+                                       content=query.read_bytes(),
+                                       headers={"Content-Type": "image/png"})
+                statuses.append(response.status_code)
+                if response.status_code == 200:
+                    assert response.json()["exemplar"] == query.name
+                seen.add(client.get("/healthz").json()["exemplars"])
+        assert builder.wait(300) == 0, builder.stderr.read()
+        assert statuses == [200] * 50
+        assert httpx.get(f"{url}/healthz").json()["exemplars"] == 80  # no restart needed
+        last = _post_image(url, more / "n79.png", top_k=1).json()
+        assert last["exemplar"] == "n79.png" and last["feature_distance"] < 1e-4
+    assert seen <= {8, 40, 72, 80}  # whole batches only, never a half-written map
+    assert _ocnn("map", "verify", "--map", str(map_path)).returncode == 0
+
+
+@pytest.mark.slow
+def test_kill_during_add_leaves_a_map_that_verifies(tmp_path, pano_dir):
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    big = cv2.imencode(".png", cv2.resize(photo_panorama(30), (4096, 2048)))[1].tobytes()
+    for delay in (0.05, 0.3):
+        with running_server(map_path) as (url, process):
+            thread = threading.Thread(target=lambda: _swallow(lambda: _add(url, big, name="x")))
+            thread.start()
+            time.sleep(delay)
+            process.send_signal(signal.SIGKILL)
+            process.wait()
+            thread.join()
+        done = _ocnn("map", "verify", "--map", str(map_path))
+        assert done.returncode == 0, done.stdout + done.stderr
+        with MapStore.open(map_path) as store:
+            assert len(store) in (8, 9)
+
+
+def _swallow(call) -> None:
+    try:
+        call()
+    except httpx.TransportError:
+        pass
+
+
+def test_token_and_address_rules(tmp_path, pano_dir):
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    refused = _ocnn("serve", "--map", str(map_path), "--host", "0.0.0.0", "--port", "1")
+    assert refused.returncode == 2 and "--token-file" in refused.stderr
+    assert "Traceback" not in refused.stderr
+    token = tmp_path / "token"
+    token.write_text("s3cret-token\n")
+    with running_server(map_path, "--token-file", str(token)) as (url, _):
+        for headers in ({}, {"Authorization": "Bearer wrong"}, {"Authorization": "s3cret-token"}):
+            for response in (httpx.get(f"{url}/v1/map", headers=headers),
+                             httpx.get(f"{url}/docs", headers=headers),
+                             _post_image(url, pano_dir / "p1.png")):
+                assert response.status_code == 401 and "bearer" in response.json()["error"]
+        good = {"Authorization": "Bearer s3cret-token"}
+        assert httpx.get(f"{url}/v1/map", headers=good).json()["exemplars"] == 8
