@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from db.errors import MapError, NameTaken
+from db.errors import MapError, NameTaken, UnknownExemplar
 from db.store import DB_NAME, Hit, MapStore
 from ocnn_cli.exemplars import (
     BuildReport,
@@ -293,7 +293,7 @@ class Localizer:
             check_model(store, embedder)
             if store.has_sha256(sha):
                 return False
-            if any(row["name"] == name for row in store.list()):
+            if _holds_name(store, name):
                 raise NameTaken(f"{self.path}: {name!r} is already in the map (another image)")
             kept = self._keep(data, sha)
             add_sources(store, embedder, [Source(name=name, source=kept, pose=pose,
@@ -379,6 +379,14 @@ class Localizer:
                 "model_sha256"):
             self._embedder = None  # rebuilt with another model: load that one next
         return store
+
+
+def _holds_name(store: MapStore, name: str) -> bool:
+    try:
+        store.get([name])
+    except UnknownExemplar:
+        return False
+    return True
 
 
 def _is_model_name(model: str | os.PathLike | Embedder | None) -> bool:

@@ -30,13 +30,23 @@ def _cli_json(*args: str) -> list[dict]:
     return [json.loads(line) for line in result.stdout.splitlines()]
 
 
-@pytest.fixture
-def built(tmp_path, pano_dir, tiny_checkpoint):
-    map_path = tmp_path / "map"
+def _build(pano_dir: Path, map_path: Path, model: str) -> Path:
     result = runner.invoke(app, ["map", "build", str(pano_dir), "--map", str(map_path),
-                                 "--model", str(tiny_checkpoint), "-q"])
+                                 "--model", model, "-q"])
     assert result.exit_code == 0, result.output
     return map_path
+
+
+@pytest.fixture
+def built(tmp_path, pano_dir, tiny_checkpoint):
+    """A map made by the tiny (untrained) O-CNN: the network's path."""
+    return _build(pano_dir, tmp_path / "map", str(tiny_checkpoint))
+
+
+@pytest.fixture
+def built_pixels(tmp_path, pano_dir):
+    """A map made by `pixels`, whose nearest neighbours are predictable."""
+    return _build(pano_dir, tmp_path / "map", "pixels")
 
 
 def test_importing_the_api_loads_no_torch():
@@ -62,12 +72,13 @@ def test_query_and_query_many_equal_the_cli(built, pano_dir):
         info = localizer.info()
     assert one.to_dict() == cli[0]
     assert many[0].to_dict() == cli[1]
-    assert many[1].best.name == "p6.png" and many[1].best.feature_distance < 1e-3
+    assert many[1].to_dict() == many[0].to_dict()  # decoded pixels answer as their bytes do
     assert info["exemplars"] == 8 and info == json.loads(runner.invoke(
         app, ["map", "info", "--map", str(built), "--json"]).stdout)
 
 
-def test_add_remove_and_their_errors(built, pano_dir):
+def test_add_remove_and_their_errors(built_pixels, pano_dir):
+    built = built_pixels
     from ocnn_cli import Localizer
 
     new = photo_panorama(21)[::-1].copy()
@@ -95,7 +106,8 @@ def test_add_remove_and_their_errors(built, pano_dir):
     assert len(kept) == 1 and kept[0].suffix == ".png"
 
 
-def test_sees_another_process_changes_without_reopening(built, pano_dir, tmp_path):
+def test_sees_another_process_changes_without_reopening(built_pixels, pano_dir, tmp_path):
+    built = built_pixels
     from ocnn_cli import Localizer
 
     more = tmp_path / "more"

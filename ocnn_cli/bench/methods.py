@@ -1,7 +1,7 @@
 """The bench's methods by name (O-CNN variants, baselines, checkpoint paths).
 
 O-CNN variants and ``pixels`` run through the product's own map and query path
-(`build_map`, `localize_files`), so the bench measures what a user gets.
+(`build_map`, `Localizer.query`), so the bench measures what a user gets.
 """
 
 from __future__ import annotations
@@ -20,11 +20,10 @@ from ocnn_cli.bench.disloc_method import DislocMethod
 from ocnn_cli.bench.method import Method, Predictions
 from ocnn_cli.bench.posenet_method import PoseNetMethod
 from ocnn_cli.descriptors import Embedder, load_embedder
-from ocnn_cli.localize import localize_files
+from ocnn_cli.localize import Localizer
 from ocnn_cli.mapping import build_map
 from ocnn_cli.navigation.field import EmbedderField
 from ocnn_cli.navigation.policy import DistanceField
-from ocnn_cli.panorama import PanoramaError
 from ocnn_cli.poses import read_poses
 
 
@@ -47,18 +46,17 @@ class EmbeddingMethod(Method):
             map_path = Path(tmp) / "map"
             build_map(mapping_dir, map_path, self.embedder)
             exemplar, rotation, distance, metres, seconds = [], [], [], [], []
-            start = time.perf_counter()
-            paths = [queries_dir / n for n in names]
-            for result in localize_files(paths, map_path, top_k=1):
-                if isinstance(result, PanoramaError):
-                    raise result
-                now = time.perf_counter()
-                seconds.append(now - start)
-                start = now
-                exemplar.append(result.best.name)
-                rotation.append(result.best.rotation_deg if self.has_rotation else np.nan)
-                distance.append(result.best.feature_distance)
-                metres.append(np.nan if result.metres is None else result.metres)
+            with Localizer.open(map_path, self.embedder) as localizer:
+                start = time.perf_counter()
+                for name in names:
+                    result = localizer.query(queries_dir / name, top_k=1)
+                    now = time.perf_counter()
+                    seconds.append(now - start)
+                    start = now
+                    exemplar.append(result.best.name)
+                    rotation.append(result.best.rotation_deg if self.has_rotation else np.nan)
+                    distance.append(result.best.feature_distance)
+                    metres.append(np.nan if result.metres is None else result.metres)
         return Predictions(
             exemplar=exemplar,
             rotation_deg=np.asarray(rotation) if self.has_rotation else None,

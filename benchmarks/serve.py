@@ -1,0 +1,220 @@
+"""`ocnn serve` under a real HTTP client, beside the in-process `Localizer.query`, in one run.
+
+    .venv/bin/python benchmarks/serve.py [--model ocnn-clcr] [--exemplars 1000] [--queries 200]
+
+A map of world exemplars (the mapping paths of the world's scenes, rendered once at the
+evaluation split's 128x256 into ./ocnn-data/serve-bench-<N>-128x256/), queried with 1920x960
+JPEG panoramas (exemplars turned a quarter and upscaled, as a 360 camera's frames would be).
+Reports:
+
+- in-process `Localizer.query(jpeg_bytes)` p50/p99 (decode, embed, search, answer);
+- one `ocnn serve` process on 127.0.0.1 (a free port), one httpx client: p50/p99 latency;
+- throughput with 1, 2 and 4 concurrent clients (each its own connection);
+- the cold time of one `ocnn query img.jpg` process (start to answer) and of `ocnn --help`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+QUERY_SIZE = (960, 1920)
+EXEMPLAR_SIZE = (128, 256)
+
+
+def world_exemplars(count: int, size: tuple[int, int]) -> Path:
+    """``count`` mapping-path panoramas of the world's scenes, rendered once and cached."""
+    from ocnn_cli.world.datasets import mapping_samples, write_dataset
+    from ocnn_cli.world.scenes import SCENE_IDS, load_scene
+
+    folder = ROOT / "ocnn-data" / f"serve-bench-{count}-{size[0]}x{size[1]}"
+    if (folder / "poses.csv").exists():
+        return folder
+    samples = []
+    for scene_id in SCENE_IDS:
+        scene_samples = mapping_samples(load_scene(scene_id), spacing=0.25)
+        samples += [dataclasses.replace(s, name=f"{scene_id}-{s.name}") for s in scene_samples]
+    if len(samples) < count:
+        raise SystemExit(f"the world's mapping paths hold {len(samples)} panoramas, not {count}")
+    picked = [samples[i] for i in np.linspace(0, len(samples) - 1, count).round().astype(int)]
+    staging = folder.with_name(folder.name + ".partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    print(f"rendering {count} exemplars into {folder} (once)", flush=True)
+    write_dataset(staging, picked, size)
+    staging.rename(folder)
+    return folder
+
+
+def query_jpegs(folder: Path, n: int) -> list[bytes]:
+    """``n`` exemplars of the map, each upscaled to 1920x960 and re-encoded as JPEG (q 90),
+    turned a quarter so that the query is not the stored image."""
+    from ocnn_cli.panorama import list_images, roll_yaw
+
+    files = list_images(folder)
+    jpegs = []
+    for path in files[:: max(1, len(files) // n)][:n]:
+        image = cv2.imread(str(path))
+        big = cv2.resize(roll_yaw(image, 90.0), QUERY_SIZE[::-1], interpolation=cv2.INTER_CUBIC)
+        jpegs.append(cv2.imencode(".jpg", big, [cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes())
+    return jpegs
+
+
+def _ms(samples: list[float]) -> tuple[float, float]:
+    a = np.asarray(samples) * 1000
+    return float(np.percentile(a, 50)), float(np.percentile(a, 99))
+
+
+def in_process(map_path: Path, jpegs: list[bytes], queries: int) -> list[float]:
+    from ocnn_cli.localize import Localizer
+
+    with Localizer.open(map_path) as localizer:
+        for data in jpegs[:3]:
+            localizer.query(data)  # warm-up
+        times = []
+        for k in range(queries):
+            start = time.perf_counter()
+            localizer.query(jpegs[k % len(jpegs)])
+            times.append(time.perf_counter() - start)
+    return times
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT)}
+
+
+def start_server(map_path: Path, workers: int) -> tuple[subprocess.Popen, str]:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    process = subprocess.Popen(
+        [sys.executable, "-m", "ocnn_cli", "serve", "--map", str(map_path), "--port", str(port),
+         "--workers", str(workers)], env=_env())
+    url = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise SystemExit("the server exited")
+        try:
+            if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
+                return process, url
+        except httpx.TransportError:
+            time.sleep(0.2)
+    process.kill()
+    raise SystemExit("the server did not start")
+
+
+def _post(client: httpx.Client, data: bytes) -> None:
+    response = client.post("/v1/query", content=data, headers={"Content-Type": "image/jpeg"})
+    response.raise_for_status()
+
+
+def one_client(url: str, jpegs: list[bytes], queries: int) -> list[float]:
+    times = []
+    with httpx.Client(base_url=url, timeout=60) as client:
+        for data in jpegs[:3]:
+            _post(client, data)
+        for k in range(queries):
+            start = time.perf_counter()
+            _post(client, jpegs[k % len(jpegs)])
+            times.append(time.perf_counter() - start)
+    return times
+
+
+def throughput(url: str, jpegs: list[bytes], clients: int, per_client: int) -> float:
+    """Queries a second with ``clients`` threads, each its own connection, all at once."""
+    barrier = threading.Barrier(clients + 1)
+
+    def run(offset: int) -> None:
+        with httpx.Client(base_url=url, timeout=60) as client:
+            _post(client, jpegs[offset % len(jpegs)])  # connect and warm
+            barrier.wait()
+            for k in range(per_client):
+                _post(client, jpegs[(offset + k) % len(jpegs)])
+
+    threads = [threading.Thread(target=run, args=(i,)) for i in range(clients)]
+    for thread in threads:
+        thread.start()
+    barrier.wait()
+    start = time.perf_counter()
+    for thread in threads:
+        thread.join()
+    return clients * per_client / (time.perf_counter() - start)
+
+
+def cold(command: list[str], repeats: int = 3) -> float:
+    """Median wall time of a fresh process running ``command`` (it must succeed)."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        subprocess.run(command, check=True, capture_output=True, env=_env())
+        times.append(time.perf_counter() - start)
+    return float(np.median(times))
+
+
+def main() -> None:
+    from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+    from ocnn_cli.mapping import build_map
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", default=DEFAULT_MODEL)
+    parser.add_argument("--exemplars", type=int, default=1000)
+    parser.add_argument("--queries", type=int, default=200, help="per latency measurement")
+    parser.add_argument("--workers", type=int, default=1, help="ocnn serve --workers")
+    args = parser.parse_args()
+
+    embedder = load_embedder(args.model)
+    folder = world_exemplars(args.exemplars, EXEMPLAR_SIZE)
+    jpegs = query_jpegs(folder, 16)
+    with tempfile.TemporaryDirectory(prefix="ocnn-serve-bench-") as tmp:
+        map_path = Path(tmp) / "map"
+        build_map(folder, map_path, embedder)
+        image = Path(tmp) / "img.jpg"
+        image.write_bytes(jpegs[0])
+        print(f"map: {args.exemplars} world exemplars, model {embedder.name} "
+              f"({embedder.input_size[0]}x{embedder.input_size[1]} input); queries: 1920x960 "
+              f"JPEG, {len(jpegs[0]) // 1024} KB; {os.cpu_count()} CPUs", flush=True)
+        local = _ms(in_process(map_path, jpegs, args.queries))
+        process, url = start_server(map_path, args.workers)
+        try:
+            http = _ms(one_client(url, jpegs, args.queries))
+            rates = {n: throughput(url, jpegs, n, max(25, args.queries // 2)) for n in (1, 2, 4)}
+        finally:
+            process.send_signal(signal.SIGTERM)
+            process.wait(30)
+        ocnn = [sys.executable, "-m", "ocnn_cli"]
+        cold_query = cold([*ocnn, "query", str(image), "--map", str(map_path), "--json"])
+        cold_help = cold([*ocnn, "--help"])
+
+    rows = [
+        ("Localizer.query in process, p50 / p99", f"{local[0]:.1f} / {local[1]:.1f} ms", ""),
+        ("HTTP, 1 client, p50 / p99", f"{http[0]:.1f} / {http[1]:.1f} ms", "p50 <= 30 ms"),
+        ("HTTP overhead at p50", f"{http[0] - local[0]:+.1f} ms", "<= 5 ms"),
+        *((f"throughput, {n} client{'s' * (n > 1)}", f"{rate:.1f} queries/s",
+           ">= 60/s" if n == 4 else "") for n, rate in rates.items()),
+        ("cold `ocnn query img.jpg` (process start to answer)", f"{cold_query:.2f} s",
+         "<= 2.0 s"),
+        ("cold `ocnn --help`", f"{cold_help:.2f} s", "<= 0.5 s"),
+    ]
+    print(f"\n| measure (ocnn serve --workers {args.workers}) | value | target |")
+    print("|---|---|---|")
+    for name, value, target in rows:
+        print(f"| {name} | {value} | {target} |")
+
+
+if __name__ == "__main__":
+    main()
