@@ -1,11 +1,84 @@
-"""The root Typer app: it only parses arguments and calls the library."""
+"""The root Typer app: it only parses arguments and calls the library.
 
+Each command's module is imported only when that command runs: `ocnn --help` lists the
+commands from `COMMANDS` (their one-line help, checked against the modules by the tests)
+without importing any, and `ocnn query` does not pay for training, the bench or plotting.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+import click
 import typer
+from typer.core import TyperGroup
 
 from ocnn_cli import __version__
 
+# name -> (module, attribute: a Typer app or a command function, one-line help), in help order
+COMMANDS: dict[str, tuple[str, str, str]] = {
+    "world": ("ocnn_cli.commands.world", "app",
+              "The virtual world: scenes, renders, datasets, previews."),
+    "map": ("ocnn_cli.commands.map", "app",
+            "The exemplar map: build, info, list, remove, verify."),
+    "query": ("ocnn_cli.commands.query", "query",
+              "The closest exemplar, feature distance, metres and relative rotation of each "
+              "image."),
+    "serve": ("ocnn_cli.commands.serve", "serve",
+              "Serve queries and map changes over HTTP (API: /docs, docs/API.md)."),
+    "train": ("ocnn_cli.commands.train", "app",
+              "Train O-CNN (`ocnn train --variant clcr --data DIR --out PATH`) or a baseline."),
+    "bench": ("ocnn_cli.commands.bench", "bench",
+              "Run methods on the evaluation scenes and print the paper's tables."),
+    "demo": ("ocnn_cli.commands.demo", "demo",
+             "Render a scene, map it, localize queries, print recall and draw the answers."),
+    "navigate": ("ocnn_cli.commands.navigate", "navigate",
+                 "Drive a robot to a target exemplar with the local gradient-based heuristic "
+                 "policy."),
+}
+
+
+def load_command(name: str) -> click.Command:
+    """The click command of ``name``, its module imported now."""
+    module, attribute, _ = COMMANDS[name]
+    target = getattr(importlib.import_module(module), attribute)
+    holder = typer.Typer(add_completion=False)
+    holder.callback()(lambda: None)  # a group, so that the command keeps its own name
+    if isinstance(target, typer.Typer):
+        holder.add_typer(target, name=name)
+    else:
+        holder.command(name=name)(target)
+    return typer.main.get_command(holder).commands[name]
+
+
+class LazyCommands(TyperGroup):
+    """A root group whose subcommands load on use; help lists them from `COMMANDS`."""
+
+    _describing = False
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return list(COMMANDS)
+
+    def get_command(self, ctx: click.Context, cmd_name: str) -> click.Command | None:
+        if cmd_name not in COMMANDS:
+            return None
+        if self._describing:
+            return click.Command(cmd_name, short_help=COMMANDS[cmd_name][2])
+        if cmd_name not in self.commands:
+            self.add_command(load_command(cmd_name), cmd_name)
+        return self.commands[cmd_name]
+
+    def format_help(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        self._describing = True
+        try:
+            super().format_help(ctx, formatter)
+        finally:
+            self._describing = False
+
+
 app = typer.Typer(
     name="ocnn",
+    cls=LazyCommands,
     help="Place recognition for 360-degree cameras (O-CNN).",
     no_args_is_help=True,
     add_completion=False,
@@ -25,19 +98,3 @@ def main(
     ),
 ) -> None:
     """Place recognition for 360-degree cameras (O-CNN)."""
-
-
-def _mount() -> None:
-    from ocnn_cli.commands import bench, demo, map, navigate, query, serve, train, world
-
-    app.add_typer(world.app, name="world")
-    app.add_typer(map.app, name="map")
-    app.command()(query.query)
-    app.command()(serve.serve)
-    app.add_typer(train.app, name="train")
-    app.command()(bench.bench)
-    app.command()(demo.demo)
-    app.command()(navigate.navigate)
-
-
-_mount()

@@ -135,3 +135,21 @@ def test_index_option_is_a_choice(tmp_path, pano_dir):
     result = runner.invoke(app, ["map", "build", str(pano_dir), "--map", str(tmp_path / "m"),
                                  "--index", "hnsw", "--model", "pixels"])
     assert result.exit_code == 2 and "flat" in result.output and "ivf" in result.output
+
+
+def test_help_lists_every_command_without_importing_any():
+    code = ("import sys; from ocnn_cli.cli import app\n"
+            "try:\n    app(['--help'], prog_name='ocnn')\nexcept SystemExit:\n    pass\n"
+            "print(sorted(m for m in sys.modules if m.startswith(('torch', 'numpy', 'cv2', "
+            "'faiss', 'matplotlib', 'ocnn_cli.commands.'))))")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          env={"PYTHONPATH": str(ROOT), "COLUMNS": "200"}, cwd=ROOT)
+    assert done.returncode == 0, done.stderr
+    *help_lines, imported = done.stdout.strip().splitlines()
+    assert imported == "[]"
+    from ocnn_cli.cli import COMMANDS, load_command
+
+    for name, (_, _, short) in COMMANDS.items():
+        assert any(line.split()[1:2] == [name] and short in line for line in help_lines)
+        command = load_command(name)  # the listed help is the command's own first paragraph
+        assert " ".join(command.help.split("\n\n")[0].split()) == short, name
