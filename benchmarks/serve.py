@@ -167,7 +167,11 @@ def cold(command: list[str], repeats: int = 3) -> float:
 
 
 def main() -> None:
+    import torch
+
     from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+
+    torch.set_num_threads(1)  # as `ocnn` sets it (--threads 1), for the in-process figures
     from ocnn_cli.mapping import build_map
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -38,6 +38,7 @@ RETRY_AFTER_S = 2  # a map build adds a batch in about that time
 ENV_MAP = "OCNN_SERVE_MAP"
 ENV_TOKEN_FILE = "OCNN_SERVE_TOKEN_FILE"
 ENV_MAX_BODY = "OCNN_SERVE_MAX_BODY"
+ENV_THREADS = "OCNN_SERVE_THREADS"
 IMAGE_BODY = {
     "requestBody": {
         "required": True,
@@ -311,16 +312,18 @@ class ServeSettings:
     map_path: Path
     token_file: Path | None = None
     max_body: int = DEFAULT_MAX_BODY
+    threads: int = 1  # torch threads per worker (`ocnn --threads`)
 
     def to_env(self) -> dict[str, str]:
         return {ENV_MAP: str(self.map_path), ENV_TOKEN_FILE: str(self.token_file or ""),
-                ENV_MAX_BODY: str(self.max_body)}
+                ENV_MAX_BODY: str(self.max_body), ENV_THREADS: str(self.threads)}
 
     @classmethod
     def from_env(cls) -> ServeSettings:
         token_file = os.environ.get(ENV_TOKEN_FILE) or None
         return cls(Path(os.environ[ENV_MAP]), Path(token_file) if token_file else None,
-                   int(os.environ.get(ENV_MAX_BODY, DEFAULT_MAX_BODY)))
+                   int(os.environ.get(ENV_MAX_BODY, DEFAULT_MAX_BODY)),
+                   int(os.environ.get(ENV_THREADS, 1)))
 
 
 def read_token(path: Path) -> str:
@@ -336,7 +339,10 @@ def read_token(path: Path) -> str:
 
 def app_from_env() -> FastAPI:
     """uvicorn's app factory: the map opened, the model loaded and warmed, per worker."""
+    import torch
+
     settings = ServeSettings.from_env()
+    torch.set_num_threads(settings.threads)  # a spawned worker does not run the CLI's root
     localizer = Localizer.open(settings.map_path)
     embedder = localizer.embedder
     embedder.embed([np.zeros((*embedder.input_size, 3), np.uint8)])  # first query at speed

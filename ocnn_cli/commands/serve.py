@@ -50,8 +50,10 @@ def serve(
             fail(str(exc))
     with user_errors(), Localizer.open(map_path) as localizer:
         count = localizer.info()["exemplars"]
+    import torch  # loaded by the root callback, which set its threads
+
     settings = ServeSettings(map_path.resolve(), token_file.resolve() if token_file else None,
-                             int(max_body_mb * 1024 * 1024))
+                             int(max_body_mb * 1024 * 1024), torch.get_num_threads())
     os.environ.update(settings.to_env())
     stderr.print(f"serving {map_path} ({count} exemplars) on http://{host}:{port} "
                  f"with {workers} worker(s); API at /docs", markup=False)
