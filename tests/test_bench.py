@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from ocnn_cli.bench.intervals import Interval
 from ocnn_cli.bench.methods import make_method
 from ocnn_cli.bench.recall import evaluate
+from ocnn_cli.bench.report import ordering
 from ocnn_cli.bench.run import BenchError, BenchSettings, run
 from ocnn_cli.bench.speed import WARM_UP
 from ocnn_cli.bench.suite import paper_numbers
@@ -96,13 +98,71 @@ def test_metric_all_writes_every_table_and_figure(split, tmp_path):
     assert json.loads((out / "results.json").read_text())["recall"] == payload["recall"]
     summary = (out / "summary.md").read_text()
     for r in payload["recall"]:  # the summary shows this run's numbers, the paper's beside
-        theirs = payload["paper"]["mean_recall_tolerance"].get(r["name"], "-")
-        at_half = r["recall_tolerance"][5]
-        assert (f"| {r['name']} | {100 * r['mean_recall_tolerance']:.1f} | {theirs} | "
-                f"{100 * at_half:.1f} |") in summary
+        mean = r["intervals"]["mean_recall_tolerance"]
+        assert mean["estimate"] == pytest.approx(r["mean_recall_tolerance"])
+        assert f"| {r['name']} | {_ci(mean)} | " in summary
+        assert f"| {payload['paper']['mean_recall_tolerance'].get(r['name'], '-')} | " in summary
+    difference = payload["recall"][0]["versus_reference"]["mean_recall_tolerance"]
+    assert f"| pixels | {_ci(mean_of(payload, 'pixels'))} | {_ci(difference, '+')} |" in summary
+    assert "Comparisons with ocnn-clcr" in summary and "pixels" in summary.split("Comparisons")[1]
     for figure in ("recall_tolerance", "recall_distance", "speed", "navigation",
                    "navigation_episode"):
         assert (out / f"{figure}.png").stat().st_size > 5000, figure
+
+
+def _ci(interval: dict, sign: str = "") -> str:
+    f = f"{sign}.1f"
+    return (f"{100 * interval['estimate']:{f}} [{100 * interval['low']:{f}}, "
+            f"{100 * interval['high']:{f}}]")
+
+
+def mean_of(payload: dict, name: str) -> dict:
+    return next(r for r in payload["recall"] if r["name"] == name)["intervals"][
+        "mean_recall_tolerance"]
+
+
+def test_recall_json_carries_intervals_and_the_paired_difference(split):
+    result = CliRunner().invoke(app, ["bench", "--metric", "recall-tolerance", "--methods",
+                                      "ocnn-clcr,netvlad", "--data", str(split), "--json"])
+    assert result.exit_code == 0, result.output
+    payload = json.loads(result.stdout)
+    ocnn, netvlad = payload["methods"]
+    assert payload["reference"] == "ocnn-clcr" and ocnn["versus_reference"] is None
+    versus = netvlad["versus_reference"]
+    assert versus["reference"] == "ocnn-clcr" and versus["resamples"] == 1000
+    for r in (ocnn, netvlad):  # anyone can recompute the figures from the per-query record
+        errors = np.asarray(r["per_query"]["error_m"])
+        recall = [(errors <= e + 1e-6).mean() for e in r["tolerances_m"]]
+        np.testing.assert_allclose(recall, r["recall_tolerance"], atol=1e-9)
+        for ci, value in zip(r["intervals"]["recall_tolerance"], recall):
+            assert ci["low"] <= value <= ci["high"]
+            assert ci["high"] > ci["low"] or value in (0.0, 1.0)
+    assert ocnn["per_query"]["query"] == netvlad["per_query"]["query"]
+    mean = versus["mean_recall_tolerance"]
+    assert mean["estimate"] == pytest.approx(netvlad["mean_recall_tolerance"]
+                                             - ocnn["mean_recall_tolerance"])
+    assert mean["low"] <= mean["estimate"] <= mean["high"]
+    for d, a, b in zip(versus["recall_tolerance"], netvlad["recall_tolerance"],
+                       ocnn["recall_tolerance"]):
+        assert d["estimate"] == pytest.approx(a - b)
+
+
+def test_a_method_against_itself_differs_by_exactly_zero(split):
+    pixels = evaluate(make_method("pixels"), split)
+    same = pixels.difference_to(pixels)
+    for ci in (same.mean_recall_tolerance, *same.recall_tolerance):
+        assert ci.estimate == ci.low == ci.high == 0.0
+    ci = pixels.intervals().mean_recall_tolerance
+    assert ci.low < pixels.mean_recall_tolerance < ci.high
+
+
+def test_report_calls_a_method_ahead_only_when_the_paired_interval_excludes_zero():
+    ahead = ordering("a", "b", Interval(0.02, 0.005, 0.035), "recall")
+    behind = ordering("a", "b", Interval(-0.02, -0.035, -0.005), "recall")
+    tied = ordering("a", "b", Interval(0.02, -0.01, 0.05), "recall")
+    assert ahead.startswith("a is ahead of b on recall by 2.0 points")
+    assert behind.startswith("b is ahead of a on recall by 2.0 points")
+    assert "ahead" not in tied and "not told apart" in tied and "+2.0" in tied
 
 
 def test_quick_only_with_all(split):

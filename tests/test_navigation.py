@@ -10,6 +10,7 @@ import typer
 from typer.testing import CliRunner
 
 from ocnn_cli.bench import navigation as metric
+from ocnn_cli.bench.intervals import wilson
 from ocnn_cli.commands.navigate import navigate as navigate_command
 from ocnn_cli.descriptors import pixel_embedder
 from ocnn_cli.navigation import field as embedder_field
@@ -175,8 +176,18 @@ def test_every_method_drives_the_same_episodes(home):
         np.testing.assert_array_equal(a.episode.target, b.episode.target)
         assert a.episode.look == b.episode.look
     assert exact.success_rate > blind.success_rate == 0.0  # one field reaches, one never does
-    outcomes = exact.to_dict()["outcomes"]
-    assert exact.success_rate == outcomes["reached"] / 6
+    summary = exact.to_dict(reference=blind)
+    assert exact.success_rate == summary["outcomes"]["reached"] / 6
+    reached = summary["outcomes"]["reached"]
+    assert summary["success_interval"] == {"method": "wilson", "confidence": 0.95,
+                                           **wilson(reached, 6).to_dict()}
+    lead = exact.difference_to(blind)  # paired over the same six episodes
+    assert lead.estimate == pytest.approx(exact.success_rate)
+    assert summary["versus_reference"]["success_rate"] == lead.to_dict()
+    assert exact.difference_to(exact).to_dict() == {"estimate": 0.0, "low": 0.0, "high": 0.0}
+    other = metric.run_navigation("exact", Exact(), ["home-11"], episodes=6, seed=8)
+    with pytest.raises(ValueError, match="not the same episodes"):
+        exact.difference_to(other)
 
 
 def test_run_navigation_drives_each_sampled_episode_with_the_field(home):

@@ -20,24 +20,32 @@ KINDS = ("tolerance", "distance")
 
 
 def _recall_axes(ax, results: list[MethodResult], kind: str, title: str) -> None:
-    """Recall curves of ``kind`` (tolerance: over e; distance: over distance bins)."""
+    """Recall curves of ``kind`` (tolerance: over e; distance: over distance bins), each with
+    its 95% bootstrap interval as a band."""
     ax.set_title(title)
     if not results:
         ax.text(0.5, 0.5, "not run", ha="center", va="center", transform=ax.transAxes)
         return
+    for r in results:
+        ci = r.intervals()
+        if kind == "tolerance":
+            x, y, bands = np.asarray(TOLERANCES), r.recall_tolerance, ci.recall_tolerance
+            label = f"{r.name} ({100 * r.mean_recall_tolerance:.1f})"
+        else:
+            x, y, bands = np.arange(len(DISTANCE_BINS)), r.recall_distance, ci.recall_distance
+            label = r.name
+        (line,) = ax.plot(x, 100 * y, marker="o", ms=3, label=label)
+        ax.fill_between(x, [100 * b.low for b in bands], [100 * b.high for b in bands],
+                        color=line.get_color(), alpha=0.15, linewidth=0)
     if kind == "tolerance":
-        for r in results:
-            ax.plot(TOLERANCES, 100 * r.recall_tolerance, marker="o", ms=3,
-                    label=f"{r.name} ({100 * r.mean_recall_tolerance:.1f})")
         ax.set_xlabel("error tolerance e (m)")
-        ax.set_ylabel("recall (%)")
+        ax.set_ylabel("recall (%), band: 95% interval")
         ax.legend(fontsize=8, title="method (mean)", title_fontsize=8)
     else:
-        labels = [f"{low:g}-{high:g}" for low, high in DISTANCE_BINS]
-        for r in results:
-            ax.plot(labels, 100 * r.recall_distance, marker="o", ms=3, label=r.name)
+        ax.set_xticks(np.arange(len(DISTANCE_BINS)),
+                      [f"{low:g}-{high:g}" for low, high in DISTANCE_BINS])
         ax.set_xlabel("distance to the true closest place (m)")
-        ax.set_ylabel("recall at e = 0.5 m (%)")
+        ax.set_ylabel("recall at e = 0.5 m (%), band: 95% interval")
         ax.legend(fontsize=8)
     ax.set_ylim(0, 100)
     ax.grid(alpha=0.3)
@@ -91,15 +99,17 @@ def plot_navigation_table(results: list[NavigationResult], paper: dict, path: Pa
     rows = []
     for r in results:
         theirs = paper["navigation"].get(r.name, {})
-        rows.append([r.name, str(len(r.episodes)), f"{100 * r.success_rate:.0f}%",
+        ci = r.success_interval()
+        rows.append([r.name, str(len(r.episodes)),
+                     f"{100 * r.success_rate:.0f}% [{100 * ci.low:.0f}, {100 * ci.high:.0f}]",
                      f"{r.mean_steps:.2f}", f"{r.mean_path_length:.2f} m",
                      f"{100 * theirs['success_rate']:.0f}%" if theirs else "-",
                      f"{theirs['mean_steps']:.2f}" if theirs else "-"])
     fig, ax = plt.subplots(figsize=(9, 0.45 * len(rows) + 1.1))
     ax.axis("off")
     table = ax.table(cellText=rows, loc="center", cellLoc="center",
-                     colLabels=["method", "episodes", "success", "avg. steps", "avg. path",
-                                "paper: success", "paper: avg. steps"])
+                     colLabels=["method", "episodes", "success [95% Wilson]", "avg. steps",
+                                "avg. path", "paper: success", "paper: avg. steps"])
     table.auto_set_font_size(False)
     table.set_fontsize(10)
     table.scale(1, 1.6)

@@ -1,8 +1,9 @@
 """The local-navigation metric (paper Sec. V-C): seeded episodes, success rate and steps.
 
 Episodes depend only on the scene and the seed, never on the method, so every method drives
-the same starts to the same targets (paired episodes). The policy itself is product code in
-`ocnn_cli.navigation`.
+the same starts to the same targets (paired episodes): success carries a Wilson interval,
+and a difference of success between two methods a paired bootstrap interval over episodes
+(resampled within scenes). The policy itself is product code in `ocnn_cli.navigation`.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ocnn_cli.bench.intervals import CONFIDENCE, Interval, paired_difference, wilson
 from ocnn_cli.navigation.policy import (
     MAX_STEPS,
     SCALES,
@@ -66,8 +68,32 @@ class NavigationResult:
     episodes: list[EpisodeResult] = field(default_factory=list)
 
     @property
+    def success(self) -> np.ndarray:
+        """(E,) bool: each episode reached its target."""
+        return np.asarray([e.success for e in self.episodes], bool)
+
+    @property
+    def scenes(self) -> np.ndarray:
+        return np.asarray([e.episode.scene.id for e in self.episodes], dtype=object)
+
+    @property
     def success_rate(self) -> float:
-        return float(np.mean([e.success for e in self.episodes])) if self.episodes else math.nan
+        return float(self.success.mean()) if self.episodes else math.nan
+
+    def success_interval(self) -> Interval:
+        """The success rate's 95% Wilson score interval."""
+        return wilson(int(self.success.sum()), len(self.episodes))
+
+    def difference_to(self, reference: NavigationResult) -> Interval:
+        """Success rate minus ``reference``'s on the same episodes, paired bootstrap interval."""
+        same = len(self.episodes) == len(reference.episodes) and all(
+            a.episode.scene.id == b.episode.scene.id
+            and np.array_equal(a.episode.start, b.episode.start)
+            and np.array_equal(a.episode.target, b.episode.target)
+            for a, b in zip(self.episodes, reference.episodes))
+        if not same:
+            raise ValueError(f"{self.name} and {reference.name}: not the same episodes")
+        return paired_difference(self.success, reference.success, self.scenes)[0]
 
     def _successful_mean(self, values: list[float]) -> float:
         won = [v for v, e in zip(values, self.episodes) if e.success]
@@ -83,10 +109,19 @@ class NavigationResult:
         """Mean metres travelled in the successful episodes."""
         return self._successful_mean([e.path_length for e in self.episodes])
 
-    def to_dict(self) -> dict:
+    def to_dict(self, reference: NavigationResult | None = None) -> dict:
+        """The metric, its intervals, the paired difference to ``reference`` (unless it is
+        this method) and every episode (its outcome says whether it succeeded)."""
         outcomes = [e.outcome for e in self.episodes]
+        versus = None
+        if reference is not None and reference is not self:
+            versus = {"reference": reference.name,
+                      "success_rate": self.difference_to(reference).to_dict()}
         return {"name": self.name, "episodes": len(self.episodes),
-                "success_rate": self.success_rate, "mean_steps": self.mean_steps,
+                "success_rate": self.success_rate,
+                "success_interval": {"method": "wilson", "confidence": CONFIDENCE,
+                                     **self.success_interval().to_dict()},
+                "versus_reference": versus, "mean_steps": self.mean_steps,
                 "mean_path_length_m": self.mean_path_length,
                 "outcomes": {o: outcomes.count(o) for o in ("reached", "stuck", "timeout")},
                 "per_episode": [e.to_dict() for e in self.episodes]}

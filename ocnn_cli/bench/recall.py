@@ -2,8 +2,9 @@
 
 Each evaluation scene has its own map (its mapping stage) and its own queries (its
 localization stage); the queries of all scenes are pooled for the metrics. A result keeps
-every query's outcome (its scene, answer, true place and errors), so that every figure, and
-any interval over queries, is computed from the same per-query record.
+every query's outcome (its scene, answer, true place and errors), so that every figure, its
+95% bootstrap interval over queries (resampled within scenes), and the paired interval of its
+difference to another method on the same queries come from the same per-query record.
 """
 
 from __future__ import annotations
@@ -14,6 +15,14 @@ from pathlib import Path
 
 import numpy as np
 
+from ocnn_cli.bench.intervals import (
+    CONFIDENCE,
+    RESAMPLES,
+    Interval,
+    bootstrap_means,
+    bootstrap_ratios,
+    paired_difference,
+)
 from ocnn_cli.bench.method import Method, Predictions
 from ocnn_cli.bench.metrics import (
     DISTANCE_BINS,
@@ -31,6 +40,21 @@ from ocnn_cli.poses import Pose, read_poses
 ROTATION_WITHIN_M = 1.0  # rotation accuracy is judged on queries this close to their place
 METRES_WITHIN_M = 2.0  # the metres estimate is judged on queries this close
 METRES_TOLERANCE = 0.5
+
+
+@dataclass
+class RecallIntervals:
+    """Intervals of every recall figure (or of its difference to a reference method)."""
+
+    recall_tolerance: list[Interval]  # one per TOLERANCES
+    mean_recall_tolerance: Interval
+    recall_distance: list[Interval]  # one per DISTANCE_BINS
+
+    def to_dict(self) -> dict:
+        return {"confidence": CONFIDENCE, "resamples": RESAMPLES, "resampled_within": "scene",
+                "mean_recall_tolerance": self.mean_recall_tolerance.to_dict(),
+                "recall_tolerance": [i.to_dict() for i in self.recall_tolerance],
+                "recall_distance": [i.to_dict() for i in self.recall_distance]}
 
 
 @dataclass
@@ -97,7 +121,41 @@ class MethodResult:
     def metres_within_half_m(self) -> float | None:
         return _judged_share(self.metres_ok)
 
-    def to_dict(self) -> dict:
+    def _tolerance_columns(self) -> np.ndarray:
+        """(N, T + 1): correct at each e, then the query's mean over e (its share of the
+        mean recall-tolerance, which is linear in the queries)."""
+        correct = self.correct.astype(float)
+        return np.c_[correct, correct.mean(axis=1)]
+
+    def _distance_columns(self) -> tuple[np.ndarray, np.ndarray]:
+        """(N, B) correct at DISTANCE_TOLERANCE inside each bin, and (N, B) in-bin indicators."""
+        inside = (self.distance_bin[:, None] == np.arange(len(DISTANCE_BINS))).astype(float)
+        ok = correct_within(self.error_m, (DISTANCE_TOLERANCE,)).astype(float)
+        return ok * inside, inside
+
+    def intervals(self) -> RecallIntervals:
+        """95% bootstrap intervals over queries, resampled within scenes."""
+        tolerance = bootstrap_means(self._tolerance_columns(), self.scene)
+        distance = bootstrap_ratios(*self._distance_columns(), self.scene)
+        return RecallIntervals(tolerance[:-1], tolerance[-1], distance)
+
+    def difference_to(self, reference: MethodResult) -> RecallIntervals:
+        """This method minus ``reference`` on the same queries, with paired intervals."""
+        if (self.query != reference.query or self.truth != reference.truth
+                or list(self.scene) != list(reference.scene)):
+            raise ValueError(f"{self.name} and {reference.name}: not the same queries")
+        tolerance = paired_difference(self._tolerance_columns(),
+                                      reference._tolerance_columns(), self.scene)
+        (mine, inside), (theirs, _) = self._distance_columns(), reference._distance_columns()
+        distance = paired_difference(mine, theirs, self.scene, weights=inside)
+        return RecallIntervals(tolerance[:-1], tolerance[-1], distance)
+
+    def to_dict(self, reference: MethodResult | None = None) -> dict:
+        """Figures, intervals, the paired difference to ``reference`` (unless it is this
+        method), speed and every query's outcome."""
+        versus = None
+        if reference is not None and reference is not self:
+            versus = {"reference": reference.name, **self.difference_to(reference).to_dict()}
         return {
             "name": self.name,
             "queries": self.queries,
@@ -109,6 +167,8 @@ class MethodResult:
             "recall_distance_counts": [int(c) for c in self.recall_distance_counts],
             "rotation_within_18deg": self.rotation_within_bin,
             "metres_within_0.5m": self.metres_within_half_m,
+            "intervals": self.intervals().to_dict(),
+            "versus_reference": versus,
             "speed": speed_of(self.name, self.seconds).to_dict(),
             "per_query": self.per_query(),
         }

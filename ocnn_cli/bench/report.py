@@ -5,8 +5,11 @@ Figures are in `figures.py`; this module needs no matplotlib.
 
 from __future__ import annotations
 
+import math
+
 from rich.table import Table
 
+from ocnn_cli.bench.intervals import Interval
 from ocnn_cli.bench.metrics import DISTANCE_BINS, TOLERANCES
 from ocnn_cli.bench.navigation import NavigationResult
 from ocnn_cli.bench.recall import MethodResult
@@ -18,47 +21,92 @@ def _pct(value: float | None) -> str:
     return "-" if value is None or value != value else f"{100 * value:.1f}"
 
 
-def recall_tolerance_table(results: list[MethodResult]) -> Table:
-    table = Table(title="Recall (%) at error tolerance e (m)", title_justify="left")
+def _ci(interval: Interval, signed: bool = False) -> str:
+    """``64.5 [62.1, 66.9]`` in percent (points for a signed difference)."""
+    if interval.estimate != interval.estimate:
+        return "-"
+    f = "+.1f" if signed else ".1f"
+    return (f"{100 * interval.estimate:{f}} [{100 * interval.low:{f}}, "
+            f"{100 * interval.high:{f}}]")
+
+
+def _half_width(interval: Interval) -> str:
+    """The interval as +- half its width, in percent (compact, for per-e rows)."""
+    if interval.low != interval.low:
+        return "-"
+    return f"±{50 * (interval.high - interval.low):.1f}"
+
+
+def ordering(a: str, b: str, difference: Interval, what: str) -> str:
+    """A sentence comparing a and b on ``what`` from the paired interval of a - b (a share):
+    one is called ahead of the other only when the interval excludes 0."""
+    d, low, high = (100 * v for v in (difference.estimate, difference.low, difference.high))
+    if d != d:
+        return f"{a} and {b} cannot be compared on {what} (no paired data)."
+    ci = f"95% paired interval {low:+.1f} to {high:+.1f} points"
+    if not difference.excludes_zero():
+        return (f"{a} and {b} are not told apart on {what}: {a} minus {b} is {d:+.1f} points "
+                f"({ci}, which includes 0).")
+    first, second = (a, b) if d > 0 else (b, a)
+    return f"{first} is ahead of {second} on {what} by {abs(d):.1f} points ({a} minus {b}: {ci})."
+
+
+def recall_tolerance_table(results: list[MethodResult], reference: MethodResult) -> Table:
+    table = Table(title="Recall (%) at error tolerance e (m); dim rows: 95% bootstrap "
+                        "interval (±, over queries, within scenes)", title_justify="left")
     table.add_column("method")
     for e in TOLERANCES:
         table.add_column(f"{e:.1f}", justify="right")
-    table.add_column("mean", justify="right", style="bold")
+    table.add_column("mean [95% CI]", justify="right", style="bold")
+    table.add_column(f"mean - {reference.name} [paired CI]", justify="right")
     table.add_column("rot<=18deg", justify="right")
     table.add_column("metres+-0.5", justify="right")
     table.add_column("ms/query", justify="right")
     for r in results:
+        ci = r.intervals()
+        versus = "-" if r is reference else _ci(r.difference_to(reference).mean_recall_tolerance,
+                                                signed=True)
         table.add_row(
             r.name,
             *(_pct(v) for v in r.recall_tolerance),
-            _pct(r.mean_recall_tolerance),
+            _ci(ci.mean_recall_tolerance),
+            versus,
             _pct(r.rotation_within_bin),
             _pct(r.metres_within_half_m),
             f"{speed_of(r.name, r.seconds).median_ms:.1f}",
         )
+        table.add_row("", *(_half_width(i) for i in ci.recall_tolerance), style="dim")
     return table
 
 
-def recall_distance_table(results: list[MethodResult]) -> Table:
-    table = Table(title="Recall (%) at e = 0.5 m by distance to the true place (m)",
+def recall_distance_table(results: list[MethodResult], reference: MethodResult) -> Table:
+    table = Table(title="Recall (%) at e = 0.5 m by distance to the true place (m); dim "
+                        f"rows: 95% interval (±); last column: 0-0.5 m minus {reference.name}",
                   title_justify="left")
     table.add_column("method")
     for low, high in DISTANCE_BINS:
         table.add_column(f"{low:g}-{high:g}", justify="right")
+    table.add_column(f"0-0.5 m - {reference.name} [paired CI]", justify="right")
     for r in results:
-        table.add_row(r.name, *(_pct(v) for v in r.recall_distance))
+        versus = "-" if r is reference else _ci(r.difference_to(reference).recall_distance[0],
+                                                signed=True)
+        table.add_row(r.name, *(_pct(v) for v in r.recall_distance), versus)
+        table.add_row("", *(_half_width(i) for i in r.intervals().recall_distance), "",
+                      style="dim")
     if results:
-        table.add_row("(queries)", *(str(c) for c in results[0].recall_distance_counts),
+        table.add_row("(queries)", *(str(c) for c in results[0].recall_distance_counts), "",
                       style="dim")
     return table
 
 
-def navigation_table(results: list[NavigationResult]) -> Table:
-    table = Table("method", "episodes", "success (%)", "mean steps", "mean path (m)",
+def navigation_table(results: list[NavigationResult], reference: NavigationResult) -> Table:
+    table = Table("method", "episodes", "success (%) [95% Wilson]",
+                  f"success - {reference.name} [paired CI]", "mean steps", "mean path (m)",
                   title=f"Local navigation (success: within {TOLERANCE:g} m in {MAX_STEPS} "
-                        "steps)", title_justify="left")
+                        "steps; the same episodes for every method)", title_justify="left")
     for r in results:
-        table.add_row(r.name, str(len(r.episodes)), _pct(r.success_rate),
+        versus = "-" if r is reference else _ci(r.difference_to(reference), signed=True)
+        table.add_row(r.name, str(len(r.episodes)), _ci(r.success_interval()), versus,
                       f"{r.mean_steps:.2f}", f"{r.mean_path_length:.2f}")
     return table
 
@@ -77,36 +125,71 @@ def _md(value: float | None, digits: int = 1, scale: float = 100.0) -> str:
     return "-" if value is None or value != value else f"{scale * value:.{digits}f}"
 
 
+def _interval(d: dict) -> Interval:
+    """An Interval from its JSON form (None: NaN)."""
+    return Interval(*(math.nan if d[k] is None else d[k] for k in ("estimate", "low", "high")))
+
+
+def _md_ci(d: dict | None, signed: bool = False) -> str:
+    return "-" if d is None else _ci(_interval(d), signed)
+
+
 def markdown_summary(results: dict) -> str:
-    """The tables of a `--metric all` results.json (as a dict), in Markdown, paper beside ours."""
+    """The tables of a `--metric all` results.json (as a dict), in Markdown, paper beside ours,
+    every figure with its 95% interval, and sentences that order two methods only where the
+    paired interval of their difference excludes 0."""
     paper = results["paper"]
     speed = {s["name"]: s for s in results["speed"]}
-    lines = ["| method | mean recall-tolerance (%) | paper | recall at 0.5 m (%) "
-             "| rotation within 18 deg (%) | metres within 0.5 m (%) | ms/query (median) |",
-             "|---|---|---|---|---|---|---|"]
-    for r in results["recall"]:
-        at_half = r["recall_tolerance"][r["tolerances_m"].index(0.5)]
+    recall = results["recall"]
+    ref = results["reference"]
+    half = recall[0]["tolerances_m"].index(0.5)
+    lines = [f"Intervals: 95%, bootstrap over queries resampled within scenes "
+             f"({recall[0]['intervals']['resamples']} resamples); differences are paired, on "
+             f"the same queries or episodes, against {ref}.", "",
+             f"| method | mean recall-tolerance (%) | minus {ref} (points) | paper "
+             "| recall at 0.5 m (%) | rotation within 18 deg (%) | metres within 0.5 m (%) "
+             "| ms/query (median) |",
+             "|---|---|---|---|---|---|---|---|"]
+    for r in recall:
         theirs = paper["mean_recall_tolerance"].get(r["name"])
-        lines.append(f"| {r['name']} | {_md(r['mean_recall_tolerance'])} | "
-                     f"{'-' if theirs is None else theirs} | {_md(at_half)} | "
-                     f"{_md(r['rotation_within_18deg'])} | {_md(r['metres_within_0.5m'])} | "
-                     f"{speed[r['name']]['median_ms']:.1f} |")
-    bins = [f"{lo:g}-{hi:g} m" for lo, hi in results["recall"][0]["distance_bins_m"]]
-    lines += ["", "| method | " + " | ".join(bins) + " |", "|---" * (len(bins) + 1) + "|"]
-    for r in results["recall"]:
-        lines.append(f"| {r['name']} | " + " | ".join(_md(v) for v in r["recall_distance"])
-                     + " |")
+        versus = r["versus_reference"]
+        lines.append(
+            f"| {r['name']} | {_md_ci(r['intervals']['mean_recall_tolerance'])} | "
+            f"{_md_ci(versus and versus['mean_recall_tolerance'], signed=True)} | "
+            f"{'-' if theirs is None else theirs} | "
+            f"{_md_ci(r['intervals']['recall_tolerance'][half])} | "
+            f"{_md(r['rotation_within_18deg'])} | {_md(r['metres_within_0.5m'])} | "
+            f"{speed[r['name']]['median_ms']:.1f} |")
+    tolerances = [f"{e:g} m" for e in recall[0]["tolerances_m"]]
+    lines += ["", "Recall (%) at each tolerance e [95% interval]:", "",
+              "| method | " + " | ".join(tolerances) + " |",
+              "|---" * (len(tolerances) + 1) + "|"]
+    for r in recall:
+        lines.append(f"| {r['name']} | "
+                     + " | ".join(_md_ci(i) for i in r["intervals"]["recall_tolerance"]) + " |")
+    bins = [f"{lo:g}-{hi:g} m" for lo, hi in recall[0]["distance_bins_m"]]
+    lines += ["", "Recall (%) at e = 0.5 m by the query's distance to its place "
+              "[95% interval]:", "",
+              "| method | " + " | ".join(bins) + " |", "|---" * (len(bins) + 1) + "|"]
+    for r in recall:
+        lines.append(f"| {r['name']} | "
+                     + " | ".join(_md_ci(i) for i in r["intervals"]["recall_distance"]) + " |")
     lines.append("| (queries) | " + " | ".join(
-        str(c) for c in results["recall"][0]["recall_distance_counts"]) + " |")
+        str(c) for c in recall[0]["recall_distance_counts"]) + " |")
     if results["navigation"]:
-        lines += ["", "| method | episodes | success (%) | mean steps | mean path (m) "
+        nav_ref = next((n["versus_reference"]["reference"] for n in results["navigation"]
+                        if n["versus_reference"]), results["navigation"][0]["name"])
+        lines += ["", "| method | episodes | success (%) [95% Wilson] "
+                  f"| minus {nav_ref} (points) | mean steps | mean path (m) "
                   "| reached / stuck / timeout | paper: success | paper: steps |",
-                  "|---|---|---|---|---|---|---|---|"]
+                  "|---|---|---|---|---|---|---|---|---|"]
         for n in results["navigation"]:
             theirs = paper["navigation"].get(n["name"], {})
             o = n["outcomes"]
+            versus = n["versus_reference"]
             lines.append(
-                f"| {n['name']} | {n['episodes']} | {_md(n['success_rate'], 0)} | "
+                f"| {n['name']} | {n['episodes']} | {_md_ci(n['success_interval'])} | "
+                f"{_md_ci(versus and versus['success_rate'], signed=True)} | "
                 f"{n['mean_steps']:.2f} | {n['mean_path_length_m']:.2f} | "
                 f"{o['reached']} / {o['stuck']} / {o['timeout']} | "
                 f"{_md(theirs.get('success_rate'), 0)} | {theirs.get('mean_steps', '-')} |")
@@ -116,4 +199,28 @@ def markdown_summary(results: dict) -> str:
         lines.append(f"| {s['name']} | {s['median_ms']:.1f} | {s['p10_ms']:.1f}-"
                      f"{s['p90_ms']:.1f} | {s['ratio_to_reference']:.2f} | "
                      f"{paper['ms_per_query'].get(s['name'], '-')} |")
+    lines += ["", f"Comparisons with {ref} (paired, same queries or episodes):", ""]
+    lines += [f"- {sentence}" for sentence in comparison_sentences(results)]
     return "\n".join(lines) + "\n"
+
+
+def comparison_sentences(results: dict) -> list[str]:
+    """Every method against the reference: mean recall-tolerance, recall at e = 0 and 0.5 m,
+    navigation success; `ordering` decides the wording from the paired interval."""
+    sentences = []
+    for r in results["recall"]:
+        versus = r["versus_reference"]
+        if versus is None:
+            continue
+        tolerances = r["tolerances_m"]
+        for what, d in (("mean recall-tolerance", versus["mean_recall_tolerance"]),
+                        ("recall at e = 0", versus["recall_tolerance"][tolerances.index(0.0)]),
+                        ("recall at e = 0.5 m",
+                         versus["recall_tolerance"][tolerances.index(0.5)])):
+            sentences.append(ordering(r["name"], versus["reference"], _interval(d), what))
+    for n in results["navigation"]:
+        versus = n["versus_reference"]
+        if versus is not None:
+            sentences.append(ordering(n["name"], versus["reference"],
+                                      _interval(versus["success_rate"]), "navigation success"))
+    return sentences

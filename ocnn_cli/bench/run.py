@@ -73,6 +73,7 @@ def _split(settings: BenchSettings) -> Path:
 
 def _recall(metric: str, names: list[str], settings: BenchSettings) -> BenchReport:
     from ocnn_cli.bench import report
+    from ocnn_cli.bench.method import reference_method
     from ocnn_cli.bench.recall import evaluate
 
     data = _split(settings)
@@ -80,9 +81,11 @@ def _recall(metric: str, names: list[str], settings: BenchSettings) -> BenchRepo
     for method in _methods(names):
         settings.stage(f"{metric}: {method.name}")
         results.append(evaluate(method, data))
-    payload = {"metric": metric, "data": str(data), "methods": [r.to_dict() for r in results]}
+    reference = next(r for r in results if r.name == reference_method(names))
+    payload = {"metric": metric, "data": str(data), "reference": reference.name,
+               "methods": [r.to_dict(reference) for r in results]}
     table = (report.recall_tolerance_table if metric == "recall-tolerance"
-             else report.recall_distance_table)(results)
+             else report.recall_distance_table)(results, reference)
 
     def write(out: Path) -> list[Path]:
         from ocnn_cli.bench import figures
@@ -96,6 +99,7 @@ def _recall(metric: str, names: list[str], settings: BenchSettings) -> BenchRepo
 
 def _navigation(names: list[str], settings: BenchSettings) -> BenchReport:
     from ocnn_cli.bench import report
+    from ocnn_cli.bench.method import reference_method
     from ocnn_cli.bench.navigation import run_navigation
 
     methods = _methods(names)
@@ -109,8 +113,10 @@ def _navigation(names: list[str], settings: BenchSettings) -> BenchReport:
         results.append(run_navigation(name, navigator,
                                       episodes=settings.episodes or DEFAULT_EPISODES,
                                       progress=settings.progress))
-    payload = {"metric": "navigation", "methods": [r.to_dict() for r in results]}
-    return BenchReport("navigation", payload, [report.navigation_table(results)],
+    reference = next(r for r in results if r.name == reference_method(names))
+    payload = {"metric": "navigation", "reference": reference.name,
+               "methods": [r.to_dict(reference) for r in results]}
+    return BenchReport("navigation", payload, [report.navigation_table(results, reference)],
                        _write_json(payload, "navigation.json"))
 
 
@@ -140,10 +146,12 @@ def _all(names: list[str] | None, settings: BenchSettings) -> BenchReport:
         suite = dataclasses.replace(suite, episodes=settings.episodes)
     result = run_suite(suite, settings.data, names, on_stage=settings.on_stage,
                        progress=settings.progress)
-    tables = [report.recall_tolerance_table(result.recall),
-              report.recall_distance_table(result.recall)]
+    reference = result.by_name()[result.reference]
+    tables = [report.recall_tolerance_table(result.recall, reference),
+              report.recall_distance_table(result.recall, reference)]
     if result.navigation:
-        tables.append(report.navigation_table(result.navigation))
+        tables.append(report.navigation_table(result.navigation,
+                                              result.reference_navigation()))
     tables.append(report.speed_table(result.speed(), "Warm per-query time (same run)"))
     return BenchReport("all", result.to_dict(), tables, lambda out: write_suite(result, out))
 

@@ -44,7 +44,7 @@ class SuiteSettings:
     """How much of the evaluation split a run uses."""
 
     queries: int = EVAL_QUERIES  # localization queries per scene (a split of its own)
-    episodes: int = 20  # navigation episodes per scene (60 in all)
+    episodes: int = 34  # navigation episodes per scene (102 paired episodes a method)
     method_options: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
 
 
@@ -72,7 +72,16 @@ class SuiteResult:
         reference method's."""
         return with_ratios([speed_of(r.name, r.seconds) for r in self.recall], self.reference)
 
+    def reference_navigation(self) -> NavigationResult | None:
+        """The navigation result the others are compared with (same rule as for recall)."""
+        if not self.navigation:
+            return None
+        name = reference_method([n.name for n in self.navigation])
+        return next(n for n in self.navigation if n.name == name)
+
     def to_dict(self) -> dict:
+        reference = self.by_name()[self.reference]
+        navigator = self.reference_navigation()
         return {
             "version": __version__,
             "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
@@ -80,8 +89,8 @@ class SuiteResult:
             "settings": {"queries_per_scene": self.settings.queries,
                          "episodes_per_scene": self.settings.episodes},
             "reference": self.reference,
-            "recall": [r.to_dict() for r in self.recall],
-            "navigation": [n.to_dict() for n in self.navigation],
+            "recall": [r.to_dict(reference) for r in self.recall],
+            "navigation": [n.to_dict(navigator) for n in self.navigation],
             "speed": [s.to_dict() for s in self.speed()],
             "paper": paper_numbers(),
         }

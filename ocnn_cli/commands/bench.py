@@ -28,7 +28,7 @@ def bench(
     as_json: bool = typer.Option(False, "--json", help="Print results as JSON."),
     episodes: int | None = typer.Option(
         None, min=1,
-        help=f"Navigation episodes a scene (default: {DEFAULT_EPISODES}; all: 20; quick: 1).",
+        help=f"Navigation episodes a scene (default: {DEFAULT_EPISODES}; all: 34; quick: 1).",
     ),
     quick: bool = typer.Option(
         False, "--quick", help="all: 50 queries and 1 episode a scene (a 5-minute smoke run)."
