@@ -163,6 +163,8 @@ def test_report_calls_a_method_ahead_only_when_the_paired_interval_excludes_zero
     assert ahead.startswith("a is ahead of b on recall by 2.0 points")
     assert behind.startswith("b is ahead of a on recall by 2.0 points")
     assert "ahead" not in tied and "not told apart" in tied and "+2.0" in tied
+    unknown = ordering("a", "b", Interval(0.3, float("nan"), float("nan")), "success")
+    assert "ahead" not in unknown and "too few" in unknown
 
 
 def test_quick_only_with_all(split):

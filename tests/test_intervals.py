@@ -89,3 +89,11 @@ def test_ratio_bootstrap_leaves_out_resamples_without_the_bin():
     assert np.isnan(empty.estimate) and np.isnan(empty.low)
     assert Interval(np.nan, np.nan, np.nan).to_dict() == {"estimate": None, "low": None,
                                                           "high": None}
+
+
+def test_a_scene_of_one_item_gives_no_interval_rather_than_a_false_certainty():
+    """Three episodes, one a scene: within-scene resampling could never vary them."""
+    ci = paired_difference(np.array([1.0, 1.0, 1.0]), np.array([0.0, 1.0, 1.0]),
+                           np.array(["a", "b", "c"]))[0]
+    assert ci.estimate == pytest.approx(1 / 3) and np.isnan(ci.low) and np.isnan(ci.high)
+    assert not ci.excludes_zero()

@@ -7,6 +7,9 @@
   distance bin (denominator: the bin's indicator). The same seed gives the same resamples for
   every method, so a paired difference is the bootstrap of the per-query difference.
 - `wilson`: the Wilson score interval of a binomial proportion (navigation success).
+
+A stratum of one item cannot show any spread, so with fewer than `MIN_STRATUM` items in some
+stratum the bootstrap gives no interval (NaN bounds) rather than a zero-width one.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ import numpy as np
 CONFIDENCE = 0.95
 RESAMPLES = 1000
 SEED = 0
+MIN_STRATUM = 2  # items a stratum needs for a bootstrap interval
 
 
 @dataclass(frozen=True)
@@ -65,6 +69,9 @@ def bootstrap_ratios(numerator: np.ndarray, denominator: np.ndarray, strata: np.
     numerator = np.asarray(numerator, float).reshape(len(strata), -1)
     denominator = np.asarray(denominator, float).reshape(len(strata), -1)
     counts = resample_counts(strata, resamples, seed).astype(float)
+    _, sizes = np.unique(np.asarray(strata).astype(str), return_counts=True)
+    if sizes.min(initial=MIN_STRATUM) < MIN_STRATUM:
+        counts[:] = np.nan  # no spread can be seen: estimates only
     with np.errstate(invalid="ignore", divide="ignore"):
         estimate = numerator.sum(axis=0) / denominator.sum(axis=0)
         stats = (counts @ numerator) / (counts @ denominator)

@@ -25,9 +25,18 @@ def _ci(interval: Interval, signed: bool = False) -> str:
     """``64.5 [62.1, 66.9]`` in percent (points for a signed difference)."""
     if interval.estimate != interval.estimate:
         return "-"
-    f = "+.1f" if signed else ".1f"
-    return (f"{100 * interval.estimate:{f}} [{100 * interval.low:{f}}, "
-            f"{100 * interval.high:{f}}]")
+    return f"{_number(interval.estimate, signed)} {_bounds(interval, signed)}"
+
+
+def _number(share: float, signed: bool = False) -> str:
+    return f"{100 * share:{'+.1f' if signed else '.1f'}}"
+
+
+def _bounds(interval: Interval, signed: bool = False) -> str:
+    """``[62.1, 66.9]`` in percent; ``[-]`` without an interval."""
+    if interval.low != interval.low:
+        return "[-]"
+    return f"[{_number(interval.low, signed)}, {_number(interval.high, signed)}]"
 
 
 def _half_width(interval: Interval) -> str:
@@ -43,6 +52,9 @@ def ordering(a: str, b: str, difference: Interval, what: str) -> str:
     d, low, high = (100 * v for v in (difference.estimate, difference.low, difference.high))
     if d != d:
         return f"{a} and {b} cannot be compared on {what} (no paired data)."
+    if low != low:
+        return (f"{a} and {b} are not told apart on {what}: {a} minus {b} is {d:+.1f} points, "
+                "with too few paired items a scene for an interval.")
     ci = f"95% paired interval {low:+.1f} to {high:+.1f} points"
     if not difference.excludes_zero():
         return (f"{a} and {b} are not told apart on {what}: {a} minus {b} is {d:+.1f} points "
@@ -53,46 +65,48 @@ def ordering(a: str, b: str, difference: Interval, what: str) -> str:
 
 def recall_tolerance_table(results: list[MethodResult], reference: MethodResult) -> Table:
     table = Table(title="Recall (%) at error tolerance e (m); dim rows: 95% bootstrap "
-                        "interval (±, over queries, within scenes)", title_justify="left")
+                        "intervals (over queries, within scenes; paired for the difference)",
+                  title_justify="left")
     table.add_column("method")
     for e in TOLERANCES:
         table.add_column(f"{e:.1f}", justify="right")
-    table.add_column("mean [95% CI]", justify="right", style="bold")
-    table.add_column(f"mean - {reference.name} [paired CI]", justify="right")
+    table.add_column("mean", justify="right", style="bold")
+    table.add_column(f"- {reference.name}", justify="right")
     table.add_column("rot<=18deg", justify="right")
     table.add_column("metres+-0.5", justify="right")
     table.add_column("ms/query", justify="right")
     for r in results:
         ci = r.intervals()
-        versus = "-" if r is reference else _ci(r.difference_to(reference).mean_recall_tolerance,
-                                                signed=True)
+        versus = None if r is reference else r.difference_to(reference).mean_recall_tolerance
         table.add_row(
             r.name,
             *(_pct(v) for v in r.recall_tolerance),
-            _ci(ci.mean_recall_tolerance),
-            versus,
+            _pct(r.mean_recall_tolerance),
+            "-" if versus is None else _number(versus.estimate, signed=True),
             _pct(r.rotation_within_bin),
             _pct(r.metres_within_half_m),
             f"{speed_of(r.name, r.seconds).median_ms:.1f}",
         )
-        table.add_row("", *(_half_width(i) for i in ci.recall_tolerance), style="dim")
+        table.add_row("", *(_half_width(i) for i in ci.recall_tolerance),
+                      _bounds(ci.mean_recall_tolerance),
+                      "" if versus is None else _bounds(versus, signed=True), style="dim")
     return table
 
 
 def recall_distance_table(results: list[MethodResult], reference: MethodResult) -> Table:
-    table = Table(title="Recall (%) at e = 0.5 m by distance to the true place (m); dim "
-                        f"rows: 95% interval (±); last column: 0-0.5 m minus {reference.name}",
+    table = Table(title="Recall (%) at e = 0.5 m by distance to the true place (m); dim rows: "
+                        f"95% intervals; last column: 0-0.5 m minus {reference.name}, paired",
                   title_justify="left")
     table.add_column("method")
     for low, high in DISTANCE_BINS:
         table.add_column(f"{low:g}-{high:g}", justify="right")
-    table.add_column(f"0-0.5 m - {reference.name} [paired CI]", justify="right")
+    table.add_column(f"- {reference.name}", justify="right")
     for r in results:
-        versus = "-" if r is reference else _ci(r.difference_to(reference).recall_distance[0],
-                                                signed=True)
-        table.add_row(r.name, *(_pct(v) for v in r.recall_distance), versus)
-        table.add_row("", *(_half_width(i) for i in r.intervals().recall_distance), "",
-                      style="dim")
+        versus = None if r is reference else r.difference_to(reference).recall_distance[0]
+        table.add_row(r.name, *(_pct(v) for v in r.recall_distance),
+                      "-" if versus is None else _number(versus.estimate, signed=True))
+        table.add_row("", *(_half_width(i) for i in r.intervals().recall_distance),
+                      "" if versus is None else _bounds(versus, signed=True), style="dim")
     if results:
         table.add_row("(queries)", *(str(c) for c in results[0].recall_distance_counts), "",
                       style="dim")
