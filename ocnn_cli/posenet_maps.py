@@ -13,14 +13,15 @@ from __future__ import annotations
 
 import hashlib
 import json
-import shlex
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 
-from models.posenet import PoseNet, PoseNetConfig, save_posenet, train_posenet
+from models.posenet import PoseNet, PoseNetCard, PoseNetConfig, train_posenet
+from models.zoo import save_checkpoint
+from ocnn_cli.command_line import command_line
 from ocnn_cli.panorama import NFOV_YAWS, load_panorama, nfov_views
 from ocnn_cli.poses import read_poses
 
@@ -78,12 +79,8 @@ def posenet_command(map_data: Path, out: Path, config: PoseNetConfig) -> str:
     Settings the command has no option for are recorded in the card's config; when they
     differ from the defaults the line says so, so a card never claims a command it was not.
     """
-    line = shlex.join(
-        ["ocnn", "train", "posenet", "--map-data", str(map_data), "--out", str(out),
-         "--iterations", str(config.iterations), "--batch", str(config.batch),
-         "--lr", str(config.lr), "--nfov-size", str(config.nfov_size),
-         "--seed", str(config.seed)]
-    )
+    line = command_line(["train", "posenet"], {"map_data": map_data, "out": out,
+                        **{name: getattr(config, name) for name in CLI_SETTINGS}})
     default = PoseNetConfig()
     others = {f.name: getattr(config, f.name) for f in fields(config)
               if f.name not in CLI_SETTINGS and getattr(config, f.name) != getattr(default, f.name)}
@@ -97,15 +94,15 @@ def train_map_posenet(
     command: str,
     on_step: Callable[[int, float], None] | None = None,
     data: MapViews | None = None,
-) -> tuple[PoseNet, dict]:
+) -> tuple[PoseNet, PoseNetCard]:
     """Train a PoseNet on a mapping folder's views, save it at ``out``; return it and its card."""
     data = data or exemplar_views(mapping_dir, config.nfov_size)
     out = Path(out).with_suffix(".safetensors")
     model, summary = train_posenet(
         data.views, data.positions, data.headings, config, on_step=on_step,
-        state_path=out.with_suffix(".state.pt"),
+        state_path=out.with_suffix(".state.pt"), log_path=out.with_suffix(".log.jsonl"),
     )
-    card = save_posenet(model, out, command=command, data_fingerprint=data.fingerprint,
-                        summary=summary)
+    card = save_checkpoint(model, out, command=command, data_fingerprint=data.fingerprint,
+                           summary=summary)
     out.with_suffix(".state.pt").unlink(missing_ok=True)
     return model, card
