@@ -79,18 +79,34 @@ def _ms(samples: list[float]) -> tuple[float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
-def in_process(map_path: Path, jpegs: list[bytes], queries: int) -> list[float]:
+def in_process(map_path: Path, jpegs: list[bytes], queries: int) -> tuple[list[float], float]:
+    """Wall times of ``queries`` `Localizer.query` calls, and the CPU seconds a query."""
     from ocnn_cli.localize import Localizer
 
     with Localizer.open(map_path) as localizer:
         for data in jpegs[:3]:
             localizer.query(data)  # warm-up
         times = []
+        cpu = time.process_time()
         for k in range(queries):
             start = time.perf_counter()
             localizer.query(jpegs[k % len(jpegs)])
             times.append(time.perf_counter() - start)
-    return times
+        return times, (time.process_time() - cpu) / queries
+
+
+def cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds so far of a process and its children (its uvicorn workers),
+    from Linux /proc."""
+    total = 0
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if stat.parent.name == str(pid) or fields[1] == str(pid):
+            total += int(fields[11]) + int(fields[12])
+    return total / os.sysconf("SC_CLK_TCK")
 
 
 def _env() -> dict[str, str]:
@@ -167,11 +183,10 @@ def cold(command: list[str], repeats: int = 3) -> float:
 
 
 def main() -> None:
-    import torch
+    from ocnn_cli.cli import DEFAULT_THREADS, limit_threads
 
+    limit_threads(DEFAULT_THREADS)  # as `ocnn` does, for the in-process figures
     from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
-
-    torch.set_num_threads(1)  # as `ocnn` sets it (--threads 1), for the in-process figures
     from ocnn_cli.mapping import build_map
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -192,10 +207,13 @@ def main() -> None:
         print(f"map: {args.exemplars} world exemplars, model {embedder.name} "
               f"({embedder.input_size[0]}x{embedder.input_size[1]} input); queries: 1920x960 "
               f"JPEG, {len(jpegs[0]) // 1024} KB; {os.cpu_count()} CPUs", flush=True)
-        local = _ms(in_process(map_path, jpegs, args.queries))
+        local_times, local_cpu = in_process(map_path, jpegs, args.queries)
+        local = _ms(local_times)
         process, url = start_server(map_path, args.workers)
         try:
+            before = cpu_seconds(process.pid)
             http = _ms(one_client(url, jpegs, args.queries))
+            server_cpu = (cpu_seconds(process.pid) - before) / (args.queries + 3)  # + warm-ups
             rates = {n: throughput(url, jpegs, n, max(25, args.queries // 2)) for n in (1, 2, 4)}
         finally:
             process.send_signal(signal.SIGTERM)
@@ -204,16 +222,21 @@ def main() -> None:
         cold_query = cold([*ocnn, "query", str(image), "--map", str(map_path), "--json"])
         cold_help = cold([*ocnn, "--help"])
 
+    load = os.getloadavg()[0]
     rows = [
         ("Localizer.query in process, p50 / p99", f"{local[0]:.1f} / {local[1]:.1f} ms", ""),
         ("HTTP, 1 client, p50 / p99", f"{http[0]:.1f} / {http[1]:.1f} ms", "p50 <= 30 ms"),
         ("HTTP overhead at p50", f"{http[0] - local[0]:+.1f} ms", "<= 5 ms"),
+        ("CPU a query: in process / in the server (1 client)",
+         f"{local_cpu * 1000:.1f} / {server_cpu * 1000:.1f} ms", ""),
         *((f"throughput, {n} client{'s' * (n > 1)}", f"{rate:.1f} queries/s",
            ">= 60/s" if n == 4 else "") for n, rate in rates.items()),
         ("cold `ocnn query img.jpg` (process start to answer)", f"{cold_query:.2f} s",
          "<= 2.0 s"),
         ("cold `ocnn --help`", f"{cold_help:.2f} s", "<= 0.5 s"),
     ]
+    print(f"\nload average {load:.1f} on {os.cpu_count()} CPUs at the end (wall times grow "
+          "with it; CPU times do not)")
     print(f"\n| measure (ocnn serve --workers {args.workers}) | value | target |")
     print("|---|---|---|")
     for name, value, target in rows:

@@ -8,6 +8,7 @@ without importing any, and `ocnn query` does not pay for training, the bench or 
 from __future__ import annotations
 
 import importlib
+import os
 
 import click
 import typer
@@ -102,11 +103,25 @@ def main(
     ),
     threads: int = typer.Option(
         DEFAULT_THREADS, "--threads", envvar="OCNN_THREADS", min=1,
-        help="CPU threads for the networks (training and embedding).",
+        help="CPU threads for the networks, the map search and BLAS (training, embedding, "
+        "queries).",
     ),
 ) -> None:
     """Place recognition for 360-degree cameras (O-CNN)."""
+    limit_threads(threads)
+
+
+# OpenMP (FAISS, torch) and OpenBLAS (numpy) read these when they load; on a busy 2-core
+# machine their default 2 spinning threads made a 1,000-exemplar search cost 20 ms of CPU
+# instead of 4.5 (benchmarks/serve.py).
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def limit_threads(threads: int) -> None:
+    """torch now, and OpenMP/BLAS libraries that load later (FAISS, numpy's OpenBLAS when
+    not loaded yet), in this process and its workers, to ``threads`` threads."""
+    for variable in THREAD_VARIABLES:
+        os.environ[variable] = str(threads)
     import torch  # here, not at the top: `ocnn --help` stays fast
 
     torch.set_num_threads(threads)
-

@@ -231,24 +231,24 @@ def create_app(
         top_k: int = Query(5, ge=1, le=1000),
         name: str = Query("upload", description="The answer's `query` label."),
         force: bool = Query(False, description="Accept a panorama that is not 2:1."),
-    ) -> dict[str, Any]:
+    ) -> JSONResponse:
         """Where was this panorama (JPEG/PNG bytes) taken?"""
         data = await _image_body(request)
         result = await run_in_threadpool(localizer.query, data, top_k, name=name, force=force)
-        return result.to_dict()
+        return JSONResponse(result.to_dict())  # as is: the schema documents it, not re-checked
 
     @app.post("/v1/query/batch", response_model=BatchModel, responses=errors)
     async def query_batch(
         images: list[UploadFile] = File(..., description="Panoramas (multipart files)."),
         top_k: int = Query(5, ge=1, le=1000),
         force: bool = Query(False),
-    ) -> dict[str, Any]:
+    ) -> JSONResponse:
         """Several panoramas in one forward pass; each answer is labelled by its file name."""
         datas = [await image.read() for image in images]
         names = [image.filename or f"image-{i}" for i, image in enumerate(images)]
         results = await run_in_threadpool(localizer.query_many, datas, top_k, names=names,
                                           force=force)
-        return {"answers": [r.to_dict() for r in results]}
+        return JSONResponse({"answers": [r.to_dict() for r in results]})
 
     @app.post("/v1/exemplars", response_model=AddedModel, status_code=201, responses=errors,
               openapi_extra=IMAGE_BODY)
