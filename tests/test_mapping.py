@@ -181,42 +181,48 @@ def test_map_built_with_another_model_is_refused(tmp_path, pano_dir, tiny_checkp
     assert _snapshot(map_path) == before
 
 
-def _as_unprivileged(command: list[str]) -> list[str]:
-    """Root ignores permissions, so as root (as in CI) run the command as nobody."""
+def _without_root_override(command: list[str]) -> list[str]:
+    """Root ignores permissions, so as root (as in CI) run the command without the capabilities
+    that override them. It stays uid 0, so it can still read a checkout only root can read
+    (a clone in a `mktemp -d` folder), which a switch to `nobody` could not."""
     if os.geteuid() != 0:
         return command
-    if not shutil.which("setpriv"):
-        pytest.skip("running as root without setpriv: cannot test a read-only directory")
-    return ["setpriv", "--reuid=65534", "--regid=65534", "--clear-groups", *command]
+    if shutil.which("setpriv") is None:
+        pytest.skip("running as root without setpriv: cannot make a directory read-only")
+    dropped = ["setpriv", "--bounding-set=-dac_override,-dac_read_search", "--"]
+    probe = subprocess.run([*dropped, sys.executable, "-c", "import ocnn_cli.cli"],
+                           capture_output=True, text=True)
+    if probe.returncode != 0:
+        reason = (probe.stderr.strip().splitlines() or ["no message"])[-1]
+        pytest.skip(f"root without permission overrides cannot run the package here: {reason}")
+    return [*dropped, *command]
 
 
 def test_read_only_map_directory(pano_dir):
     work = Path(tempfile.mkdtemp(prefix="ocnn-ro-"))
+    panos, map_path = work / "panos", work / "map"
     try:
-        work.chmod(0o755)
-        panos = work / "panos"
         shutil.copytree(pano_dir, panos)
-        map_path = work / "map"
         build_map(panos, map_path, load_embedder("pixels"))
         write_rgb(panos / "new.png", photo_panorama(12))
-        for path in [work, *work.rglob("*")]:
-            path.chmod(0o755 if path.is_dir() else 0o644)
         before = _snapshot(map_path)
         map_path.chmod(0o555)
         env = {**os.environ, "HOME": str(work), "MPLCONFIGDIR": str(work)}
         ocnn = [sys.executable, "-m", "ocnn_cli", "map", "build", str(panos), "--map",
                 str(map_path), "--model", "pixels"]
-        done = subprocess.run(_as_unprivileged(ocnn), capture_output=True, text=True,
+        done = subprocess.run(_without_root_override(ocnn), capture_output=True, text=True,
                               env=env)
         assert done.returncode == 2, done.stderr
         assert "read-only" in done.stderr and "Traceback" not in done.stderr
         query = [sys.executable, "-m", "ocnn_cli", "query", str(panos / "p1.png"), "--map",
                  str(map_path), "--json"]
-        done = subprocess.run(_as_unprivileged(query), capture_output=True, text=True,
+        done = subprocess.run(_without_root_override(query), capture_output=True, text=True,
                               env=env)
         assert done.returncode == 0 and '"exemplar": "p1.png"' in done.stdout, done.stderr
         assert _snapshot(map_path) == before
     finally:
+        if map_path.exists():
+            map_path.chmod(0o755)
         shutil.rmtree(work, ignore_errors=True)
 
 
