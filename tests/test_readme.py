@@ -45,9 +45,7 @@ TRAIN_SCENE = "home-01"
 SPLIT_COMMAND = ["world", "generate", SPLIT, "--split", "test", "--scene", SPLIT_SCENE,
                  "--queries", "12", "--spacing", "1.0", "--size", "64x128", "--quiet"]
 
-NAVIGATE_FIX = ("bench helper (issue 10): the README's start (3, 3) is not free floor and "
-                "exemplar 12 lies in another room")
-TRAIN_FIX = ("models helper (issue 10): a short run ends in a ZeroDivisionError from the "
+TRAIN_FIX = ("models helper (issue 10): --iterations 20 ends in a ZeroDivisionError from the "
              "one-cycle learning-rate schedule")
 
 
@@ -81,7 +79,7 @@ COMMANDS: dict[str, list[Run]] = {
         Run(_args(f"world generate data/train --split train --scene {TRAIN_SCENE} --places 2 "
                   "--size 64x128 --quiet"), slow=True)],
     "train --variant clcr --data data/train --out runs/clcr": [
-        Run(_args("train --variant clcr --data data/train --out runs/clcr --iterations 4 "
+        Run(_args("train --variant clcr --data data/train --out runs/clcr --iterations 20 "
                   "--batch 16 --quiet"), slow=True, xfail=TRAIN_FIX)],
     "train netvlad --data data/train --out runs/netvlad": [
         Run(_args("train netvlad --data data/train --out runs/netvlad --iterations 3 "
@@ -105,8 +103,8 @@ COMMANDS: dict[str, list[Run]] = {
     "bench --metric all --quick": [
         Run(_args(f"bench --metric all --quick --data {SPLIT} --quiet"), slow=True,
             needs_split=True)],
-    "navigate home-11 --start 3,3 --target 12 --out episode.png": [
-        Run(slow=True, xfail=NAVIGATE_FIX)],
+    "navigate home-11 --start 7.25,6.5 --target 8.96,6.56 --out episode.png": [
+        Run(slow=True)],
 }
 
 
