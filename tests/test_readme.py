@@ -45,9 +45,6 @@ TRAIN_SCENE = "home-01"
 SPLIT_COMMAND = ["world", "generate", SPLIT, "--split", "test", "--scene", SPLIT_SCENE,
                  "--queries", "12", "--spacing", "1.0", "--size", "64x128", "--quiet"]
 
-TRAIN_FIX = ("models helper (issue 10): --iterations 20 ends in a ZeroDivisionError from the "
-             "one-cycle learning-rate schedule")
-
 
 @dataclass(frozen=True)
 class Run:
@@ -80,7 +77,7 @@ COMMANDS: dict[str, list[Run]] = {
                   "--size 64x128 --quiet"), slow=True)],
     "train --variant clcr --data data/train --out runs/clcr": [
         Run(_args("train --variant clcr --data data/train --out runs/clcr --iterations 20 "
-                  "--batch 16 --quiet"), slow=True, xfail=TRAIN_FIX)],
+                  "--batch 16 --quiet"), slow=True)],
     "train netvlad --data data/train --out runs/netvlad": [
         Run(_args("train netvlad --data data/train --out runs/netvlad --iterations 3 "
                   "--queries-per-batch 2 --quiet"), slow=True)],
