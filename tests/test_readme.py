@@ -16,15 +16,17 @@ runs alone.
 from __future__ import annotations
 
 import csv
+import json
 import os
 import re
 import shlex
+import shutil
 import socket
 import subprocess
 import sys
 import time
 import urllib.request
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -34,6 +36,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 PROGRAMS = (".venv/bin/ocnn", "ocnn")
+CURL = "curl"  # curl lines talk to the server an `ocnn serve` line started
 LINE_TIMEOUT_S = 420
 
 # The inputs the README's lines name, prepared in the folder before the first line runs.
@@ -53,7 +56,8 @@ class Run:
     args: tuple[str, ...] | None = None  # instead of the line (sizes turned down); None: as is
     slow: bool = False
     xfail: str | None = None  # whose current work fixes it (strict: passing fails)
-    serve: bool = False  # start it, GET /healthz, stop it
+    serve: bool = False  # start it and GET /healthz; it stops before the next non-curl line
+    curl: bool = False  # a `curl` line, sent to the server the line before started
     exit_codes: tuple[int, ...] = (0,)
     needs_split: bool = False
 
@@ -70,6 +74,11 @@ COMMANDS: dict[str, list[Run]] = {
     "map info | list | remove NAME | verify": [
         Run(_args("map info")), Run(_args("map list")),
         Run(_args("map remove pano-05.png")), Run(_args("map verify"))],
+    "map build walk.mp4 --every 0.2 --poses walk.csv": [Run()],
+    "query now.mp4 --every 0.5 --json": [Run()],
+    "serve --map ocnn-map": [Run(serve=True)],
+    "curl --data-binary @now.jpg -H Content-Type: image/jpeg "
+    "http://127.0.0.1:8765/v1/query?top_k=3": [Run(curl=True)],
     "world list": [Run()],
     "world preview home-11 plan.png": [Run()],
     "world generate data/train --split train": [
@@ -105,8 +114,9 @@ COMMANDS: dict[str, list[Run]] = {
 }
 
 
-def readme_lines(text: str) -> list[str]:
-    """The `ocnn` lines of the README's fenced code blocks, as the words after the program."""
+def readme_lines(text: str) -> list[tuple[str, list[str]]]:
+    """The `ocnn` and `curl` lines of the README's fenced code blocks: (the line's words
+    after `ocnn` joined by spaces, which keys COMMANDS; the words)."""
     lines, in_block = [], False
     for raw in text.splitlines():
         if raw.lstrip().startswith("```"):
@@ -116,13 +126,20 @@ def readme_lines(text: str) -> list[str]:
             continue
         words = shlex.split(raw, comments=True)
         if words and words[0] in PROGRAMS and len(words) > 1:
-            lines.append(" ".join(words[1:]))
+            lines.append((" ".join(words[1:]), words[1:]))
+        elif words and words[0] == CURL:
+            lines.append((" ".join(words), words))
     return lines
+
+
+def python_blocks(text: str) -> list[str]:
+    """The README's ```python blocks."""
+    return re.findall(r"^```python\n(.*?)^```", text, flags=re.S | re.M)
 
 
 def _steps() -> list:
     params = []
-    for n, line in enumerate(readme_lines(README.read_text())):
+    for n, (line, words) in enumerate(readme_lines(README.read_text())):
         runs = COMMANDS.get(line, [None])
         for k, run in enumerate(runs):
             marks = []
@@ -131,13 +148,13 @@ def _steps() -> list:
             if run is not None and run.xfail:
                 marks.append(pytest.mark.xfail(reason=run.xfail, strict=True))
             label = f"{n:02d}.{k}-{' '.join(run.args) if run and run.args else line}"
-            params.append(pytest.param(line, run, id=re.sub(r"\s+", "_", label)[:90],
+            params.append(pytest.param(line, words, run, id=re.sub(r"\s+", "_", label)[:90],
                                        marks=marks))
     return params
 
 
 def test_every_readme_line_has_an_entry() -> None:
-    lines = readme_lines(README.read_text())
+    lines = [line for line, _ in readme_lines(README.read_text())]
     unknown = [line for line in lines if line not in COMMANDS]
     stale = [line for line in COMMANDS if line not in lines]
     assert not unknown, (f"README lines with no entry in tests/test_readme.py COMMANDS (say how "
@@ -147,61 +164,108 @@ def test_every_readme_line_has_an_entry() -> None:
 
 def test_readme_line_parsing() -> None:
     text = ("intro `ocnn query x.jpg` in prose\n```\nmake demo    # not ocnn\n"
-            ".venv/bin/ocnn map build a/   # embeds\nocnn world list\n```\n"
-            ".venv/bin/ocnn outside --a-block\n")
-    assert readme_lines(text) == ["map build a/", "world list"]
+            ".venv/bin/ocnn map build a/   # embeds\nocnn world list\n"
+            "curl -H 'A: b' 'http://h/x?k=3'\n```\n.venv/bin/ocnn outside --a-block\n"
+            "```python\nprint(1)\n```\n")
+    assert readme_lines(text) == [("map build a/", ["map", "build", "a/"]),
+                                  ("world list", ["world", "list"]),
+                                  ("curl -H A: b http://h/x?k=3",
+                                   ["curl", "-H", "A: b", "http://h/x?k=3"])]
+    assert python_blocks(text) == ["print(1)\n"]
 
 
 @dataclass
 class Folder:
-    """The folder the lines run in, and what the lines so far have prepared."""
+    """The folder the lines run in, and the server a `serve` line left running."""
 
     path: Path
     env: dict[str, str]
     split_ready: bool = False
-    log: list[str] = field(default_factory=list)
+    server: subprocess.Popen | None = None
+    port: int = 0
+
+    def stop_server(self) -> str:
+        """Stop the running server; its stderr."""
+        if self.server is None:
+            return ""
+        self.server.terminate()
+        try:
+            _, err = self.server.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.server.kill()
+            _, err = self.server.communicate()
+        self.server = None
+        assert "Traceback" not in err, err
+        return err
 
 
-def _prepare_inputs(folder: Path) -> None:
-    """my_panoramas/: six rendered panoramas of one room with a poses.csv; now.jpg: a view
-    0.2 m from one of them, turned 40 degrees."""
+def _render(folder: Path, poses: np.ndarray) -> np.ndarray:
     from ocnn_cli.world.render import render_panoramas
     from ocnn_cli.world.scenes import load_scene
 
-    scene = load_scene(SPLIT_SCENE)
-    xy = scene.sample_free(np.random.default_rng(7), 6, room=0)
-    poses = np.c_[xy, np.zeros(6)]
-    query_pose = np.array([[xy[2, 0] + 0.2, xy[2, 1], 40.0]])
+    return render_panoramas(load_scene(SPLIT_SCENE), poses, (64, 128))
+
+
+def _write_video(path: Path, frames: np.ndarray, fps: float) -> None:
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps,
+                             (frames.shape[2], frames.shape[1]))
+    assert writer.isOpened()
+    for frame in frames:
+        writer.write(np.ascontiguousarray(frame[..., ::-1]))
+    writer.release()
+
+
+def _prepare_inputs(folder: Path) -> None:
+    """What the README's lines name, rendered in one room of an evaluation scene:
+    my_panoramas/ (six panoramas and a poses.csv); now.jpg (0.2 m from one of them, turned 40
+    degrees) and the Python example's door.jpg, a.jpg, b.jpg; walk.mp4 (2 s at 5 fps along a
+    line) with walk.csv (time_s,x,y,yaw_deg,room), and now.mp4 (1 s back along it)."""
+    from ocnn_cli.world.scenes import load_scene
+
+    xy = load_scene(SPLIT_SCENE).sample_free(np.random.default_rng(7), 10, room=0)
+    poses = np.c_[xy[:6], np.zeros(6)]
+    stills = np.c_[xy[[2, 6, 7, 8]] + [0.2, 0.0], [40.0, 0.0, 90.0, 180.0]]
+    walk = np.c_[np.linspace(xy[0], xy[9], 10), np.zeros(10)]
+    images = _render(folder, np.r_[poses, stills, walk])
     panoramas = folder / PANORAMAS
     panoramas.mkdir()
-    images = render_panoramas(scene, np.r_[poses, query_pose], (64, 128))
     with (panoramas / "poses.csv").open("w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["name", "x", "y", "yaw_deg", "scene", "room"])
-        for i, (image, pose) in enumerate(zip(images[:-1], poses)):
+        for i, (image, pose) in enumerate(zip(images[:6], poses)):
             name = f"pano-{i:02d}.png"
             assert cv2.imwrite(str(panoramas / name), image[..., ::-1])
             writer.writerow([name, f"{pose[0]:.3f}", f"{pose[1]:.3f}", "0", SPLIT_SCENE, "0"])
-    assert cv2.imwrite(str(folder / QUERY_IMAGE), images[-1][..., ::-1])
+    for name, image in zip([QUERY_IMAGE, "door.jpg", "a.jpg", "b.jpg"], images[6:10]):
+        assert cv2.imwrite(str(folder / name), image[..., ::-1])
+    _write_video(folder / "walk.mp4", images[10:], fps=5)
+    with (folder / "walk.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["time_s", "x", "y", "yaw_deg", "room"])
+        for i, pose in enumerate(walk):
+            writer.writerow([f"{i / 5:.2f}", f"{pose[0]:.3f}", f"{pose[1]:.3f}", "0", "0"])
+    _write_video(folder / "now.mp4", images[:9:-1][:5], fps=5)
 
 
 @pytest.fixture(scope="module")
-def folder(tmp_path_factory) -> Folder:
+def folder(tmp_path_factory):
     path = tmp_path_factory.mktemp("readme")
     _prepare_inputs(path)
     env = {k: v for k, v in os.environ.items() if k != "OCNN_MAP"}
     env.update(MPLCONFIGDIR=str(path / ".mpl"), PYTHONPATH=str(ROOT))
-    return Folder(path, env)
+    folder = Folder(path, env)
+    yield folder
+    folder.stop_server()
 
 
-def _ocnn(args: tuple[str, ...] | list[str]) -> list[str]:
+def _ocnn(args) -> list[str]:
     return [sys.executable, "-m", "ocnn_cli", *args]
 
 
-def _run(folder: Folder, args, exit_codes=(0,)) -> subprocess.CompletedProcess:
-    done = subprocess.run(_ocnn(args), cwd=folder.path, env=folder.env, capture_output=True,
+def _run(folder: Folder, command: list[str], exit_codes=(0,)) -> subprocess.CompletedProcess:
+    done = subprocess.run(command, cwd=folder.path, env=folder.env, capture_output=True,
                           text=True, timeout=LINE_TIMEOUT_S)
-    output = f"$ ocnn {shlex.join(args)}\nexit {done.returncode}\n{done.stdout}\n{done.stderr}"
+    output = f"$ {shlex.join(command)}\nexit {done.returncode}\n{done.stdout}\n{done.stderr}"
     assert done.returncode in exit_codes and "Traceback" not in done.stderr, output
     return done
 
@@ -213,43 +277,61 @@ def _free_port() -> int:
 
 
 def _serve(folder: Folder, args: tuple[str, ...]) -> None:
-    """Start the server on a free loopback port, wait for /healthz to answer 200, stop it."""
-    port = _free_port()
+    """Start the server on a free loopback port and wait for /healthz to answer 200."""
+    folder.port = _free_port()
     words = list(args)
     if "--port" in words:
-        words[words.index("--port") + 1] = str(port)
+        words[words.index("--port") + 1] = str(folder.port)
     else:
-        words += ["--port", str(port)]
-    server = subprocess.Popen(_ocnn(words), cwd=folder.path, env=folder.env,
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        status, deadline = None, time.monotonic() + 120
-        while status != 200 and time.monotonic() < deadline and server.poll() is None:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=5) as r:
-                    status = r.status
-            except OSError:
-                time.sleep(0.5)
-    finally:
-        server.terminate()
+        words += ["--port", str(folder.port)]
+    folder.server = subprocess.Popen(_ocnn(words), cwd=folder.path, env=folder.env,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                     text=True)
+    status, deadline = None, time.monotonic() + 120
+    while status != 200 and time.monotonic() < deadline and folder.server.poll() is None:
         try:
-            _, err = server.communicate(timeout=30)
-        except subprocess.TimeoutExpired:
-            server.kill()
-            _, err = server.communicate()
-    assert status == 200, f"$ ocnn {shlex.join(words)}: /healthz never answered 200\n{err}"
-    assert "Traceback" not in err, err
+            url = f"http://127.0.0.1:{folder.port}/healthz"
+            with urllib.request.urlopen(url, timeout=5) as answer:
+                status = answer.status
+        except OSError:
+            time.sleep(0.5)
+    if status != 200:
+        err = folder.stop_server()
+        pytest.fail(f"$ ocnn {shlex.join(words)}: /healthz never answered 200\n{err}")
 
 
-@pytest.mark.parametrize(("line", "run"), _steps())
-def test_readme_line(folder: Folder, line: str, run: Run | None) -> None:
+def _curl(folder: Folder, words: list[str]) -> None:
+    """A README curl line, sent to the server the serve line started, on its port."""
+    if folder.server is None:
+        pytest.fail(f"{shlex.join(words)}: no `ocnn serve` line before it started a server")
+    if shutil.which(CURL) is None:
+        pytest.skip("curl is not installed")
+    command = [re.sub(r"127\.0\.0\.1:\d+", f"127.0.0.1:{folder.port}", w) for w in words]
+    done = _run(folder, [*command, "--fail-with-body", "--silent", "--show-error"])
+    assert "exemplar" in json.loads(done.stdout), done.stdout
+
+
+@pytest.mark.parametrize(("line", "words", "run"), _steps())
+def test_readme_line(folder: Folder, line: str, words: list[str], run: Run | None) -> None:
     if run is None:
-        pytest.fail(f"README line `ocnn {line}` has no entry in COMMANDS")
+        pytest.fail(f"README line `{line}` has no entry in COMMANDS")
+    if not run.curl:
+        folder.stop_server()
     if run.needs_split and not folder.split_ready:
-        _run(folder, SPLIT_COMMAND)
+        _run(folder, _ocnn(SPLIT_COMMAND))
         folder.split_ready = True
-    args = run.args or tuple(shlex.split(line))
-    if run.serve:
-        _serve(folder, args)
+    if run.curl:
+        _curl(folder, words)
+    elif run.serve:
+        _serve(folder, run.args or tuple(words))
     else:
-        _run(folder, args, run.exit_codes)
+        _run(folder, _ocnn(run.args or words), run.exit_codes)
+
+
+def test_readme_python_examples(folder: Folder) -> None:
+    """Each ```python block runs in the folder (after the lines: it uses their map)."""
+    folder.stop_server()
+    if not (folder.path / "ocnn-map").exists():
+        _run(folder, _ocnn(["map", "build", PANORAMAS, "--quiet"]))
+    for code in python_blocks(README.read_text()):
+        _run(folder, [sys.executable, "-c", code])
