@@ -94,21 +94,23 @@ COMMANDS: dict[str, list[Run]] = {
     "runs/posenet": [
         Run(_args(f"train posenet --map-data {SPLIT}/{SPLIT_SCENE}/mapping --out runs/posenet "
                   "--iterations 5 --batch 8 --quiet"), slow=True, needs_split=True)],
+    # PoseNet trains a model per map (1,200 steps here, 150 with --quick): it runs in the
+    # `--quick` lines only. The seven ablation variants share ocnn-clcr's code path.
     "bench --metric recall-tolerance --methods ocnn-clcr,disloc,netvlad,posenet": [
-        Run(_args(f"bench --metric recall-tolerance --methods ocnn-clcr,disloc,netvlad,posenet "
+        Run(_args(f"bench --metric recall-tolerance --methods ocnn-clcr,disloc,netvlad "
                   f"--data {SPLIT} --quiet"), slow=True, needs_split=True)],
     "bench --metric navigation --methods ocnn-clcr,netvlad --episodes 10": [
         Run(_args("bench --metric navigation --methods ocnn-clcr,netvlad --episodes 1 --quiet"),
             slow=True)],
     "bench --metric speed --methods ocnn-clcr,disloc,netvlad,posenet": [
-        Run(_args(f"bench --metric speed --methods ocnn-clcr,disloc,netvlad,posenet "
-                  f"--data {SPLIT}"), slow=True, needs_split=True)],
-    "bench --metric all --out results/": [
-        Run(_args(f"bench --metric all --out results/ --quick --data {SPLIT} --quiet"),
+        Run(_args(f"bench --metric speed --methods ocnn-clcr,disloc,netvlad --data {SPLIT}"),
             slow=True, needs_split=True)],
+    "bench --metric all --out results/": [
+        Run(_args(f"bench --metric all --out results/ --quick --methods ocnn-clcr,pixels "
+                  f"--data {SPLIT} --quiet"), slow=True, needs_split=True)],
     "bench --metric all --quick": [
-        Run(_args(f"bench --metric all --quick --data {SPLIT} --quiet"), slow=True,
-            needs_split=True)],
+        Run(_args(f"bench --metric all --quick --methods ocnn-clcr,disloc,netvlad,posenet,pixels "
+                  f"--data {SPLIT} --quiet"), slow=True, needs_split=True)],
     "navigate home-11 --start 7.25,6.5 --target 8.96,6.56 --out episode.png": [
         Run(slow=True)],
 }
