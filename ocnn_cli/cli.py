@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import sys
 
 import click
 import typer
@@ -118,10 +119,13 @@ THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"
 
 
 def limit_threads(threads: int) -> None:
-    """torch now, and OpenMP/BLAS libraries that load later (FAISS, numpy's OpenBLAS when
-    not loaded yet), in this process and its workers, to ``threads`` threads."""
+    """OpenMP/BLAS libraries that load later (torch, FAISS, numpy's OpenBLAS), in this
+    process and its workers, to ``threads`` threads.
+
+    torch reads ``OMP_NUM_THREADS`` when it loads, so a command that never needs torch
+    (`map info`, `world list`) does not pay for importing it here; one already loaded is set.
+    """
     for variable in THREAD_VARIABLES:
         os.environ[variable] = str(threads)
-    import torch  # here, not at the top: `ocnn --help` stays fast
-
-    torch.set_num_threads(threads)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(threads)

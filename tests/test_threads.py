@@ -34,3 +34,19 @@ def test_loading_an_embedder_leaves_the_thread_count_alone(restore_threads):
     load_embedder("ocnn-clcr")
     load_embedder("netvlad")
     assert torch.get_num_threads() == 2
+
+
+def test_a_command_without_networks_does_not_import_torch():
+    """`--threads` reaches torch through OMP_NUM_THREADS, so `world list` never loads it."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\nfrom typer.testing import CliRunner\nfrom ocnn_cli.cli import app\n"
+        "assert CliRunner().invoke(app, ['--threads', '1', 'world', 'list']).exit_code == 0\n"
+        "print('torch' in sys.modules)"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "False"
