@@ -22,12 +22,12 @@ import numpy as np
 import torch
 
 from db.store import MapStore
+from models.poses import read_poses
 from ocnn_cli.bench.evalset import ensure_test_split
 from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
 from ocnn_cli.localize import search
 from ocnn_cli.mapping import build_map
 from ocnn_cli.panorama import list_images, load_panorama
-from ocnn_cli.poses import read_poses
 
 
 def _ms(samples: list[float]) -> str:

@@ -22,7 +22,6 @@ queries' tuples, far from i.i.d., and the cache is computed in eval mode too.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 from collections.abc import Callable
@@ -83,15 +82,6 @@ class NetVLADTrainConfig:
             raise ValueError(f"lr must be positive, got {self.lr}")
         if self.negative_pool < self.negatives:
             raise ValueError(f"negative_pool {self.negative_pool} < negatives {self.negatives}")
-
-
-def read_scenes(data_dir: Path) -> np.ndarray:
-    """The ``scene`` column of a training set's poses.csv, in row order."""
-    with (Path(data_dir) / "poses.csv").open(newline="") as handle:
-        rows = list(csv.DictReader(handle))
-    if not rows or "scene" not in rows[0]:
-        raise ValueError(f"{data_dir}/poses.csv: no rows, or no 'scene' column")
-    return np.asarray([r["scene"] for r in rows])
 
 
 class Mining:
@@ -214,6 +204,7 @@ def train_netvlad(
     model_config: NetVLADConfig | None = None,
     pretrained: bool = True,
     fp16: bool = True,
+    recipe: str = "",
 ) -> NetVLADCard:
     """Train NetVLAD on a world training set and save OUT.safetensors + OUT.json.
 
@@ -228,10 +219,7 @@ def train_netvlad(
     model_config = model_config or dataclasses.replace(NETVLAD_DEFAULT, clusters=config.clusters)
     model = NetVLADModel(model_config, pretrained=pretrained)
     data = load_training_set(data_dir, model.config.input_size)
-    scenes = read_scenes(data_dir)
-    if len(scenes) != len(data):
-        raise ValueError(f"{data_dir}/poses.csv: {len(scenes)} scenes for {len(data)} images")
-    mining = Mining(scenes, data.positions, config.positive_radius, config.negative_radius)
+    mining = Mining(data.scenes, data.positions, config.positive_radius, config.negative_radius)
     rng = np.random.default_rng(config.seed)  # queries and negative pools
     aug_rng = np.random.default_rng(config.seed + 1)  # rolls
     optimizer = torch.optim.AdamW(
@@ -278,6 +266,7 @@ def train_netvlad(
         model,
         out,
         command=command,
+        recipe=recipe,
         data_fingerprint=data.fingerprint,
         iterations=config.iterations,
         final_loss=summary["final_loss"],

@@ -7,7 +7,6 @@ positive pair has pseudo-negatives in its own room and negatives in the others.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import hashlib
 from collections.abc import Callable
@@ -20,9 +19,18 @@ import torch
 
 from models.losses import continuous_lifted_loss, lifted_structured_loss
 from models.ocnn import CONFIGS, OCNN, OCNNCard, roll_distances
+from models.poses import PosesError, read_pose_rows
 from models.training_loop import Loop, TrainingLog
 from models.training_loop import run as run_loop
 from models.zoo import save_checkpoint
+
+
+class TrainingSetError(ValueError):
+    """A training set that cannot train a model (too few rooms or places, no labels)."""
+
+
+# The columns of a world training set's poses.csv that training reads.
+TRAINING_COLUMNS = ("name", "scene", "room", "place", "x", "y", "yaw_deg")
 
 
 @dataclass
@@ -35,6 +43,7 @@ class TrainingSet:
     positions: np.ndarray  # (N, 2) float32 metres
     yaws: np.ndarray  # (N,) float32 degrees
     fingerprint: str = ""
+    scenes: np.ndarray | None = None  # (N,) scene ids (positions compare within a scene)
 
     def __len__(self) -> int:
         return len(self.images)
@@ -44,10 +53,12 @@ def load_training_set(directory: Path, size: tuple[int, int]) -> TrainingSet:
     """Read a world training set (images + poses.csv with a ``place`` column) at ``size``."""
     directory = Path(directory)
     poses = directory / "poses.csv"
-    with poses.open(newline="") as handle:
-        rows = list(csv.DictReader(handle))
-    if not rows or "place" not in rows[0]:
-        raise ValueError(f"{poses}: no rows, or no 'place' column (not a training set)")
+    try:
+        rows = read_pose_rows(poses, TRAINING_COLUMNS)
+    except PosesError as exc:
+        raise TrainingSetError(f"{exc} (not a training set)") from None
+    if not rows:
+        raise TrainingSetError(f"{poses}: no rows")
     room_ids: dict[tuple[str, str], int] = {}
     place_ids: dict[tuple[str, str], int] = {}
     height, width = size
@@ -68,6 +79,7 @@ def load_training_set(directory: Path, size: tuple[int, int]) -> TrainingSet:
         positions=np.asarray([[float(r["x"]), float(r["y"])] for r in rows], np.float32),
         yaws=np.asarray([float(r["yaw_deg"]) for r in rows], np.float32),
         fingerprint=hashlib.sha256(poses.read_bytes()).hexdigest()[:16],
+        scenes=np.asarray([r["scene"] for r in rows]),
     )
 
 
@@ -93,7 +105,10 @@ class BatchSampler:
             if len(places) >= 2
         }
         if len(self._by_room) < 2:
-            raise ValueError("training needs at least two rooms with two places each")
+            raise TrainingSetError(
+                f"training needs at least two rooms with two places each; this set has "
+                f"{len(self._by_room)} such room(s) of {len(set(self.data.rooms.tolist()))}"
+            )
 
     @property
     def batch_size(self) -> int:
@@ -302,6 +317,7 @@ def train_ocnn(
     input_size: tuple[int, int] | None = None,
     d: int | None = None,
     fp16: bool = True,
+    recipe: str = "",
     on_step: Callable[[int, float], None] | None = None,
 ) -> OCNNCard:
     """Train a variant on a world training set, calibrate metres, save the checkpoint.
@@ -339,6 +355,7 @@ def train_ocnn(
         model,
         out,
         command=command,
+        recipe=recipe,
         data_fingerprint=data.fingerprint,
         iterations=summary["iterations"],
         final_loss=summary["final_loss"],

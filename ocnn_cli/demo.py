@@ -15,13 +15,13 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from models.poses import Pose, read_poses
 from ocnn_cli.bench.method import Predictions
 from ocnn_cli.bench.metrics import DISTANCE_TOLERANCE, correct_within
 from ocnn_cli.bench.recall import MethodResult, score_scene
 from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
 from ocnn_cli.localize import Answer, localize_files
 from ocnn_cli.mapping import build_map
-from ocnn_cli.poses import Pose, read_poses
 from ocnn_cli.world.datasets import generate_test_set
 from ocnn_cli.world.preview import draw_floor_plan
 from ocnn_cli.world.scenes import load_scene

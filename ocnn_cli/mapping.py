@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from db.store import MapStore
+from models.poses import Pose, read_poses
 from ocnn_cli.descriptors import Embedder
 from ocnn_cli.panorama import PanoramaError, check_equirectangular, decode_image, list_images
-from ocnn_cli.poses import Pose, read_poses
 
 BATCH = 32
 

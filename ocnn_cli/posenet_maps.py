@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 
 from models.posenet import PoseNet, PoseNetCard, PoseNetConfig, train_posenet
+from models.poses import read_poses
 from models.zoo import save_checkpoint
 from ocnn_cli.command_line import command_line
 from ocnn_cli.panorama import NFOV_YAWS, load_panorama, nfov_views
-from ocnn_cli.poses import read_poses
 
 # The settings `ocnn train posenet` exposes; the others keep their PoseNetConfig defaults.
 CLI_SETTINGS = ("iterations", "batch", "lr", "nfov_size", "seed")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import json
 from dataclasses import replace
 
 import cv2
@@ -165,3 +166,21 @@ def test_method_localizes_a_folder_against_itself(tmp_path):
     assert result.rotation_deg is None and result.feature_distance is None
     assert result.metres is None and len(result.seconds_per_query) == len(names)
     assert method.name == "disloc" and not method.has_rotation and not method.has_distance
+
+
+def test_train_disloc_vocabulary_command_writes_a_loadable_vocabulary(tmp_path):
+    """`ocnn train disloc-vocabulary`, turned down: 8 words from one pose a training scene."""
+    from typer.testing import CliRunner
+
+    from models.disloc import Vocabulary
+    from ocnn_cli.cli import app
+
+    out = tmp_path / "vocab.npz"
+    result = CliRunner().invoke(app, ["train", "disloc-vocabulary", "--out", str(out),
+                                      "--words", "8", "--poses-per-scene", "1", "--nfov-size",
+                                      "64", "--kmeans-sample", "500", "--iterations", "2"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["descriptors"] > 8 and summary["settings"]["words"] == 8
+    vocab = Vocabulary.load(out)
+    assert vocab.size == 8 and len(set(vocab.assign(vocab.centroids.astype(np.float32)))) == 8

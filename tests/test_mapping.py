@@ -20,12 +20,12 @@ from conftest import photo_panorama, write_rgb
 from typer.testing import CliRunner
 
 from db.store import MapStore
+from models.poses import PosesError, read_poses
 from ocnn_cli.cli import app
 from ocnn_cli.descriptors import load_embedder
 from ocnn_cli.localize import localize_files
 from ocnn_cli.mapping import BuildError, build_map
 from ocnn_cli.panorama import roll_yaw
-from ocnn_cli.poses import PosesError, read_poses
 
 runner = CliRunner()
 

@@ -94,6 +94,16 @@ def test_resumed_training_equals_an_uninterrupted_run(train_dir, tmp_path):
     assert [row["step"] for row in log][-2:] == [3, 4]
 
 
+def test_a_twenty_step_smoke_run_trains(train_dir, tmp_path):
+    """`ocnn train --iterations 20` ended in ZeroDivisionError in the one-cycle schedule."""
+    data = load_training_set(train_dir, (80, 160))
+    config = TrainConfig(iterations=20, rooms_per_batch=2, places_per_room=2, samples_per_place=1)
+    summary = train(_tiny_model(), data, config, tmp_path / "s.pt", tmp_path / "s.jsonl")
+    log = [json.loads(line) for line in (tmp_path / "s.jsonl").read_text().splitlines()]
+    assert summary["iterations"] == 20 and [row["step"] for row in log] == list(range(1, 21))
+    assert all(0 < row["lr"] <= config.lr for row in log) and np.isfinite(summary["final_loss"])
+
+
 class _Stop(Exception):
     pass
 
@@ -141,7 +151,9 @@ def test_train_command_writes_a_loadable_checkpoint(train_dir, tmp_path, monkeyp
                                       "--quiet"])
     assert result.exit_code == 0, result.output
     model, card = load_model(out.with_suffix(".safetensors"))
-    assert card.iterations == 2 and card.command.startswith("ocnn train --variant clcr")
+    assert card.iterations == 2
+    assert card.command.startswith("ocnn train --recipe ocnn-clcr --variant clcr")
+    assert card.recipe == ""  # --iterations 2 --batch 16: not the recipe's settings
     assert card.calibration["feature"] and card.data_fingerprint
     assert (out.with_suffix(".log.jsonl")).exists()
 

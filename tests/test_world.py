@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 from collections import deque
 
 import cv2
@@ -10,6 +9,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from models.poses import read_pose_rows
 from ocnn_cli.cli import app
 from ocnn_cli.world import datasets
 from ocnn_cli.world.render import Appearance, render_nfov, render_panoramas
@@ -243,7 +243,7 @@ def test_mapping_and_localization_samples(home):
 def test_write_dataset(tmp_path, home):
     samples = datasets.mapping_samples(home)[:5]
     csv_path = datasets.write_dataset(tmp_path / "m", samples, (32, 64), nfov_size=16)
-    rows = list(csv.DictReader(csv_path.open()))
+    rows = read_pose_rows(csv_path)
     assert [r["name"] for r in rows] == [s.name for s in samples]
     assert list(rows[0])[:7] == ["name", "scene", "room", "x", "y", "yaw_deg", "stage"]
     image = cv2.imread(str(tmp_path / "m" / rows[0]["name"]))
@@ -298,15 +298,15 @@ def test_cli_generate_small(tmp_path):
                                  "--scene", "office-03", "--queries", "4", "--size", "16x32",
                                  "--quiet"])
     assert result.exit_code == 0, result.output
-    loc = datasets.read_poses(tmp_path / "test" / "office-03" / "localization")
+    loc = read_pose_rows(tmp_path / "test" / "office-03" / "localization")
     assert len(loc) == 4 and {"nearest", "dist_to_map"} <= set(loc[0])
-    mapping = datasets.read_poses(tmp_path / "test" / "office-03" / "mapping")
+    mapping = read_pose_rows(tmp_path / "test" / "office-03" / "mapping")
     assert len(mapping) > 20 and all(r["stage"] == "mapping" for r in mapping)
     result = runner.invoke(app, ["world", "generate", str(tmp_path / "train"), "--split",
                                  "train", "--scene", "home-01", "--places", "1", "--size",
                                  "16x32", "--quiet"])
     assert result.exit_code == 0, result.output
-    rows = datasets.read_poses(tmp_path / "train")
+    rows = read_pose_rows(tmp_path / "train")
     assert len(rows) == 14 * len(load_scene("home-01").rooms)
     assert {r["role"] for r in rows} == {"centre", "near", "far"}
 

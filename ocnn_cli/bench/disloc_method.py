@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from models.disloc import DislocIndex, DislocSettings, Vocabulary, sift_descriptors
+from models.poses import read_poses
 from ocnn_cli.bench.method import Method, Predictions
 from ocnn_cli.panorama import load_panorama, nfov_views
-from ocnn_cli.poses import read_poses
 
 VOCABULARY = Path(__file__).resolve().parents[2] / "models" / "weights" / "disloc-vocabulary.npz"
 NFOV_SIZE = 128  # a 90-degree view of a 256-wide panorama holds ~80 px: a little upsampled

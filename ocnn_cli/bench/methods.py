@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from models.posenet import PoseNetConfig
+from models.poses import read_poses
 from models.zoo import list_models
 from ocnn_cli.bench.disloc_method import DislocMethod
 from ocnn_cli.bench.method import Method, Predictions
@@ -25,7 +26,6 @@ from ocnn_cli.mapping import build_map
 from ocnn_cli.navigation.field import EmbedderField
 from ocnn_cli.navigation.policy import DistanceField
 from ocnn_cli.panorama import PanoramaError
-from ocnn_cli.poses import read_poses
 
 
 class EmbeddingMethod(Method):

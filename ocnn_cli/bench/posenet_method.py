@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from models.posenet import PoseNet, PoseNetCard, PoseNetConfig, code_version, locate
+from models.poses import read_poses
 from models.zoo import CheckpointError, load_model
 from ocnn_cli.bench.method import Method, Predictions
 from ocnn_cli.panorama import load_panorama, nfov_views
@@ -33,7 +34,6 @@ from ocnn_cli.posenet_maps import (
     posenet_command,
     train_map_posenet,
 )
-from ocnn_cli.poses import read_poses
 
 CACHE_DIR = Path("ocnn-data") / "posenet-cache"
 

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from models.poses import Pose, read_poses
 from ocnn_cli.bench.method import Method, Predictions
 from ocnn_cli.bench.metrics import (
     DISTANCE_BINS,
@@ -26,7 +27,6 @@ from ocnn_cli.bench.metrics import (
     rotation_correct,
 )
 from ocnn_cli.bench.speed import WARM_UP, speed_of
-from ocnn_cli.poses import Pose, read_poses
 
 ROTATION_WITHIN_M = 1.0  # rotation accuracy is judged on queries this close to their place
 METRES_WITHIN_M = 2.0  # the metres estimate is judged on queries this close

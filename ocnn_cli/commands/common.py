@@ -11,10 +11,10 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from db.errors import MapError
+from models.poses import PosesError
 from models.zoo import CheckpointError
 from ocnn_cli.mapping import BuildError
 from ocnn_cli.panorama import PanoramaError
-from ocnn_cli.poses import PosesError
 
 USER_ERRORS: tuple[type[Exception], ...] = (
     PanoramaError,

@@ -9,7 +9,8 @@ import typer
 from rich.console import Console
 
 from models.ocnn import BACKBONES, VARIANTS
-from models.training import TrainConfig, train_ocnn
+from models.recipes import DEFAULT_RECIPE, OCNN_RECIPES, OCNN_SETTINGS, TRAIN_DATA_COMMAND
+from models.training import TrainConfig, TrainingSetError, train_ocnn
 from ocnn_cli.command_line import command_line, parsed_settings
 from ocnn_cli.commands.common import fail, parse_size, progress_bar, user_errors
 
@@ -17,85 +18,113 @@ console = Console(highlight=False)
 ROOMS_PER_BATCH, SAMPLES_PER_PLACE = 4, 2
 
 app = typer.Typer(
-    help="Train O-CNN (`ocnn train --variant clcr --data DIR --out PATH`) or a baseline.",
+    help="Train O-CNN (`ocnn train --recipe ocnn-clcr --out PATH`) or a baseline.",
     add_completion=False,
 )
+_FROM_RECIPE = "[default: the recipe's]"
 
 
 @app.callback(invoke_without_command=True)
 def train(
     ctx: typer.Context,
-    variant: str = typer.Option("clcr", help=f"One of {', '.join(VARIANTS)}."),
-    data: Path | None = typer.Option(
-        None, help="World training set (ocnn world generate --split train). Required."
+    recipe: str = typer.Option(
+        DEFAULT_RECIPE, help=f"A named recipe: {', '.join(OCNN_RECIPES)} (models/recipes.py)."
     ),
     out: Path | None = typer.Option(
         None, help="Checkpoint path (.safetensors; a .json card beside it). Required."
     ),
-    iterations: int = typer.Option(3000, min=1),
-    batch: int = typer.Option(32, help="Batch size: 4 rooms x (batch/8) places x 2 samples."),
-    lr: float = typer.Option(3e-4, help="Peak learning rate (one-cycle schedule)."),
+    data: Path | None = typer.Option(
+        None, help=f"World training set (`{TRAIN_DATA_COMMAND}`) {_FROM_RECIPE}."
+    ),
+    variant: str | None = typer.Option(None, help=f"One of {', '.join(VARIANTS)} {_FROM_RECIPE}."),
+    backbone: str | None = typer.Option(
+        None, help=f"One of {', '.join(BACKBONES)} {_FROM_RECIPE}."
+    ),
     size: str | None = typer.Option(None, help="Model input HxW [default: the CPU default]."),
-    backbone: str = typer.Option("efficientnet-lite0", help=f"One of {', '.join(BACKBONES)}."),
-    distance_scale: float = typer.Option(
-        8.0, help="Descriptor scale inside the loss (unit-norm distances lie in [0, 2])."
+    iterations: int | None = typer.Option(None, min=1, help=f"Training steps {_FROM_RECIPE}."),
+    batch: int | None = typer.Option(
+        None, help=f"Batch size: 4 rooms x (batch/8) places x 2 samples {_FROM_RECIPE}."
     ),
-    positive_radius: float = typer.Option(
-        1.0, min=0.0, help="Continuous loss: same-room pairs closer than this (m) are positives."
+    lr: float | None = typer.Option(None, help=f"Peak one-cycle learning rate {_FROM_RECIPE}."),
+    distance_scale: float | None = typer.Option(
+        None, help=f"Descriptor scale inside the loss (distances lie in [0, 2]) {_FROM_RECIPE}."
     ),
-    seed: int = typer.Option(0),
+    positive_radius: float | None = typer.Option(
+        None, min=0.0,
+        help=f"Continuous loss: same-room pairs closer than this (m) are positives {_FROM_RECIPE}.",
+    ),
+    seed: int | None = typer.Option(None, help=f"Random seed {_FROM_RECIPE}."),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
-    """Train an O-CNN variant, calibrate feature distance to metres, save a checkpoint
-    (resumable). `ocnn train netvlad --help` and `ocnn train posenet --help` for the baselines."""
+    """Train an O-CNN recipe (or change its settings: a custom run), calibrate feature
+    distance to metres, save a checkpoint (resumable). `ocnn train netvlad --help` and
+    `ocnn train posenet --help` for the baselines."""
     if ctx.invoked_subcommand is not None:
         return
-    if data is None or out is None:
-        fail("ocnn train: --data and --out are required (or name a baseline: netvlad, posenet)")
-    if variant not in VARIANTS:
-        fail(f"--variant {variant!r}: choose from {', '.join(VARIANTS)}")
-    if backbone not in BACKBONES:
-        fail(f"--backbone {backbone!r}: choose from {', '.join(BACKBONES)}")
+    if recipe not in OCNN_RECIPES:
+        fail(f"--recipe {recipe!r}: choose from {', '.join(OCNN_RECIPES)}")
+    if out is None:
+        fail("ocnn train: --out is required (or name a baseline: netvlad, posenet)")
+    chosen = OCNN_RECIPES[recipe]
+    given = {k: v for k, v in parsed_settings(ctx).items() if k in OCNN_SETTINGS and v is not None}
+    settings = {**chosen.settings(), **given}
+    data = Path(chosen.data) if data is None else data
+    if settings["variant"] not in VARIANTS:
+        fail(f"--variant {settings['variant']!r}: choose from {', '.join(VARIANTS)}")
+    if settings["backbone"] not in BACKBONES:
+        fail(f"--backbone {settings['backbone']!r}: choose from {', '.join(BACKBONES)}")
     per_room = ROOMS_PER_BATCH * SAMPLES_PER_PLACE
-    if batch % per_room or batch < 2 * per_room:
-        fail(f"--batch {batch}: must be a multiple of {per_room} and at least {2 * per_room}")
+    if settings["batch"] % per_room or settings["batch"] < 2 * per_room:
+        fail(f"--batch {settings['batch']}: must be a multiple of {per_room} and at least "
+             f"{2 * per_room}")
+    input_size = parse_size(settings["size"]) if settings["size"] else None
     if not (data / "poses.csv").exists():
         fail(f"{data}: no poses.csv (make one with `ocnn world generate DIR --split train`)")
     config = TrainConfig(
-        iterations=iterations,
-        lr=lr,
+        iterations=settings["iterations"],
+        lr=settings["lr"],
         rooms_per_batch=ROOMS_PER_BATCH,
-        places_per_room=batch // per_room,
+        places_per_room=settings["batch"] // per_room,
         samples_per_place=SAMPLES_PER_PLACE,
-        distance_scale=distance_scale,
-        positive_radius=positive_radius,
-        seed=seed,
+        distance_scale=settings["distance_scale"],
+        positive_radius=settings["positive_radius"],
+        seed=settings["seed"],
     )
-    command = command_line(["train"], parsed_settings(ctx))
-    with user_errors(), progress_bar(f"training {variant}", iterations, quiet) as update:
-        card = train_ocnn(
-            variant,
-            data,
-            out,
-            command=command,
-            config=config,
-            backbone=backbone,
-            input_size=parse_size(size) if size else None,
-            on_step=lambda step, loss: update(step, iterations),
-        )
+    custom = settings != chosen.settings()
+    command = command_line(["train"], {"recipe": recipe, **settings, "data": data, "out": out})
+    total = config.iterations
+    with user_errors(), progress_bar(f"training {recipe}", total, quiet) as update:
+        try:
+            card = train_ocnn(
+                settings["variant"],
+                data,
+                out,
+                command=command,
+                config=config,
+                backbone=settings["backbone"],
+                input_size=input_size,
+                recipe="" if custom else recipe,
+                on_step=lambda step, loss: update(step, total),
+            )
+        except TrainingSetError as exc:
+            fail(f"{exc}; generate a training set with at least 2 places a room "
+                 f"(`ocnn world generate DIR --split train --places 2` or more)")
     if not quiet:
         console.print(
-            f"saved {Path(out).with_suffix('.safetensors')} (variant {variant}, "
+            f"saved {Path(out).with_suffix('.safetensors')} ({recipe}"
+            f"{' with changed settings' if custom else ''}, variant {settings['variant']}, "
             f"{card.iterations} iterations, final loss {card.final_loss:.4f})"
         )
 
 
 def _mount_baselines() -> None:
+    from ocnn_cli.commands.train_disloc import disloc_vocabulary
     from ocnn_cli.commands.train_netvlad import netvlad
     from ocnn_cli.commands.train_posenet import posenet
 
     app.command("netvlad")(netvlad)
     app.command("posenet")(posenet)
+    app.command("disloc-vocabulary")(disloc_vocabulary)
 
 
 _mount_baselines()

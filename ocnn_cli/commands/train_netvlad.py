@@ -8,11 +8,13 @@ import typer
 from rich.console import Console
 
 from models.netvlad_training import NetVLADTrainConfig, train_netvlad
+from models.recipes import RECIPES
 from ocnn_cli.command_line import command_line, parsed_settings
 from ocnn_cli.commands.common import fail, progress_bar, user_errors
 
 console = Console(highlight=False)
-DEFAULTS = NetVLADTrainConfig()  # the shipped models/weights/netvlad was trained with these
+RECIPE = RECIPES["netvlad"]  # the shipped models/weights/netvlad's
+DEFAULTS = RECIPE.config
 
 
 def netvlad(
@@ -51,6 +53,7 @@ def netvlad(
                 out,
                 command=command,
                 config=config,
+                recipe=RECIPE.name if config == RECIPE.config else "",
                 on_step=lambda step, loss: update(step, iterations),
             )
         except ValueError as exc:  # a training set the mining cannot use

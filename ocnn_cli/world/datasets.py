@@ -220,15 +220,6 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
         raise OSError(f"cannot write {path}")
 
 
-def read_poses(path: Path) -> list[dict[str, str]]:
-    """The rows of a poses.csv (or of the poses.csv inside a dataset directory)."""
-    path = Path(path)
-    if path.is_dir():
-        path = path / "poses.csv"
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
-
-
 def generate_training_set(out_dir: Path, scenes: Sequence[str] = TRAIN_SCENES,
                           size: tuple[int, int] = (128, 256), seed: int = 0,
                           places_per_room: int = 14, nfov_size: int = 0,

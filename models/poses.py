@@ -1,4 +1,10 @@
-"""Reading a user's `poses.csv` (the world's format): positions and yaws of exemplars."""
+"""The one reader of `poses.csv` (the world's format, and a user's): rows, and validated poses.
+
+`read_pose_rows` gives the rows as strings (a training set needs its ``scene``, ``room`` and
+``place`` columns too); `read_poses` validates the positions and yaws of exemplars. Both
+refuse a file they cannot use with a one-line `PosesError` naming it. Here, not under
+ocnn_cli/, so that training (models/) reads poses the same way as mapping and the bench.
+"""
 
 from __future__ import annotations
 
@@ -26,10 +32,16 @@ class Pose:
     room: str | None = None
 
 
-def read_poses(path: str | Path) -> dict[str, Pose]:
-    """Poses by image name. ``name``, ``x`` and ``y`` are required; ``z``, ``yaw_deg``,
-    ``scene`` and ``room`` are optional (empty means unknown)."""
+def poses_path(path: str | Path) -> Path:
+    """``path`` itself, or the poses.csv inside a dataset folder."""
     path = Path(path)
+    return path / "poses.csv" if path.is_dir() else path
+
+
+def read_pose_rows(path: str | Path, required: tuple[str, ...] = REQUIRED) -> list[dict[str, str]]:
+    """The rows of a poses.csv (or of the one in a dataset folder), as strings, in file order;
+    PosesError if it cannot be read or lacks a ``required`` column."""
+    path = poses_path(path)
     try:
         handle = path.open(newline="", encoding="utf-8")
     except OSError as exc:
@@ -38,17 +50,24 @@ def read_poses(path: str | Path) -> dict[str, Pose]:
         try:
             reader = csv.DictReader(handle)
             header = reader.fieldnames or []
-            missing = [c for c in REQUIRED if c not in header]
+            missing = [c for c in required if c not in header]
             if missing:
                 raise PosesError(f"{path}: missing column(s) {', '.join(missing)}")
-            poses: dict[str, Pose] = {}
-            for line, row in enumerate(reader, start=2):
-                poses_row = _parse_row(path, line, row)
-                if poses_row.name in poses:
-                    raise PosesError(f"{path}:{line}: duplicate name {poses_row.name!r}")
-                poses[poses_row.name] = poses_row
+            return list(reader)
         except (csv.Error, UnicodeDecodeError) as exc:
             raise PosesError(f"{path}: not a readable CSV file ({exc})") from None
+
+
+def read_poses(path: str | Path) -> dict[str, Pose]:
+    """Poses by image name. ``name``, ``x`` and ``y`` are required; ``z``, ``yaw_deg``,
+    ``scene`` and ``room`` are optional (empty means unknown)."""
+    path = poses_path(path)
+    poses: dict[str, Pose] = {}
+    for line, row in enumerate(read_pose_rows(path), start=2):
+        pose = _parse_row(path, line, row)
+        if pose.name in poses:
+            raise PosesError(f"{path}:{line}: duplicate name {pose.name!r}")
+        poses[pose.name] = pose
     return poses
 
 

@@ -1,0 +1,73 @@
+"""Named training recipes: the settings every shipped checkpoint was trained with, in one place.
+
+`ocnn train --recipe NAME` trains an O-CNN recipe (its options, when given, change a setting
+and make the run a custom one); `ocnn train` alone is `DEFAULT_RECIPE`. `ocnn train netvlad`
+is the `netvlad` recipe, whose settings are `NetVLADTrainConfig`'s defaults. Each shipped
+card names its recipe (``recipe``), and tests/test_recipes.py checks that the recipe's
+settings are the ones the card records.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from models.netvlad_training import NetVLADTrainConfig
+
+# The training set every shipped checkpoint was trained on (5,712 panoramas, 12 scenes):
+TRAIN_DATA = "data/train-128x256"
+TRAIN_DATA_COMMAND = (
+    "ocnn world generate data/train-128x256 --split train --places 6 --size 128x256"
+)
+DEFAULT_RECIPE = "ocnn-clcr"
+# The settings of an O-CNN recipe, in the order `ocnn train` declares (and records) them.
+OCNN_SETTINGS = ("variant", "backbone", "size", "iterations", "batch", "lr", "distance_scale",
+                 "positive_radius", "seed")
+
+
+@dataclass(frozen=True)
+class OCNNRecipe:
+    """An O-CNN training run: `ocnn train`'s settings (batch 32 = 4 rooms x 4 places x 2)."""
+
+    name: str
+    summary: str
+    variant: str
+    iterations: int
+    positive_radius: float
+    backbone: str = "efficientnet-lite0"
+    size: str | None = None  # HxW model input; None: the backbone's CPU default (80x160)
+    batch: int = 32
+    lr: float = 3e-4  # one-cycle peak
+    distance_scale: float = 8.0
+    seed: int = 0
+    data: str = TRAIN_DATA
+
+    def settings(self) -> dict:
+        return {name: getattr(self, name) for name in OCNN_SETTINGS}
+
+
+@dataclass(frozen=True)
+class NetVLADRecipe:
+    """A NetVLAD training run: `ocnn train netvlad`'s settings."""
+
+    name: str
+    summary: str
+    config: NetVLADTrainConfig = field(default_factory=NetVLADTrainConfig)
+    data: str = TRAIN_DATA
+
+
+ABLATION = ("l", "lc", "lcr", "cl", "clc", "clr")
+_RECIPES: list[OCNNRecipe | NetVLADRecipe] = [
+    OCNNRecipe("ocnn-clcr", "the default: full O-CNN, EfficientNet-Lite0, 80x160, radius 3 m",
+               variant="clcr", iterations=1500, positive_radius=3.0),
+    *[OCNNRecipe(f"ocnn-{v}", f"the ablation's {v}: 600 steps, radius 1 m", variant=v,
+                 iterations=600, positive_radius=1.0) for v in ABLATION],
+    OCNNRecipe("ocnn-clcr-ablation", "CLCR at the ablation's budget (600 steps, radius 1 m)",
+               variant="clcr", iterations=600, positive_radius=1.0),
+    OCNNRecipe("ocnn-clcr-googlenet", "CLCR on GoogLeNet (half width, from scratch)",
+               variant="clcr", iterations=600, positive_radius=1.0, backbone="googlenet"),
+    NetVLADRecipe("netvlad", "the NetVLAD baseline: Lite0 trunk, K = 64, triplet loss"),
+]
+RECIPES: dict[str, OCNNRecipe | NetVLADRecipe] = {r.name: r for r in _RECIPES}
+OCNN_RECIPES: dict[str, OCNNRecipe] = {
+    name: r for name, r in RECIPES.items() if isinstance(r, OCNNRecipe)
+}

@@ -1,0 +1,147 @@
+"""Named recipes: every shipped card names one, with the settings the card records; the CLI's
+defaults are the default recipe's; the smoke runs a new user tried end without a traceback."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import shlex
+
+import numpy as np
+import pytest
+from conftest import photo_panorama, write_rgb
+from typer.testing import CliRunner
+
+from models.netvlad import NetVLADCard
+from models.ocnn import OCNNCard
+from models.recipes import DEFAULT_RECIPE, OCNN_RECIPES, RECIPES, OCNNRecipe
+from models.training import CPU_CONFIGS
+from models.zoo import list_models, load_card
+from ocnn_cli.cli import app
+
+# `ocnn train`'s --positive-radius default when the ablation checkpoints were trained (their
+# commands leave it out); their cards are older than recipes.
+OLD_POSITIVE_RADIUS = 1.0
+TYPES = {"iterations": int, "batch": int, "seed": int, "lr": float, "distance_scale": float,
+         "positive_radius": float}
+
+
+def _options(command: str) -> dict[str, str]:
+    words = shlex.split(command)
+    return {w[2:].replace("-", "_"): v for w, v in zip(words, words[1:]) if w.startswith("--")}
+
+
+@pytest.mark.parametrize("name", list_models())
+def test_every_shipped_card_names_a_recipe_with_its_settings(name):
+    card = load_card(name)
+    assert card.recipe in RECIPES, f"{name}: recipe {card.recipe!r}"
+    recipe = RECIPES[card.recipe]
+    options = _options(card.command)
+    assert options["data"] == recipe.data
+    if isinstance(card, NetVLADCard):
+        trained = {k: v for k, v in card.training.items()
+                   if k in {f.name for f in dataclasses.fields(recipe.config)}}
+        assert trained == {k: v for k, v in dataclasses.asdict(recipe.config).items()
+                           if k != "checkpoint_every_s"}
+        assert card.iterations == recipe.config.iterations
+        return
+    assert isinstance(card, OCNNCard) and isinstance(recipe, OCNNRecipe)
+    recorded = {"size": None, "positive_radius": OLD_POSITIVE_RADIUS,
+                **{k: TYPES.get(k, str)(v) for k, v in options.items() if k in recipe.settings()}}
+    assert recorded == recipe.settings()
+    assert card.iterations == recipe.iterations
+    model = dataclasses.replace(CPU_CONFIGS[recipe.backbone], variant=recipe.variant)
+    assert card.config == model
+
+
+def test_recipe_names_are_the_shipped_checkpoints():
+    assert set(RECIPES) == set(list_models())
+    assert OCNN_RECIPES[DEFAULT_RECIPE].settings() == {
+        "variant": "clcr", "backbone": "efficientnet-lite0", "size": None, "iterations": 1500,
+        "batch": 32, "lr": 3e-4, "distance_scale": 8.0, "positive_radius": 3.0, "seed": 0,
+    }
+
+
+def _fake_training(monkeypatch):
+    seen = {}
+
+    def fake(variant, data, out, **kw):
+        seen.update(kw, variant=variant, data=data)
+        return OCNNCard(config=CPU_CONFIGS["efficientnet-lite0"], iterations=1, final_loss=1.0)
+
+    monkeypatch.setattr("ocnn_cli.commands.train.train_ocnn", fake)
+    return seen
+
+
+def test_cli_defaults_are_the_default_recipe(tmp_path, monkeypatch):
+    seen = _fake_training(monkeypatch)
+    (tmp_path / "poses.csv").write_text("name\n")
+    runner = CliRunner()
+    result = runner.invoke(app, ["train", "--data", str(tmp_path), "--out", "x", "-q"])
+    assert result.exit_code == 0, result.output
+    config = seen["config"]
+    assert (config.iterations, config.lr, config.distance_scale, config.positive_radius,
+            config.seed) == (1500, 3e-4, 8.0, 3.0, 0)
+    assert config.rooms_per_batch * config.places_per_room * config.samples_per_place == 32
+    assert seen["variant"] == "clcr" and seen["backbone"] == "efficientnet-lite0"
+    assert seen["recipe"] == "ocnn-clcr"
+    assert seen["command"].startswith("ocnn train --recipe ocnn-clcr --variant clcr ")
+    assert "--positive-radius 3.0" in seen["command"] and "--iterations 1500" in seen["command"]
+    # a changed setting makes it a custom run: the card names no recipe
+    result = runner.invoke(app, ["train", "--recipe", "ocnn-cl", "--iterations", "7",
+                                 "--data", str(tmp_path), "--out", "x", "-q"])
+    assert result.exit_code == 0, result.output
+    assert seen["config"].iterations == 7 and seen["variant"] == "cl" and seen["recipe"] == ""
+    assert seen["config"].positive_radius == 1.0  # the rest is still ocnn-cl's
+    # without --data the recipe's training set is used, and named when it is missing
+    monkeypatch.chdir(tmp_path)
+    result = runner.invoke(app, ["train", "--out", "x"])
+    assert result.exit_code == 2 and "data/train-128x256: no poses.csv" in result.stderr
+    result = runner.invoke(app, ["train", "--recipe", "nope", "--out", "x"])
+    assert result.exit_code == 2 and "--recipe 'nope'" in result.stderr
+
+
+def _one_place_a_room(folder):
+    folder.mkdir()
+    with (folder / "poses.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["name", "scene", "room", "x", "y", "yaw_deg", "place"])
+        for i in range(6):  # 3 rooms, one place each, 2 samples a place
+            write_rgb(folder / f"p{i}.png", photo_panorama(i, (80, 160)))
+            writer.writerow([f"p{i}.png", "s", i // 2, 0.1 * i, 0.0, 0.0, i // 2])
+    return folder
+
+
+def test_one_place_a_room_is_a_one_line_error_naming_the_flag(tmp_path, monkeypatch):
+    from models.ocnn import build_model
+
+    tiny = build_model("clcr", input_size=(80, 160), d=16, last_stage=3, output_stride=8,
+                       pretrained=False).config
+    monkeypatch.setitem(CPU_CONFIGS, "efficientnet-lite0", tiny)
+    data = _one_place_a_room(tmp_path / "train")
+    result = CliRunner().invoke(app, ["train", "--data", str(data), "--out",
+                                      str(tmp_path / "m"), "--iterations", "2", "-q"])
+    assert result.exit_code == 2
+    assert "Traceback" not in result.output and len(result.stderr.strip().splitlines()) == 1
+    assert "two rooms with two places each" in result.stderr and "--places 2" in result.stderr
+
+
+@pytest.mark.parametrize("iterations", [1, 2, 3, 20, 21, 40])
+def test_short_runs_have_a_schedule(iterations):
+    """A 20-step smoke run used to end in ZeroDivisionError inside OneCycleLR."""
+    import torch
+
+    from models.training import one_cycle_warmup
+
+    weight = torch.nn.Parameter(torch.zeros(1))
+    optimizer = torch.optim.AdamW([weight], lr=3e-4)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(
+        optimizer, max_lr=3e-4, total_steps=iterations, pct_start=one_cycle_warmup(iterations))
+    rates = []
+    for _ in range(iterations):
+        optimizer.step()
+        schedule.step()
+        rates.append(schedule.get_last_lr()[0])
+    assert np.all(np.isfinite(rates)) and max(rates) <= 3e-4 + 1e-12
+    assert one_cycle_warmup(1500) == one_cycle_warmup(50) == 0.05  # shipped runs: unchanged
+
