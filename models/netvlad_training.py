@@ -41,7 +41,7 @@ from models.netvlad import (
     triplet_loss,
 )
 from models.training import TrainingSet, augment_rolls, load_training_set, to_tensor
-from models.training_loop import Loop, TrainingLog
+from models.training_loop import Loop, TrainingLog, adamw
 from models.training_loop import run as run_loop
 from models.zoo import save_checkpoint
 
@@ -222,11 +222,7 @@ def train_netvlad(
     mining = Mining(data.scenes, data.positions, config.positive_radius, config.negative_radius)
     rng = np.random.default_rng(config.seed)  # queries and negative pools
     aug_rng = np.random.default_rng(config.seed + 1)  # rolls
-    optimizer = torch.optim.AdamW(
-        [p for p in model.parameters() if p.requires_grad],
-        lr=config.lr,
-        weight_decay=config.weight_decay,
-    )
+    optimizer = adamw(model, config.lr, config.weight_decay)
     run: dict = {"info": {}, "cache": None}  # k-means facts; the hard-negative cache
     log = TrainingLog(log_path)
 

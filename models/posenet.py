@@ -45,7 +45,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.efficientnet import EfficientNetLite0
-from models.training_loop import Loop, TrainingLog
+from models.training_loop import Loop, TrainingLog, adamw
 from models.training_loop import run as run_loop
 from models.zoo import Card, package_version, register
 
@@ -240,11 +240,7 @@ def train_posenet(
     torch.manual_seed(config.seed)
     centre, scale = map_frame(positions)
     model = PoseNet(config, centre, scale, pretrained=pretrained)
-    optimizer = torch.optim.AdamW(
-        [p for p in model.parameters() if p.requires_grad],
-        lr=config.lr,
-        weight_decay=config.weight_decay,
-    )
+    optimizer = adamw(model, config.lr, config.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(
         optimizer, functools.partial(warmup_cosine, total=config.iterations)
     )

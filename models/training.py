@@ -1,4 +1,4 @@
-"""Pair-aware batch sampling and the O-CNN training loop.
+"""O-CNN training: pair-aware batches, the loss, calibration (the loop: training_loop.py).
 
 Batch composition decides what the loss learns (DESIGN.md, "What a probe found"): a batch
 holds several rooms, several places a room and several samples a place, so that every
@@ -20,7 +20,7 @@ import torch
 from models.losses import continuous_lifted_loss, lifted_structured_loss
 from models.ocnn import CONFIGS, OCNN, OCNNCard, roll_distances
 from models.poses import PosesError, read_pose_rows
-from models.training_loop import Loop, TrainingLog
+from models.training_loop import Loop, TrainingLog, adamw
 from models.training_loop import run as run_loop
 from models.zoo import save_checkpoint
 
@@ -216,11 +216,7 @@ def train(
         config.samples_per_place,
         seed=config.seed,
     )
-    optimizer = torch.optim.AdamW(
-        [p for p in model.parameters() if p.requires_grad],
-        lr=config.lr,
-        weight_decay=config.weight_decay,
-    )
+    optimizer = adamw(model, config.lr, config.weight_decay)
     scheduler = torch.optim.lr_scheduler.OneCycleLR(
         optimizer, max_lr=config.lr, total_steps=config.iterations,
         pct_start=one_cycle_warmup(config.iterations),

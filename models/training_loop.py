@@ -83,6 +83,12 @@ class Loop:
     train_mode: Callable[[nn.Module], None] = lambda model: model.train()
 
 
+def adamw(model: nn.Module, lr: float, weight_decay: float) -> torch.optim.AdamW:
+    """The optimizer every trainer uses: AdamW over the parameters that are not frozen."""
+    return torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=lr,
+                             weight_decay=weight_decay)
+
+
 def _generator_state(generator: Generator) -> Any:
     if isinstance(generator, torch.Generator):
         return generator.get_state()
