@@ -15,8 +15,9 @@ from typer.core import TyperGroup
 
 from ocnn_cli import __version__
 
-# CPU threads for the networks (torch), for the whole process; benchmarks/query.py measured
-# warm queries faster at 1 thread than at 2 on the 2-core machine (models/weights/README.md).
+# CPU threads for the networks (torch), for the whole process. benchmarks/query.py on the
+# shared 2-core machine, 1 and 2 threads back to back twice: warm query 157 / 750 ms, then
+# 39 / 253 ms (median); map build 9.3 / 3.2, then 37.4 / 8.3 panoramas/s. One is faster.
 DEFAULT_THREADS = 1
 
 # name -> (module, attribute: a Typer app or a command function, one-line help), in help order
@@ -31,7 +32,7 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "serve": ("ocnn_cli.commands.serve", "serve",
               "Serve queries and map changes over HTTP (API: /docs, docs/API.md)."),
     "train": ("ocnn_cli.commands.train", "app",
-              "Train O-CNN (`ocnn train --variant clcr --data DIR --out PATH`) or a baseline."),
+              "Train O-CNN (`ocnn train --recipe ocnn-clcr --out PATH`) or a baseline."),
     "bench": ("ocnn_cli.commands.bench", "bench",
               "Run methods on the evaluation scenes and print the paper's tables."),
     "demo": ("ocnn_cli.commands.demo", "demo",
