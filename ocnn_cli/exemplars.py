@@ -17,8 +17,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from db.store import MapStore
+from models.poses import Pose
 from ocnn_cli.panorama import PanoramaError, check_equirectangular, decode_image, image_header
-from ocnn_cli.poses import Pose
 
 if TYPE_CHECKING:  # descriptors imports torch
     from ocnn_cli.descriptors import Embedder

@@ -26,6 +26,7 @@ import numpy as np
 
 from db.errors import MapError, NameTaken, UnknownExemplar
 from db.store import DB_NAME, Hit, MapStore
+from models.poses import Pose
 from ocnn_cli.exemplars import (
     BuildReport,
     Source,
@@ -42,7 +43,6 @@ from ocnn_cli.panorama import (
     list_images,
     read_image,
 )
-from ocnn_cli.poses import Pose
 from ocnn_cli.video import DEFAULT_EVERY, is_video, read_frames
 
 if TYPE_CHECKING:  # descriptors imports torch: loaded when a model is, not with this module
