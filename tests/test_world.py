@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 import os
 import shutil
@@ -17,6 +16,7 @@ import pytest
 import world_golden
 from typer.testing import CliRunner
 
+from models.poses import read_pose_rows
 from ocnn_cli.bench.evalset import DATA_DIR, default_test_dir
 from ocnn_cli.cli import app
 from ocnn_cli.nfov import pose_views
@@ -288,7 +288,7 @@ def test_mapping_and_localization_samples(home):
 def test_write_dataset(tmp_path, home):
     samples = datasets.mapping_samples(home)[:5]
     csv_path = datasets.write_dataset(tmp_path / "m", samples, (32, 64), nfov_size=16)
-    rows = list(csv.DictReader(csv_path.open()))
+    rows = read_pose_rows(csv_path)
     assert [r["name"] for r in rows] == [s.name for s in samples]
     assert list(rows[0])[:7] == ["name", "scene", "room", "x", "y", "yaw_deg", "stage"]
     image = cv2.imread(str(tmp_path / "m" / rows[0]["name"]))
@@ -345,15 +345,15 @@ def test_cli_generate_small(tmp_path):
                                  "--scene", "office-03", "--queries", "4", "--size", "16x32",
                                  "--spacing", "0.5", "--nfov-size", "0", "--quiet"])
     assert result.exit_code == 0, result.output
-    loc = datasets.read_poses(tmp_path / "test" / "office-03" / "localization")
+    loc = read_pose_rows(tmp_path / "test" / "office-03" / "localization")
     assert len(loc) == 4 and {"nearest", "dist_to_map"} <= set(loc[0])
-    mapping = datasets.read_poses(tmp_path / "test" / "office-03" / "mapping")
+    mapping = read_pose_rows(tmp_path / "test" / "office-03" / "mapping")
     assert len(mapping) > 20 and all(r["stage"] == "mapping" for r in mapping)
     result = runner.invoke(app, ["world", "generate", str(tmp_path / "train"), "--split",
                                  "train", "--scene", "home-01", "--places", "1", "--size",
                                  "16x32", "--quiet"])
     assert result.exit_code == 0, result.output
-    rows = datasets.read_poses(tmp_path / "train")
+    rows = read_pose_rows(tmp_path / "train")
     assert len(rows) == 14 * len(load_scene("home-01").rooms)
     assert {r["role"] for r in rows} == {"centre", "near", "far"}
 
@@ -456,10 +456,10 @@ def test_cli_generate_writes_both_conditions_with_rendered_views(tmp_path):
     scene = out / "home-11"
     rooms = len(load_scene("home-11").rooms)
     for folder in ("mapping", "localization", datasets.REARRANGED):
-        rows = datasets.read_poses(scene / folder)
+        rows = read_pose_rows(scene / folder)
         assert len(list((scene / folder / "nfov").iterdir())) == 4 * len(rows)
-    loc = datasets.read_poses(scene / "localization")
-    assert len(loc) == 4 * rooms and loc == datasets.read_poses(scene / datasets.REARRANGED)
+    loc = read_pose_rows(scene / "localization")
+    assert len(loc) == 4 * rooms and loc == read_pose_rows(scene / datasets.REARRANGED)
     differ = [not np.array_equal(cv2.imread(str(scene / "localization" / r["name"])),
                                  cv2.imread(str(scene / datasets.REARRANGED / r["name"])))
               for r in loc]
