@@ -46,7 +46,8 @@ SPLIT = "small-split"  # a one-scene evaluation split, for the lines that evalua
 SPLIT_SCENE = "home-11"
 TRAIN_SCENE = "home-01"
 SPLIT_COMMAND = ["world", "generate", SPLIT, "--split", "test", "--scene", SPLIT_SCENE,
-                 "--queries", "12", "--spacing", "1.0", "--size", "64x128", "--quiet"]
+                 "--queries", "12", "--spacing", "1.0", "--size", "64x128", "--nfov-size", "0",
+                 "--quiet"]
 
 
 @dataclass(frozen=True)
@@ -90,8 +91,8 @@ COMMANDS: dict[str, list[Run]] = {
     "train netvlad --data data/train --out runs/netvlad": [
         Run(_args("train netvlad --data data/train --out runs/netvlad --iterations 3 "
                   "--queries-per-batch 2 --quiet"), slow=True)],
-    "train posenet --map-data ocnn-data/test-128x256-seed0-q400/home-11/mapping --out "
-    "runs/posenet": [
+    "train posenet --map-data ocnn-data/test-128x256-seed0-s0.1-l4-r500-d3-nfov256-rearranged/"
+    "home-11/mapping --out runs/posenet": [
         Run(_args(f"train posenet --map-data {SPLIT}/{SPLIT_SCENE}/mapping --out runs/posenet "
                   "--iterations 5 --batch 8 --quiet"), slow=True, needs_split=True)],
     # PoseNet trains a model per map (1,200 steps here, 150 with --quick): it runs in the
