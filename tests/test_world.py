@@ -285,6 +285,17 @@ def test_mapping_and_localization_samples(home):
     assert all(q.appearance is None for q in fixed)
 
 
+def test_render_processes_write_the_same_bytes(tmp_path, home):
+    samples = datasets.mapping_samples(home)[:datasets.BATCH + 5]
+    for workers in (1, 2):
+        datasets.write_dataset(tmp_path / str(workers), samples, (16, 32), nfov_size=8,
+                               workers=workers)
+    files = sorted(p.relative_to(tmp_path / "1") for p in (tmp_path / "1").rglob("*.*"))
+    assert len(files) == 1 + 5 * len(samples)
+    for f in files:
+        assert (tmp_path / "1" / f).read_bytes() == (tmp_path / "2" / f).read_bytes()
+
+
 def test_write_dataset(tmp_path, home):
     samples = datasets.mapping_samples(home)[:5]
     csv_path = datasets.write_dataset(tmp_path / "m", samples, (32, 64), nfov_size=16)

@@ -6,6 +6,7 @@ changed protocol never silently reuses an old split.
 
 from __future__ import annotations
 
+import os
 import shutil
 from collections.abc import Callable
 from pathlib import Path
@@ -33,7 +34,8 @@ def ensure_test_split(
     split: TestSplit = EVAL_SPLIT,
     progress: Callable[[int, int], None] | None = None,
 ) -> Path:
-    """``data`` as given, or ``split`` rendered into place atomically if missing."""
+    """``data`` as given, or ``split`` rendered into place atomically if missing (in one
+    render process a core)."""
     if data is not None:
         if not Path(data).is_dir():
             raise FileNotFoundError(f"{data}: no such evaluation folder")
@@ -43,7 +45,7 @@ def ensure_test_split(
         return target
     staging = target.with_name(target.name + ".partial")
     shutil.rmtree(staging, ignore_errors=True)
-    generate_test_set(staging, split, progress=progress)
+    generate_test_set(staging, split, progress=progress, workers=os.cpu_count() or 1)
     (staging / COMPLETE).touch()
     shutil.rmtree(target, ignore_errors=True)
     staging.rename(target)

@@ -117,6 +117,9 @@ def generate(
                                   help="Also render each image's four NFoV views at this size "
                                        "into nfov/ (0: none) [default: test 256, train 0]."),
     scenes: list[str] = typer.Option(None, "--scene", help="Only these scenes (repeatable)."),
+    workers: int = typer.Option(1, "--workers", min=1,
+                                help="test: render processes, one thread each (2 on 2 cores: "
+                                     "the default split in about 21 min)."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Render a dataset: PNG panoramas plus poses.csv (name,scene,room,x,y,yaw_deg,stage,...).
@@ -156,7 +159,7 @@ def generate(
                 spacing=spacing, lane_spacing=lane_spacing, queries_per_room=queries_per_room,
                 queries_per_scene=queries, seed=seed, appearance_change=appearance_change,
                 nfov_size=nfov, rearranged=rearranged, size=shape)
-            paths = datasets.generate_test_set(out_dir, test_split, chosen, update)
+            paths = datasets.generate_test_set(out_dir, test_split, chosen, update, workers)
     if not quiet:
         for path in paths:
             typer.echo(f"{path}: {sum(1 for _ in path.open()) - 1} images")

@@ -24,13 +24,16 @@ exact. Everything is seeded; the same arguments give the same bytes.
 from __future__ import annotations
 
 import csv
+import multiprocessing
 import zlib
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
+import torch
 
 from ocnn_cli.world.protocol import (
     NFOV_DIR,
@@ -222,43 +225,66 @@ def room_queries(scene: Scene, mapping: Sequence[Sample], per_room: int = QUERIE
 
 def write_dataset(out_dir: Path, samples: Sequence[Sample], size: tuple[int, int] = (128, 256),
                   nfov_size: int = 0, progress: Progress | None = None, done: int = 0,
-                  total: int | None = None,
-                  scene_of: Callable[[str], Scene] = load_scene) -> Path:
+                  total: int | None = None, rearranged_seed: int | None = None,
+                  workers: int = 1) -> Path:
     """Render samples (any scenes) into out_dir with their poses.csv; returns the CSV path.
 
-    scene_of gives the scene a sample's scene id is rendered in (the rearranged condition
-    passes its own); done/total offset the progress reports when one call is part of a
-    bigger job.
+    rearranged_seed: render in `rearranged_scene(scene, seed)` instead of the mapped scene.
+    workers > 1 renders batches in that many processes of one thread each (two threads of
+    one process spin on each other on a busy machine; processes do not), with the same
+    bytes. done/total offset the progress reports when one call is part of a bigger job.
     """
     out_dir = Path(out_dir)
     (out_dir / NFOV_DIR if nfov_size else out_dir).mkdir(parents=True, exist_ok=True)
     total = len(samples) if total is None else total
     extra = [k for k, _ in samples[0].extra] if samples else []
-    for start in range(0, len(samples), BATCH):
-        batch = samples[start:start + BATCH]
-        by_scene: dict[str, list[int]] = {}
-        for i, s in enumerate(batch):
-            by_scene.setdefault(s.scene, []).append(i)
-        for scene_id, idx in by_scene.items():
-            scene = scene_of(scene_id)
-            poses = np.array([(batch[i].x, batch[i].y, batch[i].yaw_deg) for i in idx])
-            looks = [batch[i].appearance for i in idx]
-            panos = render_panoramas(scene, poses, size, looks)
-            views = render_nfov(scene, poses, nfov_size, looks) if nfov_size else None
-            for j, i in enumerate(idx):
-                _write_png(out_dir / batch[i].name, panos[j])
-                if views is not None:
-                    for v, path in enumerate(nfov_paths(out_dir, batch[i].name)):
-                        _write_jpeg(path, views[j, v])
-        done += len(batch)
-        if progress:
-            progress(done, total)
+    jobs = [(out_dir, tuple(samples[i:i + BATCH]), size, nfov_size, rearranged_seed)
+            for i in range(0, len(samples), BATCH)]
+    if workers > 1 and len(jobs) > 1:
+        context = multiprocessing.get_context("spawn")  # no forked OpenMP or torch state
+        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context,
+                                 initializer=_one_thread) as pool:
+            counts = pool.map(_render_batch, jobs)
+            for count in counts:
+                done += count
+                if progress:
+                    progress(done, total)
+    else:
+        for job in jobs:
+            done += _render_batch(job)
+            if progress:
+                progress(done, total)
     path = out_dir / "poses.csv"
     with path.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=[*COLUMNS, *extra])
         writer.writeheader()
         writer.writerows(s.row() for s in samples)
     return path
+
+
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def _render_batch(job: tuple) -> int:
+    """Render and write one batch of samples; returns how many."""
+    out_dir, batch, size, nfov_size, rearranged_seed = job
+    by_scene: dict[str, list[int]] = {}
+    for i, s in enumerate(batch):
+        by_scene.setdefault(s.scene, []).append(i)
+    for scene_id, idx in by_scene.items():
+        scene = (load_scene(scene_id) if rearranged_seed is None
+                 else rearranged_scene(scene_id, rearranged_seed))
+        poses = np.array([(batch[i].x, batch[i].y, batch[i].yaw_deg) for i in idx])
+        looks = [batch[i].appearance for i in idx]
+        panos = render_panoramas(scene, poses, size, looks)
+        views = render_nfov(scene, poses, nfov_size, looks) if nfov_size else None
+        for j, i in enumerate(idx):
+            _write_png(out_dir / batch[i].name, panos[j])
+            if views is not None:
+                for v, path in enumerate(nfov_paths(out_dir, batch[i].name)):
+                    _write_jpeg(path, views[j, v])
+    return len(batch)
 
 
 def _write_jpeg(path: Path, rgb: np.ndarray) -> None:
@@ -310,16 +336,16 @@ def split_plans(split: TestSplit, scenes: Sequence[str] = TEST_SCENES
 
 def generate_test_set(out_dir: Path, split: TestSplit = TestSplit(),
                       scenes: Sequence[str] = TEST_SCENES,
-                      progress: Progress | None = None) -> list[Path]:
+                      progress: Progress | None = None, workers: int = 1) -> list[Path]:
     """Per scene: `out_dir/<scene>/mapping/`, `.../localization/` and, for the rearranged
-    condition, `.../localization-rearranged/`; returns their poses.csv paths."""
+    condition, `.../localization-rearranged/`; returns their poses.csv paths. workers: render
+    processes (see `write_dataset`)."""
     plans = split_plans(split, scenes)
     total = sum(len(s) for _, _, s in plans)
     paths, done = [], 0
     for scene_id, folder, samples in plans:
-        scene_of = ((lambda sid: rearranged_scene(sid, split.seed)) if folder == REARRANGED
-                    else load_scene)
+        moved = split.seed if folder == REARRANGED else None
         paths.append(write_dataset(Path(out_dir) / scene_id / folder, samples, split.size,
-                                   split.nfov_size, progress, done, total, scene_of))
+                                   split.nfov_size, progress, done, total, moved, workers))
         done += len(samples)
     return paths
