@@ -46,7 +46,8 @@ SPLIT = "small-split"  # a one-scene evaluation split, for the lines that evalua
 SPLIT_SCENE = "home-11"
 TRAIN_SCENE = "home-01"
 SPLIT_COMMAND = ["world", "generate", SPLIT, "--split", "test", "--scene", SPLIT_SCENE,
-                 "--queries", "12", "--spacing", "1.0", "--size", "64x128", "--quiet"]
+                 "--queries", "12", "--spacing", "1.0", "--size", "64x128", "--nfov-size", "0",
+                 "--quiet"]
 
 
 @dataclass(frozen=True)
