@@ -37,6 +37,8 @@ ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
 PROGRAMS = (".venv/bin/ocnn", "ocnn")
 CURL = "curl"  # curl lines talk to the server an `ocnn serve` line started
+# The default evaluation split's folder spells out its settings; in a key it is `<split>`.
+SPLIT_FOLDER = re.compile(r"ocnn-data/[^/\s]+/")
 LINE_TIMEOUT_S = 420
 
 # The inputs the README's lines name, prepared in the folder before the first line runs.
@@ -91,8 +93,7 @@ COMMANDS: dict[str, list[Run]] = {
     "train netvlad --data data/train --out runs/netvlad": [
         Run(_args("train netvlad --data data/train --out runs/netvlad --iterations 3 "
                   "--queries-per-batch 2 --quiet"), slow=True)],
-    "train posenet --map-data ocnn-data/test-128x256-seed0-q400/home-11/mapping --out "
-    "runs/posenet": [
+    "train posenet --map-data ocnn-data/<split>/home-11/mapping --out runs/posenet": [
         Run(_args(f"train posenet --map-data {SPLIT}/{SPLIT_SCENE}/mapping --out runs/posenet "
                   "--iterations 5 --batch 8 --quiet"), slow=True, needs_split=True)],
     # PoseNet trains a model per map (1,200 steps here, 150 with --quick): it runs in the
@@ -119,7 +120,8 @@ COMMANDS: dict[str, list[Run]] = {
 
 def readme_lines(text: str) -> list[tuple[str, list[str]]]:
     """The `ocnn` and `curl` lines of the README's fenced code blocks: (the line's words
-    after `ocnn` joined by spaces, which keys COMMANDS; the words)."""
+    after `ocnn` joined by spaces, the split folder's name as `<split>`, which keys COMMANDS;
+    the words)."""
     lines, in_block = [], False
     for raw in text.splitlines():
         if raw.lstrip().startswith("```"):
@@ -129,7 +131,8 @@ def readme_lines(text: str) -> list[tuple[str, list[str]]]:
             continue
         words = shlex.split(raw, comments=True)
         if words and words[0] in PROGRAMS and len(words) > 1:
-            lines.append((" ".join(words[1:]), words[1:]))
+            lines.append((SPLIT_FOLDER.sub("ocnn-data/<split>/", " ".join(words[1:])),
+                          words[1:]))
         elif words and words[0] == CURL:
             lines.append((" ".join(words), words))
     return lines
@@ -168,10 +171,14 @@ def test_every_readme_line_has_an_entry() -> None:
 def test_readme_line_parsing() -> None:
     text = ("intro `ocnn query x.jpg` in prose\n```\nmake demo    # not ocnn\n"
             ".venv/bin/ocnn map build a/   # embeds\nocnn world list\n"
+            "ocnn train posenet --map-data ocnn-data/test-s0.1-q3/home-11/mapping\n"
             "curl -H 'A: b' 'http://h/x?k=3'\n```\n.venv/bin/ocnn outside --a-block\n"
             "```python\nprint(1)\n```\n")
     assert readme_lines(text) == [("map build a/", ["map", "build", "a/"]),
                                   ("world list", ["world", "list"]),
+                                  ("train posenet --map-data ocnn-data/<split>/home-11/mapping",
+                                   ["train", "posenet", "--map-data",
+                                    "ocnn-data/test-s0.1-q3/home-11/mapping"]),
                                   ("curl -H A: b http://h/x?k=3",
                                    ["curl", "-H", "A: b", "http://h/x?k=3"])]
     assert python_blocks(text) == ["print(1)\n"]
