@@ -1,10 +1,11 @@
 """One PoseNet per map: a mapping folder's NFoV training views, training, the equivalent command.
 
-Training data: each mapping panorama's four NFoV views (cube side faces, `nfov_views`, at
-yaw offsets 0/90/180/270), each labelled with the panorama's position and the compass
-heading of its optical axis, ``yaw + offset`` (docs/CONVENTIONS.md: column c of a panorama
-with yaw Y looks at heading Y + c * 360 / W, and `nfov_maps` centres the view at column
-offset / 360 * W). A panorama without a yaw is taken to have yaw 0.
+Training data: each mapping panorama's four NFoV views (the world's rendered ones where the
+folder has them, else cut from the panorama: `ocnn_cli.nfov`; yaw offsets 0/90/180/270),
+each labelled with the panorama's position and the compass heading of its optical axis,
+``yaw + offset`` (docs/CONVENTIONS.md: column c of a panorama with yaw Y looks at heading
+Y + c * 360 / W, and `nfov_maps` centres the view at column offset / 360 * W). A panorama
+without a yaw is taken to have yaw 0.
 
 Used by `ocnn train posenet` and by the bench's `posenet` method (which caches the models).
 """
@@ -23,7 +24,8 @@ from models.posenet import PoseNet, PoseNetCard, PoseNetConfig, train_posenet
 from models.poses import read_poses
 from models.zoo import save_checkpoint
 from ocnn_cli.command_line import command_line
-from ocnn_cli.panorama import NFOV_YAWS, load_panorama, nfov_views
+from ocnn_cli.nfov import pose_views, rendered_views
+from ocnn_cli.panorama import NFOV_YAWS
 
 # The settings `ocnn train posenet` exposes; the others keep their PoseNetConfig defaults.
 CLI_SETTINGS = ("iterations", "batch", "lr", "nfov_size", "seed")
@@ -47,11 +49,15 @@ def view_headings(yaw_deg: float, offsets: tuple[float, ...] = NFOV_YAWS) -> np.
 
 
 def map_fingerprint(mapping_dir: Path) -> str:
-    return hashlib.sha256((Path(mapping_dir) / "poses.csv").read_bytes()).hexdigest()
+    """sha256 of the mapping poses.csv (and of the view source, where views are rendered)."""
+    data = (Path(mapping_dir) / "poses.csv").read_bytes()
+    return hashlib.sha256(data + (b"\nrendered-nfov" if rendered_views(mapping_dir)
+                                  else b"")).hexdigest()
 
 
 def exemplar_views(mapping_dir: Path, nfov_size: int) -> MapViews:
-    """Read a mapping folder (panoramas + poses.csv) and cut every panorama's four views."""
+    """Read a mapping folder (panoramas + poses.csv) and every panorama's four views
+    (the rendered ones resized to ``nfov_size`` where the folder has them, else cut)."""
     mapping_dir = Path(mapping_dir)
     poses = read_poses(mapping_dir / "poses.csv")
     if not poses:
@@ -60,7 +66,7 @@ def exemplar_views(mapping_dir: Path, nfov_size: int) -> MapViews:
     views, positions, headings = [], [], []
     for name in names:
         pose = poses[name]
-        views.append(nfov_views(load_panorama(mapping_dir / name), nfov_size))
+        views.append(pose_views(mapping_dir, name, nfov_size, nfov_size))
         positions.extend([(pose.x, pose.y)] * len(NFOV_YAWS))
         headings.extend(view_headings(pose.yaw_deg or 0.0))
     return MapViews(

@@ -27,7 +27,7 @@ from models.posenet import PoseNet, PoseNetCard, PoseNetConfig, code_version, lo
 from models.poses import read_poses
 from models.zoo import CheckpointError, load_model
 from ocnn_cli.bench.method import Method, Predictions
-from ocnn_cli.panorama import load_panorama, nfov_views
+from ocnn_cli.nfov import pose_views
 from ocnn_cli.posenet_maps import (
     exemplar_views,
     map_fingerprint,
@@ -99,7 +99,7 @@ class PoseNetMethod(Method):
         predicted, seconds = [], []
         for name in read_poses(queries_dir / "poses.csv"):
             start = time.perf_counter()
-            views = nfov_views(load_panorama(queries_dir / name), self.config.nfov_size)
+            views = pose_views(queries_dir, name, self.config.nfov_size, self.config.nfov_size)
             predicted.append(names[locate(model, views, nodes)])
             seconds.append(time.perf_counter() - start)
         return Predictions(exemplar=predicted, rotation_deg=None, feature_distance=None,
