@@ -71,25 +71,32 @@ def read_poses(path: str | Path) -> dict[str, Pose]:
     return poses
 
 
+def parse_number(path: Path, line: int, row: dict[str, str | None], column: str,
+                 required: bool, what: str = "") -> float | None:
+    """One finite number from a CSV row (None when empty and not ``required``); PosesError
+    naming the file, the line and the column otherwise."""
+    text = (row.get(column) or "").strip()
+    if not text:
+        if required:
+            raise PosesError(f"{path}:{line}: missing {column}{what}")
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise PosesError(f"{path}:{line}: {column}={text!r} is not a number") from None
+    if not math.isfinite(value):
+        raise PosesError(f"{path}:{line}: {column}={text!r} is not finite")
+    return value
+
+
 def _parse_row(path: Path, line: int, row: dict[str, str | None]) -> Pose:
     name = (row.get("name") or "").strip()
     if not name:
         raise PosesError(f"{path}:{line}: empty name")
-    values: dict[str, float | None] = {}
-    for column in NUMERIC:
-        text = (row.get(column) or "").strip()
-        if not text:
-            if column in REQUIRED:
-                raise PosesError(f"{path}:{line}: missing {column} for {name!r}")
-            values[column] = None
-            continue
-        try:
-            value = float(text)
-        except ValueError:
-            raise PosesError(f"{path}:{line}: {column}={text!r} is not a number") from None
-        if not math.isfinite(value):
-            raise PosesError(f"{path}:{line}: {column}={text!r} is not finite")
-        values[column] = value
+    values = {
+        column: parse_number(path, line, row, column, column in REQUIRED, f" for {name!r}")
+        for column in NUMERIC
+    }
     return Pose(
         name=name,
         x=values["x"],

@@ -7,7 +7,6 @@ a sampling step. OpenCV decodes the video (whatever its FFmpeg build reads: MP4/
 
 from __future__ import annotations
 
-import csv
 import math
 import os
 from collections.abc import Iterator
@@ -17,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from models.poses import Pose, PosesError
+from models.poses import Pose, PosesError, parse_number, read_pose_rows
 from ocnn_cli.panorama import ASPECT_TOLERANCE, MAX_PIXELS, PanoramaError
 
 # FFmpeg's own log lines ("moov atom not found") would follow our one-line error: quiet them.
@@ -101,43 +100,20 @@ class TimedPoses:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         times, poses = [], []
-        try:
-            with self.path.open(newline="", encoding="utf-8") as handle:
-                reader = csv.DictReader(handle)
-                missing = [c for c in ("time_s", "x", "y") if c not in (reader.fieldnames or [])]
-                if missing:
-                    raise PosesError(f"{self.path}: missing column(s) {', '.join(missing)}")
-                for line, row in enumerate(reader, start=2):
-                    time_s, x, y, yaw = (
-                        self._number(row, column, line, column != "yaw_deg")
-                        for column in ("time_s", "x", "y", "yaw_deg")
-                    )
-                    times.append(time_s)
-                    poses.append(Pose(name="", x=x, y=y, yaw_deg=yaw,
-                                      room=(row.get("room") or "").strip() or None))
-        except OSError as exc:
-            raise PosesError(f"{self.path}: cannot read ({exc.strerror or exc})") from None
-        except (csv.Error, UnicodeDecodeError) as exc:
-            raise PosesError(f"{self.path}: not a readable CSV file ({exc})") from None
+        rows = read_pose_rows(self.path, required=("time_s", "x", "y"))
+        for line, row in enumerate(rows, start=2):
+            time_s, x, y, yaw = (
+                parse_number(self.path, line, row, column, column != "yaw_deg")
+                for column in ("time_s", "x", "y", "yaw_deg")
+            )
+            times.append(time_s)
+            poses.append(Pose(name="", x=x, y=y, yaw_deg=yaw,
+                              room=(row.get("room") or "").strip() or None))
         order = np.argsort(times, kind="stable")
         self.times = np.asarray(times, dtype=np.float64)[order]
         self.poses = [poses[i] for i in order]
         if len(self.times) > 1 and (np.diff(self.times) == 0).any():
             raise PosesError(f"{self.path}: two rows have the same time_s")
-
-    def _number(self, row: dict, column: str, line: int, required: bool) -> float | None:
-        text = (row.get(column) or "").strip()
-        if not text:
-            if required:
-                raise PosesError(f"{self.path}:{line}: missing {column}")
-            return None
-        try:
-            value = float(text)
-        except ValueError:
-            raise PosesError(f"{self.path}:{line}: {column}={text!r} is not a number") from None
-        if not math.isfinite(value):
-            raise PosesError(f"{self.path}:{line}: {column}={text!r} is not finite")
-        return value
 
     def at(self, time_s: float, tolerance: float) -> Pose | None:
         """The pose whose time is nearest ``time_s``, if within ``tolerance`` seconds."""
