@@ -338,6 +338,12 @@ class DislocIndex:
         """Exemplar index for a query given its views' descriptors: each view retrieves,
         the mode wins, ties by first-stage scores summed over the views (see `mode_vote`);
         with no match in any view, exemplar 0."""
+        return self.locate_scored(views)[0]
+
+    def locate_scored(self, views: Sequence[np.ndarray]) -> tuple[int, float]:
+        """`locate`, and how sure it is: the chosen exemplar's first-stage scores summed
+        over the views (0 when nothing matched), the score "not in the map" thresholds."""
         results = [self.retrieve(d) for d in views]
         scores = np.array([s for _, s in results]).reshape(len(views), self.count)
-        return max(mode_vote([a for a, _ in results], scores), 0)
+        answer = max(mode_vote([a for a, _ in results], scores), 0)
+        return answer, float(scores[:, answer].sum())

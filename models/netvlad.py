@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.efficientnet import EfficientNetLite0
+from models.openset import check_rule
 from models.zoo import (
     WEIGHTS_DIR,
     CheckpointError,
@@ -206,6 +207,7 @@ class NetVLADCard:
     date: str = ""
     code_version: str = ""
     training: dict = field(default_factory=dict)  # mining radii, margin, batch, seconds...
+    openset: dict | None = None  # the "not in the map" rule (models/openset.py), if fitted
     dtype: str = "float32"
     sha256: str = ""
 
@@ -221,7 +223,9 @@ class NetVLADCard:
         config_keys = {f.name for f in fields(NetVLADConfig)}
         config = NetVLADConfig.from_dict({k: data[k] for k in config_keys if k in data})
         own = {f.name for f in fields(cls)} - {"config"}
-        return cls(config=config, **{k: data[k] for k in own if k in data})
+        card = cls(config=config, **{k: data[k] for k in own if k in data})
+        card.openset = check_rule(card.openset)
+        return card
 
 
 def _weights_path(name_or_path: str | Path) -> Path:

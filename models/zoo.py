@@ -23,6 +23,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from models.ocnn import OCNN, VARIANTS, ModelConfig
+from models.openset import check_rule
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 CARD_FORMAT = "ocnn-model-card/1"
@@ -45,6 +46,8 @@ class ModelCard:
     code_version: str = ""
     # Monotone piecewise-linear map: feature distance knots -> metres knots.
     calibration: dict[str, list[float]] = field(default_factory=dict)
+    # The "not in the map" rule (models/openset.py), fitted on training data; None: no rule.
+    openset: dict | None = None
     dtype: str = "float32"
     sha256: str = ""
 
@@ -65,6 +68,7 @@ class ModelCard:
             config=ModelConfig(**config),
             **{k: data[k] for k in {f.name for f in fields(cls)} - {"config"} if k in data},
         )
+        card.openset = check_rule(card.openset)
         if "switches" in data and data["switches"] != card.to_json()["switches"]:
             raise ValueError(
                 f"switches {data['switches']} do not match variant {card.config.variant}"
@@ -164,6 +168,7 @@ def save_checkpoint(
     iterations: int,
     final_loss: float | None,
     calibration: dict[str, list[float]] | None = None,
+    openset: dict | None = None,
     fp16: bool = False,
     code_version: str | None = None,
 ) -> ModelCard:
@@ -178,6 +183,7 @@ def save_checkpoint(
         date=dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
         code_version=code_version or importlib.metadata.version("ocnn"),
         calibration=_check_calibration(calibration or {}),
+        openset=check_rule(openset),
         dtype="float16" if fp16 else "float32",
         sha256=_sha256(weights),
     )

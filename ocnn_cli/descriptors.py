@@ -15,6 +15,7 @@ import torch
 
 from models.netvlad import NetVLADModel, is_netvlad_checkpoint, load_netvlad
 from models.ocnn import OCNN
+from models.openset import OpenSetRule
 from models.zoo import load_model
 from ocnn_cli.panorama import resize
 
@@ -32,6 +33,7 @@ class Embedder:
     roll: bool
     input_size: tuple[int, int]
     calibration: dict[str, list[float]] | None = None
+    openset: OpenSetRule | None = None  # the card's "not in the map" rule, if it has one
     meta: dict = field(default_factory=dict)
     source: str = ""  # what `load_embedder` was given: a name, or a resolved path
 
@@ -111,10 +113,15 @@ def netvlad_embedder(name: str) -> NetVLADEmbedder:
         roll=False,
         input_size=tuple(card.config.input_size),
         calibration=None,
+        openset=_rule(card.openset),
         meta={"variant": "netvlad", "backbone": card.config.backbone},
         model=model,
         source=str(Path(name).resolve()) if Path(name).exists() else name,
     )
+
+
+def _rule(stored: dict | None) -> OpenSetRule | None:
+    return None if stored is None else OpenSetRule.from_json(stored)
 
 
 def pixel_embedder(height: int = 16, width: int = 32) -> PixelEmbedder:
@@ -148,6 +155,7 @@ def load_embedder(name: str = DEFAULT_MODEL) -> Embedder:
         roll=model.switches.roll,
         input_size=tuple(config.input_size),
         calibration=card.calibration or None,
+        openset=_rule(card.openset),
         meta={"variant": config.variant, "backbone": config.backbone},
         model=model,
         source=str(Path(name).resolve()) if Path(name).exists() else name,

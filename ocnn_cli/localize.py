@@ -17,6 +17,7 @@ import torch
 from db.errors import MapError
 from db.store import MapStore
 from models.ocnn import roll_branches, rotation_from_roll_distances
+from models.openset import TOP_K, decide, metres_limit
 from ocnn_cli.descriptors import Embedder, load_embedder
 from ocnn_cli.panorama import PanoramaError, list_images, load_panorama
 
@@ -46,6 +47,10 @@ class Answer:
     best: Match
     metres: float | None
     top: list[Match] = field(default_factory=list)
+    # Whether the query's place is in the map, and the estimated probability that `best`
+    # lies within 1 m of it (models/openset.py); None where the model has no rule.
+    in_map: bool | None = None
+    confidence: float | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -59,6 +64,8 @@ class Answer:
             "rotation_deg": None
             if self.best.rotation_deg is None
             else round(self.best.rotation_deg, 2),
+            "in_map": self.in_map,
+            "confidence": None if self.confidence is None else round(self.confidence, 4),
             "top": [asdict(m) for m in self.top],
         }
 
@@ -69,12 +76,15 @@ def query_rolls(z: np.ndarray, roll: bool) -> np.ndarray:
     return rolls if roll else rolls[:1]
 
 
-def search(store: MapStore, embedder: Embedder, z: np.ndarray, name: str, top_k: int) -> Answer:
-    """Answer one query descriptor ``z`` (w, d) against ``store``."""
-    hits = store.search(query_rolls(z, embedder.roll), k=top_k)
+def search(store: MapStore, embedder: Embedder, z: np.ndarray, name: str, top_k: int,
+           max_metres: float | None = None) -> Answer:
+    """Answer one query descriptor ``z`` (w, d) against ``store``; ``max_metres`` (checked
+    with `metres_limit`) decides `in_map` by the metres estimate instead of the rule."""
+    k = max(top_k, TOP_K) if embedder.openset is not None else top_k
+    hits = store.search(query_rolls(z, embedder.roll), k=k)
     rows = {row["id"]: row for row in store.get([h.id for h in hits])}
     matches = []
-    for hit in hits:
+    for hit in hits[:top_k]:
         row = rows[hit.id]
         rotation = None
         if embedder.roll:
@@ -92,7 +102,13 @@ def search(store: MapStore, embedder: Embedder, z: np.ndarray, name: str, top_k:
             )
         )
     best = matches[0]
-    return Answer(query=name, best=best, metres=embedder.metres(best.feature_distance), top=matches)
+    ranked = [rows[h.id] for h in hits]
+    positions = None if any(r.get("x") is None for r in ranked) else np.array(
+        [[r["x"], r["y"]] for r in ranked], np.float64)
+    in_map, confidence = decide(embedder.openset, embedder.calibration,
+                                np.array([h.distance for h in hits]), positions, max_metres)
+    return Answer(query=name, best=best, metres=embedder.metres(best.feature_distance),
+                  top=matches, in_map=in_map, confidence=confidence)
 
 
 def embedder_for(store: MapStore, map_path: Path, model: str | None = None) -> Embedder:
@@ -115,11 +131,17 @@ def expand_queries(paths: list[Path]) -> list[Path]:
 
 
 def localize_files(
-    paths: list[Path], map_path: Path, top_k: int = 5, force: bool = False
+    paths: list[Path], map_path: Path, top_k: int = 5, force: bool = False,
+    max_metres: float | None = None,
 ) -> Iterator[Answer | PanoramaError]:
-    """Answer each query image in turn; a bad image yields its error and the rest go on."""
+    """Answer each query image in turn; a bad image yields its error and the rest go on.
+
+    ``max_metres``: judge `in_map` by the metres estimate (within the model's calibration;
+    OpenSetError otherwise) instead of the model's rule."""
     with MapStore.open(map_path) as store:
         embedder = embedder_for(store, map_path)
+        if max_metres is not None:
+            metres_limit(embedder.calibration, max_metres)
         for path in expand_queries(paths):
             try:
                 image = load_panorama(path, force)
@@ -127,4 +149,4 @@ def localize_files(
                 yield exc
                 continue
             z = embedder.embed([image])[0]
-            yield search(store, embedder, z, path.name, top_k)
+            yield search(store, embedder, z, path.name, top_k, max_metres)

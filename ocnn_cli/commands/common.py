@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from db.errors import MapError
+from models.openset import OpenSetError
 from models.zoo import CheckpointError
 from ocnn_cli.mapping import BuildError
 from ocnn_cli.panorama import PanoramaError
@@ -22,6 +23,7 @@ USER_ERRORS: tuple[type[Exception], ...] = (
     BuildError,
     MapError,
     CheckpointError,
+    OpenSetError,
     FileNotFoundError,
 )
 

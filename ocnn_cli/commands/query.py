@@ -23,11 +23,18 @@ def query(
     top_k: int = typer.Option(5, "--top-k", min=1, help="How many exemplars to list."),
     as_json: bool = typer.Option(False, "--json", help="One JSON object a query (NDJSON)."),
     force: bool = typer.Option(False, "--force", help="Accept panoramas that are not 2:1."),
+    max_metres: float | None = typer.Option(
+        None, "--max-metres",
+        help="Judge 'in the map' by the metres estimate being at most this, instead of the "
+        "model's rule (within its calibration's range).",
+    ),
 ) -> None:
-    """The closest exemplar, feature distance, metres and relative rotation of each image."""
+    """The closest exemplar, feature distance, metres and relative rotation of each image,
+    and whether its place is in the map at all (with the model's confidence)."""
     failed = 0
     with user_errors():
-        for result in localize_files(images, map_path or default_map_path(), top_k, force):
+        for result in localize_files(images, map_path or default_map_path(), top_k, force,
+                                     max_metres):
             if isinstance(result, PanoramaError):
                 failed += 1
                 stderr.print(f"error: {result}", markup=False)
@@ -50,6 +57,11 @@ def _table(answer: Answer) -> Table:
         f"feature distance {best.feature_distance:.3f}, ~{_fmt(answer.metres)} m, "
         f"turn {_fmt(best.rotation_deg, 1, ' deg')})"
     )
+    if answer.in_map is False:
+        title = (f"{answer.query}: not in the map (confidence {_fmt(answer.confidence)}); "
+                 f"the closest exemplars, not to be trusted: {best.name} ...")
+    elif answer.in_map:
+        title += f"\nin the map (confidence {_fmt(answer.confidence)})"
     table = Table("rank", "exemplar", "room", "x", "y", "feature dist", "rotation", title=title,
                   title_justify="left")
     for rank, match in enumerate(answer.top, start=1):
