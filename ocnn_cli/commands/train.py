@@ -99,10 +99,12 @@ def train(
 
 def _mount_baselines() -> None:
     from ocnn_cli.commands.train_netvlad import netvlad
+    from ocnn_cli.commands.train_openset import open_set
     from ocnn_cli.commands.train_posenet import posenet
 
     app.command("netvlad")(netvlad)
     app.command("posenet")(posenet)
+    app.command("open-set")(open_set)
 
 
 _mount_baselines()
