@@ -116,4 +116,8 @@ def markdown_summary(results: dict) -> str:
         lines.append(f"| {s['name']} | {s['median_ms']:.1f} | {s['p10_ms']:.1f}-"
                      f"{s['p90_ms']:.1f} | {s['ratio_to_reference']:.2f} | "
                      f"{paper['ms_per_query'].get(s['name'], '-')} |")
+    if results.get("precision_recall"):
+        from ocnn_cli.bench.precision_recall_report import markdown_table
+
+        lines += ["", markdown_table(results["precision_recall"]).rstrip("\n")]
     return "\n".join(lines) + "\n"

@@ -130,6 +130,25 @@ def _speed(names: list[str], settings: BenchSettings) -> BenchReport:
     return BenchReport("speed", payload, [table], _write_json(payload, "speed.json"))
 
 
+def _precision_recall(names: list[str], settings: BenchSettings) -> BenchReport:
+    """"Not in the map": one room left out of its scene's map at a time (issue 13)."""
+    from ocnn_cli.bench import precision_recall as pr
+    from ocnn_cli.bench import precision_recall_report as pr_report
+    from ocnn_cli.bench.method import reference_method
+
+    payload = pr.run_precision_recall(
+        _methods(names), _split(settings), main=reference_method(names),
+        on_method=lambda name: settings.stage(f"precision-recall: {name}"),
+        progress=settings.progress)
+
+    def write(out: Path) -> list[Path]:
+        written = _write_json(payload, "precision_recall.json")(out)
+        return written + [pr_report.plot_precision_recall(payload, out / "precision_recall.png")]
+
+    return BenchReport("precision-recall", payload,
+                       [pr_report.precision_recall_table(payload)], write)
+
+
 def _all(names: list[str] | None, settings: BenchSettings) -> BenchReport:
     """Every metric for every method; results.json, summary.md and the figures."""
     from ocnn_cli.bench import report
@@ -145,6 +164,10 @@ def _all(names: list[str] | None, settings: BenchSettings) -> BenchReport:
     if result.navigation:
         tables.append(report.navigation_table(result.navigation))
     tables.append(report.speed_table(result.speed(), "Warm per-query time (same run)"))
+    if result.precision_recall:
+        from ocnn_cli.bench.precision_recall_report import precision_recall_table
+
+        tables.append(precision_recall_table(result.precision_recall))
     return BenchReport("all", result.to_dict(), tables, lambda out: write_suite(result, out))
 
 
@@ -154,6 +177,7 @@ METRICS: dict[str, MetricFunction] = {
     "recall-distance": functools.partial(_recall, "recall-distance"),
     "navigation": _navigation,
     "speed": _speed,
+    "precision-recall": _precision_recall,
     "all": _all,
 }
 # The metric choices of `ocnn bench --metric` (a Typer enum), one per row of METRICS.

@@ -59,6 +59,7 @@ class SuiteResult:
     settings: SuiteSettings
     recall: list[MethodResult]
     navigation: list[NavigationResult]
+    precision_recall: dict | None = None  # "not in the map" (bench/precision_recall.py)
 
     def by_name(self) -> dict[str, MethodResult]:
         return {r.name: r for r in self.recall}
@@ -83,6 +84,7 @@ class SuiteResult:
             "recall": [r.to_dict() for r in self.recall],
             "navigation": [n.to_dict() for n in self.navigation],
             "speed": [s.to_dict() for s in self.speed()],
+            "precision_recall": self.precision_recall,
             "paper": paper_numbers(),
         }
 
@@ -114,7 +116,15 @@ def run_suite(
             on_stage(f"navigation: {name}")
         navigation.append(run_navigation(name, make_method(name).navigator(),
                                          episodes=settings.episodes, progress=progress))
-    return SuiteResult(str(data), settings, recall, navigation)
+    from ocnn_cli.bench.precision_recall import LEFT_OUT, run_precision_recall
+
+    scored = [n for n in names if n in BASELINES and n not in LEFT_OUT]
+    if on_stage and scored:
+        on_stage(f"precision-recall: {', '.join(scored)}")
+    precision_recall = run_precision_recall(
+        [make_method(n) for n in scored], data, main=reference_method(scored),
+        progress=progress) if scored else None
+    return SuiteResult(str(data), settings, recall, navigation, precision_recall)
 
 
 def write_suite(result: SuiteResult, out: Path) -> list[Path]:
@@ -134,6 +144,11 @@ def write_suite(result: SuiteResult, out: Path) -> list[Path]:
         written.append(figures.plot_recall_panels(baselines, ablation,
                                                   out / f"recall_{kind}.png", kind))
     written.append(figures.plot_speed(result.speed(), out / "speed.png"))
+    if result.precision_recall:
+        from ocnn_cli.bench.precision_recall_report import plot_precision_recall
+
+        written.append(plot_precision_recall(result.precision_recall,
+                                             out / "precision_recall.png"))
     if result.navigation:
         written.append(figures.plot_navigation_table(result.navigation, payload["paper"],
                                                      out / "navigation.png"))
