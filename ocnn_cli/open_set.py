@@ -7,7 +7,6 @@ weights and their sha256 stay as they are.
 
 from __future__ import annotations
 
-import csv
 import json
 from collections.abc import Callable
 from pathlib import Path
@@ -22,12 +21,6 @@ from ocnn_cli.descriptors import load_embedder
 BATCH = 64
 
 
-def training_scenes(data_dir: Path) -> np.ndarray:
-    """The scene of every sample of a world training set, in its poses.csv order."""
-    with (Path(data_dir) / "poses.csv").open(newline="") as handle:
-        return np.asarray([row["scene"] for row in csv.DictReader(handle)])
-
-
 def fit_card_rule(model: str, data_dir: Path, target_precision: float = TARGET_PRECISION,
                   progress: Callable[[int, int], None] | None = None) -> OpenSetRule:
     """The rule for ``model`` (a shipped name or checkpoint path) from a training set."""
@@ -40,9 +33,12 @@ def fit_card_rule(model: str, data_dir: Path, target_precision: float = TARGET_P
         chunks.append(embedder.embed(data.images[start:start + BATCH]))
         if progress:
             progress(min(start + BATCH, len(data)), len(data))
-    rule = fit_open_set_rule(np.concatenate(chunks), training_scenes(data_dir), data.rooms,
+    rule = fit_open_set_rule(np.concatenate(chunks), data.scenes, data.rooms,
                              data.places, data.positions, embedder.roll, embedder.calibration,
                              target_precision=target_precision)
+    if rule is None:
+        raise OpenSetError(f"{data_dir}: too small to fit a rule (it needs several rooms, "
+                           "with right and wrong answers among them)")
     rule.fitted = {"data": str(data_dir), "data_fingerprint": data.fingerprint, **rule.fitted}
     return rule
 

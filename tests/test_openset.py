@@ -260,3 +260,50 @@ def test_cli_json_and_text_and_max_metres(split_without_room):
     assert json.loads(tight.output)["in_map"] is (metres <= 0.22)
     bad = runner.invoke(app, [*args, "--max-metres", "9"])
     assert bad.exit_code == 2 and "outside the calibration's range" in bad.output
+
+
+# --- the benchmark on a small split -------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def two_scenes(tmp_path_factory) -> Path:
+    from ocnn_cli.world.datasets import generate_test_set
+
+    folder = tmp_path_factory.mktemp("two")
+    generate_test_set(folder, scenes=["home-11", "home-12"], size=(32, 64), queries=20)
+    return folder
+
+
+def test_precision_recall_bench_masks_as_a_map_without_the_room_would(two_scenes, tmp_path):
+    from ocnn_cli.bench.precision_recall import load_scenes, make_trials
+    from ocnn_cli.bench.run import BenchSettings, run
+    from ocnn_cli.descriptors import load_embedder
+    from ocnn_cli.localize import localize_files
+    from ocnn_cli.mapping import build_map
+
+    report = run("precision-recall", ["pixels", "posenet"], BenchSettings(data=two_scenes))
+    payload = report.payload
+    assert "posenet" in payload["left_out"]  # no score, and a model per map
+    scenes = load_scenes(two_scenes)
+    trials = make_trials(scenes)
+    rooms = sum(len(set(s.map_room)) for s in scenes)
+    assert payload["protocol"]["trials"] == len(trials) == rooms
+    assert payload["protocol"]["rows"] == len(trials) * 40  # 20 own + 20 of the other scene
+    (pixels,) = payload["methods"]
+    assert 0 <= pixels["recall_at"]["100"] <= pixels["recall_at"]["99"] <= 1
+    assert 0 < pixels["average_precision"] <= 1 and pixels["rule"] is None
+    written = report.write(tmp_path / "out")
+    assert (tmp_path / "out" / "precision_recall.png").stat().st_size > 5000
+    assert json.loads(written[0].read_text())["methods"][0]["name"] == "pixels"
+    # The masked matrix answers as a real map built without the left-out room does.
+    from ocnn_cli.bench.methods import make_method
+    from ocnn_cli.bench.precision_recall import embedding_scores
+
+    scores = embedding_scores(make_method("pixels"), scenes, trials[:1])
+    room = trials[0].room
+    _copy_without_room(scenes[0].mapping_dir, tmp_path / "reduced", room)
+    build_map(tmp_path / "reduced", tmp_path / "map", load_embedder("pixels"))
+    asked = [scenes[s].queries_dir / scenes[s].query_names[q]
+             for s, q in zip(trials[0].asked_scene, trials[0].asked_query)]
+    best = [a.best.feature_distance for a in localize_files(asked, tmp_path / "map")]
+    np.testing.assert_allclose(-scores.score, best, atol=1e-4)
