@@ -6,9 +6,9 @@ features, and a logistic regression over them gives `confidence`: the estimated 
 that the answer lies within 1 m of the query's true closest place. The answer is `in_map`
 when the confidence reaches the rule's threshold, chosen for a target precision.
 
-The rule is fitted on training data only (`fit_open_set_rule`): the training scenes'
-samples form maps, one room left out at a time, and are queried as a robot would be, with
-samples of other scenes also asked, so that "not in the map" happens as in the benchmark
+The rule is fitted on training scenes only (`fit_rule`, over the answers of
+`ocnn train open-set`): their maps, one room left out at a time, asked their own queries and
+some of other scenes, so that "not in the map" happens as in the benchmark
 (`ocnn bench --metric precision-recall`). It is stored in the model card beside the metres
 calibration.
 """
@@ -20,18 +20,16 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from models.ocnn import feature_distance
-
 RULE_FORMAT = "ocnn-open-set-rule/1"
 TOP_K = 32  # ranked matches the features look at (a query searches this many)
 NEAR_M = 1.0  # an answer within this of the true closest place is right
 AGREE_K = 5  # the top answers whose agreement with the best one is a feature
 FEATURES = ("distance", "margin", "agreement", "metres")
-# What the shipped rules use: on held-out training scenes (3-fold), recall at 99% precision
-# was 58% on the distance alone, 75% with the margin, and no higher with agreement or metres.
-RULE_FEATURES = ("distance", "margin")
+# What the shipped rules use: for ocnn-clcr on held-out training-scene maps (3-fold by scene),
+# recall at 99% precision was 49% on the distance alone, 60% with the margin, 62% with the
+# margin and agreement, and no higher with the metres estimate.
+RULE_FEATURES = ("distance", "margin", "agreement")
 TARGET_PRECISION = 0.995  # on the training simulation; leaves room for the evaluation's 99%
-OUTSIDERS = 400  # queries from other scenes asked of each simulated map (as the bench does)
 
 
 class OpenSetError(ValueError):
@@ -165,32 +163,26 @@ def threshold_for_precision(confidence: np.ndarray, correct: np.ndarray,
     return float(c[i]), float(precision[i]), float(tp[i] / max(ok.sum(), 1))
 
 
-def fit_rule(features: dict[str, np.ndarray], correct: np.ndarray, names: list[str],
+def fit_rule(features: dict[str, np.ndarray], correct: np.ndarray, in_map: np.ndarray,
+             names: list[str] | tuple[str, ...] = RULE_FEATURES,
              target_precision: float = TARGET_PRECISION, fitted: dict | None = None
              ) -> OpenSetRule:
-    """A rule over the named features, from simulated queries and whether each was right."""
+    """A rule over the named features, from training answers: whether each was right (within
+    1 m of its true place) and whether its place was in the map at all."""
     x = np.stack([np.asarray(features[n], np.float64) for n in names], axis=1)
     mean, scale = x.mean(axis=0), x.std(axis=0) + 1e-12
     weights, bias = fit_logistic((x - mean) / scale, correct)
     rule = OpenSetRule(list(names), mean.tolist(), scale.tolist(), weights.tolist(), bias,
                        threshold=1.0)
     confidence = rule.confidence(features)
-    threshold, precision, recall = threshold_for_precision(confidence, correct,
-                                                           target_precision)
+    threshold, precision, _ = threshold_for_precision(confidence, correct, target_precision)
     rule.threshold = threshold
-    rule.fitted = {**(fitted or {}), "queries": int(len(correct)),
-                   "right": int(np.sum(correct)), "target_precision": target_precision,
-                   "precision": precision, "recall": recall}
+    accepted = rule.in_map(confidence)
+    rule.fitted = {**(fitted or {}), "answers": int(len(correct)),
+                   "in_map": int(np.sum(in_map)), "right": int(np.sum(correct)),
+                   "target_precision": target_precision, "precision": precision,
+                   "recall": float((accepted & correct).sum() / max(int(np.sum(in_map)), 1))}
     return rule
-
-
-@dataclass
-class SimulatedQueries:
-    """Simulated queries of training maps: each one's features and whether it was right."""
-
-    features: dict[str, np.ndarray]
-    correct: np.ndarray  # answer within 1 m of the true closest place (False when not in map)
-    in_map: np.ndarray  # its true place is in the map
 
 
 def ranked(distances: np.ndarray, positions: np.ndarray,
@@ -201,86 +193,6 @@ def ranked(distances: np.ndarray, positions: np.ndarray,
     order = np.take_along_axis(distances, top, axis=1).argsort(axis=1, kind="stable")
     top = np.take_along_axis(top, order, axis=1)
     return np.take_along_axis(distances, top, axis=1), positions[top]
-
-
-def simulate_open_set(
-    descriptors: np.ndarray,
-    scenes: np.ndarray,
-    rooms: np.ndarray,
-    places: np.ndarray,
-    positions: np.ndarray,
-    roll: bool,
-    calibration: dict[str, list[float]] | None = None,
-    seed: int = 0,
-) -> SimulatedQueries:
-    """Ask the training samples of each scene as queries of that scene's maps, one room left
-    out at a time (its queries then have no place in the map), plus ``OUTSIDERS`` samples of
-    other scenes. Two maps a scene: every sample but the query itself (a dense map), and the
-    samples of even places asked by those of odd places (a sparse one, queries 1-3 m away).
-    Right: the answer lies within 1 m of the exemplar nearest in position to the query.
-    """
-    rng = np.random.default_rng(seed)
-    positions = np.asarray(positions, np.float64)
-    features: list[dict[str, np.ndarray]] = []
-    correct, inside = [], []
-    for scene in np.unique(scenes):
-        own = np.flatnonzero(scenes == scene)
-        others = np.flatnonzero(scenes != scene)
-        outsiders = rng.choice(others, size=min(OUTSIDERS, len(others)), replace=False)
-        asked = np.r_[own, outsiders]
-        dist = feature_distance(descriptors[asked], descriptors[own], roll=roll)
-        gap = np.linalg.norm(positions[asked][:, None] - positions[own][None], axis=2)
-        for m in (dist, gap):
-            m[np.arange(len(own)), np.arange(len(own))] = np.inf  # a query is not its exemplar
-        even = places[own] % 2 == 0
-        for exemplars, queries in ((np.ones(len(own), bool), np.ones(len(asked), bool)),
-                                   (even, np.r_[~even, np.ones(len(outsiders), bool)])):
-            for room in np.unique(rooms[own]):
-                in_map = exemplars & (rooms[own] != room)
-                if not in_map.any():
-                    continue
-                d = np.where(in_map[None, :], dist[queries], np.inf)
-                q = asked[queries]
-                top_d, top_xy = ranked(d, positions[own])
-                truth = positions[own][np.where(in_map[None, :], gap[queries], np.inf)
-                                       .argmin(axis=1)]
-                knows = (scenes[q] == scene) & (rooms[q] != room)
-                right = knows & (np.linalg.norm(top_xy[:, 0] - truth, axis=1) <= NEAR_M)
-                features.append(match_features(top_d, top_xy, calibration))
-                correct.append(right)
-                inside.append(knows)
-    if not features:
-        return SimulatedQueries({}, np.zeros(0, bool), np.zeros(0, bool))
-    return SimulatedQueries(
-        features={k: np.concatenate([f[k] for f in features]) for k in features[0]},
-        correct=np.concatenate(correct),
-        in_map=np.concatenate(inside),
-    )
-
-
-def fit_open_set_rule(
-    descriptors: np.ndarray,
-    scenes: np.ndarray,
-    rooms: np.ndarray,
-    places: np.ndarray,
-    positions: np.ndarray,
-    roll: bool,
-    calibration: dict[str, list[float]] | None = None,
-    features: list[str] | None = None,
-    target_precision: float = TARGET_PRECISION,
-    seed: int = 0,
-) -> OpenSetRule | None:
-    """The rule for a model, from its descriptors of a training set (see `simulate_open_set`);
-    None when the set is too small to hold both right and wrong answers (one room, say)."""
-    simulated = simulate_open_set(descriptors, scenes, rooms, places, positions, roll,
-                                  calibration, seed)
-    if simulated.correct.all() or not simulated.correct.any():
-        return None
-    names = list(features or RULE_FEATURES)
-    return fit_rule(simulated.features, simulated.correct, names, target_precision,
-                    fitted={"samples": int(len(descriptors)),
-                            "scenes": int(len(np.unique(scenes))), "seed": seed,
-                            "in_map": int(simulated.in_map.sum())})
 
 
 def decide(

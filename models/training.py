@@ -22,7 +22,6 @@ import torch
 
 from models.losses import continuous_lifted_loss, lifted_structured_loss
 from models.ocnn import CONFIGS, OCNN, roll_distances
-from models.openset import fit_open_set_rule
 from models.zoo import ModelCard, save_checkpoint
 
 
@@ -36,7 +35,6 @@ class TrainingSet:
     positions: np.ndarray  # (N, 2) float32 metres
     yaws: np.ndarray  # (N,) float32 degrees
     fingerprint: str = ""
-    scenes: np.ndarray | None = None  # (N,) scene names, where known
 
     def __len__(self) -> int:
         return len(self.images)
@@ -70,7 +68,6 @@ def load_training_set(directory: Path, size: tuple[int, int]) -> TrainingSet:
         positions=np.asarray([[float(r["x"]), float(r["y"])] for r in rows], np.float32),
         yaws=np.asarray([float(r["yaw_deg"]) for r in rows], np.float32),
         fingerprint=hashlib.sha256(poses.read_bytes()).hexdigest()[:16],
-        scenes=np.asarray([r["scene"] for r in rows]),
     )
 
 
@@ -384,8 +381,6 @@ def train_ocnn(
         embed(model, data.images[pick]), data.rooms[pick], data.positions[pick],
         roll=model.switches.roll, places=data.places[pick],
     )
-    openset = fit_open_set_rule(embed(model, data.images), data.scenes, data.rooms, data.places,
-                                data.positions, model.switches.roll, calibration)
     return save_checkpoint(
         model,
         out,
@@ -394,6 +389,5 @@ def train_ocnn(
         iterations=summary["iterations"],
         final_loss=summary["final_loss"],
         calibration=calibration,
-        openset=None if openset is None else openset.to_json(),
         fp16=fp16,
     )

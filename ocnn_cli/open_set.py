@@ -1,8 +1,11 @@
-"""Fitting a checkpoint's "not in the map" rule on a world training set, weights unchanged.
+"""Fitting a checkpoint's "not in the map" rule on training scenes, weights unchanged.
 
-`ocnn train` fits the rule of a new O-CNN checkpoint itself; this refits the rule of an
-existing card (O-CNN or NetVLAD), e.g. the shipped ones, rewriting the JSON card only: the
-weights and their sha256 stay as they are.
+The training scenes are rendered as the evaluation scenes are (`ocnn world generate DIR
+--split train-maps`: a mapping path and localization queries a scene), and asked as the
+benchmark asks the evaluation scenes (`ocnn_cli/bench/precision_recall.py`): each room left
+out of its scene's map in turn, with queries of the other scenes too. The rule fitted on
+those answers goes into the JSON card (O-CNN or NetVLAD); the weights and their sha256 stay
+as they are.
 """
 
 from __future__ import annotations
@@ -11,36 +14,36 @@ import json
 from collections.abc import Callable
 from pathlib import Path
 
-import numpy as np
-
-from models.openset import TARGET_PRECISION, OpenSetError, OpenSetRule, fit_open_set_rule
-from models.training import load_training_set
+from models.openset import RULE_FEATURES, TARGET_PRECISION, OpenSetError, OpenSetRule, fit_rule
 from models.zoo import resolve, write_card
+from ocnn_cli.bench.methods import EmbeddingMethod
+from ocnn_cli.bench.precision_recall import embedding_scores, load_scenes, make_trials
 from ocnn_cli.descriptors import load_embedder
+from ocnn_cli.world.scenes import TEST_SCENES
 
-BATCH = 64
+OUTSIDERS = 400  # queries of other scenes asked of each reduced map (the bench: 2 x 200)
 
 
-def fit_card_rule(model: str, data_dir: Path, target_precision: float = TARGET_PRECISION,
+def fit_card_rule(model: str, maps_dir: Path, target_precision: float = TARGET_PRECISION,
                   progress: Callable[[int, int], None] | None = None) -> OpenSetRule:
-    """The rule for ``model`` (a shipped name or checkpoint path) from a training set."""
+    """The rule for ``model`` (a shipped name or checkpoint path) from training-scene maps."""
     if model == "pixels":
         raise OpenSetError("pixels: has no model card to hold a rule")
+    scenes = load_scenes(Path(maps_dir))
+    unseen = [s.name for s in scenes if s.name in TEST_SCENES]
+    if unseen:
+        raise OpenSetError(f"{maps_dir}: holds evaluation scene(s) {', '.join(unseen)}; the "
+                           "rule is fitted on training scenes only")
+    if len(scenes) < 2:
+        raise OpenSetError(f"{maps_dir}: needs the maps of two or more training scenes")
     embedder = load_embedder(model)
-    data = load_training_set(Path(data_dir), embedder.input_size)
-    chunks = []
-    for start in range(0, len(data), BATCH):
-        chunks.append(embedder.embed(data.images[start:start + BATCH]))
-        if progress:
-            progress(min(start + BATCH, len(data)), len(data))
-    rule = fit_open_set_rule(np.concatenate(chunks), data.scenes, data.rooms,
-                             data.places, data.positions, embedder.roll, embedder.calibration,
-                             target_precision=target_precision)
-    if rule is None:
-        raise OpenSetError(f"{data_dir}: too small to fit a rule (it needs several rooms, "
-                           "with right and wrong answers among them)")
-    rule.fitted = {"data": str(data_dir), "data_fingerprint": data.fingerprint, **rule.fitted}
-    return rule
+    trials = make_trials(scenes, per_other=OUTSIDERS // (len(scenes) - 1))
+    answers = embedding_scores(EmbeddingMethod(embedder.name, embedder), scenes, trials,
+                               progress)
+    return fit_rule(answers.features, answers.correct, answers.in_map, RULE_FEATURES,
+                    target_precision,
+                    fitted={"data": str(maps_dir), "scenes": [s.name for s in scenes],
+                            "maps": len(trials)})
 
 
 def write_card_rule(model: str, rule: OpenSetRule) -> Path:
@@ -59,4 +62,3 @@ def write_card_rule(model: str, rule: OpenSetRule) -> Path:
     out.setdefault("openset", rule.to_json())
     write_card(weights, out)
     return card_path
-

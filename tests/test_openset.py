@@ -78,7 +78,8 @@ def test_operating_point():
 def _scores(name, score, correct, in_map):
     n = len(score)
     return OpenSetScores(name, "s", np.asarray(score, float), np.asarray(correct),
-                         np.asarray(in_map), np.arange(n), np.zeros(n, int), np.ones(n, bool))
+                         np.asarray(in_map), np.arange(n), np.arange(n) % 2, np.zeros(n, int),
+                         np.ones(n, bool))
 
 
 def test_paired_bootstrap_sees_a_real_difference_and_none_between_equals():
@@ -307,3 +308,36 @@ def test_precision_recall_bench_masks_as_a_map_without_the_room_would(two_scenes
              for s, q in zip(trials[0].asked_scene, trials[0].asked_query)]
     best = [a.best.feature_distance for a in localize_files(asked, tmp_path / "map")]
     np.testing.assert_allclose(-scores.score, best, atol=1e-4)
+
+
+def test_resamples_keep_each_scene_share():
+    from ocnn_cli.bench.precision_recall import resample_counts
+
+    strata = np.array([0, 0, 0, 1, 1, 2])
+    counts = resample_counts(strata, samples=50)
+    for s in range(3):
+        assert (counts[:, strata == s].sum(axis=1) == (strata == s).sum()).all()
+    assert counts[:, :3].std(axis=0).max() > 0  # draws differ
+
+
+def test_rule_is_never_fitted_on_evaluation_scenes(two_scenes):
+    from ocnn_cli.open_set import fit_card_rule
+
+    with pytest.raises(OpenSetError, match="evaluation scene"):
+        fit_card_rule("ocnn-clcr", two_scenes)
+    with pytest.raises(OpenSetError, match="pixels"):
+        fit_card_rule("pixels", two_scenes)
+
+
+def test_fitted_rule_reaches_its_precision_on_its_own_answers():
+    from models.openset import fit_rule
+
+    rng = np.random.default_rng(2)
+    distance = rng.uniform(0.1, 1.0, 5000)
+    right = rng.random(5000) < 1 / (1 + np.exp(12 * (distance - 0.5)))
+    in_map = right | (rng.random(5000) < 0.5)
+    rule = fit_rule({"distance": distance}, right, in_map, ["distance"], 0.99)
+    accepted = rule.in_map(rule.confidence({"distance": distance}))
+    assert (accepted & right).sum() / accepted.sum() >= 0.99
+    assert rule.weights[0] < 0  # farther: less sure
+    assert rule.fitted["recall"] == pytest.approx((accepted & right).sum() / in_map.sum())

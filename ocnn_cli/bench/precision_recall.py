@@ -114,10 +114,12 @@ class OpenSetScores:
     correct: np.ndarray  # accepted, it would be a true positive
     in_map: np.ndarray  # its true place is in the reduced map
     query: np.ndarray  # global query id (the bootstrap's unit)
+    scene: np.ndarray  # the query's own scene (the bootstrap's stratum)
     trial: np.ndarray  # trial index
     own: np.ndarray  # asked of its own scene's reduced map (not one of the other scenes')
     confidence: np.ndarray | None = None  # the card's rule, where it has one
     accepted: np.ndarray | None = None
+    features: dict[str, np.ndarray] | None = None  # what a rule reads (nearest-neighbour only)
 
 
 def _truth(scenes: list[Scene], trial: Trial) -> tuple[np.ndarray, np.ndarray]:
@@ -172,13 +174,13 @@ def embedding_scores(method: EmbeddingMethod, scenes: list[Scene], trials: list[
         knows, truth = _truth(scenes, trial)
         row = {"score": -top_d[:, 0], "in_map": knows,
                "correct": knows & (np.linalg.norm(top_xy[:, 0] - truth, axis=1) <= NEAR_M),
-               "query": asked, "trial": np.full(len(asked), t),
+               "query": asked, "scene": trial.asked_scene, "trial": np.full(len(asked), t),
                "own": trial.asked_scene == trial.scene}
+        features = match_features(top_d, top_xy, embedder.calibration)
         if embedder.openset is not None:
-            features = match_features(top_d, top_xy, embedder.calibration)
             row["confidence"] = embedder.openset.confidence(features)
             row["accepted"] = embedder.openset.in_map(row["confidence"])
-        rows.append(row)
+        rows.append({**row, **{f"feature:{k}": v for k, v in features.items()}})
     return _pooled(method.name, "-feature distance", rows)
 
 
@@ -215,7 +217,8 @@ def disloc_scores(method: Method, scenes: list[Scene], trials: list[Trial],
         knows, truth = _truth(scenes, trial)
         rows.append({"score": np.array([s for _, s in answers]), "in_map": knows,
                      "correct": knows & (np.linalg.norm(answer_xy - truth, axis=1) <= NEAR_M),
-                     "query": _global_ids(scenes, trial), "trial": np.full(len(answers), t),
+                     "query": _global_ids(scenes, trial), "scene": trial.asked_scene,
+                     "trial": np.full(len(answers), t),
                      "own": trial.asked_scene == trial.scene})
         done += 1
         if progress:
@@ -225,7 +228,9 @@ def disloc_scores(method: Method, scenes: list[Scene], trials: list[Trial],
 
 def _pooled(name: str, score_name: str, rows: list[dict[str, np.ndarray]]) -> OpenSetScores:
     pooled = {k: np.concatenate([r[k] for r in rows]) for k in rows[0]}
-    return OpenSetScores(name=name, score_name=score_name, **pooled)
+    features = {k.removeprefix("feature:"): pooled.pop(k) for k in list(pooled)
+                if k.startswith("feature:")}
+    return OpenSetScores(name=name, score_name=score_name, features=features or None, **pooled)
 
 
 def method_scores(method: Method, scenes: list[Scene], trials: list[Trial],
@@ -295,26 +300,37 @@ def operating_point(accepted: np.ndarray, correct: np.ndarray, in_map: np.ndarra
             "accepted": float(accepted.mean())}
 
 
+def resample_counts(strata: np.ndarray, samples: int = BOOTSTRAP, seed: int = 0) -> np.ndarray:
+    """(samples, N) counts: how often each of N items is drawn when each stratum's n items
+    are drawn n times with replacement from that stratum."""
+    rng = np.random.default_rng(seed)
+    counts = np.zeros((samples, len(strata)), np.int64)
+    for stratum in dict.fromkeys(np.asarray(strata).tolist()):
+        members = np.flatnonzero(strata == stratum)
+        counts[:, members] = rng.multinomial(len(members), np.full(len(members),
+                                                                   1 / len(members)),
+                                             size=samples)
+    return counts
+
+
 def paired_bootstrap(a: OpenSetScores, b: OpenSetScores, stat: Callable[[Curve], float],
                      a_score: np.ndarray, b_score: np.ndarray, samples: int = BOOTSTRAP,
                      seed: int = 0) -> tuple[float, float, float]:
-    """stat(a) - stat(b) over curves of the given scores, and its 95% interval, resampling
-    query images with replacement (a drawn query's rows count once per draw, in both)."""
+    """stat(a) - stat(b) over curves of the given scores, and its 95% interval: query images
+    resampled with replacement within their scenes, a drawn query's rows counting once per
+    draw in both methods."""
     if not np.array_equal(a.query, b.query):
         raise ValueError(f"{a.name} and {b.name} were not asked the same queries")
-    sa, sb = a_score, b_score
-    order_a, order_b = np.argsort(-sa, kind="stable"), np.argsort(-sb, kind="stable")
-    ids, cluster = np.unique(a.query, return_inverse=True)
-    rng = np.random.default_rng(seed)
+    order_a = np.argsort(-a_score, kind="stable")
+    order_b = np.argsort(-b_score, kind="stable")
+    ids, first, cluster = np.unique(a.query, return_index=True, return_inverse=True)
+    counts = resample_counts(a.scene[first], samples, seed)
 
     def difference(weight: np.ndarray | None) -> float:
-        return (stat(pr_curve(sa, a.correct, a.in_map, weight, order_a))
-                - stat(pr_curve(sb, b.correct, b.in_map, weight, order_b)))
+        return (stat(pr_curve(a_score, a.correct, a.in_map, weight, order_a))
+                - stat(pr_curve(b_score, b.correct, b.in_map, weight, order_b)))
 
-    draws = []
-    for _ in range(samples):
-        counts = np.bincount(rng.integers(0, len(ids), len(ids)), minlength=len(ids))
-        draws.append(difference(counts[cluster].astype(np.float64)))
+    draws = [difference(c[cluster].astype(np.float64)) for c in counts]
     low, high = np.percentile(draws, [2.5, 97.5])
     return difference(None), float(low), float(high)
 

@@ -16,20 +16,24 @@ def open_set(
     model: list[str] = typer.Option(
         ..., "--model", help="Checkpoint name or path (O-CNN or NetVLAD); repeat for several."
     ),
-    data: Path = typer.Option(..., help="World training set (ocnn world generate --split train)."),
+    data: Path = typer.Option(
+        ..., help="Training scenes as maps and queries (ocnn world generate DIR --split "
+                  "train-maps)."),
     target_precision: float = typer.Option(
         0.995, help="Precision the rule keeps on the training simulation (0.5 to 1)."
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
-    """Fit the rule that says "not in the map" on training data and store it in the model
-    card beside the metres calibration; the weights are not touched."""
+    """Fit the rule that says "not in the map" on training scenes (each room left out of its
+    map in turn) and store it in the model card beside the metres calibration; the weights
+    are not touched."""
     from ocnn_cli.open_set import fit_card_rule, write_card_rule
 
     if not 0.5 <= target_precision <= 1.0:
         fail(f"--target-precision {target_precision}: must be between 0.5 and 1")
-    if not (data / "poses.csv").exists():
-        fail(f"{data}: no poses.csv (make one with `ocnn world generate DIR --split train`)")
+    if not data.is_dir():
+        fail(f"{data}: no such folder (make one with `ocnn world generate DIR --split "
+             "train-maps`)")
     for name in model:
         with user_errors(), progress_bar(f"embedding for {name}", 0, quiet) as update:
             rule = fit_card_rule(name, data, target_precision, progress=update)
@@ -39,5 +43,5 @@ def open_set(
             console.print(
                 f"{card}: rule on {', '.join(rule.features)}; accepts at confidence "
                 f">= {rule.threshold:.3f}: precision {f['precision']:.3f}, recall "
-                f"{f['recall']:.3f} on {f['queries']} simulated training queries"
+                f"{f['recall']:.3f} on {f['answers']} answers of {f['maps']} training maps"
             )

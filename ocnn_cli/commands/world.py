@@ -91,7 +91,7 @@ def render(
 @app.command()
 def generate(
     out_dir: Path = typer.Argument(..., help="Output folder."),
-    split: str = typer.Option(..., "--split", help="train or test."),
+    split: str = typer.Option(..., "--split", help="train, test, or train-maps."),
     size: str = typer.Option("128x256", "--size", help="Panorama HxW."),
     seed: int = typer.Option(0, "--seed", help="Seed of positions, yaws and appearances."),
     places: int = typer.Option(14, "--places", help="train: picked places per room."),
@@ -116,15 +116,18 @@ def generate(
     look; extra column step) and OUT_DIR/<scene>/localization/ (random free positions
     0-3 m from the path, appearance change; extra columns nearest and dist_to_map), for
     home-11, home-12 and office-03.
+
+    train-maps: the test layout for the training scenes, on which `ocnn train open-set`
+    fits a model's "not in the map" rule (never on the evaluation scenes).
     """
     from ocnn_cli.world import datasets
 
-    if split not in ("train", "test"):
-        fail(f"--split {split!r}: use train or test")
+    if split not in ("train", "test", "train-maps"):
+        fail(f"--split {split!r}: use train, test or train-maps")
     shape = _size(size)
     if shape[1] != 2 * shape[0]:
         fail(f"--size {size!r}: a panorama is H x 2H, e.g. 128x256")
-    allowed = TRAIN_SCENES if split == "train" else TEST_SCENES
+    allowed = TEST_SCENES if split == "test" else TRAIN_SCENES
     chosen = tuple(scenes) if scenes else allowed
     wrong = [s for s in chosen if s not in allowed]
     if wrong:
