@@ -27,20 +27,14 @@ What the paper's PoseNet is, and what is kept or changed here:
 
 `train_posenet` takes NFoV views already cut and labelled (the caller cuts them from the
 map's panoramas: ocnn_cli/posenet_maps.py); this module never imports ocnn_cli.
-Checkpoints are safetensors + a JSON card (format POSENET_CARD_FORMAT); loading never
-unpickles and refuses weights unlike their card.
+Checkpoints are those of models/zoo.py, with a `PoseNetCard`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import datetime as dt
 import functools
-import importlib.metadata
-import json
 import math
-import os
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -51,17 +45,10 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.efficientnet import EfficientNetLite0
-from models.zoo import (
-    CheckpointError,
-    _card_path,
-    _sha256,
-    load_weights_into,
-    read_weights,
-    write_card,
-    write_weights,
-)
+from models.training_loop import Loop, TrainingLog
+from models.training_loop import run as run_loop
+from models.zoo import Card, package_version, register
 
-POSENET_CARD_FORMAT = "ocnn-posenet-card/1"
 # Bump when training or the architecture changes so that cached models are retrained.
 POSENET_CODE_VERSION = "1"
 STATE_EVERY_S = 120.0  # how often training saves its resumable state
@@ -231,12 +218,14 @@ def train_posenet(
     on_step: Callable[[int, float], None] | None = None,
     state_path: Path | None = None,
     pretrained: bool = True,
+    log_path: Path | None = None,
 ) -> tuple[PoseNet, dict]:
     """Train a PoseNet on labelled NFoV views; return it (eval mode) and a summary.
 
     images: (N, S, S, 3) uint8 views at ``config.nfov_size``; positions: (N, 2) metres of
     the camera; yaws: (N,) compass heading of each view's optical axis in degrees.
-    ``state_path``: where to keep a resumable training state (None: not resumable).
+    ``state_path``: where to keep a resumable training state (None: not resumable);
+    ``log_path``: a JSON line a step (None: no log).
     """
     config.validate()
     images = np.asarray(images)
@@ -261,60 +250,36 @@ def train_posenet(
     )
     rng = np.random.default_rng(config.seed)
     generator = torch.Generator().manual_seed(config.seed + 1)
-    start, elapsed, recent = 0, 0.0, []
-    state_path = None if state_path is None else Path(state_path)
-    if state_path is not None and state_path.exists():
-        state = torch.load(state_path, weights_only=True)
-        if state.get("config") != json.dumps(config.as_dict(), sort_keys=True):
-            raise CheckpointError(f"{state_path}: training state of other settings")
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        scheduler.load_state_dict(state["scheduler"])
-        rng.bit_generator.state = json.loads(state["rng"])
-        generator.set_state(state["generator"])
-        torch.set_rng_state(state["torch_rng"])
-        order, cursor = state["order"].numpy(), int(state["cursor"])
-        start, elapsed = int(state["step"]), float(state["elapsed"])
-        recent = [float(v) for v in state["recent"]]
-    else:
-        order, cursor = np.zeros(0, np.int64), 0
+    epoch = {"order": np.zeros(0, np.int64), "cursor": 0}  # a seeded permutation, and where
     all_xy = torch.from_numpy(positions)
     all_u = heading_vector(yaws)
-    began = time.monotonic() - elapsed
-    last_save = time.monotonic()
-    model.train()
-    for step in range(start, config.iterations):
+
+    def loss(step: int) -> Tensor:
         # Epochs of a seeded permutation: every view once an epoch.
-        if cursor + config.batch > len(order):
-            order, cursor = rng.permutation(len(images)), 0
-        index = order[cursor : cursor + config.batch]
-        cursor += config.batch
+        if epoch["cursor"] + config.batch > len(epoch["order"]):
+            epoch["order"], epoch["cursor"] = rng.permutation(len(images)), 0
+        index = epoch["order"][epoch["cursor"] : epoch["cursor"] + config.batch]
+        epoch["cursor"] += config.batch
         batch = jitter(to_tensor(images[index]), config.jitter, generator)
         out = model(batch)
-        loss = posenet_loss(
+        return posenet_loss(
             model.to_metres(out[:, :2]), out[:, 2:], all_xy[index], all_u[index], config.beta
         )
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
-        scheduler.step()
-        value = float(loss.detach())
-        recent = (recent + [value])[-50:]
-        if on_step is not None:
-            on_step(step + 1, value)
-        done = step + 1 == config.iterations
-        if state_path is not None and (done or time.monotonic() - last_save >= STATE_EVERY_S):
-            _save_state(state_path, config, model, optimizer, scheduler, (rng, generator),
-                        (order, cursor), step + 1, time.monotonic() - began, recent)
-            last_save = time.monotonic()
+
+    def restore(state: dict) -> None:
+        epoch["order"], epoch["cursor"] = state["order"].numpy(), int(state["cursor"])
+
+    loop = Loop(
+        model, optimizer, loss, generators={"rng": rng, "generator": generator},
+        scheduler=scheduler, settings=config.as_dict(),
+        extra_state=lambda: {"order": torch.from_numpy(np.asarray(epoch["order"], np.int64)),
+                             "cursor": epoch["cursor"]},
+        restore_extra=restore,
+    )
+    with TrainingLog(log_path) as log:
+        summary = run_loop(loop, config.iterations, state_path, log, STATE_EVERY_S, on_step)
     recalibrate_batchnorm(model, images)  # leaves eval mode
-    summary = {
-        "iterations": config.iterations,
-        "views": int(len(images)),
-        "final_loss": float(np.mean(recent)) if recent else float("nan"),
-        "seconds": round(time.monotonic() - began, 1),
-    }
-    return model, summary
+    return model, {**summary, "views": int(len(images))}
 
 
 @torch.no_grad()
@@ -336,30 +301,6 @@ def recalibrate_batchnorm(model: PoseNet, images: np.ndarray, batch_size: int = 
     for m, momentum in zip(norms, momenta):
         m.momentum = momentum
     model.eval()
-
-
-def _save_state(path, config, model, optimizer, scheduler, rngs, epoch, step, elapsed,
-                recent) -> None:
-    """Everything a resumed run needs to continue as an uninterrupted one (tensors only)."""
-    rng, generator = rngs
-    state = {
-        "config": json.dumps(config.as_dict(), sort_keys=True),
-        "model": model.state_dict(),
-        "optimizer": optimizer.state_dict(),
-        "scheduler": scheduler.state_dict(),
-        "rng": json.dumps(rng.bit_generator.state),
-        "generator": generator.get_state(),
-        "torch_rng": torch.get_rng_state(),
-        "order": torch.from_numpy(np.asarray(epoch[0], np.int64)),
-        "cursor": epoch[1],
-        "step": step,
-        "elapsed": elapsed,
-        "recent": recent,
-    }
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
 
 
 def mode_of_nodes(nodes: Sequence[int], scores: np.ndarray) -> int:
@@ -399,69 +340,39 @@ def locate(model: PoseNet, views: np.ndarray, node_positions: np.ndarray) -> int
 
 
 def code_version() -> str:
-    try:
-        package = importlib.metadata.version("ocnn")
-    except importlib.metadata.PackageNotFoundError:
-        package = "unknown"
-    return f"{package}+posenet{POSENET_CODE_VERSION}"
+    return f"{package_version()}+posenet{POSENET_CODE_VERSION}"
 
 
-def save_posenet(
-    model: PoseNet,
-    path: str | Path,
-    *,
-    command: str,
-    data_fingerprint: str,
-    summary: dict | None = None,
-) -> dict:
-    """Write PATH.safetensors and PATH.json (both atomically); return the card."""
-    weights = write_weights(model, path)
-    card = {
-        "format": POSENET_CARD_FORMAT,
-        "config": model.config.as_dict(),
-        "centre": [float(v) for v in model.centre],
-        "scale": float(model.scale),
-        "command": command,
-        "data_fingerprint": data_fingerprint,
-        "summary": summary or {},
-        "date": dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds"),
-        "code_version": code_version(),
-        "sha256": _sha256(weights),
-    }
-    write_card(weights, card)
-    return card
+@dataclass
+class PoseNetCard(Card):
+    """A PoseNet checkpoint's card: the config nested, the map frame, a training summary."""
+
+    FORMAT = "ocnn-posenet-card/1"
+
+    config: PoseNetConfig
+    centre: list[float] = dataclasses.field(default_factory=lambda: [0.0, 0.0])
+    scale: float = 1.0
+    summary: dict = dataclasses.field(default_factory=dict)
+
+    @classmethod
+    def for_model(cls, model: PoseNet, **values) -> PoseNetCard:
+        return cls(config=model.config, centre=[float(v) for v in model.centre],
+                   scale=float(model.scale), **values)
+
+    @classmethod
+    def default_code_version(cls) -> str:
+        return code_version()
+
+    def build_model(self) -> PoseNet:
+        self.config.validate()
+        return PoseNet(self.config, self.centre, self.scale, pretrained=False)
+
+    def to_json(self) -> dict:
+        return {"format": self.FORMAT, "config": self.config.as_dict(), **self.fields_json()}
+
+    @classmethod
+    def from_json(cls, data: dict) -> PoseNetCard:
+        return cls(config=PoseNetConfig.from_dict(data["config"]), **cls.fields_from_json(data))
 
 
-def load_posenet(
-    path: str | Path, data_fingerprint: str | None = None
-) -> tuple[PoseNet, dict]:
-    """The network (eval mode) and its card. Refuses (CheckpointError) a card of another
-    format, weights whose sha256 or tensors differ from the card, and, when
-    ``data_fingerprint`` is given, a model trained on another map."""
-    weights = Path(path).with_suffix(".safetensors")
-    card_path = _card_path(weights)
-    try:
-        card = json.loads(card_path.read_text())
-    except FileNotFoundError as exc:
-        raise CheckpointError(f"{card_path}: model card missing") from exc
-    except (ValueError, OSError) as exc:
-        raise CheckpointError(f"{card_path}: unreadable model card: {exc}") from exc
-    if not isinstance(card, dict) or card.get("format") != POSENET_CARD_FORMAT:
-        found = card.get("format") if isinstance(card, dict) else None
-        raise CheckpointError(f"{card_path}: not an {POSENET_CARD_FORMAT} card ({found!r})")
-    if data_fingerprint is not None and card.get("data_fingerprint") != data_fingerprint:
-        raise CheckpointError(
-            f"{card_path}: trained on map {card.get('data_fingerprint')!r}, "
-            f"not {data_fingerprint!r}"
-        )
-    tensors = read_weights(weights, card.get("sha256"))
-    try:
-        config = PoseNetConfig.from_dict(card["config"])
-        config.validate()
-        model = PoseNet(config, pretrained=False)
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{card_path}: bad PoseNet config: {exc}") from exc
-    load_weights_into(model, tensors, weights)
-    if not (math.isfinite(float(model.scale)) and float(model.scale) > 0):
-        raise CheckpointError(f"{weights}: position scale {float(model.scale)} is not positive")
-    return model.eval(), card
+register(PoseNetCard, PoseNet)
