@@ -310,16 +310,6 @@ def test_precision_recall_bench_masks_as_a_map_without_the_room_would(two_scenes
     np.testing.assert_allclose(-scores.score, best, atol=1e-4)
 
 
-def test_resamples_keep_each_scene_share():
-    from ocnn_cli.bench.precision_recall import resample_counts
-
-    strata = np.array([0, 0, 0, 1, 1, 2])
-    counts = resample_counts(strata, samples=50)
-    for s in range(3):
-        assert (counts[:, strata == s].sum(axis=1) == (strata == s).sum()).all()
-    assert counts[:, :3].std(axis=0).max() > 0  # draws differ
-
-
 def test_rule_is_never_fitted_on_evaluation_scenes(two_scenes):
     from ocnn_cli.open_set import fit_card_rule
 

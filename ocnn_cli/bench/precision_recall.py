@@ -27,6 +27,7 @@ import numpy as np
 
 from models.ocnn import feature_distance
 from models.openset import NEAR_M, match_features, ranked
+from ocnn_cli.bench.intervals import RESAMPLES, resample_counts
 from ocnn_cli.bench.methods import EmbeddingMethod, Method
 from ocnn_cli.bench.recall import scene_dirs
 from ocnn_cli.panorama import load_panorama
@@ -37,7 +38,6 @@ PRECISIONS = (0.99, 1.0)  # recall is reported at these precisions
 LEFT_OUT = {"posenet": "it regresses poses with a network trained on one map, so every "
                        "reduced map would need its own training, and it has no score to sweep"}
 FLOOR_TRIAL = ("home-11", "0")  # the issue's floor: home-11 with room 0 left out
-BOOTSTRAP = 1000
 
 
 @dataclass
@@ -300,21 +300,8 @@ def operating_point(accepted: np.ndarray, correct: np.ndarray, in_map: np.ndarra
             "accepted": float(accepted.mean())}
 
 
-def resample_counts(strata: np.ndarray, samples: int = BOOTSTRAP, seed: int = 0) -> np.ndarray:
-    """(samples, N) counts: how often each of N items is drawn when each stratum's n items
-    are drawn n times with replacement from that stratum."""
-    rng = np.random.default_rng(seed)
-    counts = np.zeros((samples, len(strata)), np.int64)
-    for stratum in dict.fromkeys(np.asarray(strata).tolist()):
-        members = np.flatnonzero(strata == stratum)
-        counts[:, members] = rng.multinomial(len(members), np.full(len(members),
-                                                                   1 / len(members)),
-                                             size=samples)
-    return counts
-
-
 def paired_bootstrap(a: OpenSetScores, b: OpenSetScores, stat: Callable[[Curve], float],
-                     a_score: np.ndarray, b_score: np.ndarray, samples: int = BOOTSTRAP,
+                     a_score: np.ndarray, b_score: np.ndarray, samples: int = RESAMPLES,
                      seed: int = 0) -> tuple[float, float, float]:
     """stat(a) - stat(b) over curves of the given scores, and its 95% interval: query images
     resampled with replacement within their scenes, a drawn query's rows counting once per

@@ -38,9 +38,17 @@ def precision_recall_table(payload: dict) -> Table:
 
 
 def markdown_table(payload: dict) -> str:
-    """The table in Markdown, then the methods left out with their reasons."""
+    """The table in Markdown, the paired comparisons in words, and the methods left out."""
+    from ocnn_cli.bench.intervals import Interval
+    from ocnn_cli.bench.report import ordering
+
     lines = ["| " + " | ".join(COLUMNS) + " |", "|---" * len(COLUMNS) + "|"]
     lines += ["| " + " | ".join(_cells(r)) + " |" for r in payload["methods"]]
+    lines.append("")
+    for r in payload["methods"]:
+        if v := r.get("versus_main"):
+            lines.append("- " + ordering(v["against"], r["name"], Interval(
+                v["difference"], v["low"], v["high"]), "recall at 99% precision"))
     for name, reason in payload.get("left_out", {}).items():
         lines.append(f"\n{name} is left out: {reason}.")
     return "\n".join(lines) + "\n"
