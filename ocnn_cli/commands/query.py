@@ -39,8 +39,9 @@ def query(
         "model's rule (within its calibration's range).",
     ),
 ) -> None:
-    """The closest exemplar, feature distance, metres and relative rotation of each image,
-    and whether its place is in the map at all (with the model's confidence)."""
+    """The closest exemplar, feature distance, metres and relative rotation of each image.
+
+    Also whether its place is in the map at all (`in_map`, with the model's confidence)."""
     from ocnn_cli.localize import default_map_path, localize_files
     from ocnn_cli.panorama import PanoramaError
 
