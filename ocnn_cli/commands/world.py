@@ -123,7 +123,8 @@ def generate(
     from ocnn_cli.world import datasets
 
     if split not in ("train", "test", "train-maps"):
-        fail(f"--split {split!r}: use train, test or train-maps")
+        fail(f"--split {split!r}: use train or test (or train-maps: the training scenes laid "
+             "out as test, for `ocnn train open-set`)")
     shape = _size(size)
     if shape[1] != 2 * shape[0]:
         fail(f"--size {size!r}: a panorama is H x 2H, e.g. 128x256")
