@@ -27,11 +27,11 @@ from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
+from models.poses import Pose
 from ocnn_cli import __version__
 from ocnn_cli.exemplars import BuildError, ExemplarNameError
 from ocnn_cli.localize import Localizer
 from ocnn_cli.panorama import PanoramaError
-from ocnn_cli.poses import Pose
 
 DEFAULT_MAX_BODY = 32 * 1024 * 1024
 RETRY_AFTER_S = 2  # a map build adds a batch in about that time

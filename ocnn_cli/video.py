@@ -17,8 +17,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from models.poses import Pose, PosesError
 from ocnn_cli.panorama import ASPECT_TOLERANCE, MAX_PIXELS, PanoramaError
-from ocnn_cli.poses import Pose, PosesError
 
 # FFmpeg's own log lines ("moov atom not found") would follow our one-line error: quiet them.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")

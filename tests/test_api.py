@@ -15,10 +15,10 @@ from typer.testing import CliRunner
 
 from db.errors import MapLocked, NameTaken, UnknownExemplar
 from db.store import MapStore
+from models.poses import Pose
 from ocnn_cli.cli import app
 from ocnn_cli.exemplars import ExemplarNameError
 from ocnn_cli.panorama import PanoramaError
-from ocnn_cli.poses import Pose
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
