@@ -27,11 +27,11 @@ import numpy as np
 
 from models.ocnn import feature_distance
 from models.openset import NEAR_M, match_features, ranked
+from models.poses import read_poses
 from ocnn_cli.bench.intervals import RESAMPLES, resample_counts
 from ocnn_cli.bench.methods import EmbeddingMethod, Method
 from ocnn_cli.bench.recall import scene_dirs
 from ocnn_cli.panorama import load_panorama
-from models.poses import read_poses
 
 PER_OTHER_SCENE = 200  # queries of each other evaluation scene asked of every reduced map
 PRECISIONS = (0.99, 1.0)  # recall is reported at these precisions
