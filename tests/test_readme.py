@@ -71,6 +71,7 @@ COMMANDS: dict[str, list[Run]] = {
     "map build my_panoramas/": [Run()],
     "query now.jpg": [Run()],
     "query now.jpg --json": [Run()],
+    "query now.jpg --max-metres 1.0": [Run()],
     "map info | list | remove NAME | verify": [
         Run(_args("map info")), Run(_args("map list")),
         Run(_args("map remove pano-05.png")), Run(_args("map verify"))],
@@ -105,6 +106,9 @@ COMMANDS: dict[str, list[Run]] = {
     "bench --metric speed --methods ocnn-clcr,disloc,netvlad,posenet": [
         Run(_args(f"bench --metric speed --methods ocnn-clcr,disloc,netvlad --data {SPLIT}"),
             slow=True, needs_split=True)],
+    "bench --metric precision-recall --methods ocnn-clcr,netvlad,disloc,pixels": [
+        Run(_args(f"bench --metric precision-recall --methods ocnn-clcr,pixels --data {SPLIT} "
+                  "--quiet"), slow=True, needs_split=True)],
     "bench --metric all --out results/": [
         Run(_args(f"bench --metric all --out results/ --quick --methods ocnn-clcr,pixels "
                   f"--data {SPLIT} --quiet"), slow=True, needs_split=True)],
