@@ -214,9 +214,11 @@ def split_without_room(tmp_path_factory) -> tuple[Path, Path, list[str], list[st
     from ocnn_cli.descriptors import load_embedder
     from ocnn_cli.mapping import build_map
     from ocnn_cli.world.datasets import generate_test_set
+    from ocnn_cli.world.protocol import TestSplit
 
     root = tmp_path_factory.mktemp("split")
-    generate_test_set(root / "split", scenes=["home-11"], queries=60, seed=7)
+    generate_test_set(root / "split", TestSplit(spacing=0.5, queries_per_scene=60, seed=7,
+                                                nfov_size=0), ["home-11"])
     scene = root / "split" / "home-11"
     _copy_without_room(scene / "mapping", root / "mapping", "0")
     build_map(root / "mapping", root / "map", load_embedder("ocnn-clcr"))
@@ -269,9 +271,11 @@ def test_cli_json_and_text_and_max_metres(split_without_room):
 @pytest.fixture(scope="module")
 def two_scenes(tmp_path_factory) -> Path:
     from ocnn_cli.world.datasets import generate_test_set
+    from ocnn_cli.world.protocol import TestSplit
 
     folder = tmp_path_factory.mktemp("two")
-    generate_test_set(folder, scenes=["home-11", "home-12"], size=(32, 64), queries=20)
+    generate_test_set(folder, TestSplit(spacing=0.5, queries_per_scene=20, nfov_size=0,
+                                        size=(32, 64)), ["home-11", "home-12"])
     return folder
 
 

@@ -1,7 +1,8 @@
-"""The DisLoc baseline on the bench: NFoV views cut from each panorama, SIFT, `DislocIndex`.
+"""The DisLoc baseline on the bench: each image's four NFoV views, SIFT, `DislocIndex`.
 
-Views are cut here with `nfov_views` (cube side faces at yaw 0/90/180/270) rather than read
-from pre-rendered `_v0..v3` files, so any mapping and localization folder of panoramas works.
+Views are the world's rendered 256x256 ones where a folder has them (`ocnn_cli.nfov`), else
+cut from the panorama at `nfov_size` (cube side faces at yaw 0/90/180/270), so any mapping
+and localization folder of panoramas works.
 Per-query time counts reading the panorama, cutting, SIFT and retrieval; building the index
 over the map is not counted, as for the O-CNN map.
 """
@@ -16,7 +17,7 @@ import numpy as np
 from models.disloc import DislocIndex, DislocSettings, Vocabulary, sift_descriptors
 from models.poses import read_poses
 from ocnn_cli.bench.method import Method, Predictions
-from ocnn_cli.panorama import load_panorama, nfov_views
+from ocnn_cli.nfov import pose_views
 
 VOCABULARY = Path(__file__).resolve().parents[2] / "models" / "weights" / "disloc-vocabulary.npz"
 NFOV_SIZE = 128  # a 90-degree view of a 256-wide panorama holds ~80 px: a little upsampled
@@ -37,8 +38,7 @@ class DislocMethod(Method):
 
     def views(self, path: Path) -> list[np.ndarray]:
         """RootSIFT descriptors of the four NFoV views of one panorama."""
-        pano = load_panorama(path)
-        return [sift_descriptors(v) for v in nfov_views(pano, self.nfov_size)]
+        return [sift_descriptors(v) for v in pose_views(path.parent, path.name, self.nfov_size)]
 
     def localize(self, mapping_dir: Path, queries_dir: Path) -> Predictions:
         map_poses = read_poses(Path(mapping_dir) / "poses.csv")

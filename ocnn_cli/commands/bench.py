@@ -31,7 +31,8 @@ def bench(
         help=f"Navigation episodes a scene (default: {DEFAULT_EPISODES}; all: 34; quick: 1).",
     ),
     quick: bool = typer.Option(
-        False, "--quick", help="all: 50 queries and 1 episode a scene (a 5-minute smoke run)."
+        False, "--quick",
+        help="all: a small split of its own and 1 episode a scene (a 5-minute smoke run).",
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
