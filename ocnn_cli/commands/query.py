@@ -33,14 +33,22 @@ def query(
         False, "--json", help="One JSON object a query or video frame (NDJSON)."
     ),
     force: bool = typer.Option(False, "--force", help="Accept panoramas that are not 2:1."),
+    max_metres: float | None = typer.Option(
+        None, "--max-metres",
+        help="Judge 'in the map' by the metres estimate being at most this, instead of the "
+        "model's rule (within its calibration's range).",
+    ),
 ) -> None:
-    """The closest exemplar, feature distance, metres and relative rotation of each image."""
+    """The closest exemplar, feature distance, metres and relative rotation of each image.
+
+    Also whether its place is in the map at all (`in_map`, with the model's confidence)."""
     from ocnn_cli.localize import default_map_path, localize_files
     from ocnn_cli.panorama import PanoramaError
 
     failed = 0
     with user_errors():
-        results = localize_files(images, map_path or default_map_path(), top_k, force, every)
+        results = localize_files(images, map_path or default_map_path(), top_k, force, every,
+                                 max_metres)
         for result in results:
             if isinstance(result, PanoramaError):
                 failed += 1
@@ -66,6 +74,11 @@ def _table(answer: Answer) -> Table:
         f"feature distance {best.feature_distance:.3f}, ~{_fmt(answer.metres)} m, "
         f"turn {_fmt(best.rotation_deg, 1, ' deg')})"
     )
+    if answer.in_map is False:
+        title = (f"{answer.query}: not in the map (confidence {_fmt(answer.confidence)}); "
+                 "the closest exemplars, not to be trusted:")
+    elif answer.in_map:
+        title += f"\nin the map (confidence {_fmt(answer.confidence)})"
     table = Table("rank", "exemplar", "room", "x", "y", "feature dist", "rotation", title=title,
                   title_justify="left")
     for rank, match in enumerate(answer.top, start=1):

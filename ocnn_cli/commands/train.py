@@ -120,11 +120,13 @@ def train(
 def _mount_baselines() -> None:
     from ocnn_cli.commands.train_disloc import disloc_vocabulary
     from ocnn_cli.commands.train_netvlad import netvlad
+    from ocnn_cli.commands.train_openset import open_set
     from ocnn_cli.commands.train_posenet import posenet
 
     app.command("netvlad")(netvlad)
     app.command("posenet")(posenet)
     app.command("disloc-vocabulary")(disloc_vocabulary)
+    app.command("open-set")(open_set)
 
 
 _mount_baselines()
