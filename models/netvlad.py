@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from models.efficientnet import EfficientNetLite0
+from models.openset import check_rule
 from models.zoo import Card, register
 
 # The paper's triplet ranking loss margin, on squared distances of unit vectors (Sec. 4).
@@ -188,10 +189,12 @@ class NetVLADCard(Card):
     iterations: int = 0
     final_loss: float | None = None
     training: dict = field(default_factory=dict)  # mining radii, margin, batch, seconds...
+    openset: dict | None = None  # the "not in the map" rule (models/openset.py), if fitted
 
     def __post_init__(self) -> None:
         self.iterations = int(self.iterations)
         self.final_loss = None if self.final_loss is None else float(self.final_loss)
+        self.openset = check_rule(self.openset)
 
     def build_model(self) -> NetVLADModel:
         return NetVLADModel(self.config, pretrained=False)

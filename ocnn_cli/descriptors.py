@@ -16,6 +16,7 @@ import torch
 
 from models.netvlad import NetVLADCard, NetVLADModel
 from models.ocnn import OCNN, OCNNCard
+from models.openset import OpenSetRule
 from models.zoo import CheckpointError, load_model
 from ocnn_cli.panorama import resize
 
@@ -33,6 +34,7 @@ class Embedder:
     roll: bool
     input_size: tuple[int, int]
     calibration: dict[str, list[float]] | None = None
+    openset: OpenSetRule | None = None  # the card's "not in the map" rule, if it has one
     meta: dict = field(default_factory=dict)
     source: str = ""  # what `load_embedder` was given: a name, or a resolved path
 
@@ -112,6 +114,10 @@ def pixel_embedder(height: int = 16, width: int = 32) -> PixelEmbedder:
     )
 
 
+def _rule(stored: dict | None) -> OpenSetRule | None:
+    return None if stored is None else OpenSetRule.from_json(stored)
+
+
 def _ocnn_embedder(model: OCNN, card: OCNNCard, **names: str) -> ModelEmbedder:
     config = card.config
     return ModelEmbedder(
@@ -121,6 +127,7 @@ def _ocnn_embedder(model: OCNN, card: OCNNCard, **names: str) -> ModelEmbedder:
         roll=model.switches.roll,
         input_size=tuple(config.input_size),
         calibration=card.calibration or None,
+        openset=_rule(card.openset),
         meta={"variant": config.variant, "backbone": config.backbone},
         model=model,
         **names,
@@ -135,6 +142,7 @@ def _netvlad_embedder(model: NetVLADModel, card: NetVLADCard, **names: str) -> N
         roll=False,
         input_size=tuple(card.config.input_size),
         calibration=None,
+        openset=_rule(card.openset),
         meta={"variant": "netvlad", "backbone": card.config.backbone},
         model=model,
         **names,

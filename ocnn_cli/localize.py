@@ -26,6 +26,7 @@ import numpy as np
 
 from db.errors import MapError, NameTaken, UnknownExemplar
 from db.store import DB_NAME, Hit, MapStore
+from models.openset import TOP_K, decide, metres_limit
 from models.poses import Pose
 from ocnn_cli.exemplars import (
     BuildReport,
@@ -82,6 +83,10 @@ class Answer:
     metres: float | None
     top: list[Match] = field(default_factory=list)
     time_s: float | None = None  # a video frame's time
+    # Whether the query's place is in the map, and the estimated probability that `best`
+    # lies within 1 m of it (models/openset.py); None where the model has no rule.
+    in_map: bool | None = None
+    confidence: float | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -96,6 +101,8 @@ class Answer:
             if self.best.rotation_deg is None
             else round(self.best.rotation_deg, 2),
             "time_s": None if self.time_s is None else round(self.time_s, 3),
+            "in_map": self.in_map,
+            "confidence": None if self.confidence is None else round(self.confidence, 4),
             "top": [asdict(m) for m in self.top],
         }
 
@@ -110,13 +117,20 @@ def query_rolls(z: np.ndarray, roll: bool) -> np.ndarray:
     return rolls if roll else rolls[:1]
 
 
-def answer(store: MapStore, embedder: Embedder, hits: list[Hit], name: str) -> Answer:
-    """The answer to one query from its search hits, best first."""
+def search_depth(embedder: Embedder, top_k: int) -> int:
+    """How many hits to search for: ``top_k``, or the more that the model's rule reads."""
+    return max(top_k, TOP_K) if embedder.openset is not None else top_k
+
+
+def answer(store: MapStore, embedder: Embedder, hits: list[Hit], name: str,
+           top_k: int | None = None, max_metres: float | None = None) -> Answer:
+    """The answer to one query from its search hits, best first: the first ``top_k`` listed,
+    all of them read by the "not in the map" rule, or ``max_metres`` deciding instead."""
     from models.ocnn import rotation_from_roll_distances
 
     rows = {row["id"]: row for row in store.get([h.id for h in hits])}
     matches = []
-    for hit in hits:
+    for hit in hits[:top_k]:
         row = rows[hit.id]
         rotation = None
         if embedder.roll:
@@ -134,12 +148,19 @@ def answer(store: MapStore, embedder: Embedder, hits: list[Hit], name: str) -> A
             )
         )
     best = matches[0]
-    return Answer(query=name, best=best, metres=embedder.metres(best.feature_distance), top=matches)
+    ranked = [rows[h.id] for h in hits]
+    positions = None if any(r.get("x") is None for r in ranked) else np.array(
+        [[r["x"], r["y"]] for r in ranked], np.float64)
+    in_map, confidence = decide(embedder.openset, embedder.calibration,
+                                np.array([h.distance for h in hits]), positions, max_metres)
+    return Answer(query=name, best=best, metres=embedder.metres(best.feature_distance),
+                  top=matches, in_map=in_map, confidence=confidence)
 
 
 def search(store: MapStore, embedder: Embedder, z: np.ndarray, name: str, top_k: int) -> Answer:
     """Answer one query descriptor ``z`` (w, d) against ``store``."""
-    return answer(store, embedder, store.search(query_rolls(z, embedder.roll), k=top_k), name)
+    hits = store.search(query_rolls(z, embedder.roll), k=search_depth(embedder, top_k))
+    return answer(store, embedder, hits, name, top_k)
 
 
 class Localizer:
@@ -226,11 +247,13 @@ class Localizer:
     # ---------------------------------------------------------------------------- queries
 
     def query(
-        self, image: ImageInput, top_k: int = 5, *, name: str | None = None, force: bool = False
+        self, image: ImageInput, top_k: int = 5, *, name: str | None = None, force: bool = False,
+        max_metres: float | None = None,
     ) -> Answer:
-        """Where was this panorama taken? ``name`` labels the answer (default: the file name)."""
+        """Where was this panorama taken? ``name`` labels the answer (default: the file name);
+        ``max_metres`` judges `in_map` by the metres estimate instead of the model's rule."""
         return self.query_many([image], top_k, names=None if name is None else [name],
-                               force=force)[0]
+                               force=force, max_metres=max_metres)[0]
 
     def query_many(
         self,
@@ -239,9 +262,12 @@ class Localizer:
         *,
         names: Sequence[str] | None = None,
         force: bool = False,
+        max_metres: float | None = None,
     ) -> list[Answer]:
         """`query` for several panoramas in one forward pass; any bad image raises."""
         embedder = self.embedder
+        if max_metres is not None:
+            metres_limit(embedder.calibration, max_metres)
         labels = list(names) if names is not None else [_label(im, i) for i, im in
                                                         enumerate(images)]
         pixels = [self._pixels(im, label, force) for im, label in zip(images, labels)]
@@ -249,16 +275,17 @@ class Localizer:
         rolls = np.stack([query_rolls(zi, embedder.roll) for zi in z])
         with self._lock:
             store = self._fresh_store()
-            hits = store.search_batch(rolls, k=top_k)
-            return [answer(store, embedder, h, label) for h, label in zip(hits, labels)]
+            hits = store.search_batch(rolls, k=search_depth(embedder, top_k))
+            return [answer(store, embedder, h, label, top_k, max_metres)
+                    for h, label in zip(hits, labels)]
 
     def query_video(
         self, path: str | os.PathLike, every: float = DEFAULT_EVERY, top_k: int = 5,
-        force: bool = False,
+        force: bool = False, max_metres: float | None = None,
     ) -> Iterator[Answer]:
         """One answer for each frame sampled every ``every`` seconds, with its ``time_s``."""
         for frame in read_frames(path, every, force):
-            result = self.query(frame.image, top_k, name=frame.name)
+            result = self.query(frame.image, top_k, name=frame.name, max_metres=max_metres)
             result.time_s = frame.time_s
             yield result
 
@@ -436,15 +463,19 @@ def localize_files(
     top_k: int = 5,
     force: bool = False,
     every: float = DEFAULT_EVERY,
+    max_metres: float | None = None,
 ) -> Iterator[Answer | PanoramaError]:
     """Answer each query image (and each sampled frame of a video) in turn; a bad image or
-    video yields its error and the rest go on."""
+    video yields its error and the rest go on. ``max_metres``: judge `in_map` by the metres
+    estimate (within the model's calibration; OpenSetError otherwise), not the model's rule."""
     with Localizer.open(map_path) as localizer:
+        if max_metres is not None:
+            metres_limit(localizer.embedder.calibration, max_metres)
         for path in expand_queries(paths):
             try:
                 if is_video(path):
-                    yield from localizer.query_video(path, every, top_k, force)
+                    yield from localizer.query_video(path, every, top_k, force, max_metres)
                 else:
-                    yield localizer.query(path, top_k, force=force)
+                    yield localizer.query(path, top_k, force=force, max_metres=max_metres)
             except PanoramaError as exc:
                 yield exc

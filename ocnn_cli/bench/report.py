@@ -215,6 +215,10 @@ def markdown_summary(results: dict) -> str:
                      f"{paper['ms_per_query'].get(s['name'], '-')} |")
     lines += ["", f"Comparisons with {ref} (paired, same queries or episodes):", ""]
     lines += [f"- {sentence}" for sentence in comparison_sentences(results)]
+    if results.get("precision_recall"):
+        from ocnn_cli.bench.precision_recall_report import markdown_table
+
+        lines += ["", markdown_table(results["precision_recall"]).rstrip("\n")]
     return "\n".join(lines) + "\n"
 
 
