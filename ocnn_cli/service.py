@@ -27,6 +27,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
+from models.openset import OpenSetError
 from models.poses import Pose
 from ocnn_cli import __version__
 from ocnn_cli.exemplars import BuildError, ExemplarNameError
@@ -119,6 +120,7 @@ ERROR_STATUS: tuple[tuple[type[Exception], int], ...] = (
     (MapEmpty, 409),
     (BuildError, 503),
     (MapError, 503),
+    (OpenSetError, 400),
 )
 
 
@@ -231,10 +233,13 @@ def create_app(
         top_k: int = Query(5, ge=1, le=1000),
         name: str = Query("upload", description="The answer's `query` label."),
         force: bool = Query(False, description="Accept a panorama that is not 2:1."),
+        max_metres: float | None = Query(
+            None, gt=0, description="Judge `in_map` by the metres estimate instead of the rule."),
     ) -> JSONResponse:
         """Where was this panorama (JPEG/PNG bytes) taken?"""
         data = await _image_body(request)
-        result = await run_in_threadpool(localizer.query, data, top_k, name=name, force=force)
+        result = await run_in_threadpool(localizer.query, data, top_k, name=name, force=force,
+                                          max_metres=max_metres)
         return JSONResponse(result.to_dict())  # as is: the schema documents it, not re-checked
 
     @app.post("/v1/query/batch", response_model=BatchModel, responses=errors)
@@ -242,12 +247,14 @@ def create_app(
         images: list[UploadFile] = File(..., description="Panoramas (multipart files)."),
         top_k: int = Query(5, ge=1, le=1000),
         force: bool = Query(False),
+        max_metres: float | None = Query(
+            None, gt=0, description="Judge `in_map` by the metres estimate instead of the rule."),
     ) -> JSONResponse:
         """Several panoramas in one forward pass; each answer is labelled by its file name."""
         datas = [await image.read() for image in images]
         names = [image.filename or f"image-{i}" for i, image in enumerate(images)]
         results = await run_in_threadpool(localizer.query_many, datas, top_k, names=names,
-                                          force=force)
+                                          force=force, max_metres=max_metres)
         return JSONResponse({"answers": [r.to_dict() for r in results]})
 
     @app.post("/v1/exemplars", response_model=AddedModel, status_code=201, responses=errors,

@@ -120,6 +120,22 @@ def test_query_equals_cli_json(served):
     assert len(expected["top"]) == 3 and expected["top"][0]["name"] == expected["exemplar"]
 
 
+def test_max_metres_decides_as_the_cli_does(served):
+    url, map_path, panos = served
+    for limit in ("0.5", "3.0"):
+        cli = _ocnn("query", str(panos / "p5.png"), "--map", str(map_path), "--json",
+                    "--max-metres", limit)
+        assert cli.returncode == 0, cli.stderr
+        expected = json.loads(cli.stdout)
+        assert expected["in_map"] is (expected["metres"] <= float(limit))
+        response = _post_image(url, panos / "p5.png", name="p5.png", max_metres=limit)
+        assert response.status_code == 200, response.text
+        assert response.json() == expected
+    outside = _post_image(url, panos / "p5.png", max_metres=9)  # the calibration ends at 3 m
+    assert outside.status_code == 400
+    assert "calibration" in outside.json()["error"]
+
+
 def test_batch_answers_each_image(served):
     url, _, panos = served
     files = [("images", (f"p{i}.png", (panos / f"p{i}.png").read_bytes(), "image/png"))
