@@ -41,15 +41,22 @@ class DislocMethod(Method):
         return [sift_descriptors(v) for v in pose_views(path.parent, path.name, self.nfov_size)]
 
     def localize(self, mapping_dir: Path, queries_dir: Path) -> Predictions:
+        return self.localize_each(mapping_dir, [queries_dir])[0]
+
+    def localize_each(self, mapping_dir: Path, queries_dirs: list[Path]) -> list[Predictions]:
+        """One index over ``mapping_dir``, searched by every query folder in turn."""
         map_poses = read_poses(Path(mapping_dir) / "poses.csv")
         names = list(map_poses)
         exemplars = [np.concatenate(self.views(Path(mapping_dir) / n)) for n in names]
         positions = np.array([(map_poses[n].x, map_poses[n].y) for n in names])
         index = DislocIndex(self.vocabulary, exemplars, positions, self.settings)
+        return [self._search(index, names, Path(q)) for q in queries_dirs]
+
+    def _search(self, index: DislocIndex, names: list[str], queries_dir: Path) -> Predictions:
         predicted, seconds = [], []
-        for name in read_poses(Path(queries_dir) / "poses.csv"):
+        for name in read_poses(queries_dir / "poses.csv"):
             start = time.perf_counter()
-            predicted.append(names[index.locate(self.views(Path(queries_dir) / name))])
+            predicted.append(names[index.locate(self.views(queries_dir / name))])
             seconds.append(time.perf_counter() - start)
         return Predictions(exemplar=predicted, rotation_deg=None, feature_distance=None,
                            metres=None, seconds_per_query=seconds)

@@ -19,6 +19,15 @@ from ocnn_cli.navigation.policy import MAX_STEPS, TOLERANCE  # noqa: E402
 KINDS = ("tolerance", "distance")
 
 
+def recall_filename(kind: str, condition: str = "as-mapped") -> str:
+    """``recall_<kind>.png`` as mapped, ``recall_<kind>_<condition>.png`` otherwise."""
+    return f"recall_{kind}{'' if condition == 'as-mapped' else '_' + condition}.png"
+
+
+def _titled(title: str, condition: str) -> str:
+    return f"{title} ({'as mapped' if condition == 'as-mapped' else condition})"
+
+
 def _recall_axes(ax, results: list[MethodResult], kind: str, title: str) -> None:
     """Recall curves of ``kind`` (tolerance: over e; distance: over distance bins), each with
     its 95% bootstrap interval as a band."""
@@ -51,10 +60,11 @@ def _recall_axes(ax, results: list[MethodResult], kind: str, title: str) -> None
     ax.grid(alpha=0.3)
 
 
-def plot_recall(results: list[MethodResult], path: Path, kind: str) -> Path:
-    """One panel of recall curves (``kind``: tolerance or distance)."""
+def plot_recall(results: list[MethodResult], path: Path, kind: str,
+                condition: str = "as-mapped") -> Path:
+    """One panel of recall curves (``kind``: tolerance or distance) under ``condition``."""
     fig, ax = plt.subplots(figsize=(5.5, 4))
-    _recall_axes(ax, results, kind, f"Recall-{kind}")
+    _recall_axes(ax, results, kind, _titled(f"Recall-{kind}", condition))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -62,11 +72,11 @@ def plot_recall(results: list[MethodResult], path: Path, kind: str) -> Path:
 
 
 def plot_recall_panels(baselines: list[MethodResult], ablation: list[MethodResult], path: Path,
-                       kind: str) -> Path:
+                       kind: str, condition: str = "as-mapped") -> Path:
     """The paper's figure layout: left O-CNN against the baselines, right the ablation."""
     fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4.2), sharey=True)
-    _recall_axes(left, baselines, kind, f"Recall-{kind}: O-CNN and baselines")
-    _recall_axes(right, ablation, kind, f"Recall-{kind}: ablation")
+    _recall_axes(left, baselines, kind, _titled(f"Recall-{kind}: O-CNN and baselines", condition))
+    _recall_axes(right, ablation, kind, _titled(f"Recall-{kind}: ablation", condition))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

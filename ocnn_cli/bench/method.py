@@ -37,6 +37,11 @@ class Method:
     def localize(self, mapping_dir: Path, queries_dir: Path) -> Predictions:
         raise NotImplementedError
 
+    def localize_each(self, mapping_dir: Path, queries_dirs: list[Path]) -> list[Predictions]:
+        """``localize`` for several query folders of one map (the bench's conditions); a
+        method whose map side is costly builds it once here."""
+        return [self.localize(mapping_dir, q) for q in queries_dirs]
+
     def navigator(self) -> DistanceField | None:
         """The feature-distance field the navigation policy follows; None: cannot navigate."""
         return None

@@ -41,22 +41,29 @@ class EmbeddingMethod(Method):
         return EmbedderField(self.embedder)
 
     def localize(self, mapping_dir: Path, queries_dir: Path) -> Predictions:
-        names = list(read_poses(queries_dir / "poses.csv"))
+        return self.localize_each(mapping_dir, [queries_dir])[0]
+
+    def localize_each(self, mapping_dir: Path, queries_dirs: list[Path]) -> list[Predictions]:
+        """One map of ``mapping_dir``, searched by every query folder in turn."""
         with tempfile.TemporaryDirectory(prefix="ocnn-bench-") as tmp:
             map_path = Path(tmp) / "map"
             build_map(mapping_dir, map_path, self.embedder)
-            exemplar, rotation, distance, metres, seconds = [], [], [], [], []
             with Localizer.open(map_path, self.embedder) as localizer:
-                start = time.perf_counter()
-                for name in names:
-                    result = localizer.query(queries_dir / name, top_k=1)
-                    now = time.perf_counter()
-                    seconds.append(now - start)
-                    start = now
-                    exemplar.append(result.best.name)
-                    rotation.append(result.best.rotation_deg if self.has_rotation else np.nan)
-                    distance.append(result.best.feature_distance)
-                    metres.append(np.nan if result.metres is None else result.metres)
+                return [self._search(localizer, Path(q)) for q in queries_dirs]
+
+    def _search(self, localizer: Localizer, queries_dir: Path) -> Predictions:
+        names = list(read_poses(queries_dir / "poses.csv"))
+        exemplar, rotation, distance, metres, seconds = [], [], [], [], []
+        start = time.perf_counter()
+        for name in names:
+            result = localizer.query(queries_dir / name, top_k=1)
+            now = time.perf_counter()
+            seconds.append(now - start)
+            start = now
+            exemplar.append(result.best.name)
+            rotation.append(result.best.rotation_deg if self.has_rotation else np.nan)
+            distance.append(result.best.feature_distance)
+            metres.append(np.nan if result.metres is None else result.metres)
         return Predictions(
             exemplar=exemplar,
             rotation_deg=np.asarray(rotation) if self.has_rotation else None,

@@ -5,12 +5,17 @@ localization stage); the queries of all scenes are pooled for the metrics. A res
 every query's outcome (its scene, answer, true place and errors), so that every figure, its
 95% bootstrap interval over queries (resampled within scenes), and the paired interval of its
 difference to another method on the same queries come from the same per-query record.
+
+A split may hold two conditions of the same queries (the same poses and looks): "as mapped"
+(`localization/`) and "rearranged" (`localization-rearranged/`, movable furniture moved
+after mapping). Each is scored on its own; paired differences are taken within a condition.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from enum import Enum
 from pathlib import Path
 
 import numpy as np
@@ -36,10 +41,22 @@ from ocnn_cli.bench.metrics import (
     rotation_correct,
 )
 from ocnn_cli.bench.speed import WARM_UP, speed_of
+from ocnn_cli.world.protocol import REARRANGED
 
 ROTATION_WITHIN_M = 1.0  # rotation accuracy is judged on queries this close to their place
 METRES_WITHIN_M = 2.0  # the metres estimate is judged on queries this close
 METRES_TOLERANCE = 0.5
+
+
+class Condition(str, Enum):
+    """Which localization stage of a split is scored (`ocnn bench --condition`)."""
+
+    as_mapped = "as-mapped"
+    rearranged = "rearranged"
+
+
+# Each condition's query folder in a scene of an evaluation split.
+QUERY_FOLDERS = {Condition.as_mapped: "localization", Condition.rearranged: REARRANGED}
 
 
 @dataclass
@@ -75,6 +92,7 @@ class MethodResult:
     rotation_ok: np.ndarray | None
     metres_ok: np.ndarray | None
     seconds: np.ndarray  # warm per-query seconds
+    condition: Condition = Condition.as_mapped
 
     @property
     def queries(self) -> int:
@@ -141,6 +159,8 @@ class MethodResult:
 
     def difference_to(self, reference: MethodResult) -> RecallIntervals:
         """This method minus ``reference`` on the same queries, with paired intervals."""
+        if self.condition != reference.condition:
+            raise ValueError(f"{self.name} and {reference.name}: not the same condition")
         if (self.query != reference.query or self.truth != reference.truth
                 or list(self.scene) != list(reference.scene)):
             raise ValueError(f"{self.name} and {reference.name}: not the same queries")
@@ -158,6 +178,7 @@ class MethodResult:
             versus = {"reference": reference.name, **self.difference_to(reference).to_dict()}
         return {
             "name": self.name,
+            "condition": Condition(self.condition).value,
             "queries": self.queries,
             "tolerances_m": list(TOLERANCES),
             "recall_tolerance": [float(v) for v in self.recall_tolerance],
@@ -189,17 +210,26 @@ def _judged_share(ok: np.ndarray | None) -> float | None:
     return float(np.nanmean(ok))
 
 
-def scene_dirs(data_dir: Path) -> list[tuple[Path, Path]]:
-    """(mapping, localization) folders of every scene in an evaluation split folder."""
+def scene_dirs(data_dir: Path, condition: Condition = Condition.as_mapped
+               ) -> list[tuple[Path, Path]]:
+    """(mapping, queries) folders of every scene in an evaluation split folder, the queries
+    of ``condition``."""
+    folder = QUERY_FOLDERS[Condition(condition)]
     pairs = [
-        (scene / "mapping", scene / "localization")
+        (scene / "mapping", scene / folder)
         for scene in sorted(Path(data_dir).iterdir())
-        if (scene / "mapping" / "poses.csv").exists()
-        and (scene / "localization" / "poses.csv").exists()
+        if (scene / "mapping" / "poses.csv").exists() and (scene / folder / "poses.csv").exists()
     ]
     if not pairs:
-        raise FileNotFoundError(f"{data_dir}: no <scene>/mapping and <scene>/localization sets")
+        raise FileNotFoundError(f"{data_dir}: no <scene>/mapping and <scene>/{folder} sets")
     return pairs
+
+
+def split_conditions(data_dir: Path) -> list[Condition]:
+    """The conditions an evaluation split holds for every one of its scenes."""
+    scenes = [s for s in sorted(Path(data_dir).iterdir()) if (s / "mapping" / "poses.csv").exists()]
+    return [c for c in Condition
+            if scenes and all((s / QUERY_FOLDERS[c] / "poses.csv").exists() for s in scenes)]
 
 
 def _xy(poses: dict[str, Pose], names) -> np.ndarray:
@@ -211,7 +241,8 @@ def _yaw(poses: dict[str, Pose], names) -> np.ndarray:
 
 
 def score_scene(name: str, scene: str, map_poses: dict[str, Pose],
-                query_poses: dict[str, Pose], predictions: Predictions) -> MethodResult:
+                query_poses: dict[str, Pose], predictions: Predictions,
+                condition: Condition = Condition.as_mapped) -> MethodResult:
     """One scene's queries scored against its map: the answers in ``predictions``."""
     map_names, query_names = list(map_poses), list(query_poses)
     q_xy = _xy(query_poses, query_names)
@@ -232,6 +263,7 @@ def score_scene(name: str, scene: str, map_poses: dict[str, Pose],
         error_m=place_errors(p_xy, t_xy), distance_m=near,
         rotation_ok=rotation_ok, metres_ok=metres_ok,
         seconds=np.asarray(predictions.seconds_per_query[WARM_UP:], float),
+        condition=Condition(condition),
     )
 
 
@@ -253,19 +285,38 @@ def pooled(name: str, parts: list[MethodResult]) -> MethodResult:
         distance_m=np.concatenate([p.distance_m for p in parts]),
         rotation_ok=extra("rotation_ok"), metres_ok=extra("metres_ok"),
         seconds=np.concatenate([p.seconds for p in parts]),
+        condition=parts[0].condition,
     )
 
 
-def evaluate(
-    method: Method, data_dir: Path, on_scene: Callable[[str], None] | None = None
-) -> MethodResult:
-    """Run one method over every evaluation scene and score the pooled queries."""
-    parts = []
-    for mapping_dir, queries_dir in scene_dirs(data_dir):
+def evaluate_conditions(
+    method: Method, data_dir: Path, conditions: list[Condition],
+    on_scene: Callable[[str], None] | None = None,
+) -> dict[Condition, MethodResult]:
+    """Run one method over every evaluation scene under each condition (the map side built
+    once a scene, `Method.localize_each`) and score each condition's pooled queries."""
+    conditions = [Condition(c) for c in conditions]
+    scenes = {c: scene_dirs(data_dir, c) for c in conditions}
+    parts: dict[Condition, list[MethodResult]] = {c: [] for c in conditions}
+    for i, (mapping_dir, _) in enumerate(scenes[conditions[0]]):
         scene = mapping_dir.parent.name
         if on_scene is not None:
             on_scene(scene)
-        predictions = method.localize(mapping_dir, queries_dir)
-        parts.append(score_scene(method.name, scene, read_poses(mapping_dir / "poses.csv"),
-                                 read_poses(queries_dir / "poses.csv"), predictions))
-    return pooled(method.name, parts)
+        folders = [scenes[c][i] for c in conditions]
+        if any(m != mapping_dir for m, _ in folders):
+            raise FileNotFoundError(f"{data_dir}: the conditions do not share their scenes")
+        map_poses = read_poses(mapping_dir / "poses.csv")
+        each = method.localize_each(mapping_dir, [q for _, q in folders])
+        for condition, (_, queries_dir), predictions in zip(conditions, folders, each):
+            parts[condition].append(score_scene(
+                method.name, scene, map_poses, read_poses(queries_dir / "poses.csv"),
+                predictions, condition))
+    return {c: pooled(method.name, parts[c]) for c in conditions}
+
+
+def evaluate(
+    method: Method, data_dir: Path, on_scene: Callable[[str], None] | None = None,
+    condition: Condition = Condition.as_mapped,
+) -> MethodResult:
+    """Run one method over every evaluation scene and score the pooled queries."""
+    return evaluate_conditions(method, data_dir, [condition], on_scene)[Condition(condition)]

@@ -63,9 +63,16 @@ def ordering(a: str, b: str, difference: Interval, what: str) -> str:
     return f"{first} is ahead of {second} on {what} by {abs(d):.1f} points ({a} minus {b}: {ci})."
 
 
-def recall_tolerance_table(results: list[MethodResult], reference: MethodResult) -> Table:
-    table = Table(title="Recall (%) at error tolerance e (m); dim rows: 95% bootstrap "
-                        "intervals (over queries, within scenes; paired for the difference)",
+def condition_label(condition: str) -> str:
+    """How a condition is named for people: "as mapped" or "rearranged"."""
+    return "as mapped" if condition == "as-mapped" else condition
+
+
+def recall_tolerance_table(results: list[MethodResult], reference: MethodResult,
+                           condition: str = "as-mapped") -> Table:
+    table = Table(title=f"Recall (%) at error tolerance e (m), {condition_label(condition)}; "
+                        "dim rows: 95% bootstrap intervals (over queries, within scenes; "
+                        "paired for the difference)",
                   title_justify="left")
     table.add_column("method")
     for e in TOLERANCES:
@@ -93,9 +100,11 @@ def recall_tolerance_table(results: list[MethodResult], reference: MethodResult)
     return table
 
 
-def recall_distance_table(results: list[MethodResult], reference: MethodResult) -> Table:
-    table = Table(title="Recall (%) at e = 0.5 m by distance to the true place (m); dim rows: "
-                        f"95% intervals; last column: 0-0.5 m minus {reference.name}, paired",
+def recall_distance_table(results: list[MethodResult], reference: MethodResult,
+                          condition: str = "as-mapped") -> Table:
+    table = Table(title="Recall (%) at e = 0.5 m by distance to the true place (m), "
+                        f"{condition_label(condition)}; dim rows: 95% intervals; last column: "
+                        f"0-0.5 m minus {reference.name}, paired",
                   title_justify="left")
     table.add_column("method")
     for low, high in DISTANCE_BINS:
@@ -148,24 +157,17 @@ def _md_ci(d: dict | None, signed: bool = False) -> str:
     return "-" if d is None else _ci(_interval(d), signed)
 
 
-def markdown_summary(results: dict) -> str:
-    """The tables of a `--metric all` results.json (as a dict), in Markdown, paper beside ours,
-    every figure with its 95% interval, and sentences that order two methods only where the
-    paired interval of their difference excludes 0."""
-    paper = results["paper"]
-    speed = {s["name"]: s for s in results["speed"]}
-    recall = results["recall"]
-    ref = results["reference"]
+def _markdown_recall(recall: list[dict], ref: str, paper: dict, speed_rows: list[dict],
+                     with_paper: bool = True) -> list[str]:
+    """The recall tables of one condition (the paper's numbers are as mapped)."""
+    speed = {s["name"]: s for s in speed_rows}
     half = recall[0]["tolerances_m"].index(0.5)
-    lines = [f"Intervals: 95%, bootstrap over queries resampled within scenes "
-             f"({recall[0]['intervals']['resamples']} resamples); differences are paired, on "
-             f"the same queries or episodes, against {ref}.", "",
-             f"| method | mean recall-tolerance (%) | minus {ref} (points) | paper "
+    lines = [f"| method | mean recall-tolerance (%) | minus {ref} (points) | paper "
              "| recall at 0.5 m (%) | rotation within 18 deg (%) | metres within 0.5 m (%) "
              "| ms/query (median) |",
              "|---|---|---|---|---|---|---|---|"]
     for r in recall:
-        theirs = paper["mean_recall_tolerance"].get(r["name"])
+        theirs = paper["mean_recall_tolerance"].get(r["name"]) if with_paper else None
         versus = r["versus_reference"]
         lines.append(
             f"| {r['name']} | {_md_ci(r['intervals']['mean_recall_tolerance'])} | "
@@ -190,6 +192,28 @@ def markdown_summary(results: dict) -> str:
                      + " | ".join(_md_ci(i) for i in r["intervals"]["recall_distance"]) + " |")
     lines.append("| (queries) | " + " | ".join(
         str(c) for c in recall[0]["recall_distance_counts"]) + " |")
+    return lines
+
+
+def markdown_summary(results: dict) -> str:
+    """The tables of a `--metric all` results.json (as a dict), in Markdown, paper beside ours,
+    every figure with its 95% interval, and sentences that order two methods only where the
+    paired interval of their difference excludes 0."""
+    paper = results["paper"]
+    recall = results["recall"]
+    ref = results["reference"]
+    lines = [f"Intervals: 95%, bootstrap over queries resampled within scenes "
+             f"({recall[0]['intervals']['resamples']} resamples); differences are paired, on "
+             f"the same queries or episodes, against {ref}.", ""]
+    rearranged = results.get("recall_rearranged")
+    if rearranged:
+        lines += ["Recall under two conditions on the same query poses and looks: as mapped, "
+                  "and rearranged (movable furniture moved, removed or added after mapping).",
+                  "", "## As mapped", ""]
+    lines += _markdown_recall(recall, ref, paper, results["speed"])
+    if rearranged:
+        lines += ["", "## Rearranged", ""]
+        lines += _markdown_recall(rearranged, ref, paper, results["speed"], with_paper=False)
     if results["navigation"]:
         nav_ref = next((n["versus_reference"]["reference"] for n in results["navigation"]
                         if n["versus_reference"]), results["navigation"][0]["name"])
@@ -226,16 +250,19 @@ def comparison_sentences(results: dict) -> list[str]:
     """Every method against the reference: mean recall-tolerance, recall at e = 0 and 0.5 m,
     navigation success; `ordering` decides the wording from the paired interval."""
     sentences = []
-    for r in results["recall"]:
+    rearranged = results.get("recall_rearranged") or []
+    for r in [*results["recall"], *rearranged]:
         versus = r["versus_reference"]
         if versus is None:
             continue
         tolerances = r["tolerances_m"]
+        where = "" if not rearranged else f" ({condition_label(r.get('condition', 'as-mapped'))})"
         for what, d in (("mean recall-tolerance", versus["mean_recall_tolerance"]),
                         ("recall at e = 0", versus["recall_tolerance"][tolerances.index(0.0)]),
                         ("recall at e = 0.5 m",
                          versus["recall_tolerance"][tolerances.index(0.5)])):
-            sentences.append(ordering(r["name"], versus["reference"], _interval(d), what))
+            sentences.append(ordering(r["name"], versus["reference"], _interval(d),
+                                      what + where))
     for n in results["navigation"]:
         versus = n["versus_reference"]
         if versus is not None:

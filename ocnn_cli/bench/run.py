@@ -31,6 +31,9 @@ class BenchSettings:
     data: Path | None = None  # evaluation split folder; None: the default, rendered once
     episodes: int | None = None  # navigation episodes a scene; None: the metric's default
     quick: bool = False  # --metric all only: a small smoke run
+    # recall metrics: "as-mapped" (None), "rearranged" or "both"; all: both where the split
+    # has them (None) or the one named
+    condition: str | None = None
     progress: Callable[[int, int], None] | None = field(default=None, compare=False)
     on_stage: Callable[[str], None] | None = field(default=None, compare=False)
 
@@ -71,30 +74,68 @@ def _split(settings: BenchSettings) -> Path:
     return ensure_test_split(settings.data, progress=settings.progress)
 
 
+CONDITIONS = ("as-mapped", "rearranged", "both")  # `ocnn bench --condition`
+
+
+def _conditions(data: Path, condition: str | None, default: str) -> list:
+    """The recall conditions a run scores: ``condition`` (None: ``default``), checked
+    against what the split at ``data`` holds."""
+    from ocnn_cli.bench.recall import Condition, split_conditions
+
+    wanted = condition or default
+    if wanted not in CONDITIONS:
+        raise BenchError(f"--condition: unknown {wanted!r}; choose from {', '.join(CONDITIONS)}")
+    available = split_conditions(data)
+    if wanted == "both" and condition is None:
+        return available
+    chosen = list(Condition) if wanted == "both" else [Condition(wanted)]
+    missing = [c.value for c in chosen if c not in available]
+    if missing:
+        raise BenchError(f"--condition {wanted}: {data} has no {missing[0]} queries "
+                         "(render them with `ocnn world generate ... --rearranged`)")
+    return chosen
+
+
+def _suite_conditions(data: Path, condition: str | None) -> list:
+    """--metric all: as mapped always (its speed and its comparisons), and rearranged when
+    asked for or, by default, when the split has it."""
+    from ocnn_cli.bench.recall import Condition
+
+    chosen = _conditions(data, condition, "both")
+    return [Condition.as_mapped, *(c for c in chosen if c is not Condition.as_mapped)]
+
+
 def _recall(metric: str, names: list[str], settings: BenchSettings) -> BenchReport:
     from ocnn_cli.bench import report
     from ocnn_cli.bench.method import reference_method
-    from ocnn_cli.bench.recall import evaluate
+    from ocnn_cli.bench.recall import evaluate_conditions
 
     data = _split(settings)
-    results = []
+    conditions = _conditions(data, settings.condition, "as-mapped")
+    by_condition: dict = {c: [] for c in conditions}
     for method in _methods(names):
         settings.stage(f"{metric}: {method.name}")
-        results.append(evaluate(method, data))
-    reference = next(r for r in results if r.name == reference_method(names))
-    payload = {"metric": metric, "data": str(data), "reference": reference.name,
-               "methods": [r.to_dict(reference) for r in results]}
-    table = (report.recall_tolerance_table if metric == "recall-tolerance"
-             else report.recall_distance_table)(results, reference)
+        for condition, result in evaluate_conditions(method, data, conditions).items():
+            by_condition[condition].append(result)
+    name = reference_method(names)
+    references = {c: next(r for r in rs if r.name == name) for c, rs in by_condition.items()}
+    payload = {"metric": metric, "data": str(data), "reference": name,
+               "conditions": [c.value for c in conditions],
+               "methods": [r.to_dict(references[c])
+                           for c, rs in by_condition.items() for r in rs]}
+    tabulate = (report.recall_tolerance_table if metric == "recall-tolerance"
+                else report.recall_distance_table)
+    tables = [tabulate(rs, references[c], c.value) for c, rs in by_condition.items()]
 
     def write(out: Path) -> list[Path]:
         from ocnn_cli.bench import figures
 
         written = _write_json(payload, "results.json")(out)
-        return written + [figures.plot_recall(results, out / f"recall_{kind}.png", kind)
-                          for kind in figures.KINDS]
+        return written + [figures.plot_recall(rs, out / figures.recall_filename(kind, c.value),
+                                              kind, c.value)
+                          for c, rs in by_condition.items() for kind in figures.KINDS]
 
-    return BenchReport(metric, payload, [table], write)
+    return BenchReport(metric, payload, tables, write)
 
 
 def _navigation(names: list[str], settings: BenchSettings) -> BenchReport:
@@ -158,16 +199,21 @@ def _precision_recall(names: list[str], settings: BenchSettings) -> BenchReport:
 def _all(names: list[str] | None, settings: BenchSettings) -> BenchReport:
     """Every metric for every method; results.json, summary.md and the figures."""
     from ocnn_cli.bench import report
+    from ocnn_cli.bench.evalset import ensure_test_split
     from ocnn_cli.bench.suite import FULL, QUICK, run_suite, write_suite
 
     suite = QUICK if settings.quick else FULL
     if settings.episodes is not None:
         suite = dataclasses.replace(suite, episodes=settings.episodes)
-    result = run_suite(suite, settings.data, names, on_stage=settings.on_stage,
-                       progress=settings.progress)
-    reference = result.by_name()[result.reference]
-    tables = [report.recall_tolerance_table(result.recall, reference),
-              report.recall_distance_table(result.recall, reference)]
+    data = ensure_test_split(settings.data, suite.split, progress=settings.progress)
+    result = run_suite(suite, data, names, on_stage=settings.on_stage,
+                       progress=settings.progress,
+                       conditions=_suite_conditions(data, settings.condition))
+    tables = []
+    for condition, recall in result.conditions().items():
+        reference = next(r for r in recall if r.name == result.reference)
+        tables += [report.recall_tolerance_table(recall, reference, condition.value),
+                   report.recall_distance_table(recall, reference, condition.value)]
     if result.navigation:
         tables.append(report.navigation_table(result.navigation,
                                               result.reference_navigation()))
@@ -179,6 +225,7 @@ def _all(names: list[str] | None, settings: BenchSettings) -> BenchReport:
     return BenchReport("all", result.to_dict(), tables, lambda out: write_suite(result, out))
 
 
+RECALL_METRICS = ("recall-tolerance", "recall-distance")
 MetricFunction = Callable[[list[str] | None, BenchSettings], BenchReport]
 METRICS: dict[str, MetricFunction] = {
     "recall-tolerance": functools.partial(_recall, "recall-tolerance"),
@@ -190,6 +237,8 @@ METRICS: dict[str, MetricFunction] = {
 }
 # The metric choices of `ocnn bench --metric` (a Typer enum), one per row of METRICS.
 Metric = Enum("Metric", {name.replace("-", "_"): name for name in METRICS}, type=str)
+# The choices of `ocnn bench --condition` (a Typer enum).
+ConditionChoice = Enum("ConditionChoice", {c.replace("-", "_"): c for c in CONDITIONS}, type=str)
 
 
 def run(metric: str, methods: list[str] | None = None,
@@ -203,6 +252,9 @@ def run(metric: str, methods: list[str] | None = None,
         raise BenchError(f"unknown metric {metric!r}; choose from {', '.join(METRICS)}") from None
     if settings.quick and metric != "all":
         raise BenchError("--quick: only with --metric all")
+    if settings.condition is not None and metric not in ("all", *RECALL_METRICS):
+        raise BenchError(f"--condition: only with --metric {', '.join(RECALL_METRICS)} or all "
+                         f"({metric} runs as mapped)")
     if methods is not None:
         if not methods:
             raise BenchError("--methods: name at least one method")

@@ -22,7 +22,7 @@ from ocnn_cli.bench.evalset import EVAL_SPLIT, QUICK_SPLIT, ensure_test_split
 from ocnn_cli.bench.method import reference_method
 from ocnn_cli.bench.methods import make_method
 from ocnn_cli.bench.navigation import NavigationResult, run_navigation
-from ocnn_cli.bench.recall import MethodResult, evaluate
+from ocnn_cli.bench.recall import Condition, MethodResult, evaluate_conditions
 from ocnn_cli.bench.speed import SpeedResult, speed_of, with_ratios
 from ocnn_cli.world.protocol import TestSplit
 
@@ -58,9 +58,15 @@ QUICK = SuiteSettings(split=QUICK_SPLIT, episodes=1,
 class SuiteResult:
     data: str
     settings: SuiteSettings
-    recall: list[MethodResult]
+    recall: list[MethodResult]  # as mapped
     navigation: list[NavigationResult]
     precision_recall: dict | None = None  # "not in the map" (bench/precision_recall.py)
+    rearranged: list[MethodResult] | None = None  # the same queries, furniture rearranged
+
+    def conditions(self) -> dict[Condition, list[MethodResult]]:
+        """The recall results of each condition run (as mapped first)."""
+        both = {Condition.as_mapped: self.recall, Condition.rearranged: self.rearranged}
+        return {c: rs for c, rs in both.items() if rs}
 
     def by_name(self) -> dict[str, MethodResult]:
         return {r.name: r for r in self.recall}
@@ -91,12 +97,21 @@ class SuiteResult:
             "settings": {"split": self.settings.split.to_dict(),
                          "episodes_per_scene": self.settings.episodes},
             "reference": self.reference,
+            "conditions": [c.value for c in self.conditions()],
             "recall": [r.to_dict(reference) for r in self.recall],
+            "recall_rearranged": _with_reference(self.rearranged, self.reference),
             "navigation": [n.to_dict(navigator) for n in self.navigation],
             "speed": [s.to_dict() for s in self.speed()],
             "precision_recall": self.precision_recall,
             "paper": paper_numbers(),
         }
+
+
+def _with_reference(results: list[MethodResult] | None, reference: str) -> list[dict] | None:
+    if not results:
+        return None
+    ref = next(r for r in results if r.name == reference)
+    return [r.to_dict(ref) for r in results]
 
 
 def suite_methods() -> list[str]:
@@ -110,17 +125,23 @@ def run_suite(
     methods: list[str] | None = None,
     on_stage: Callable[[str], None] | None = None,
     progress: Callable[[int, int], None] | None = None,
+    conditions: list[Condition] | None = None,
 ) -> SuiteResult:
-    """Recall for every method, then navigation for the navigators among them."""
+    """Recall for every method under each of ``conditions`` (None: as mapped), then
+    navigation (as mapped) for the navigators among them."""
     names = methods or suite_methods()
     data = ensure_test_split(data, settings.split, progress=progress)
     options = {name: dict(opts) for name, opts in settings.method_options}
     options.setdefault("posenet", {})["progress"] = progress  # it trains a model per map
-    recall, navigation = [], []
+    conditions = [Condition(c) for c in conditions or [Condition.as_mapped]]
+    recall: dict[Condition, list[MethodResult]] = {c: [] for c in conditions}
+    navigation = []
     for name in names:
         if on_stage:
-            on_stage(f"recall: {name}")
-        recall.append(evaluate(make_method(name, **options.get(name, {})), data))
+            on_stage(f"recall: {name} ({', '.join(c.value for c in conditions)})")
+        method = make_method(name, **options.get(name, {}))
+        for condition, result in evaluate_conditions(method, data, conditions).items():
+            recall[condition].append(result)
     for name in (n for n in NAVIGATORS if n in names):
         if on_stage:
             on_stage(f"navigation: {name}")
@@ -134,7 +155,8 @@ def run_suite(
     precision_recall = run_precision_recall(
         [make_method(n) for n in scored], data, main=reference_method(scored),
         progress=progress) if scored else None
-    return SuiteResult(str(data), settings, recall, navigation, precision_recall)
+    return SuiteResult(str(data), settings, recall.get(Condition.as_mapped, []), navigation,
+                       precision_recall, recall.get(Condition.rearranged))
 
 
 def write_suite(result: SuiteResult, out: Path) -> list[Path]:
@@ -147,12 +169,14 @@ def write_suite(result: SuiteResult, out: Path) -> list[Path]:
     written = [out / "results.json", out / "summary.md"]
     written[0].write_text(json.dumps(payload, indent=2) + "\n")
     written[1].write_text(report.markdown_summary(payload))
-    by_name = result.by_name()
-    baselines = [by_name[n] for n in BASELINES if n in by_name]
-    ablation = [by_name[n] for n in ABLATION if n in by_name]
-    for kind in ("tolerance", "distance"):
-        written.append(figures.plot_recall_panels(baselines, ablation,
-                                                  out / f"recall_{kind}.png", kind))
+    for condition, recall in result.conditions().items():
+        by_name = {r.name: r for r in recall}
+        baselines = [by_name[n] for n in BASELINES if n in by_name]
+        ablation = [by_name[n] for n in ABLATION if n in by_name]
+        for kind in figures.KINDS:
+            written.append(figures.plot_recall_panels(
+                baselines, ablation, out / figures.recall_filename(kind, condition.value), kind,
+                condition.value))
     written.append(figures.plot_speed(result.speed(), out / "speed.png"))
     if result.precision_recall:
         from ocnn_cli.bench.precision_recall_report import plot_precision_recall

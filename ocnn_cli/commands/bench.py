@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from ocnn_cli.bench.run import DEFAULT_EPISODES, DEFAULT_METHODS, Metric
+from ocnn_cli.bench.run import DEFAULT_EPISODES, DEFAULT_METHODS, ConditionChoice, Metric
 from ocnn_cli.commands.common import fail, progress_bar, stderr, stdout_console, user_errors
 
 console = stdout_console()
@@ -34,6 +34,11 @@ def bench(
         False, "--quick",
         help="all: a small split of its own and 1 episode a scene (a 5-minute smoke run).",
     ),
+    condition: ConditionChoice | None = typer.Option(
+        None, help="Recall metrics: score the queries as mapped, rearranged (furniture moved "
+                   "after mapping) or both (default: as-mapped; all: both where the split "
+                   "has them).",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Run methods on the evaluation scenes and print the paper's tables."""
@@ -48,7 +53,8 @@ def bench(
 
     with user_errors(), progress_bar("bench", 0, quiet) as update:
         settings = BenchSettings(data=data, episodes=episodes, quick=quick, progress=update,
-                                 on_stage=stage)
+                                 on_stage=stage,
+                                 condition=None if condition is None else condition.value)
         try:
             result = run(metric, names, settings)
         except BenchError as exc:

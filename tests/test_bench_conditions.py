@@ -1,0 +1,84 @@
+"""`ocnn bench --condition`: as mapped and rearranged scored on the same queries."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from typer.testing import CliRunner
+
+from ocnn_cli.bench.methods import make_method
+from ocnn_cli.bench.recall import Condition, evaluate_conditions
+from ocnn_cli.cli import app
+from ocnn_cli.world.datasets import generate_test_set
+from ocnn_cli.world.protocol import SPARSE_SPACING, TestSplit
+
+
+@pytest.fixture(scope="module")
+def both(tmp_path_factory):
+    """One scene, 3 queries a room, in both conditions."""
+    folder = tmp_path_factory.mktemp("both")
+    split = TestSplit(spacing=SPARSE_SPACING, queries_per_room=3, nfov_size=0, size=(64, 128),
+                      rearranged=True)
+    generate_test_set(folder, split, ["home-11"])
+    return folder
+
+
+@pytest.fixture(scope="module")
+def as_mapped_only(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("mapped")
+    split = TestSplit(spacing=SPARSE_SPACING, queries_per_room=1, nfov_size=0, size=(64, 128))
+    generate_test_set(folder, split, ["home-11"])
+    return folder
+
+
+def test_both_conditions_score_the_same_queries_and_rearranging_changes_answers(both):
+    results = evaluate_conditions(make_method("pixels"), both, list(Condition))
+    mapped, moved = results[Condition.as_mapped], results[Condition.rearranged]
+    assert mapped.queries == moved.queries > 0
+    assert mapped.query == moved.query and mapped.truth == moved.truth
+    assert (mapped.distance_m == moved.distance_m).all()  # the same poses
+    assert mapped.predicted != moved.predicted  # the moved furniture changes some answers
+    with pytest.raises(ValueError, match="condition"):
+        moved.difference_to(mapped)  # paired differences stay within a condition
+
+
+def test_cli_json_is_labelled_by_condition(both, tmp_path):
+    out = tmp_path / "out"
+    result = CliRunner().invoke(app, ["bench", "--metric", "recall-tolerance", "--methods",
+                                      "pixels,ocnn-clcr", "--condition", "both", "--data",
+                                      str(both), "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    payload = json.loads(result.stdout)
+    assert payload["conditions"] == ["as-mapped", "rearranged"]
+    labelled = [(m["name"], m["condition"]) for m in payload["methods"]]
+    assert labelled == [("pixels", "as-mapped"), ("ocnn-clcr", "as-mapped"),
+                        ("pixels", "rearranged"), ("ocnn-clcr", "rearranged")]
+    pixels_mapped, _, pixels_moved, _ = payload["methods"]
+    assert pixels_mapped["per_query"]["query"] == pixels_moved["per_query"]["query"]
+    assert pixels_moved["versus_reference"]["reference"] == "ocnn-clcr"
+    assert "low" in pixels_moved["intervals"]["mean_recall_tolerance"]
+    assert (out / "recall_tolerance.png").exists()
+    assert (out / "recall_tolerance_rearranged.png").stat().st_size > 1000
+
+
+def test_default_condition_is_as_mapped(both):
+    result = CliRunner().invoke(app, ["bench", "--methods", "pixels", "--data", str(both),
+                                      "--json"])
+    assert result.exit_code == 0, result.output
+    payload = json.loads(result.stdout)
+    assert [m["condition"] for m in payload["methods"]] == ["as-mapped"]
+
+
+def test_rearranged_on_a_split_without_it_is_a_one_line_error(as_mapped_only):
+    result = CliRunner().invoke(app, ["bench", "--methods", "pixels", "--condition",
+                                      "rearranged", "--data", str(as_mapped_only)])
+    assert result.exit_code == 2
+    assert "no rearranged queries" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.output
+
+
+def test_condition_is_refused_for_navigation():
+    result = CliRunner().invoke(app, ["bench", "--metric", "navigation", "--condition",
+                                      "rearranged"])
+    assert result.exit_code == 2 and "--condition" in result.stderr
