@@ -82,3 +82,23 @@ def test_condition_is_refused_for_navigation():
     result = CliRunner().invoke(app, ["bench", "--metric", "navigation", "--condition",
                                       "rearranged"])
     assert result.exit_code == 2 and "--condition" in result.stderr
+
+
+def test_metric_all_reports_both_conditions(both, tmp_path):
+    from ocnn_cli.bench.run import BenchSettings, run
+
+    report = run("all", ["pixels"], BenchSettings(data=both))
+    payload = report.payload
+    assert payload["conditions"] == ["as-mapped", "rearranged"]
+    (mapped,), (moved,) = payload["recall"], payload["recall_rearranged"]
+    assert (mapped["condition"], moved["condition"]) == ("as-mapped", "rearranged")
+    assert mapped["per_query"]["query"] == moved["per_query"]["query"]
+    written = {p.name for p in report.write(tmp_path)}
+    assert {"recall_tolerance.png", "recall_tolerance_rearranged.png",
+            "recall_distance_rearranged.png"} <= written
+    summary = (tmp_path / "summary.md").read_text()
+    rearranged = summary.split("## Rearranged")[1]
+    moved_mean = moved["intervals"]["mean_recall_tolerance"]
+    assert f"| pixels | {100 * moved_mean['estimate']:.1f} [" in rearranged
+    assert f"| pixels | {100 * mapped['mean_recall_tolerance']:.1f} [" in summary.split(
+        "## Rearranged")[0]

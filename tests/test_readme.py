@@ -102,6 +102,12 @@ COMMANDS: dict[str, list[Run]] = {
     "bench --metric recall-tolerance --methods ocnn-clcr,disloc,netvlad,posenet": [
         Run(_args(f"bench --metric recall-tolerance --methods ocnn-clcr,disloc,netvlad "
                   f"--data {SPLIT} --quiet"), slow=True, needs_split=True)],
+    "bench --metric recall-tolerance --methods ocnn-clcr,netvlad --condition both": [
+        Run(_args(f"world generate {SPLIT}-both --split test --scene {SPLIT_SCENE} "
+                  "--queries-per-room 1 --spacing 1.0 --size 64x128 --nfov-size 0 "
+                  "--rearranged --quiet"), slow=True),
+        Run(_args(f"bench --metric recall-tolerance --methods ocnn-clcr,netvlad --condition "
+                  f"both --data {SPLIT}-both --quiet"), slow=True)],
     "bench --metric navigation --methods ocnn-clcr,netvlad --episodes 10": [
         Run(_args("bench --metric navigation --methods ocnn-clcr,netvlad --episodes 1 --quiet"),
             slow=True)],
