@@ -168,6 +168,16 @@ def test_every_readme_line_has_an_entry() -> None:
     assert not stale, f"COMMANDS entries whose line is no longer in the README: {stale}"
 
 
+def test_readme_split_folder_is_the_bench_default() -> None:
+    """The `ocnn-data/...` folder a README line names is the one the bench renders (the
+    runner gives those lines its small split instead, so it checks the name here)."""
+    from ocnn_cli.bench.evalset import default_test_dir
+
+    named = {match.group(0).rstrip("/") for _, words in readme_lines(README.read_text())
+             for word in words if (match := SPLIT_FOLDER.match(word))}
+    assert named <= {str(default_test_dir())}, named
+
+
 def test_readme_line_parsing() -> None:
     text = ("intro `ocnn query x.jpg` in prose\n```\nmake demo    # not ocnn\n"
             ".venv/bin/ocnn map build a/   # embeds\nocnn world list\n"
