@@ -19,6 +19,7 @@ from torch import Tensor, nn
 
 from models.efficientnet import EfficientNetLite0
 from models.inception import GoogLeNet
+from models.openset import check_rule
 from models.zoo import Card, register
 
 
@@ -213,11 +214,14 @@ class OCNNCard(Card):
     final_loss: float | None = None
     # Monotone piecewise-linear map: feature distance knots -> metres knots.
     calibration: dict[str, list[float]] = field(default_factory=dict)
+    # The "not in the map" rule (models/openset.py), fitted on training scenes; None: none.
+    openset: dict | None = None
 
     def __post_init__(self) -> None:
         self.iterations = int(self.iterations)
         self.final_loss = None if self.final_loss is None else float(self.final_loss)
         self.calibration = _check_calibration(self.calibration or {})
+        self.openset = check_rule(self.openset)
 
     def build_model(self) -> OCNN:
         return OCNN(self.config, pretrained=False)
