@@ -4,8 +4,8 @@
 
 Warm per-query latency is split into decode (read + validate the file), preprocess (resize,
 to tensor), network (one forward pass) and search (FAISS over the w rolls + the answer), on
-the evaluation split's home-11 (generated into ./ocnn-data/ if missing). ``--search`` then
-runs benchmarks/search.py for search latency and recall@1 at 10k-1M synthetic descriptors.
+a dense split's home-11 (`LATENCY_SPLIT`, rendered into ./ocnn-data/ if missing). ``--search``
+then runs benchmarks/search.py for search latency and recall@1 at 10k-1M synthetic descriptors.
 All times are medians on this machine, measured in one run.
 """
 
@@ -28,6 +28,11 @@ from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
 from ocnn_cli.localize import search
 from ocnn_cli.mapping import build_map
 from ocnn_cli.panorama import list_images, load_panorama
+from ocnn_cli.world.protocol import TestSplit
+
+# The protocol's dense maps (0.1 m), without the NFoV views and the rearranged condition that
+# latency does not need: about a minute to render, where the whole evaluation split takes 20+.
+LATENCY_SPLIT = TestSplit(queries_per_room=40, nfov_size=0)
 
 
 def _ms(samples: list[float]) -> str:
@@ -44,7 +49,7 @@ def main() -> None:
     parser.add_argument("--search", action="store_true", help="also run benchmarks/search.py")
     args = parser.parse_args()
 
-    data = ensure_test_split(None)
+    data = ensure_test_split(None, LATENCY_SPLIT)
     mapping_dir = data / args.scene / "mapping"
     queries_dir = data / args.scene / "localization"
     embedder = load_embedder(args.model)

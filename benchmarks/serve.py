@@ -34,7 +34,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 QUERY_SIZE = (960, 1920)
-EXEMPLAR_SIZE = (128, 256)
 
 
 def world_exemplars(count: int, size: tuple[int, int]) -> Path:
@@ -188,6 +187,7 @@ def main() -> None:
     limit_threads(DEFAULT_THREADS)  # as `ocnn` does, for the in-process figures
     from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
     from ocnn_cli.mapping import build_map
+    from ocnn_cli.world.protocol import PANORAMA_SIZE
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default=DEFAULT_MODEL)
@@ -197,7 +197,7 @@ def main() -> None:
     args = parser.parse_args()
 
     embedder = load_embedder(args.model)
-    folder = world_exemplars(args.exemplars, EXEMPLAR_SIZE)
+    folder = world_exemplars(args.exemplars, PANORAMA_SIZE)
     jpegs = query_jpegs(folder, 16)
     with tempfile.TemporaryDirectory(prefix="ocnn-serve-bench-") as tmp:
         map_path = Path(tmp) / "map"

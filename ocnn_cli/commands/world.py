@@ -11,8 +11,16 @@ from rich.console import Console
 from rich.table import Table
 
 from ocnn_cli.commands.common import fail, parse_size, progress_bar
-from ocnn_cli.world.protocol import DENSE_SPACING, NFOV_SIZE, QUERIES_PER_ROOM, TestSplit
+from ocnn_cli.world.protocol import (
+    DENSE_SPACING,
+    NFOV_SIZE,
+    PANORAMA_SIZE,
+    QUERIES_PER_ROOM,
+    TestSplit,
+)
 from ocnn_cli.world.scenes import SCENE_IDS, TEST_SCENES, TRAIN_SCENES, Scene, load_scene
+
+DEFAULT_SIZE = f"{PANORAMA_SIZE[0]}x{PANORAMA_SIZE[1]}"
 
 app = typer.Typer(help="The virtual world: scenes, renders, datasets, previews.",
                   no_args_is_help=True)
@@ -54,7 +62,7 @@ def render(
     y: float = typer.Option(None, "--y", help="North, metres (default: a free spot)."),
     yaw: float = typer.Option(0.0, "--yaw", help="Heading in degrees, 0 = north, 90 = east."),
     size: str = typer.Option(None, "--size",
-                             help="HxW panorama (default 128x256); with --nfov S or SxS "
+                             help=f"HxW panorama (default {DEFAULT_SIZE}); with --nfov S or SxS "
                                   "(default 256)."),
     nfov: bool = typer.Option(False, "--nfov",
                               help="Write the four 90-degree views (yaw+0/90/180/270) side by "
@@ -78,9 +86,9 @@ def render(
             fail(f"--size {text!r}: NFoV views are square (S or SxS)")
         image = np.concatenate(list(render_nfov(scene, pose, h)[0]), axis=1)
     else:
-        h, w = _size(size or "128x256")
+        h, w = _size(size or DEFAULT_SIZE)
         if w != 2 * h:
-            fail(f"--size {size!r}: a panorama is H x 2H, e.g. 128x256")
+            fail(f"--size {size!r}: a panorama is H x 2H, e.g. {DEFAULT_SIZE}")
         image = render_panoramas(scene, pose, (h, w))[0]
     out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(out), cv2.cvtColor(image, cv2.COLOR_RGB2BGR)):
@@ -93,7 +101,7 @@ def render(
 def generate(
     out_dir: Path = typer.Argument(..., help="Output folder."),
     split: str = typer.Option(..., "--split", help="train, test, or train-maps."),
-    size: str = typer.Option("128x256", "--size", help="Panorama HxW."),
+    size: str = typer.Option(DEFAULT_SIZE, "--size", help="Panorama HxW."),
     seed: int = typer.Option(0, "--seed", help="Seed of positions, yaws and appearances."),
     places: int = typer.Option(14, "--places", help="train: picked places per room."),
     queries_per_room: int = typer.Option(QUERIES_PER_ROOM, "--queries-per-room",
@@ -143,7 +151,7 @@ def generate(
              "out as test, for `ocnn train open-set`)")
     shape = _size(size)
     if shape[1] != 2 * shape[0]:
-        fail(f"--size {size!r}: a panorama is H x 2H, e.g. 128x256")
+        fail(f"--size {size!r}: a panorama is H x 2H, e.g. {DEFAULT_SIZE}")
     allowed = TEST_SCENES if split == "test" else TRAIN_SCENES
     chosen = tuple(scenes) if scenes else allowed
     wrong = [s for s in chosen if s not in allowed]

@@ -8,9 +8,9 @@ import numpy as np
 from matplotlib.figure import Figure
 from matplotlib.patches import Circle
 
-from ocnn_cli.navigation.field import RENDER_SIZE
 from ocnn_cli.navigation.policy import TOLERANCE, EpisodeResult
 from ocnn_cli.world.preview import draw_floor_plan
+from ocnn_cli.world.protocol import PANORAMA_SIZE
 from ocnn_cli.world.render import render_panoramas
 
 
@@ -34,7 +34,7 @@ def _arrow(ax, x: float, y: float, yaw: float, colour: str, style: str = "-") ->
 
 
 def draw_episode(result: EpisodeResult, title: str = "",
-                 size: tuple[int, int] = RENDER_SIZE) -> Figure:
+                 size: tuple[int, int] = PANORAMA_SIZE) -> Figure:
     """The target's room from above with the searched feature-distance field and the path,
     beside the target exemplar and the robot's first and last views."""
     ep = result.episode

@@ -10,15 +10,14 @@ import numpy as np
 from models.ocnn import feature_distance, roll_distances, rotation_from_roll_distances
 from ocnn_cli.descriptors import Embedder
 from ocnn_cli.navigation.policy import Episode
+from ocnn_cli.world.protocol import PANORAMA_SIZE
 from ocnn_cli.world.render import render_panoramas
-
-RENDER_SIZE = (128, 256)  # the map's and the training set's panorama size
 
 
 class EmbedderField:
     """Renders the views (one batch a search) and compares descriptors with the exemplar's."""
 
-    def __init__(self, embedder: Embedder, size: tuple[int, int] = RENDER_SIZE) -> None:
+    def __init__(self, embedder: Embedder, size: tuple[int, int] = PANORAMA_SIZE) -> None:
         self.embedder = embedder
         self.size = size
         self._goal: tuple[tuple, np.ndarray] | None = None  # the last exemplar's descriptor

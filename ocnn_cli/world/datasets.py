@@ -38,6 +38,7 @@ import torch
 from ocnn_cli.world.protocol import (
     NFOV_DIR,
     NFOV_QUALITY,
+    PANORAMA_SIZE,
     QUERIES_PER_ROOM,
     REARRANGED,
     SPARSE_SPACING,
@@ -223,7 +224,7 @@ def room_queries(scene: Scene, mapping: Sequence[Sample], per_room: int = QUERIE
     return samples
 
 
-def write_dataset(out_dir: Path, samples: Sequence[Sample], size: tuple[int, int] = (128, 256),
+def write_dataset(out_dir: Path, samples: Sequence[Sample], size: tuple[int, int] = PANORAMA_SIZE,
                   nfov_size: int = 0, progress: Progress | None = None, done: int = 0,
                   total: int | None = None, rearranged_seed: int | None = None,
                   workers: int = 1) -> Path:
@@ -301,7 +302,7 @@ def _write_png(path: Path, rgb: np.ndarray) -> None:
 
 
 def generate_training_set(out_dir: Path, scenes: Sequence[str] = TRAIN_SCENES,
-                          size: tuple[int, int] = (128, 256), seed: int = 0,
+                          size: tuple[int, int] = PANORAMA_SIZE, seed: int = 0,
                           places_per_room: int = 14, nfov_size: int = 0,
                           appearance_change: bool = True,
                           progress: Progress | None = None) -> Path:

@@ -12,6 +12,7 @@ from matplotlib.patches import Rectangle
 
 from ocnn_cli.world.datasets import localization_samples, mapping_samples
 from ocnn_cli.world.geometry import BOX_KINDS
+from ocnn_cli.world.protocol import PANORAMA_SIZE
 from ocnn_cli.world.render import render_panoramas
 from ocnn_cli.world.scenes import Scene
 
@@ -61,7 +62,7 @@ def draw_floor_plan(ax, scene: Scene, seed: int = 0, queries: int = 150) -> np.n
 
 
 def save_preview(scene: Scene, out: Path, seed: int = 0, panoramas: int = 4,
-                 size: tuple[int, int] = (128, 256)) -> Path:
+                 size: tuple[int, int] = PANORAMA_SIZE) -> Path:
     """Write the preview figure (PNG) to out."""
     rng = np.random.default_rng(seed)
     rooms = rng.permutation(len(scene.rooms))[:panoramas]

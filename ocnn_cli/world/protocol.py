@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+PANORAMA_SIZE = (128, 256)  # (H, W) of the world's panoramas: training sets, maps, queries
 SPARSE_SPACING = 0.5  # metres: navigation's map, and the split of the shipped results
 DENSE_SPACING = 0.1  # metres: the paper's maps, a robot recording at 5 Hz
 QUERIES_PER_ROOM = 500  # the paper: 830 a room on average
@@ -36,7 +37,7 @@ class TestSplit:
     appearance_change: bool = True
     nfov_size: int = NFOV_SIZE
     rearranged: bool = False
-    size: tuple[int, int] = (128, 256)
+    size: tuple[int, int] = PANORAMA_SIZE
 
     def __post_init__(self) -> None:
         if self.spacing <= 0 or self.lane_spacing <= 0 or self.max_distance <= 0:

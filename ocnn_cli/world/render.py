@@ -22,6 +22,7 @@ import torch
 
 from ocnn_cli.world import textures
 from ocnn_cli.world.geometry import BOX_KINDS, CEILING
+from ocnn_cli.world.protocol import PANORAMA_SIZE
 from ocnn_cli.world.scenes import Scene
 
 CAMERA_HEIGHT = 1.2
@@ -409,7 +410,7 @@ def _check_poses(poses: np.ndarray) -> np.ndarray:
     return poses
 
 
-def render_panoramas(scene: Scene, poses: np.ndarray, size: tuple[int, int] = (128, 256),
+def render_panoramas(scene: Scene, poses: np.ndarray, size: tuple[int, int] = PANORAMA_SIZE,
                      appearance: Appearances = None) -> np.ndarray:
     """Equirectangular panoramas (N, H, W, 3) uint8 at poses (N, 3) = x, y, yaw_deg.
 
