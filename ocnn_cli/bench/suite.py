@@ -1,7 +1,9 @@
 """`ocnn bench --metric all`: the paper's whole Section V in one run.
 
 Recall-tolerance and recall-distance for O-CNN's seven variants, the three baselines and
-`pixels`; local navigation for O-CNN and NetVLAD (the paper's table); and per-query time of
+`pixels`, as mapped and (where the split has it) rearranged, each method's map side built
+once for both; local navigation (as mapped) for O-CNN and NetVLAD (the paper's table); and
+per-query time (of the as-mapped queries) of
 every method, taken from the same recall run (each method localizes the same queries, one
 after another, so the times are side by side). `quick` runs the same pipeline on a small
 split of its own (`evalset.QUICK_SPLIT`), one navigation episode a scene and short PoseNet
