@@ -4,10 +4,10 @@ Recall-tolerance and recall-distance for O-CNN's seven variants, the three basel
 `pixels`, as mapped and (where the split has it) rearranged, each method's map side built
 once for both; local navigation (as mapped) for O-CNN and NetVLAD (the paper's table); and
 per-query time of every method, taken from the same recall run's as-mapped queries (each
-method localizes the same queries, one after another, so the times are side by side). `quick` runs the same pipeline on a small
-split of its own (`evalset.QUICK_SPLIT`), one navigation episode a scene and short PoseNet
-training: a smoke run whose numbers are not the results. The paper's numbers come from
-`paper.json` beside this module.
+method localizes the same queries, one after another, so the times are side by side).
+`quick` runs the same pipeline on a small split of its own (`evalset.QUICK_SPLIT`), one
+navigation episode a scene and short PoseNet training: a smoke run whose numbers are not
+the results. The paper's numbers come from `paper.json` beside this module.
 """
 
 from __future__ import annotations
