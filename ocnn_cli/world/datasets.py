@@ -179,17 +179,30 @@ def localization_samples(scene: Scene, mapping: Sequence[Sample], count: int = 4
     samples: list[Sample] = []
     while len(samples) < count:
         for p in _free_points(scene, rng, count - len(samples)):
-            pose = _pose(p[0], p[1], rng.uniform(0, 360))
-            gaps = np.hypot(exemplars[:, 0] - pose[0], exemplars[:, 1] - pose[1])
-            j = int(gaps.argmin())
-            if gaps[j] > max_distance:
-                continue
-            look = Appearance.random(rng) if appearance_change else None
-            room = int(scene.room_at([pose[:2]])[0])
-            samples.append(Sample(f"{len(samples):05d}.png", scene.id, room, *pose,
-                                  "localization", (("nearest", mapping[j].name),
-                                                   ("dist_to_map", f"{gaps[j]:.3f}")), look))
+            sample = _query_near_map(scene, mapping, exemplars, p, rng, len(samples),
+                                     max_distance, appearance_change)
+            if sample is not None:
+                samples.append(sample)
     return samples
+
+
+def _query_near_map(scene: Scene, mapping: Sequence[Sample], exemplars: np.ndarray,
+                    point: np.ndarray, rng: np.random.Generator, index: int,
+                    max_distance: float, appearance_change: bool,
+                    room: int | None = None) -> Sample | None:
+    """The query at ``point`` with a random heading and look, or None when it lies farther
+    than ``max_distance`` from every exemplar (the heading is drawn either way, the look only
+    for a kept query: the splits' random streams depend on that order)."""
+    pose = _pose(point[0], point[1], rng.uniform(0, 360))
+    gaps = np.hypot(exemplars[:, 0] - pose[0], exemplars[:, 1] - pose[1])
+    j = int(gaps.argmin())
+    if gaps[j] > max_distance:
+        return None
+    look = Appearance.random(rng) if appearance_change else None
+    if room is None:
+        room = int(scene.room_at([pose[:2]])[0])
+    return Sample(f"{index:05d}.png", scene.id, room, *pose, "localization",
+                  (("nearest", mapping[j].name), ("dist_to_map", f"{gaps[j]:.3f}")), look)
 
 
 def room_queries(scene: Scene, mapping: Sequence[Sample], per_room: int = QUERIES_PER_ROOM,
@@ -211,16 +224,11 @@ def room_queries(scene: Scene, mapping: Sequence[Sample], per_room: int = QUERIE
             if also_free_in is not None:
                 points = points[also_free_in.is_free(points)]
             for p in points:
-                pose = _pose(p[0], p[1], rng.uniform(0, 360))
-                gaps = np.hypot(exemplars[:, 0] - pose[0], exemplars[:, 1] - pose[1])
-                j = int(gaps.argmin())
-                if gaps[j] > max_distance:
-                    continue
-                look = Appearance.random(rng) if appearance_change else None
-                samples.append(Sample(f"{len(samples):05d}.png", scene.id, room.index, *pose,
-                                      "localization", (("nearest", mapping[j].name),
-                                                       ("dist_to_map", f"{gaps[j]:.3f}")), look))
-                got += 1
+                sample = _query_near_map(scene, mapping, exemplars, p, rng, len(samples),
+                                         max_distance, appearance_change, room.index)
+                if sample is not None:
+                    samples.append(sample)
+                    got += 1
     return samples
 
 
