@@ -22,6 +22,17 @@ def write_rgb(path: Path, image: np.ndarray) -> Path:
     return path
 
 
+def write_video(path: Path, frames: np.ndarray, fps: float) -> Path:
+    """An MP4 of RGB ``frames`` (N, H, W, 3), written with OpenCV as a camera's app would."""
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps,
+                             (frames.shape[2], frames.shape[1]))
+    assert writer.isOpened()
+    for frame in frames:
+        writer.write(np.ascontiguousarray(frame[..., ::-1]))
+    writer.release()
+    return path
+
+
 def photo_panorama(index: int, size: tuple[int, int] = (64, 128)) -> np.ndarray:
     """A real-looking 2:1 panorama: shipped photographs side by side, shifted per index."""
     photos = sorted(ASSETS.glob("*.jpg"))

@@ -32,6 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from conftest import write_video
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -236,15 +237,6 @@ def _render(folder: Path, poses: np.ndarray) -> np.ndarray:
     return render_panoramas(load_scene(SPLIT_SCENE), poses, (64, 128))
 
 
-def _write_video(path: Path, frames: np.ndarray, fps: float) -> None:
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps,
-                             (frames.shape[2], frames.shape[1]))
-    assert writer.isOpened()
-    for frame in frames:
-        writer.write(np.ascontiguousarray(frame[..., ::-1]))
-    writer.release()
-
-
 def _prepare_inputs(folder: Path) -> None:
     """What the README's lines name, rendered in one room of an evaluation scene:
     my_panoramas/ (six panoramas and a poses.csv); now.jpg (0.2 m from one of them, turned 40
@@ -268,13 +260,13 @@ def _prepare_inputs(folder: Path) -> None:
             writer.writerow([name, f"{pose[0]:.3f}", f"{pose[1]:.3f}", "0", SPLIT_SCENE, "0"])
     for name, image in zip([QUERY_IMAGE, "door.jpg", "a.jpg", "b.jpg"], images[6:10]):
         assert cv2.imwrite(str(folder / name), image[..., ::-1])
-    _write_video(folder / "walk.mp4", images[10:], fps=5)
+    write_video(folder / "walk.mp4", images[10:], fps=5)
     with (folder / "walk.csv").open("w", newline="") as handle:
         writer = csv.writer(handle)
         writer.writerow(["time_s", "x", "y", "yaw_deg", "room"])
         for i, pose in enumerate(walk):
             writer.writerow([f"{i / 5:.2f}", f"{pose[0]:.3f}", f"{pose[1]:.3f}", "0", "0"])
-    _write_video(folder / "now.mp4", images[:9:-1][:5], fps=5)
+    write_video(folder / "now.mp4", images[:9:-1][:5], fps=5)
 
 
 @pytest.fixture(scope="module")

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
+from conftest import write_video
 from typer.testing import CliRunner
 
 from db.store import MapStore
@@ -18,16 +17,6 @@ from ocnn_cli.video import TimedPoses, VideoError, read_frames
 runner = CliRunner()
 FPS = 5.0
 SIZE = (48, 96)
-
-
-def _write_video(path: Path, frames: np.ndarray, fps: float = FPS) -> Path:
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps,
-                             (frames.shape[2], frames.shape[1]))
-    assert writer.isOpened()
-    for frame in frames:
-        writer.write(np.ascontiguousarray(frame[..., ::-1]))
-    writer.release()
-    return path
 
 
 @pytest.fixture(scope="module")
@@ -42,8 +31,8 @@ def walks(tmp_path_factory):
     ys = np.arange(0.6, 5.6, 1.0 / FPS)
     along = np.c_[np.full_like(ys, 8.96), ys, np.zeros_like(ys)]
     beside = along + [0.15, 0.1, 0.0]
-    mapping = _write_video(folder / "walk.mp4", render_panoramas(scene, along, SIZE))
-    query = _write_video(folder / "now.mp4", render_panoramas(scene, beside[:-1], SIZE))
+    mapping = write_video(folder / "walk.mp4", render_panoramas(scene, along, SIZE), FPS)
+    query = write_video(folder / "now.mp4", render_panoramas(scene, beside[:-1], SIZE), FPS)
     poses = folder / "walk.csv"
     poses.write_text("time_s,x,y,yaw_deg,room\n" + "".join(
         f"{i / FPS:.3f},{x:.3f},{y:.3f},0,lane\n" for i, (x, y, _) in enumerate(along)))
@@ -94,7 +83,7 @@ def test_python_api_answers_each_frame_with_its_time(tmp_path, walks):
 
 
 def test_bad_videos_are_clear_errors_and_change_nothing(tmp_path, walks):
-    square = _write_video(tmp_path / "square.mp4", np.zeros((4, 64, 64, 3), np.uint8))
+    square = write_video(tmp_path / "square.mp4", np.zeros((4, 64, 64, 3), np.uint8), FPS)
     broken = tmp_path / "broken.mp4"
     broken.write_bytes(walks[0].read_bytes()[:300])
     (tmp_path / "text.mp4").write_text("not a video")
