@@ -14,6 +14,8 @@ import json
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
+
 from models.openset import RULE_FEATURES, TARGET_PRECISION, OpenSetError, OpenSetRule, fit_rule
 from models.zoo import resolve, write_card
 from ocnn_cli.bench.methods import EmbeddingMethod
@@ -24,26 +26,36 @@ from ocnn_cli.world.scenes import TEST_SCENES
 OUTSIDERS = 400  # queries of other scenes asked of each reduced map (the bench: 2 x 200)
 
 
-def fit_card_rule(model: str, maps_dir: Path, target_precision: float = TARGET_PRECISION,
+def fit_card_rule(model: str, maps_dirs: Path | list[Path],
+                  target_precision: float = TARGET_PRECISION,
                   progress: Callable[[int, int], None] | None = None) -> OpenSetRule:
-    """The rule for ``model`` (a shipped name or checkpoint path) from training-scene maps."""
+    """The rule for ``model`` (a shipped name or checkpoint path) from training-scene maps:
+    one folder or several (the shipped rules pool a dense and a sparse layout, so that the
+    threshold holds at either map density). Each folder's reduced maps are asked its own
+    queries."""
     if model == "pixels":
         raise OpenSetError("pixels: has no model card to hold a rule")
-    scenes = load_scenes(Path(maps_dir))
-    unseen = [s.name for s in scenes if s.name in TEST_SCENES]
-    if unseen:
-        raise OpenSetError(f"{maps_dir}: holds evaluation scene(s) {', '.join(unseen)}; the "
-                           "rule is fitted on training scenes only")
-    if len(scenes) < 2:
-        raise OpenSetError(f"{maps_dir}: needs the maps of two or more training scenes")
+    folders = [Path(maps_dirs)] if isinstance(maps_dirs, (str, Path)) else list(maps_dirs)
+    layouts = []
+    for folder in folders:
+        scenes = load_scenes(folder)
+        unseen = [s.name for s in scenes if s.name in TEST_SCENES]
+        if unseen:
+            raise OpenSetError(f"{folder}: holds evaluation scene(s) {', '.join(unseen)}; the "
+                               "rule is fitted on training scenes only")
+        if len(scenes) < 2:
+            raise OpenSetError(f"{folder}: needs the maps of two or more training scenes")
+        layouts.append((scenes, make_trials(scenes, per_other=OUTSIDERS // (len(scenes) - 1))))
     embedder = load_embedder(model)
-    trials = make_trials(scenes, per_other=OUTSIDERS // (len(scenes) - 1))
-    answers = embedding_scores(EmbeddingMethod(embedder.name, embedder), scenes, trials,
-                               progress)
-    return fit_rule(answers.features, answers.correct, answers.in_map, RULE_FEATURES,
+    method = EmbeddingMethod(embedder.name, embedder)
+    answers = [embedding_scores(method, scenes, trials, progress) for scenes, trials in layouts]
+    features = {k: np.concatenate([a.features[k] for a in answers]) for k in RULE_FEATURES}
+    return fit_rule(features, np.concatenate([a.correct for a in answers]),
+                    np.concatenate([a.in_map for a in answers]), RULE_FEATURES,
                     target_precision,
-                    fitted={"data": str(maps_dir), "scenes": [s.name for s in scenes],
-                            "maps": len(trials)})
+                    fitted={"data": [str(f) for f in folders],
+                            "scenes": sorted({s.name for scenes, _ in layouts for s in scenes}),
+                            "maps": sum(len(trials) for _, trials in layouts)})
 
 
 def write_card_rule(model: str, rule: OpenSetRule) -> Path:

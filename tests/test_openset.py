@@ -319,6 +319,8 @@ def test_rule_is_never_fitted_on_evaluation_scenes(two_scenes):
 
     with pytest.raises(OpenSetError, match="evaluation scene"):
         fit_card_rule("ocnn-clcr", two_scenes)
+    with pytest.raises(OpenSetError, match="evaluation scene"):  # one of several folders
+        fit_card_rule("ocnn-clcr", [two_scenes, two_scenes])
     with pytest.raises(OpenSetError, match="pixels"):
         fit_card_rule("pixels", two_scenes)
 

@@ -16,9 +16,9 @@ def open_set(
     model: list[str] = typer.Option(
         ..., "--model", help="Checkpoint name or path (O-CNN or NetVLAD); repeat for several."
     ),
-    data: Path = typer.Option(
+    data: list[Path] = typer.Option(
         ..., help="Training scenes as maps and queries (ocnn world generate DIR --split "
-                  "train-maps)."),
+                  "train-maps); repeat to pool several layouts (map densities)."),
     target_precision: float = typer.Option(
         0.995, help="Precision the rule keeps on the training simulation (0.5 to 1)."
     ),
@@ -31,9 +31,10 @@ def open_set(
 
     if not 0.5 <= target_precision <= 1.0:
         fail(f"--target-precision {target_precision}: must be between 0.5 and 1")
-    if not data.is_dir():
-        fail(f"{data}: no such folder (make one with `ocnn world generate DIR --split "
-             "train-maps`)")
+    for folder in data:
+        if not folder.is_dir():
+            fail(f"{folder}: no such folder (make one with `ocnn world generate DIR --split "
+                 "train-maps`)")
     for name in model:
         with user_errors(), progress_bar(f"embedding for {name}", 0, quiet) as update:
             rule = fit_card_rule(name, data, target_precision, progress=update)
