@@ -26,8 +26,9 @@ NEAR_M = 1.0  # an answer within this of the true closest place is right
 AGREE_K = 5  # the top answers whose agreement with the best one is a feature
 FEATURES = ("distance", "margin", "agreement", "metres")
 # What the shipped rules use: for ocnn-clcr on held-out training-scene maps (3-fold by scene),
-# recall at 99% precision was 49% on the distance alone, 60% with the margin, 62% with the
-# margin and agreement, and no higher with the metres estimate.
+# recall at 99% precision on sparse maps (0.5 m) was 49% on the distance alone, 60% with the
+# margin, 62% with the margin and agreement; on dense ones (0.1 m) 61%, 64% and 65%. The
+# metres estimate added nothing, the ratio of margin to distance about 1 point.
 RULE_FEATURES = ("distance", "margin", "agreement")
 TARGET_PRECISION = 0.995  # on the training simulation; leaves room for the evaluation's 99%
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -185,3 +186,16 @@ def test_run_is_the_api_of_the_command(split):
             run(metric, ["pixels"], settings)
     with pytest.raises(BenchError, match="cannot navigate"):
         run("navigation", ["disloc"], BenchSettings())
+
+
+def test_suite_in_two_processes_answers_as_in_one(split):
+    from ocnn_cli.bench.suite import FULL, run_suite
+
+    settings = dataclasses.replace(FULL, episodes=1)
+    runs = [run_suite(settings, split, ["pixels", "ocnn-clcr"], workers=w) for w in (1, 2)]
+    for one, two in zip(runs[0].recall, runs[1].recall):
+        assert one.name == two.name and one.predicted == two.predicted
+        np.testing.assert_array_equal(one.error_m, two.error_m)
+    assert len(runs[1].recall[0].seconds) == len(runs[0].recall[0].seconds)  # its own times
+    outcomes = [[(e.outcome, e.steps) for e in run.navigation[0].episodes] for run in runs]
+    assert outcomes[0] == outcomes[1] and len(outcomes[0]) == 3  # an episode a scene

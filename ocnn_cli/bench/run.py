@@ -34,6 +34,7 @@ class BenchSettings:
     # recall metrics: "as-mapped" (None), "rearranged" or "both"; all: both where the split
     # has them (None) or the one named
     condition: str | None = None
+    workers: int | None = None  # --metric all: processes (None: one a CPU core)
     progress: Callable[[int, int], None] | None = field(default=None, compare=False)
     on_stage: Callable[[str], None] | None = field(default=None, compare=False)
 
@@ -200,7 +201,7 @@ def _all(names: list[str] | None, settings: BenchSettings) -> BenchReport:
     """Every metric for every method; results.json, summary.md and the figures."""
     from ocnn_cli.bench import report
     from ocnn_cli.bench.evalset import ensure_test_split
-    from ocnn_cli.bench.suite import FULL, QUICK, run_suite, write_suite
+    from ocnn_cli.bench.suite import FULL, QUICK, default_workers, run_suite, write_suite
 
     suite = QUICK if settings.quick else FULL
     if settings.episodes is not None:
@@ -208,7 +209,8 @@ def _all(names: list[str] | None, settings: BenchSettings) -> BenchReport:
     data = ensure_test_split(settings.data, suite.split, progress=settings.progress)
     result = run_suite(suite, data, names, on_stage=settings.on_stage,
                        progress=settings.progress,
-                       conditions=_suite_conditions(data, settings.condition))
+                       conditions=_suite_conditions(data, settings.condition),
+                       workers=settings.workers or default_workers())
     tables = []
     for condition, recall in result.conditions().items():
         reference = next(r for r in recall if r.name == result.reference)

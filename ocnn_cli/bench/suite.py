@@ -8,13 +8,21 @@ method localizes the same queries, one after another, so the times are side by s
 `quick` runs the same pipeline on a small split of its own (`evalset.QUICK_SPLIT`), one
 navigation episode a scene and short PoseNet training: a smoke run whose numbers are not
 the results. The paper's numbers come from `paper.json` beside this module.
+
+With ``workers`` > 1 the methods' recall runs and the navigators' episodes are spread over
+that many processes (one thread each), a method to a process at a time: the results are the
+same, and each method's per-query times are still those of its own queries, taken while the
+other processes work on their own cores.
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
 import platform
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -120,6 +128,17 @@ def suite_methods() -> list[str]:
     return list(dict.fromkeys([*BASELINES, *ABLATION]))
 
 
+def _recall_job(name: str, options: dict, data: Path,
+                conditions: list[Condition]) -> dict[Condition, MethodResult]:
+    return evaluate_conditions(make_method(name, **options), data, conditions)
+
+
+def _navigation_job(name: str, episodes: int,
+                    progress: Callable[[int, int], None] | None = None) -> NavigationResult:
+    return run_navigation(name, make_method(name).navigator(), episodes=episodes,
+                          progress=progress)
+
+
 def run_suite(
     settings: SuiteSettings = FULL,
     data: Path | None = None,
@@ -127,27 +146,40 @@ def run_suite(
     on_stage: Callable[[str], None] | None = None,
     progress: Callable[[int, int], None] | None = None,
     conditions: list[Condition] | None = None,
+    workers: int = 1,
 ) -> SuiteResult:
     """Recall for every method under each of ``conditions`` (None: as mapped), then
-    navigation (as mapped) for the navigators among them."""
+    navigation (as mapped) for the navigators among them, in ``workers`` processes."""
     names = methods or suite_methods()
     data = ensure_test_split(data, settings.split, progress=progress)
     options = {name: dict(opts) for name, opts in settings.method_options}
-    options.setdefault("posenet", {})["progress"] = progress  # it trains a model per map
     conditions = [Condition(c) for c in conditions or [Condition.as_mapped]]
-    recall: dict[Condition, list[MethodResult]] = {c: [] for c in conditions}
-    navigation = []
-    for name in names:
+    navigators = [n for n in NAVIGATORS if n in names]
+    if workers > 1:
         if on_stage:
-            on_stage(f"recall: {name} ({', '.join(c.value for c in conditions)})")
-        method = make_method(name, **options.get(name, {}))
-        for condition, result in evaluate_conditions(method, data, conditions).items():
-            recall[condition].append(result)
-    for name in (n for n in NAVIGATORS if n in names):
-        if on_stage:
-            on_stage(f"navigation: {name}")
-        navigation.append(run_navigation(name, make_method(name).navigator(),
-                                         episodes=settings.episodes, progress=progress))
+            on_stage(f"recall of {len(names)} methods ({', '.join(c.value for c in conditions)})"
+                     f" and navigation of {len(navigators)}, in {workers} processes")
+        context = multiprocessing.get_context("spawn")  # no forked OpenMP or torch state
+        with ProcessPoolExecutor(workers, mp_context=context) as pool:
+            recalls = [pool.submit(_recall_job, n, options.get(n, {}), data, conditions)
+                       for n in names]
+            navigations = [pool.submit(_navigation_job, n, settings.episodes)
+                           for n in navigators]
+            by_method = [f.result() for f in recalls]
+            navigation = [f.result() for f in navigations]
+    else:
+        options.setdefault("posenet", {})["progress"] = progress  # it trains a model per map
+        by_method = []
+        for name in names:
+            if on_stage:
+                on_stage(f"recall: {name} ({', '.join(c.value for c in conditions)})")
+            by_method.append(_recall_job(name, options.get(name, {}), data, conditions))
+        navigation = []
+        for name in navigators:
+            if on_stage:
+                on_stage(f"navigation: {name}")
+            navigation.append(_navigation_job(name, settings.episodes, progress))
+    recall = {c: [results[c] for results in by_method] for c in conditions}
     from ocnn_cli.bench.precision_recall import LEFT_OUT, run_precision_recall
 
     scored = [n for n in names if n in BASELINES and n not in LEFT_OUT]
@@ -158,6 +190,12 @@ def run_suite(
         progress=progress) if scored else None
     return SuiteResult(str(data), settings, recall.get(Condition.as_mapped, []), navigation,
                        precision_recall, recall.get(Condition.rearranged))
+
+
+def default_workers() -> int:
+    """One process a CPU core (the machine's, or this process's share of it)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
+        os.cpu_count() or 1)
 
 
 def write_suite(result: SuiteResult, out: Path) -> list[Path]:

@@ -39,6 +39,10 @@ def bench(
                    "after mapping) or both (default: as-mapped; all: both where the split "
                    "has them).",
     ),
+    workers: int | None = typer.Option(
+        None, min=1, help="all: processes the methods' recall and navigation runs are spread "
+                          "over, one thread each (default: one a CPU core).",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Run methods on the evaluation scenes and print the paper's tables."""
@@ -53,7 +57,7 @@ def bench(
 
     with user_errors(), progress_bar("bench", 0, quiet) as update:
         settings = BenchSettings(data=data, episodes=episodes, quick=quick, progress=update,
-                                 on_stage=stage,
+                                 on_stage=stage, workers=workers,
                                  condition=None if condition is None else condition.value)
         try:
             result = run(metric, names, settings)
