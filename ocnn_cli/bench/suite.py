@@ -9,10 +9,10 @@ method localizes the same queries, one after another, so the times are side by s
 navigation episode a scene and short PoseNet training: a smoke run whose numbers are not
 the results. The paper's numbers come from `paper.json` beside this module.
 
-With ``workers`` > 1 the methods' recall runs and the navigators' episodes are spread over
-that many processes (one thread each), a method to a process at a time: the results are the
-same, and each method's per-query times are still those of its own queries, taken while the
-other processes work on their own cores.
+With ``workers`` > 1 the methods' recall runs, the navigators' episodes and the
+precision-recall run are spread over that many processes (one thread each), a job to a
+process at a time: the results are the same, and each method's per-query times are still
+those of its own queries, taken while the other processes work on their own cores.
 """
 
 from __future__ import annotations
@@ -139,6 +139,14 @@ def _navigation_job(name: str, episodes: int,
                           progress=progress)
 
 
+def _precision_recall_job(names: list[str], data: Path,
+                          progress: Callable[[int, int], None] | None = None) -> dict:
+    from ocnn_cli.bench.precision_recall import run_precision_recall
+
+    return run_precision_recall([make_method(n) for n in names], data,
+                                main=reference_method(names), progress=progress)
+
+
 def run_suite(
     settings: SuiteSettings = FULL,
     data: Path | None = None,
@@ -155,18 +163,25 @@ def run_suite(
     options = {name: dict(opts) for name, opts in settings.method_options}
     conditions = [Condition(c) for c in conditions or [Condition.as_mapped]]
     navigators = [n for n in NAVIGATORS if n in names]
+    from ocnn_cli.bench.precision_recall import LEFT_OUT
+
+    scored = [n for n in names if n in BASELINES and n not in LEFT_OUT]
     if workers > 1:
         if on_stage:
             on_stage(f"recall of {len(names)} methods ({', '.join(c.value for c in conditions)})"
-                     f" and navigation of {len(navigators)}, in {workers} processes")
+                     f", navigation of {len(navigators)} and precision-recall of {len(scored)},"
+                     f" in {workers} processes")
         context = multiprocessing.get_context("spawn")  # no forked OpenMP or torch state
         with ProcessPoolExecutor(workers, mp_context=context) as pool:
+            # precision-recall first: with DisLoc it is the longest job
+            scoring = pool.submit(_precision_recall_job, scored, data) if scored else None
             recalls = [pool.submit(_recall_job, n, options.get(n, {}), data, conditions)
                        for n in names]
             navigations = [pool.submit(_navigation_job, n, settings.episodes)
                            for n in navigators]
             by_method = [f.result() for f in recalls]
             navigation = [f.result() for f in navigations]
+            precision_recall = scoring.result() if scoring else None
     else:
         options.setdefault("posenet", {})["progress"] = progress  # it trains a model per map
         by_method = []
@@ -179,15 +194,10 @@ def run_suite(
             if on_stage:
                 on_stage(f"navigation: {name}")
             navigation.append(_navigation_job(name, settings.episodes, progress))
+        if on_stage and scored:
+            on_stage(f"precision-recall: {', '.join(scored)}")
+        precision_recall = _precision_recall_job(scored, data, progress) if scored else None
     recall = {c: [results[c] for results in by_method] for c in conditions}
-    from ocnn_cli.bench.precision_recall import LEFT_OUT, run_precision_recall
-
-    scored = [n for n in names if n in BASELINES and n not in LEFT_OUT]
-    if on_stage and scored:
-        on_stage(f"precision-recall: {', '.join(scored)}")
-    precision_recall = run_precision_recall(
-        [make_method(n) for n in scored], data, main=reference_method(scored),
-        progress=progress) if scored else None
     return SuiteResult(str(data), settings, recall.get(Condition.as_mapped, []), navigation,
                        precision_recall, recall.get(Condition.rearranged))
 
