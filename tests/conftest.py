@@ -33,6 +33,19 @@ def write_video(path: Path, frames: np.ndarray, fps: float) -> Path:
     return path
 
 
+def small_split(tmp_path_factory, name: str, **settings) -> Path:
+    """home-11 as an evaluation split, small: 64x128, sparse lanes, no NFoV views, and
+    ``settings`` (a `TestSplit` field each) for the queries."""
+    from ocnn_cli.world.datasets import generate_test_set
+    from ocnn_cli.world.protocol import SPARSE_SPACING, TestSplit
+
+    folder = tmp_path_factory.mktemp(name)
+    split = TestSplit(**{"spacing": SPARSE_SPACING, "nfov_size": 0, "size": (64, 128),
+                         **settings})
+    generate_test_set(folder, split, ["home-11"])
+    return folder
+
+
 def photo_panorama(index: int, size: tuple[int, int] = (64, 128)) -> np.ndarray:
     """A real-looking 2:1 panorama: shipped photographs side by side, shifted per index."""
     photos = sorted(ASSETS.glob("*.jpg"))

@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import small_split
 from typer.testing import CliRunner
 
 from ocnn_cli.bench.intervals import Interval
@@ -17,16 +18,11 @@ from ocnn_cli.bench.run import BenchError, BenchSettings, run
 from ocnn_cli.bench.speed import WARM_UP
 from ocnn_cli.bench.suite import paper_numbers
 from ocnn_cli.cli import app
-from ocnn_cli.world.datasets import generate_test_set
-from ocnn_cli.world.protocol import SPARSE_SPACING, TestSplit
 
 
 @pytest.fixture(scope="module")
 def split(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("split")
-    split = TestSplit(spacing=SPARSE_SPACING, queries_per_scene=30, nfov_size=0, size=(64, 128))
-    generate_test_set(folder, split, ["home-11"])
-    return folder
+    return small_split(tmp_path_factory, "split", queries_per_scene=30)
 
 
 def test_pixels_recall_is_a_proper_curve(split):

@@ -5,31 +5,23 @@ from __future__ import annotations
 import json
 
 import pytest
+from conftest import small_split
 from typer.testing import CliRunner
 
 from ocnn_cli.bench.methods import make_method
 from ocnn_cli.bench.recall import Condition, evaluate_conditions
 from ocnn_cli.cli import app
-from ocnn_cli.world.datasets import generate_test_set
-from ocnn_cli.world.protocol import SPARSE_SPACING, TestSplit
 
 
 @pytest.fixture(scope="module")
 def both(tmp_path_factory):
     """One scene, 3 queries a room, in both conditions."""
-    folder = tmp_path_factory.mktemp("both")
-    split = TestSplit(spacing=SPARSE_SPACING, queries_per_room=3, nfov_size=0, size=(64, 128),
-                      rearranged=True)
-    generate_test_set(folder, split, ["home-11"])
-    return folder
+    return small_split(tmp_path_factory, "both", queries_per_room=3, rearranged=True)
 
 
 @pytest.fixture(scope="module")
 def as_mapped_only(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("mapped")
-    split = TestSplit(spacing=SPARSE_SPACING, queries_per_room=1, nfov_size=0, size=(64, 128))
-    generate_test_set(folder, split, ["home-11"])
-    return folder
+    return small_split(tmp_path_factory, "mapped", queries_per_room=1)
 
 
 def test_both_conditions_score_the_same_queries_and_rearranging_changes_answers(both):

@@ -25,6 +25,13 @@ QUICK_SPLIT = TestSplit(spacing=SPARSE_SPACING, queries_per_room=8, nfov_size=0,
                         rearranged=True)
 
 
+def default_workers() -> int:
+    """One process a CPU core (the machine's, or this process's share of it)."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
 def default_test_dir(split: TestSplit = EVAL_SPLIT) -> Path:
     return DATA_DIR / split.name
 
@@ -45,7 +52,7 @@ def ensure_test_split(
         return target
     staging = target.with_name(target.name + ".partial")
     shutil.rmtree(staging, ignore_errors=True)
-    generate_test_set(staging, split, progress=progress, workers=os.cpu_count() or 1)
+    generate_test_set(staging, split, progress=progress, workers=default_workers())
     (staging / COMPLETE).touch()
     shutil.rmtree(target, ignore_errors=True)
     staging.rename(target)

@@ -200,8 +200,8 @@ def _precision_recall(names: list[str], settings: BenchSettings) -> BenchReport:
 def _all(names: list[str] | None, settings: BenchSettings) -> BenchReport:
     """Every metric for every method; results.json, summary.md and the figures."""
     from ocnn_cli.bench import report
-    from ocnn_cli.bench.evalset import ensure_test_split
-    from ocnn_cli.bench.suite import FULL, QUICK, default_workers, run_suite, write_suite
+    from ocnn_cli.bench.evalset import default_workers, ensure_test_split
+    from ocnn_cli.bench.suite import FULL, QUICK, run_suite, write_suite
 
     suite = QUICK if settings.quick else FULL
     if settings.episodes is not None:

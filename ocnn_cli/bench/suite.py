@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import multiprocessing
-import os
 import platform
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -128,8 +127,11 @@ def suite_methods() -> list[str]:
     return list(dict.fromkeys([*BASELINES, *ABLATION]))
 
 
-def _recall_job(name: str, options: dict, data: Path,
-                conditions: list[Condition]) -> dict[Condition, MethodResult]:
+def _recall_job(name: str, options: dict, data: Path, conditions: list[Condition],
+                progress: Callable[[int, int], None] | None = None
+                ) -> dict[Condition, MethodResult]:
+    if name == "posenet":  # it trains a model per map: the one recall run with progress
+        options = {**options, "progress": progress}
     return evaluate_conditions(make_method(name, **options), data, conditions)
 
 
@@ -147,6 +149,29 @@ def _precision_recall_job(names: list[str], data: Path,
                                 main=reference_method(names), progress=progress)
 
 
+Job = tuple[str, Callable, tuple]  # (stage, function, arguments before ``progress``)
+
+
+def _run_jobs(jobs: list[Job], workers: int, on_stage: Callable[[str], None] | None,
+              progress: Callable[[int, int], None] | None) -> list:
+    """Each job's result, in order: one after another with progress, or over ``workers``
+    processes (spawned: no forked OpenMP or torch state; no progress across processes)."""
+    if workers <= 1:
+        results = []
+        for stage, function, args in jobs:
+            if on_stage:
+                on_stage(stage)
+            results.append(function(*args, progress=progress))
+        return results
+    if on_stage:
+        on_stage(f"{len(jobs)} jobs in {workers} processes: "
+                 + "; ".join(stage for stage, _, _ in jobs))
+    context = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=context) as pool:
+        futures = [pool.submit(function, *args) for _, function, args in jobs]
+        return [f.result() for f in futures]
+
+
 def run_suite(
     settings: SuiteSettings = FULL,
     data: Path | None = None,
@@ -156,56 +181,30 @@ def run_suite(
     conditions: list[Condition] | None = None,
     workers: int = 1,
 ) -> SuiteResult:
-    """Recall for every method under each of ``conditions`` (None: as mapped), then
-    navigation (as mapped) for the navigators among them, in ``workers`` processes."""
+    """Precision-recall (as mapped) of the baselines with a score, recall for every method
+    under each of ``conditions`` (None: as mapped), and navigation (as mapped) for the
+    navigators among them, as jobs in ``workers`` processes."""
+    from ocnn_cli.bench.precision_recall import LEFT_OUT
+
     names = methods or suite_methods()
     data = ensure_test_split(data, settings.split, progress=progress)
     options = {name: dict(opts) for name, opts in settings.method_options}
     conditions = [Condition(c) for c in conditions or [Condition.as_mapped]]
     navigators = [n for n in NAVIGATORS if n in names]
-    from ocnn_cli.bench.precision_recall import LEFT_OUT
-
     scored = [n for n in names if n in BASELINES and n not in LEFT_OUT]
-    if workers > 1:
-        if on_stage:
-            on_stage(f"recall of {len(names)} methods ({', '.join(c.value for c in conditions)})"
-                     f", navigation of {len(navigators)} and precision-recall of {len(scored)},"
-                     f" in {workers} processes")
-        context = multiprocessing.get_context("spawn")  # no forked OpenMP or torch state
-        with ProcessPoolExecutor(workers, mp_context=context) as pool:
-            # precision-recall first: with DisLoc it is the longest job
-            scoring = pool.submit(_precision_recall_job, scored, data) if scored else None
-            recalls = [pool.submit(_recall_job, n, options.get(n, {}), data, conditions)
-                       for n in names]
-            navigations = [pool.submit(_navigation_job, n, settings.episodes)
-                           for n in navigators]
-            by_method = [f.result() for f in recalls]
-            navigation = [f.result() for f in navigations]
-            precision_recall = scoring.result() if scoring else None
-    else:
-        options.setdefault("posenet", {})["progress"] = progress  # it trains a model per map
-        by_method = []
-        for name in names:
-            if on_stage:
-                on_stage(f"recall: {name} ({', '.join(c.value for c in conditions)})")
-            by_method.append(_recall_job(name, options.get(name, {}), data, conditions))
-        navigation = []
-        for name in navigators:
-            if on_stage:
-                on_stage(f"navigation: {name}")
-            navigation.append(_navigation_job(name, settings.episodes, progress))
-        if on_stage and scored:
-            on_stage(f"precision-recall: {', '.join(scored)}")
-        precision_recall = _precision_recall_job(scored, data, progress) if scored else None
-    recall = {c: [results[c] for results in by_method] for c in conditions}
+    what = ", ".join(c.value for c in conditions)
+    # precision-recall first: with DisLoc it is the longest job
+    jobs: list[Job] = [(f"precision-recall: {', '.join(scored)}", _precision_recall_job,
+                        (scored, data))] if scored else []
+    jobs += [(f"recall: {n} ({what})", _recall_job, (n, options.get(n, {}), data, conditions))
+             for n in names]
+    jobs += [(f"navigation: {n}", _navigation_job, (n, settings.episodes)) for n in navigators]
+    results = _run_jobs(jobs, workers, on_stage, progress)
+    precision_recall = results.pop(0) if scored else None
+    by_method, navigation = results[:len(names)], results[len(names):]
+    recall = {c: [r[c] for r in by_method] for c in conditions}
     return SuiteResult(str(data), settings, recall.get(Condition.as_mapped, []), navigation,
                        precision_recall, recall.get(Condition.rearranged))
-
-
-def default_workers() -> int:
-    """One process a CPU core (the machine's, or this process's share of it)."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (
-        os.cpu_count() or 1)
 
 
 def write_suite(result: SuiteResult, out: Path) -> list[Path]:
