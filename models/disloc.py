@@ -106,6 +106,24 @@ def pack_bits(bits: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class Words:
+    """Features as the inverted file reads them: each one's visual word and 64-bit Hamming
+    signature. Quantizing a view once lets it be asked of many maps (precision-recall)."""
+
+    words: np.ndarray  # (N,) int64
+    signatures: np.ndarray  # (N,) uint64
+
+    def __len__(self) -> int:
+        return len(self.words)
+
+    @classmethod
+    def join(cls, parts: Sequence[Words]) -> Words:
+        """One exemplar's views together."""
+        return cls(np.concatenate([np.zeros(0, np.int64), *(p.words for p in parts)]),
+                   np.concatenate([np.zeros(0, np.uint64), *(p.signatures for p in parts)]))
+
+
+@dataclass(frozen=True)
 class Vocabulary:
     """Visual words and the Hamming embedding: a fixed random orthogonal projection of the
     descriptor to 64 dimensions and, per word, the median of each projected dimension over
@@ -139,6 +157,13 @@ class Vocabulary:
         """64-bit Hamming signatures (N,) uint64 of descriptors in their words."""
         projected = np.asarray(descriptors, np.float32) @ self.projection.T
         return pack_bits(projected > self.medians[words])
+
+    def quantize(self, features: np.ndarray | Words) -> Words:
+        """Words and signatures of RootSIFT descriptors (N, 128); `Words` pass through."""
+        if isinstance(features, Words):
+            return features
+        words = self.assign(features)
+        return Words(words, self.embed(features, words))
 
     def save(self, path: str | Path) -> None:
         """Compressed .npz (float16 centroids and medians: half the size, same words)."""
@@ -228,33 +253,41 @@ class _Matches:
     query_norm: float
 
 
+def _segments(starts: np.ndarray, lengths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every index of the ranges [start, start + length): (which range, index), in order."""
+    owner = np.repeat(np.arange(len(starts)), lengths)
+    shift = np.repeat(np.asarray(starts, np.int64) - (np.cumsum(lengths) - lengths), lengths)
+    return owner, np.arange(len(owner)) + shift
+
+
 class DislocIndex:
     """Inverted file over map exemplars: per word, contiguous arrays of exemplar ids, 64-bit
     signatures and DisLoc distinctiveness radii (uint8), found through word offsets."""
 
-    def __init__(self, vocabulary: Vocabulary, exemplar_descriptors: Sequence[np.ndarray],
+    def __init__(self, vocabulary: Vocabulary, exemplar_features: Sequence[np.ndarray | Words],
                  positions: np.ndarray, settings: DislocSettings = DislocSettings()) -> None:
-        """exemplar_descriptors[e]: RootSIFT (N_e, 128) of exemplar e's views together;
-        positions: (E, 2) map positions in metres (the geo-tags)."""
+        """exemplar_features[e]: exemplar e's views together, RootSIFT (N_e, 128) or already
+        quantized; positions: (E, 2) map positions in metres (the geo-tags)."""
         self.vocabulary = vocabulary
         self.settings = settings
         self.positions = np.asarray(positions, np.float64).reshape(-1, 2)
-        if len(self.positions) != len(exemplar_descriptors) or not len(self.positions):
+        if len(self.positions) != len(exemplar_features) or not len(self.positions):
             raise ValueError("a map needs exemplars, each with one position")
-        self.count = len(exemplar_descriptors)
+        self.count = len(exemplar_features)
         self.places = cluster_places(self.positions, settings.place_radius_m)
-        ids, words, sigs = [], [], []
-        for e, desc in enumerate(exemplar_descriptors):
-            w = vocabulary.assign(desc)
-            ids.append(np.full(len(w), e, np.int64))
-            words.append(w)
-            sigs.append(vocabulary.embed(desc, w))
-        exemplar = np.concatenate([np.zeros(0, np.int64), *ids])
-        word = np.concatenate([np.zeros(0, np.int64), *words])
-        sig = np.concatenate([np.zeros(0, np.uint64), *sigs])
+        quantized = [vocabulary.quantize(f) for f in exemplar_features]
+        exemplar = np.repeat(np.arange(self.count), [len(q) for q in quantized])
+        joined = Words.join(quantized)
+        word, sig = joined.words, joined.signatures
         order = np.lexsort((exemplar, word))
         self.exemplar, self.signature = exemplar[order], sig[order]
-        self.offsets = np.searchsorted(word[order], np.arange(vocabulary.size + 1))
+        self.word = word[order]
+        self.offsets = np.searchsorted(self.word, np.arange(vocabulary.size + 1))
+        run = np.flatnonzero(np.diff(self.word * self.count + self.exemplar, prepend=-1,
+                                     append=-1))  # (word, exemplar) runs of the sorted file
+        lengths = np.diff(run)
+        self.run_start = np.repeat(run[:-1], lengths)
+        self.run_stop = np.repeat(run[1:], lengths)
         held = np.unique(word * max(self.count, 1) + exemplar) // max(self.count, 1)
         holders = np.bincount(held, minlength=vocabulary.size)
         self.idf2 = np.where(holders > 0, np.log(self.count / np.maximum(holders, 1)), 0.0) ** 2
@@ -281,41 +314,76 @@ class DislocIndex:
                 delta[lo + rows.start:lo + rows.stop] = np.partition(dist, k - 1, axis=1)[:, k - 1]
         return delta
 
-    def _match(self, descriptors: np.ndarray) -> _Matches:
-        """All tentative matches of one view within the Hamming threshold, weighted."""
+    def _match(self, features: np.ndarray | Words) -> _Matches:
+        """The matches of one view that weigh (m > 0), with their burstiness-normalised
+        weights. Every candidate (same word) is compared once, but only the few with
+        h < delta_j carry weight; their burstiness counts (matches of q in e, query features
+        matching j, both within the Hamming threshold) are then counted over just their own
+        (word, exemplar) run and word, not by sorting the millions of tentative matches."""
         s = self.settings
-        words = self.vocabulary.assign(descriptors)
-        sigs = self.vocabulary.embed(descriptors, words)
-        starts, lengths = self.offsets[words], np.diff(self.offsets)[words]
-        query = np.repeat(np.arange(len(words)), lengths)
-        first = np.repeat(np.cumsum(lengths) - lengths, lengths)
-        entry = np.repeat(starts, lengths) + np.arange(len(query)) - first
-        h = popcount(sigs[query] ^ self.signature[entry]).astype(np.float64)
-        keep = h <= s.hamming_threshold
-        query, entry, h = query[keep], entry[keep], h[keep]
+        view = self.vocabulary.quantize(features)
+        words, sigs = view.words, view.signatures
+        query, entry, h = self._weighing(words, sigs)
         delta = self.delta[entry].astype(np.float64)
-        distinct = np.where(delta > 0, np.clip(1.0 - h / np.maximum(delta, 1), 0.0, None), 0.0)
-        weight = self.idf2[words[query]] * np.exp(-(h**2) / s.sigma**2) * distinct**2
-        exemplar = self.exemplar[entry]
+        weight = (self.idf2[words[query]] * np.exp(-(h**2) / s.sigma**2)
+                  * (1.0 - h / delta) ** 2)
         if s.burstiness and len(query):
-            _, per_pair, per_count = np.unique(query * self.count + exemplar,
-                                               return_inverse=True, return_counts=True)
-            _, per_entry, entry_count = np.unique(entry, return_inverse=True,
-                                                  return_counts=True)
-            weight = weight / np.sqrt(per_count[per_pair] * entry_count[per_entry])
+            weight = weight / np.sqrt(self._in_run(sigs[query], entry)
+                                      * self._in_query(words, sigs, entry))
         query_norm = float(np.sqrt(self.idf2[words].sum())) or 1.0
-        return _Matches(query, exemplar, weight, query_norm)
+        return _Matches(query, self.exemplar[entry], weight, query_norm)
+
+    def _weighing(self, words: np.ndarray, sigs: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(query feature, entry, Hamming distance) of every candidate with h within the
+        threshold and under delta_j, query-major and in file order, as float distances.
+        One block comparison per word the view holds (the file's word runs are contiguous)."""
+        thr = self.settings.hamming_threshold
+        order = np.argsort(words, kind="stable")
+        held, first = np.unique(words[order], return_index=True)
+        found = []
+        for w, lo_q, hi_q in zip(held, first, [*first[1:], len(order)]):
+            lo, hi = self.offsets[w], self.offsets[w + 1]
+            if hi == lo:
+                continue
+            q = order[lo_q:hi_q]
+            h = popcount(sigs[q, None] ^ self.signature[None, lo:hi])
+            i, j = np.nonzero((h <= thr) & (h < self.delta[None, lo:hi]))
+            found.append((q[i], lo + j, h[i, j]))
+        if not found:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
+        query, entry, h = (np.concatenate(x) for x in zip(*found))
+        back = np.lexsort((entry, query))
+        return query[back], entry[back], h[back].astype(np.float64)
+
+    def _in_run(self, sigs: np.ndarray, entry: np.ndarray) -> np.ndarray:
+        """Per match (query signature, database entry j): how many features of j's exemplar
+        in j's word lie within the threshold of the query feature (its matches in e)."""
+        owner, run = _segments(self.run_start[entry], self.run_stop[entry] - self.run_start[entry])
+        close = popcount(sigs[owner] ^ self.signature[run]) <= self.settings.hamming_threshold
+        return np.bincount(owner[close], minlength=len(entry)).astype(np.float64)
+
+    def _in_query(self, words: np.ndarray, sigs: np.ndarray, entry: np.ndarray) -> np.ndarray:
+        """Per match: how many of the view's features (of j's word) lie within the threshold
+        of database entry j (the query features matching j)."""
+        order = np.argsort(words, kind="stable")
+        bounds = np.searchsorted(words[order], self.word[entry], side="left"), \
+            np.searchsorted(words[order], self.word[entry], side="right")
+        owner, at = _segments(bounds[0], bounds[1] - bounds[0])
+        close = (popcount(sigs[order[at]] ^ self.signature[entry[owner]])
+                 <= self.settings.hamming_threshold)
+        return np.bincount(owner[close], minlength=len(entry)).astype(np.float64)
 
     def _scores(self, matches: _Matches, weight: np.ndarray | None = None) -> np.ndarray:
         w = matches.weight if weight is None else weight
         total = np.bincount(matches.exemplar, w, minlength=self.count)
         return total / (self.norms * matches.query_norm)
 
-    def retrieve(self, descriptors: np.ndarray) -> tuple[int, np.ndarray]:
-        """One view: the best exemplar after place-level re-ranking (-1 if nothing matched;
-        ties go to the higher first-stage score, then the lower index) and the first-stage
-        scores of all exemplars, (E,)."""
-        matches = self._match(descriptors)
+    def retrieve(self, features: np.ndarray | Words) -> tuple[int, np.ndarray]:
+        """One view (RootSIFT descriptors or their `Words`): the best exemplar after
+        place-level re-ranking (-1 if nothing matched; ties go to the higher first-stage
+        score, then the lower index) and the first-stage scores of all exemplars, (E,)."""
+        matches = self._match(features)
         base = self._scores(matches)
         if not (base > 0).any():
             return -1, base
@@ -334,13 +402,13 @@ class DislocIndex:
         rescored = self._scores(matches, weight)[shortlist]
         return int(shortlist[np.lexsort((shortlist, -base[shortlist], -rescored))[0]]), base
 
-    def locate(self, views: Sequence[np.ndarray]) -> int:
+    def locate(self, views: Sequence[np.ndarray | Words]) -> int:
         """Exemplar index for a query given its views' descriptors: each view retrieves,
         the mode wins, ties by first-stage scores summed over the views (see `mode_vote`);
         with no match in any view, exemplar 0."""
         return self.locate_scored(views)[0]
 
-    def locate_scored(self, views: Sequence[np.ndarray]) -> tuple[int, float]:
+    def locate_scored(self, views: Sequence[np.ndarray | Words]) -> tuple[int, float]:
         """`locate`, and how sure it is: the chosen exemplar's first-stage scores summed
         over the views (0 when nothing matched), the score "not in the map" thresholds."""
         results = [self.retrieve(d) for d in views]

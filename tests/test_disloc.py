@@ -21,6 +21,7 @@ from models.disloc import (
     mode_vote,
     popcount,
     random_projection,
+    root_sift,
     sift_descriptors,
 )
 from ocnn_cli.bench.disloc_method import VOCABULARY, DislocMethod
@@ -107,6 +108,54 @@ def test_burstiness_lowers_a_repeated_feature():
     assert on.retrieve(f[[0] * 4])[1][1] == pytest.approx(off.retrieve(f[[0] * 4])[1][1] / 2)
     # a feature seen at one place only still scores fully on both sides
     assert on.retrieve(protos[[1]])[1][2] == pytest.approx(off.retrieve(protos[[1]])[1][2])
+
+
+def _brute_force_scores(index: DislocIndex, query: np.ndarray) -> np.ndarray:
+    """First-stage scores by the module docstring's formula, one pair at a time."""
+    s = index.settings
+    view = index.vocabulary.quantize(query)
+    word_of = np.repeat(np.arange(index.vocabulary.size), np.diff(index.offsets))
+    pairs = []  # (q, j, h) within the Hamming threshold
+    for q, (w, sig) in enumerate(zip(view.words, view.signatures)):
+        for j in range(index.offsets[w], index.offsets[w + 1]):
+            h = int(popcount(np.array([sig ^ index.signature[j]]))[0])
+            if h <= s.hamming_threshold:
+                pairs.append((q, j, h))
+    total = np.zeros(index.count)
+    for q, j, h in pairs:
+        d = int(index.delta[j])
+        m = (index.idf2[word_of[j]] * np.exp(-h**2 / s.sigma**2)
+             * (max(0.0, 1 - h / d) ** 2 if d else 0.0))
+        in_e = sum(1 for q2, j2, _ in pairs if q2 == q and index.exemplar[j2] == index.exemplar[j])
+        on_j = sum(1 for _, j2, _ in pairs if j2 == j)
+        total[index.exemplar[j]] += m / np.sqrt(in_e * on_j)
+    return total / (index.norms * np.sqrt(index.idf2[view.words].sum()))
+
+
+def test_scores_match_the_formula_pair_by_pair():
+    # 6 words, 12 exemplars of noisy copies of them (near-duplicates: many matches per
+    # query feature and exemplar, and per database feature), 1 m apart so that the
+    # distinctiveness radii vary; the query repeats features too.
+    rng = np.random.default_rng(3)
+    centroids = root_sift(rng.uniform(0, 1, (6, 128)).astype(np.float32))
+    # medians off the centroids by about the noise: some bits split a word, some hardly
+    medians = centroids @ random_projection(1).T + rng.normal(0, 0.01, (6, BITS))
+    vocab = Vocabulary(centroids, random_projection(1), medians.astype(np.float32))
+
+    def noisy(words: np.ndarray) -> np.ndarray:
+        return centroids[words] + rng.normal(0, 0.01, (len(words), 128)).astype(np.float32)
+
+    exemplars = [noisy(rng.integers(0, 6, rng.integers(5, 30))) for _ in range(12)]
+    settings = replace(DislocSettings(), k_nearest=3, exclude_radius_m=2.5)
+    at = np.c_[np.arange(12.0), np.zeros(12)]
+    index = DislocIndex(vocab, exemplars, at, settings)
+    plain = DislocIndex(vocab, exemplars, at, replace(settings, burstiness=False))
+    assert len(set(index.delta.tolist())) > 5
+    for query in (noisy(rng.integers(0, 6, 25)), exemplars[4][:10]):
+        expected = _brute_force_scores(index, query)
+        assert (expected > 0).sum() >= 3
+        assert not np.allclose(plain.retrieve(query)[1], expected)  # bursts are divided
+        np.testing.assert_allclose(index.retrieve(query)[1], expected, rtol=1e-9, atol=1e-12)
 
 
 def test_distinctiveness_removes_a_feature_with_twins_elsewhere():

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.disloc import DislocIndex, DislocSettings, Vocabulary, sift_descriptors
+from models.disloc import DislocIndex, DislocSettings, Vocabulary, Words, sift_descriptors
 from models.poses import read_poses
 from ocnn_cli.bench.method import Method, Predictions
 from ocnn_cli.nfov import pose_views
@@ -36,9 +36,10 @@ class DislocMethod(Method):
         self.nfov_size = nfov_size
         self.settings = settings
 
-    def views(self, path: Path) -> list[np.ndarray]:
-        """RootSIFT descriptors of the four NFoV views of one panorama."""
-        return [sift_descriptors(v) for v in pose_views(path.parent, path.name, self.nfov_size)]
+    def views(self, path: Path) -> list[Words]:
+        """The four NFoV views of one panorama: RootSIFT, quantized in the vocabulary."""
+        return [self.vocabulary.quantize(sift_descriptors(v))
+                for v in pose_views(path.parent, path.name, self.nfov_size)]
 
     def localize(self, mapping_dir: Path, queries_dir: Path) -> Predictions:
         return self.localize_each(mapping_dir, [queries_dir])[0]
@@ -47,7 +48,7 @@ class DislocMethod(Method):
         """One index over ``mapping_dir``, searched by every query folder in turn."""
         map_poses = read_poses(Path(mapping_dir) / "poses.csv")
         names = list(map_poses)
-        exemplars = [np.concatenate(self.views(Path(mapping_dir) / n)) for n in names]
+        exemplars = [Words.join(self.views(Path(mapping_dir) / n)) for n in names]
         positions = np.array([(map_poses[n].x, map_poses[n].y) for n in names])
         index = DislocIndex(self.vocabulary, exemplars, positions, self.settings)
         return [self._search(index, names, Path(q)) for q in queries_dirs]

@@ -187,7 +187,7 @@ def embedding_scores(method: EmbeddingMethod, scenes: list[Scene], trials: list[
 def disloc_scores(method: Method, scenes: list[Scene], trials: list[Trial],
                   progress: Callable[[int, int], None] | None = None) -> OpenSetScores:
     """DisLoc: its index rebuilt for every reduced map; each query's views computed once."""
-    from models.disloc import DislocIndex
+    from models.disloc import DislocIndex, Words
 
     total = sum(len(s.query_names) + len(s.map_names) for s in scenes) + len(trials)
     done = 0
@@ -203,8 +203,7 @@ def disloc_scores(method: Method, scenes: list[Scene], trials: list[Trial],
         return out
 
     query_views = [views(s.queries_dir, s.query_names) for s in scenes]
-    map_views = [[np.concatenate(v) for v in views(s.mapping_dir, s.map_names)]
-                 for s in scenes]
+    map_views = [[Words.join(v) for v in views(s.mapping_dir, s.map_names)] for s in scenes]
     rows = []
     for t, trial in enumerate(trials):
         scene = scenes[trial.scene]
@@ -392,17 +391,30 @@ def run_precision_recall(
     progress: Callable[[int, int], None] | None = None,
 ) -> dict:
     """Every method's curves and summaries, with paired intervals against ``main``."""
-    scenes = load_scenes(data_dir)
-    trials = make_trials(scenes)
-    scored: list[OpenSetScores] = []
-    left_out = {}
+    scored = []
     for method in methods:
         if method.name in LEFT_OUT:
-            left_out[method.name] = LEFT_OUT[method.name]
             continue
         if on_method:
             on_method(method.name)
-        scored.append(method_scores(method, scenes, trials, progress))
+        scored.append(score_method(method, data_dir, progress))
+    return report(scored, data_dir, [m.name for m in methods], main)
+
+
+def score_method(method: Method, data_dir: Path,
+                 progress: Callable[[int, int], None] | None = None) -> OpenSetScores:
+    """One method's rows over every trial of the split (the trials are the same each call:
+    the methods can be scored in separate processes and reported together)."""
+    scenes = load_scenes(data_dir)
+    return method_scores(method, scenes, make_trials(scenes), progress)
+
+
+def report(scored: list[OpenSetScores], data_dir: Path, names: list[str],
+           main: str = "ocnn-clcr") -> dict:
+    """The curves and summaries of the scored methods (``names``: every method asked, so
+    that those left out are listed with the reason), with paired intervals against ``main``."""
+    scenes = load_scenes(data_dir)
+    trials = make_trials(scenes)
     curves = []  # (summary, scores, the score swept)
     for s in scored:
         curves.append((summarize(s.name, s.score_name, s, s.score, trials, scenes), s, s.score))
@@ -415,7 +427,7 @@ def run_precision_recall(
         "protocol": {"trials": len(trials), "per_other_scene": PER_OTHER_SCENE,
                      "right_within_m": NEAR_M,
                      "rows": int(len(scored[0].score)) if scored else 0},
-        "left_out": left_out,
+        "left_out": {n: LEFT_OUT[n] for n in names if n in LEFT_OUT},
         "methods": [r.to_dict() for r, _, _ in curves],
     }
 

@@ -9,8 +9,8 @@ method localizes the same queries, one after another, so the times are side by s
 navigation episode a scene and short PoseNet training: a smoke run whose numbers are not
 the results. The paper's numbers come from `paper.json` beside this module.
 
-With ``workers`` > 1 the methods' recall runs, the navigators' episodes and the
-precision-recall run are spread over that many processes (one thread each), a job to a
+With ``workers`` > 1 the methods' recall runs, the navigators' episodes and each method's
+precision-recall scores are spread over that many processes (one thread each), a job to a
 process at a time: the results are the same, and each method's per-query times are still
 those of its own queries, taken while the other processes work on their own cores.
 """
@@ -40,6 +40,7 @@ BASELINES = (MAIN, "disloc", "netvlad", "posenet", "pixels")
 # `ocnn-clcr-ablation` (the default `ocnn-clcr` was trained longer, see models/weights/).
 ABLATION = (*(f"ocnn-{v}" for v in ("l", "lc", "lcr", "cl", "clc", "clr")), "ocnn-clcr-ablation")
 NAVIGATORS = (MAIN, "netvlad")
+SLOW = ("disloc", "posenet")  # the methods whose jobs take longest (SIFT; a model per map)
 PAPER_FILE = Path(__file__).with_name("paper.json")
 
 
@@ -141,12 +142,11 @@ def _navigation_job(name: str, episodes: int,
                           progress=progress)
 
 
-def _precision_recall_job(names: list[str], data: Path,
-                          progress: Callable[[int, int], None] | None = None) -> dict:
-    from ocnn_cli.bench.precision_recall import run_precision_recall
+def _open_set_job(name: str, data: Path,
+                  progress: Callable[[int, int], None] | None = None):
+    from ocnn_cli.bench.precision_recall import score_method
 
-    return run_precision_recall([make_method(n) for n in names], data,
-                                main=reference_method(names), progress=progress)
+    return score_method(make_method(name), data, progress)
 
 
 Job = tuple[str, Callable, tuple]  # (stage, function, arguments before ``progress``)
@@ -193,15 +193,22 @@ def run_suite(
     navigators = [n for n in NAVIGATORS if n in names]
     scored = [n for n in names if n in BASELINES and n not in LEFT_OUT]
     what = ", ".join(c.value for c in conditions)
-    # precision-recall first: with DisLoc it is the longest job
-    jobs: list[Job] = [(f"precision-recall: {', '.join(scored)}", _precision_recall_job,
-                        (scored, data))] if scored else []
+    jobs: list[Job] = [(f"precision-recall: {n}", _open_set_job, (n, data)) for n in scored]
     jobs += [(f"recall: {n} ({what})", _recall_job, (n, options.get(n, {}), data, conditions))
              for n in names]
     jobs += [(f"navigation: {n}", _navigation_job, (n, settings.episodes)) for n in navigators]
-    results = _run_jobs(jobs, workers, on_stage, progress)
-    precision_recall = results.pop(0) if scored else None
-    by_method, navigation = results[:len(names)], results[len(names):]
+    # the longest jobs first (DisLoc's, PoseNet's), so that the pool's processes end together
+    jobs.sort(key=lambda job: not any(slow in job[0] for slow in SLOW))
+    stages = [stage for stage, _, _ in jobs]
+    results = dict(zip(stages, _run_jobs(jobs, workers, on_stage, progress)))
+    precision_recall = None
+    if scored:
+        from ocnn_cli.bench.precision_recall import report
+
+        precision_recall = report([results[f"precision-recall: {n}"] for n in scored], data,
+                                  names, main=reference_method(names))
+    by_method = [results[f"recall: {n} ({what})"] for n in names]
+    navigation = [results[f"navigation: {n}"] for n in navigators]
     recall = {c: [r[c] for r in by_method] for c in conditions}
     return SuiteResult(str(data), settings, recall.get(Condition.as_mapped, []), navigation,
                        precision_recall, recall.get(Condition.rearranged))

@@ -40,8 +40,8 @@ def bench(
                    "has them).",
     ),
     workers: int | None = typer.Option(
-        None, min=1, help="all: processes the methods' recall and navigation runs are spread "
-                          "over, one thread each (default: one a CPU core).",
+        None, min=1, help="all: processes the methods' recall, precision-recall and navigation "
+                          "runs are spread over, one thread each (default: one a CPU core).",
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
