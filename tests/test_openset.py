@@ -97,6 +97,21 @@ def test_paired_bootstrap_sees_a_real_difference_and_none_between_equals():
     assert same == low == high == 0
 
 
+def test_each_rule_is_compared_with_its_own_score():
+    from ocnn_cli.bench.precision_recall import _compare, summarize
+
+    rng = np.random.default_rng(2)
+    correct = rng.random(300) < 0.6
+    s = _scores("ocnn-clcr", correct + 2.0 * rng.random(300), correct, np.ones(300, bool))
+    s.confidence = correct + 0.1 * rng.random(300)  # a rule that reads more, and pays
+    curves = [(summarize(name, "x", s, score, [], []), s, score)
+              for name, score in (("ocnn-clcr", s.score), ("ocnn-clcr rule", s.confidence))]
+    _compare(curves, "ocnn-clcr")
+    v = curves[1][0].versus_score
+    assert v["against"] == "ocnn-clcr (s)" and v["difference"] < -0.2 and v["high"] < 0
+    assert curves[0][0].versus_score is None
+
+
 # --- the rule ------------------------------------------------------------------------------
 
 

@@ -337,7 +337,10 @@ class PRResult:
     threshold_at_99: float | None
     rule: dict | None = None  # the shipped rule's operating point, where there is one
     floor_trial: dict | None = None  # the rule (or the score at 99%) on home-11 minus room 0
-    versus_main: dict | None = None  # recall at 99% minus the main method's, 95% interval
+    # recall at 99% precision of the main method's best curve (of a rule's own score) minus
+    # this curve's, with its paired 95% interval
+    versus_main: dict | None = None
+    versus_score: dict | None = None
     curve: dict = field(default_factory=dict)  # precision and recall, for the figure
 
     def to_dict(self) -> dict:
@@ -434,15 +437,21 @@ def report(scored: list[OpenSetScores], data_dir: Path, names: list[str],
 
 def _compare(curves: list[tuple[PRResult, OpenSetScores, np.ndarray]], main: str) -> None:
     """Recall at 99% precision of the main method's better curve minus each other method's,
-    with a paired bootstrap interval."""
-    mains = [c for c in curves if c[1].name == main]
-    if not mains:
-        return
-    best, a, a_score = max(mains, key=lambda c: c[0].recall_at["99"])
+    and of each method's own score minus its rule's (does reading more than the score pay?),
+    with paired bootstrap intervals."""
 
     def stat(curve: Curve) -> float:
         return recall_at_precision(curve, 0.99)
 
+    for result, b, b_score in curves:
+        if b_score is b.confidence:
+            diff, low, high = paired_bootstrap(b, b, stat, b.score, b_score)
+            result.versus_score = {"against": f"{b.name} ({b.score_name})",
+                                   "difference": diff, "low": low, "high": high}
+    mains = [c for c in curves if c[1].name == main]
+    if not mains:
+        return
+    best, a, a_score = max(mains, key=lambda c: c[0].recall_at["99"])
     for result, b, b_score in curves:
         if b.name == main:
             continue

@@ -46,9 +46,10 @@ def markdown_table(payload: dict) -> str:
     lines += ["| " + " | ".join(_cells(r)) + " |" for r in payload["methods"]]
     lines.append("")
     for r in payload["methods"]:
-        if v := r.get("versus_main"):
-            lines.append("- " + ordering(v["against"], r["name"], Interval(
-                v["difference"], v["low"], v["high"]), "recall at 99% precision"))
+        for v in (r.get("versus_main"), r.get("versus_score")):
+            if v:
+                lines.append("- " + ordering(v["against"], r["name"], Interval(
+                    v["difference"], v["low"], v["high"]), "recall at 99% precision"))
     for name, reason in payload.get("left_out", {}).items():
         lines.append(f"\n{name} is left out: {reason}.")
     return "\n".join(lines) + "\n"
