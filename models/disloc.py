@@ -367,9 +367,9 @@ class DislocIndex:
         """Per match: how many of the view's features (of j's word) lie within the threshold
         of database entry j (the query features matching j)."""
         order = np.argsort(words, kind="stable")
-        bounds = np.searchsorted(words[order], self.word[entry], side="left"), \
-            np.searchsorted(words[order], self.word[entry], side="right")
-        owner, at = _segments(bounds[0], bounds[1] - bounds[0])
+        lo = np.searchsorted(words[order], self.word[entry], side="left")
+        hi = np.searchsorted(words[order], self.word[entry], side="right")
+        owner, at = _segments(lo, hi - lo)
         close = (popcount(sigs[order[at]] ^ self.signature[entry[owner]])
                  <= self.settings.hamming_threshold)
         return np.bincount(owner[close], minlength=len(entry)).astype(np.float64)
