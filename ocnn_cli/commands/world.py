@@ -10,6 +10,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
+from ocnn_cli.bench.evalset import default_workers
 from ocnn_cli.commands.common import fail, parse_size, progress_bar
 from ocnn_cli.world.protocol import (
     DENSE_SPACING,
@@ -125,9 +126,9 @@ def generate(
                                   help="Also render each image's four NFoV views at this size "
                                        "into nfov/ (0: none) [default: test 256, train 0]."),
     scenes: list[str] = typer.Option(None, "--scene", help="Only these scenes (repeatable)."),
-    workers: int = typer.Option(1, "--workers", min=1,
-                                help="test: render processes, one thread each (2 on 2 cores: "
-                                     "the default split in about 21 min)."),
+    workers: int = typer.Option(None, "--workers", min=1,
+                                help="test: render processes, one thread each [default: one "
+                                     "a CPU core, as the bench renders it]."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Render a dataset: PNG panoramas plus poses.csv (name,scene,room,x,y,yaw_deg,stage,...).
@@ -171,7 +172,8 @@ def generate(
                 spacing=spacing, lane_spacing=lane_spacing, queries_per_room=queries_per_room,
                 queries_per_scene=queries, seed=seed, appearance_change=appearance_change,
                 nfov_size=nfov, rearranged=rearranged, size=shape)
-            paths = datasets.generate_test_set(out_dir, test_split, chosen, update, workers)
+            paths = datasets.generate_test_set(out_dir, test_split, chosen, update,
+                                               workers or default_workers())
     if not quiet:
         for path in paths:
             typer.echo(f"{path}: {sum(1 for _ in path.open()) - 1} images")
