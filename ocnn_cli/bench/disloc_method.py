@@ -3,8 +3,8 @@
 Views are the world's rendered 256x256 ones where a folder has them (`ocnn_cli.nfov`), else
 cut from the panorama at `nfov_size` (cube side faces at yaw 0/90/180/270), so any mapping
 and localization folder of panoramas works.
-Per-query time counts reading the panorama, cutting, SIFT and retrieval; building the index
-over the map is not counted, as for the O-CNN map.
+Per-query time counts reading the views (or cutting them), SIFT, their visual words and
+retrieval; building the index over the map is not counted, as for the O-CNN map.
 """
 
 from __future__ import annotations
