@@ -10,7 +10,6 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from ocnn_cli.bench.evalset import default_workers
 from ocnn_cli.commands.common import fail, parse_size, progress_bar
 from ocnn_cli.world.protocol import (
     DENSE_SPACING,
@@ -145,6 +144,7 @@ def generate(
     train-maps: the test layout for the training scenes, on which `ocnn train open-set`
     fits a model's "not in the map" rule (never on the evaluation scenes).
     """
+    from ocnn_cli.bench.evalset import default_workers
     from ocnn_cli.world import datasets
 
     if split not in ("train", "test", "train-maps"):
