@@ -245,7 +245,7 @@ def mode_vote(answers: Sequence[int], scores: np.ndarray) -> int:
 
 @dataclass
 class _Matches:
-    """Tentative matches of one query view: query feature, exemplar, weight (all (M,))."""
+    """The matches of one query view that weigh: query feature, exemplar, weight (all (M,))."""
 
     query: np.ndarray
     exemplar: np.ndarray
@@ -323,23 +323,24 @@ class DislocIndex:
         s = self.settings
         view = self.vocabulary.quantize(features)
         words, sigs = view.words, view.signatures
-        query, entry, h = self._weighing(words, sigs)
+        order = np.argsort(words, kind="stable")  # the view's features grouped by word
+        query, entry, h = self._weighing(words, sigs, order)
         delta = self.delta[entry].astype(np.float64)
         weight = (self.idf2[words[query]] * np.exp(-(h**2) / s.sigma**2)
                   * (1.0 - h / delta) ** 2)
         if s.burstiness and len(query):
             weight = weight / np.sqrt(self._in_run(sigs[query], entry)
-                                      * self._in_query(words, sigs, entry))
+                                      * self._in_query(words[order], sigs[order], entry))
         query_norm = float(np.sqrt(self.idf2[words].sum())) or 1.0
         return _Matches(query, self.exemplar[entry], weight, query_norm)
 
-    def _weighing(self, words: np.ndarray, sigs: np.ndarray
+    def _weighing(self, words: np.ndarray, sigs: np.ndarray, order: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(query feature, entry, Hamming distance) of every candidate with h within the
         threshold and under delta_j, query-major and in file order, as float distances.
-        One block comparison per word the view holds (the file's word runs are contiguous)."""
+        One block comparison per word the view holds (the file's word runs are contiguous);
+        ``order`` sorts the view's features by word."""
         thr = self.settings.hamming_threshold
-        order = np.argsort(words, kind="stable")
         held, first = np.unique(words[order], return_index=True)
         found = []
         for w, lo_q, hi_q in zip(held, first, [*first[1:], len(order)]):
@@ -364,13 +365,12 @@ class DislocIndex:
         return np.bincount(owner[close], minlength=len(entry)).astype(np.float64)
 
     def _in_query(self, words: np.ndarray, sigs: np.ndarray, entry: np.ndarray) -> np.ndarray:
-        """Per match: how many of the view's features (of j's word) lie within the threshold
-        of database entry j (the query features matching j)."""
-        order = np.argsort(words, kind="stable")
-        lo = np.searchsorted(words[order], self.word[entry], side="left")
-        hi = np.searchsorted(words[order], self.word[entry], side="right")
+        """Per match: how many of the view's features (``words``, sorted, and their
+        signatures) lie within the threshold of database entry j (query features matching j)."""
+        lo = np.searchsorted(words, self.word[entry], side="left")
+        hi = np.searchsorted(words, self.word[entry], side="right")
         owner, at = _segments(lo, hi - lo)
-        close = (popcount(sigs[order[at]] ^ self.signature[entry[owner]])
+        close = (popcount(sigs[at] ^ self.signature[entry[owner]])
                  <= self.settings.hamming_threshold)
         return np.bincount(owner[close], minlength=len(entry)).astype(np.float64)
 

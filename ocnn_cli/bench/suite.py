@@ -24,6 +24,7 @@ from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from ocnn_cli import __version__
 from ocnn_cli.bench.evalset import EVAL_SPLIT, QUICK_SPLIT, ensure_test_split
@@ -33,6 +34,9 @@ from ocnn_cli.bench.navigation import NavigationResult, run_navigation
 from ocnn_cli.bench.recall import Condition, MethodResult, evaluate_conditions
 from ocnn_cli.bench.speed import SpeedResult, speed_of, with_ratios
 from ocnn_cli.world.protocol import TestSplit
+
+if TYPE_CHECKING:
+    from ocnn_cli.bench.precision_recall import OpenSetScores
 
 MAIN = "ocnn-clcr"
 BASELINES = (MAIN, "disloc", "netvlad", "posenet", "pixels")
@@ -143,7 +147,7 @@ def _navigation_job(name: str, episodes: int,
 
 
 def _open_set_job(name: str, data: Path,
-                  progress: Callable[[int, int], None] | None = None):
+                  progress: Callable[[int, int], None] | None = None) -> OpenSetScores:
     from ocnn_cli.bench.precision_recall import score_method
 
     return score_method(make_method(name), data, progress)
@@ -193,22 +197,27 @@ def run_suite(
     navigators = [n for n in NAVIGATORS if n in names]
     scored = [n for n in names if n in BASELINES and n not in LEFT_OUT]
     what = ", ".join(c.value for c in conditions)
-    jobs: list[Job] = [(f"precision-recall: {n}", _open_set_job, (n, data)) for n in scored]
-    jobs += [(f"recall: {n} ({what})", _recall_job, (n, options.get(n, {}), data, conditions))
-             for n in names]
-    jobs += [(f"navigation: {n}", _navigation_job, (n, settings.episodes)) for n in navigators]
-    # the longest jobs first (DisLoc's, PoseNet's), so that the pool's processes end together
-    jobs.sort(key=lambda job: not any(slow in job[0] for slow in SLOW))
-    stages = [stage for stage, _, _ in jobs]
-    results = dict(zip(stages, _run_jobs(jobs, workers, on_stage, progress)))
+    # (kind, method) -> job; the longest (DisLoc's, PoseNet's) first, so that the pool's
+    # processes end together
+    jobs: dict[tuple[str, str], Job] = {}
+    for name in sorted(names, key=lambda n: n not in SLOW):
+        if name in scored:
+            jobs["precision-recall", name] = (f"precision-recall: {name}", _open_set_job,
+                                              (name, data))
+        jobs["recall", name] = (f"recall: {name} ({what})", _recall_job,
+                                (name, options.get(name, {}), data, conditions))
+    for name in navigators:
+        jobs["navigation", name] = (f"navigation: {name}", _navigation_job,
+                                    (name, settings.episodes))
+    results = dict(zip(jobs, _run_jobs(list(jobs.values()), workers, on_stage, progress)))
     precision_recall = None
     if scored:
         from ocnn_cli.bench.precision_recall import report
 
-        precision_recall = report([results[f"precision-recall: {n}"] for n in scored], data,
+        precision_recall = report([results["precision-recall", n] for n in scored], data,
                                   names, main=reference_method(names))
-    by_method = [results[f"recall: {n} ({what})"] for n in names]
-    navigation = [results[f"navigation: {n}"] for n in navigators]
+    by_method = [results["recall", n] for n in names]
+    navigation = [results["navigation", n] for n in navigators]
     recall = {c: [r[c] for r in by_method] for c in conditions}
     return SuiteResult(str(data), settings, recall.get(Condition.as_mapped, []), navigation,
                        precision_recall, recall.get(Condition.rearranged))
