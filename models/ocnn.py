@@ -49,7 +49,10 @@ class ModelConfig:
 
     `last_stage` / `output_stride`: backbone truncation and total stride, None = the full
     backbone at its own stride (see the backbones); `frozen_stages`: leading EfficientNet
-    stages kept at their ImageNet weights during training.
+    stages kept at their ImageNet weights during training. `rows`: bands of the feature map's
+    height kept in the descriptor (the paper's roll branching takes an h x w x d map): each
+    band is projected to d / rows channels and a column's bands are concatenated, so z is
+    still (w, d); 1 pools the whole height.
     """
 
     variant: str
@@ -61,6 +64,7 @@ class ModelConfig:
     last_stage: int | None = None
     output_stride: int | None = None
     frozen_stages: int = 0
+    rows: int = 1
 
     def as_dict(self) -> dict:
         return {**asdict(self), "input_size": list(self.input_size)}
@@ -145,7 +149,11 @@ class OCNN(nn.Module):
         )
         self.register_buffer("mean", mean, persistent=False)
         self.register_buffer("std", std, persistent=False)
-        self.project = nn.Linear(self.backbone.out_channels, config.d)
+        map_height = height // self.backbone.stride
+        if config.rows < 1 or config.d % config.rows or map_height % config.rows:
+            raise ValueError(f"rows {config.rows}: must divide d = {config.d} and the feature "
+                             f"map's height {map_height}")
+        self.project = nn.Linear(self.backbone.out_channels, config.d // config.rows)
 
     @property
     def w(self) -> int:
@@ -157,9 +165,10 @@ class OCNN(nn.Module):
                 f"input {tuple(images.shape[-2:])} != model input size {self.config.input_size}"
             )
         features = self.backbone((images - self.mean) / self.std)  # (B, C, h, W')
-        columns = features.mean(dim=2)  # (B, C, W')
-        columns = F.avg_pool1d(columns, columns.shape[-1] // self.w)  # (B, C, w)
-        z = self.project(columns.transpose(1, 2))  # (B, w, d)
+        rows = self.config.rows
+        cells = F.avg_pool2d(features, (features.shape[2] // rows, features.shape[3] // self.w))
+        z = self.project(cells.permute(0, 3, 2, 1))  # (B, w, rows, d / rows)
+        z = z.flatten(2)  # (B, w, d)
         return F.normalize(z.flatten(1), dim=1).view_as(z)
 
 

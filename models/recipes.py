@@ -20,13 +20,14 @@ TRAIN_DATA_COMMAND = (
 )
 DEFAULT_RECIPE = "ocnn-clcr"
 # The settings of an O-CNN recipe, in the order `ocnn train` declares (and records) them.
-OCNN_SETTINGS = ("variant", "backbone", "size", "iterations", "batch", "lr", "distance_scale",
-                 "positive_radius", "seed")
+OCNN_SETTINGS = ("variant", "backbone", "size", "w", "d", "rows", "iterations", "batch",
+                 "samples_per_place", "lr", "distance_scale", "positive_radius", "seed")
 
 
 @dataclass(frozen=True)
 class OCNNRecipe:
-    """An O-CNN training run: `ocnn train`'s settings (batch 32 = 4 rooms x 4 places x 2)."""
+    """An O-CNN training run: `ocnn train`'s settings (batch 32 = 4 rooms x 4 places x 2
+    samples a place)."""
 
     name: str
     summary: str
@@ -35,7 +36,11 @@ class OCNNRecipe:
     positive_radius: float
     backbone: str = "efficientnet-lite0"
     size: str | None = None  # HxW model input; None: the backbone's CPU default (80x160)
+    w: int | None = None  # descriptor columns; None: the backbone's CPU default (20)
+    d: int | None = None  # descriptor channels; None: the backbone's CPU default (64)
+    rows: int = 1  # bands of the feature map's height kept in the descriptor
     batch: int = 32
+    samples_per_place: int = 2
     lr: float = 3e-4  # one-cycle peak
     distance_scale: float = 8.0
     seed: int = 0

@@ -1,6 +1,9 @@
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from models.efficientnet import EfficientNetLite0, pretrained_state_dict
 from models.losses import continuous_lifted_loss
@@ -41,6 +44,26 @@ def test_circular_network_is_exactly_roll_equivariant(images, columns):
         turned = model(torch.roll(images, -columns * step, dims=3))
     assert torch.allclose(turned, torch.roll(z, -columns, dims=1), atol=1e-5)
     assert (turned - z).abs().max() > 1e-2  # the test can tell
+
+
+def test_height_bands_keep_the_vertical_layout_and_the_roll(images):
+    """rows = 2 on a 4-row map: each column's first d / 2 channels project the top two rows'
+    mean, the rest the bottom two (a hand computation); a roll still rolls z."""
+    torch.manual_seed(0)
+    model = OCNN(dataclasses.replace(CPU_DEFAULT, input_size=(32, 160), d=16, rows=2)).eval()
+    with torch.no_grad():
+        z = model(images)
+        features = model.backbone((images - model.mean) / model.std)  # (2, C, 4, 20)
+        top, bottom = features[:, :, :2].mean(dim=2), features[:, :, 2:].mean(dim=2)
+        hand = torch.cat([model.project(top.transpose(1, 2)),
+                          model.project(bottom.transpose(1, 2))], dim=2)
+        hand = F.normalize(hand.flatten(1), dim=1).view_as(hand)
+        turned = model(torch.roll(images, -2 * 8, dims=3))
+    assert z.shape == (2, 20, 16) and torch.allclose(z, hand, atol=1e-6)
+    assert torch.allclose(turned, torch.roll(z, -2, dims=1), atol=1e-5)
+    assert (turned - z).abs().max() > 1e-2
+    with pytest.raises(ValueError, match="rows 3"):
+        OCNN(dataclasses.replace(CPU_DEFAULT, input_size=(32, 160), d=16, rows=3))
 
 
 def test_zero_padded_network_is_not_required_to_be(images):

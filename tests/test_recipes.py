@@ -15,15 +15,17 @@ from typer.testing import CliRunner
 from models.netvlad import NetVLADCard
 from models.ocnn import OCNNCard
 from models.recipes import DEFAULT_RECIPE, OCNN_RECIPES, RECIPES, OCNNRecipe
-from models.training import CPU_CONFIGS
+from models.training import CPU_CONFIGS, ocnn_config
 from models.zoo import list_models, load_card
 from ocnn_cli.cli import app
 
 # `ocnn train`'s --positive-radius default when the ablation checkpoints were trained (their
 # commands leave it out); their cards are older than recipes.
 OLD_POSITIVE_RADIUS = 1.0
-TYPES = {"iterations": int, "batch": int, "seed": int, "lr": float, "distance_scale": float,
-         "positive_radius": float}
+# Cards older than --samples-per-place were trained with 2 samples a place.
+OLD_SAMPLES_PER_PLACE = 2
+TYPES = {"iterations": int, "batch": int, "samples_per_place": int, "w": int, "d": int, "rows": int,
+         "seed": int, "lr": float, "distance_scale": float, "positive_radius": float}
 
 
 def _options(command: str) -> dict[str, str]:
@@ -46,19 +48,23 @@ def test_every_shipped_card_names_a_recipe_with_its_settings(name):
         assert card.iterations == recipe.config.iterations
         return
     assert isinstance(card, OCNNCard) and isinstance(recipe, OCNNRecipe)
-    recorded = {"size": None, "positive_radius": OLD_POSITIVE_RADIUS,
+    recorded = {"size": None, "w": None, "d": None, "rows": 1,
+                "positive_radius": OLD_POSITIVE_RADIUS,
+                "samples_per_place": OLD_SAMPLES_PER_PLACE,
                 **{k: TYPES.get(k, str)(v) for k, v in options.items() if k in recipe.settings()}}
     assert recorded == recipe.settings()
     assert card.iterations == recipe.iterations
-    model = dataclasses.replace(CPU_CONFIGS[recipe.backbone], variant=recipe.variant)
-    assert card.config == model
+    size = tuple(int(v) for v in recipe.size.split("x")) if recipe.size else None
+    assert card.config == ocnn_config(recipe.backbone, size, recipe.w, recipe.d, recipe.rows,
+                                      recipe.variant)
 
 
 def test_recipe_names_are_the_shipped_checkpoints():
     assert set(RECIPES) == set(list_models())
     assert OCNN_RECIPES[DEFAULT_RECIPE].settings() == {
-        "variant": "clcr", "backbone": "efficientnet-lite0", "size": None, "iterations": 1500,
-        "batch": 32, "lr": 3e-4, "distance_scale": 8.0, "positive_radius": 3.0, "seed": 0,
+        "variant": "clcr", "backbone": "efficientnet-lite0", "size": None, "w": None, "d": None,
+        "rows": 1, "iterations": 1500, "batch": 32, "samples_per_place": 2, "lr": 3e-4,
+        "distance_scale": 8.0, "positive_radius": 3.0, "seed": 0,
     }
 
 
@@ -83,7 +89,7 @@ def test_cli_defaults_are_the_default_recipe(tmp_path, monkeypatch):
     assert (config.iterations, config.lr, config.distance_scale, config.positive_radius,
             config.seed) == (1500, 3e-4, 8.0, 3.0, 0)
     assert config.rooms_per_batch * config.places_per_room * config.samples_per_place == 32
-    assert seen["variant"] == "clcr" and seen["backbone"] == "efficientnet-lite0"
+    assert seen["variant"] == "clcr" and seen["model_config"] == CPU_CONFIGS["efficientnet-lite0"]
     assert seen["recipe"] == "ocnn-clcr"
     assert seen["command"].startswith("ocnn train --recipe ocnn-clcr --variant clcr ")
     assert "--positive-radius 3.0" in seen["command"] and "--iterations 1500" in seen["command"]
@@ -93,6 +99,28 @@ def test_cli_defaults_are_the_default_recipe(tmp_path, monkeypatch):
     assert result.exit_code == 0, result.output
     assert seen["config"].iterations == 7 and seen["variant"] == "cl" and seen["recipe"] == ""
     assert seen["config"].positive_radius == 1.0  # the rest is still ocnn-cl's
+    result = runner.invoke(app, ["train", "--samples-per-place", "4", "--data", str(tmp_path),
+                                 "--out", "x", "-q"])
+    assert result.exit_code == 0, result.output
+    config = seen["config"]
+    assert (config.rooms_per_batch, config.places_per_room, config.samples_per_place) == (4, 2, 4)
+    assert "--samples-per-place 4" in seen["command"] and seen["recipe"] == ""
+    result = runner.invoke(app, ["train", "--samples-per-place", "3", "--data", str(tmp_path),
+                                 "--out", "x", "-q"])
+    assert result.exit_code == 2 and "--batch 32: must be a multiple of 12" in result.stderr
+    result = runner.invoke(app, ["train", "--size", "128x256", "--w", "16", "--d", "96",
+                                 "--data", str(tmp_path), "--out", "x", "-q"])
+    assert result.exit_code == 0, result.output
+    assert seen["model_config"].input_size == (128, 256)
+    assert (seen["model_config"].w, seen["model_config"].d) == (16, 96)
+    result = runner.invoke(app, ["train", "--rows", "5", "--d", "160", "--data", str(tmp_path),
+                                 "--out", "x", "-q"])
+    assert result.exit_code == 0 and seen["model_config"].rows == 5, result.output
+    result = runner.invoke(app, ["train", "--rows", "3", "--data", str(tmp_path), "--out", "x"])
+    assert result.exit_code == 2 and "rows 3: must divide d = 64" in result.stderr
+    result = runner.invoke(app, ["train", "--size", "128x256", "--data", str(tmp_path),
+                                 "--out", "x", "-q"])  # w = 20: 256 is not a multiple of 160
+    assert result.exit_code == 2 and "multiple of w x stride = 160" in result.stderr
     # without --data the recipe's training set is used, and named when it is missing
     monkeypatch.chdir(tmp_path)
     result = runner.invoke(app, ["train", "--out", "x"])

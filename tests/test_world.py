@@ -362,11 +362,20 @@ def test_cli_generate_small(tmp_path):
     assert len(mapping) > 20 and all(r["stage"] == "mapping" for r in mapping)
     result = runner.invoke(app, ["world", "generate", str(tmp_path / "train"), "--split",
                                  "train", "--scene", "home-01", "--places", "1", "--size",
-                                 "16x32", "--quiet"])
+                                 "16x32", "--near-radius", "0.1", "--quiet"])
     assert result.exit_code == 0, result.output
     rows = read_pose_rows(tmp_path / "train")
     assert len(rows) == 14 * len(load_scene("home-01").rooms)
     assert {r["role"] for r in rows} == {"centre", "near", "far"}
+    centres = {r["place"]: r for r in rows if r["role"] == "centre"}
+    gaps = {role: [np.hypot(float(r["x"]) - float(centres[r["place"]]["x"]),
+                            float(r["y"]) - float(centres[r["place"]]["y"]))
+                   for r in rows if r["role"] == role] for role in ("near", "far")}
+    assert max(gaps["near"]) <= 0.1 + 1e-3 < 0.2 < min(gaps["far"])
+    result = runner.invoke(app, ["world", "generate", str(tmp_path / "bad"), "--split", "train",
+                                 "--near-radius", "0"])
+    assert result.exit_code != 0 and "--near-radius" in result.output
+    assert not (tmp_path / "bad").exists()
 
 
 def test_cli_preview(tmp_path):

@@ -10,12 +10,12 @@ from rich.console import Console
 
 from models.ocnn import BACKBONES, VARIANTS
 from models.recipes import DEFAULT_RECIPE, OCNN_RECIPES, OCNN_SETTINGS, TRAIN_DATA_COMMAND
-from models.training import TrainConfig, TrainingSetError, train_ocnn
+from models.training import TrainConfig, TrainingSetError, ocnn_config, train_ocnn
 from ocnn_cli.command_line import command_line, parsed_settings
 from ocnn_cli.commands.common import fail, parse_size, progress_bar, user_errors
 
 console = Console(highlight=False)
-ROOMS_PER_BATCH, SAMPLES_PER_PLACE = 4, 2
+ROOMS_PER_BATCH = 4
 
 app = typer.Typer(
     help="Train O-CNN (`ocnn train --recipe ocnn-clcr --out PATH`) or a baseline.",
@@ -41,9 +41,23 @@ def train(
         None, help=f"One of {', '.join(BACKBONES)} {_FROM_RECIPE}."
     ),
     size: str | None = typer.Option(None, help="Model input HxW [default: the CPU default]."),
+    w: int | None = typer.Option(
+        None, "--w", min=1, help="Descriptor columns (roll bins); the input width must be a "
+        "multiple of w x stride [default: the CPU default]."
+    ),
+    d: int | None = typer.Option(
+        None, "--d", min=1, help="Descriptor channels [default: the CPU default]."
+    ),
+    rows: int | None = typer.Option(
+        None, "--rows", min=1, help="Bands of the feature map's height kept in the descriptor, "
+        f"each d / rows channels {_FROM_RECIPE}."
+    ),
     iterations: int | None = typer.Option(None, min=1, help=f"Training steps {_FROM_RECIPE}."),
     batch: int | None = typer.Option(
-        None, help=f"Batch size: 4 rooms x (batch/8) places x 2 samples {_FROM_RECIPE}."
+        None, help=f"Batch size: 4 rooms x places x samples a place {_FROM_RECIPE}."
+    ),
+    samples_per_place: int | None = typer.Option(
+        None, min=1, help=f"Samples of each place in a batch {_FROM_RECIPE}."
     ),
     lr: float | None = typer.Option(None, help=f"Peak one-cycle learning rate {_FROM_RECIPE}."),
     distance_scale: float | None = typer.Option(
@@ -73,11 +87,16 @@ def train(
         fail(f"--variant {settings['variant']!r}: choose from {', '.join(VARIANTS)}")
     if settings["backbone"] not in BACKBONES:
         fail(f"--backbone {settings['backbone']!r}: choose from {', '.join(BACKBONES)}")
-    per_room = ROOMS_PER_BATCH * SAMPLES_PER_PLACE
+    per_room = ROOMS_PER_BATCH * settings["samples_per_place"]
     if settings["batch"] % per_room or settings["batch"] < 2 * per_room:
-        fail(f"--batch {settings['batch']}: must be a multiple of {per_room} and at least "
-             f"{2 * per_room}")
+        fail(f"--batch {settings['batch']}: must be a multiple of {per_room} (4 rooms x "
+             f"{settings['samples_per_place']} samples a place) and at least {2 * per_room}")
     input_size = parse_size(settings["size"]) if settings["size"] else None
+    try:
+        model_config = ocnn_config(settings["backbone"], input_size, settings["w"], settings["d"],
+                                   settings["rows"])
+    except ValueError as exc:
+        fail(f"--size/--w/--d/--rows: {exc}")
     if not (data / "poses.csv").exists():
         fail(f"{data}: no poses.csv (make one with `ocnn world generate DIR --split train`)")
     config = TrainConfig(
@@ -85,7 +104,7 @@ def train(
         lr=settings["lr"],
         rooms_per_batch=ROOMS_PER_BATCH,
         places_per_room=settings["batch"] // per_room,
-        samples_per_place=SAMPLES_PER_PLACE,
+        samples_per_place=settings["samples_per_place"],
         distance_scale=settings["distance_scale"],
         positive_radius=settings["positive_radius"],
         seed=settings["seed"],
@@ -101,8 +120,7 @@ def train(
                 out,
                 command=command,
                 config=config,
-                backbone=settings["backbone"],
-                input_size=input_size,
+                model_config=model_config,
                 recipe="" if custom else recipe,
                 on_step=lambda step, loss: update(step, total),
             )

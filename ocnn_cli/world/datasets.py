@@ -313,13 +313,14 @@ def generate_training_set(out_dir: Path, scenes: Sequence[str] = TRAIN_SCENES,
                           size: tuple[int, int] = PANORAMA_SIZE, seed: int = 0,
                           places_per_room: int = 14, nfov_size: int = 0,
                           appearance_change: bool = True,
-                          progress: Progress | None = None) -> Path:
+                          progress: Progress | None = None, near_radius: float = 0.5) -> Path:
     """The training set of all `scenes` in one directory; returns its poses.csv."""
     samples: list[Sample] = []
     for scene_id in scenes:
         first = 1 + max((dict(s.extra)["place"] for s in samples), default=-1)
         samples += training_samples(load_scene(scene_id), seed, places_per_room,
-                                    first_place=first, appearance_change=appearance_change)
+                                    near_radius=near_radius, first_place=first,
+                                    appearance_change=appearance_change)
     return write_dataset(Path(out_dir), samples, size, nfov_size, progress)
 
 
