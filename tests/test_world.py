@@ -266,6 +266,15 @@ def test_training_samples(home):
             assert s.room == centre.room and s.appearance is not None
         assert sorted(dict(s.extra)["role"] for s in group).count("near") == 9
     assert samples == datasets.training_samples(home, seed=0, places_per_room=2)
+    mixed = datasets.training_samples(home, seed=0, places_per_room=2, near_radius=(0.1, 0.5))
+    spread: dict[int, float] = {}
+    for s in mixed:
+        if dict(s.extra)["role"] == "near":
+            centre = next(c for c in mixed if dict(c.extra)["place"] == dict(s.extra)["place"])
+            spread[dict(s.extra)["place"]] = max(spread.get(dict(s.extra)["place"], 0.0),
+                                                 float(np.hypot(s.x - centre.x, s.y - centre.y)))
+    radii = [spread[p] for p in sorted(spread)]
+    assert all(r <= 0.1 + 1e-3 for r in radii[::2]) and max(radii[1::2]) > 0.2
 
 
 def test_mapping_and_localization_samples(home):

@@ -104,9 +104,10 @@ def generate(
     size: str = typer.Option(DEFAULT_SIZE, "--size", help="Panorama HxW."),
     seed: int = typer.Option(0, "--seed", help="Seed of positions, yaws and appearances."),
     places: int = typer.Option(14, "--places", help="train: picked places per room."),
-    near_radius: float = typer.Option(0.5, "--near-radius",
-                                      help="train: metres within which a place's 9 near "
-                                           "samples lie (its 4 far ones lie beyond twice it)."),
+    near_radius: list[float] = typer.Option(
+        [0.5], "--near-radius",
+        help="train: metres within which a place's 9 near samples lie (its 4 far ones lie "
+             "beyond twice it); repeat it and the places of a room take the radii in turn."),
     queries_per_room: int = typer.Option(QUERIES_PER_ROOM, "--queries-per-room",
                                          help="test: localization queries in every room."),
     queries: int = typer.Option(0, "--queries",
@@ -165,15 +166,15 @@ def generate(
     nfov = (NFOV_SIZE if split == "test" else 0) if nfov_size is None else nfov_size
     if min(places, queries, queries_per_room, nfov) < 0 or spacing <= 0 or lane_spacing <= 0:
         fail("counts must be >= 0 and spacings > 0")
-    if near_radius <= 0:
-        fail(f"--near-radius {near_radius}: must be > 0 metres")
+    if min(near_radius) <= 0:
+        fail(f"--near-radius {min(near_radius)}: must be > 0 metres")
     if split == "test" and rearranged and queries:
         fail("--rearranged: needs queries per room (--queries-per-room), not --queries")
     with progress_bar(f"rendering {split}", 1, quiet) as update:
         if split == "train":
             paths = [datasets.generate_training_set(
                 out_dir, chosen, shape, seed, places, nfov, appearance_change, update,
-                near_radius)]
+                tuple(near_radius))]
         else:
             test_split = TestSplit(
                 spacing=spacing, lane_spacing=lane_spacing, queries_per_room=queries_per_room,

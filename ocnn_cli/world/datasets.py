@@ -114,15 +114,21 @@ def _around(scene: Scene, rng: np.random.Generator, centre: np.ndarray, room: in
 
 
 def training_samples(scene: Scene, seed: int = 0, places_per_room: int = 14, near: int = 9,
-                     far: int = 4, near_radius: float = 0.5, first_place: int = 0,
-                     appearance_change: bool = True) -> list[Sample]:
-    """Paper Sec. IV training samples for one scene: places, 9 near, 4 far, per room."""
+                     far: int = 4, near_radius: float | Sequence[float] = 0.5,
+                     first_place: int = 0, appearance_change: bool = True) -> list[Sample]:
+    """Paper Sec. IV training samples for one scene: places, 9 near, 4 far, per room.
+
+    Several near radii are taken in turn, place by place (so that a room holds places of
+    each scale); the far samples of a place lie beyond twice its radius.
+    """
+    radii = (near_radius,) if isinstance(near_radius, (int, float)) else tuple(near_radius)
     rng = _rng(seed, scene.id, "train")
     samples: list[Sample] = []
     place = first_place
     for room in scene.rooms:
         centres = _free_points(scene, rng, places_per_room, room.index)
-        for centre in centres:
+        for k, centre in enumerate(centres):
+            near_radius = radii[k % len(radii)]
             groups = [("centre", centre[None]),
                       ("near", _around(scene, rng, centre, room.index, near, near_radius, True)),
                       ("far", _around(scene, rng, centre, room.index, far, 2 * near_radius,
@@ -313,7 +319,8 @@ def generate_training_set(out_dir: Path, scenes: Sequence[str] = TRAIN_SCENES,
                           size: tuple[int, int] = PANORAMA_SIZE, seed: int = 0,
                           places_per_room: int = 14, nfov_size: int = 0,
                           appearance_change: bool = True,
-                          progress: Progress | None = None, near_radius: float = 0.5) -> Path:
+                          progress: Progress | None = None,
+                          near_radius: float | Sequence[float] = 0.5) -> Path:
     """The training set of all `scenes` in one directory; returns its poses.csv."""
     samples: list[Sample] = []
     for scene_id in scenes:
