@@ -13,11 +13,12 @@ from dataclasses import dataclass, field
 
 from models.netvlad_training import NetVLADTrainConfig
 
-# The training set every shipped checkpoint was trained on (5,712 panoramas, 12 scenes):
-TRAIN_DATA = "data/train-128x256"
-TRAIN_DATA_COMMAND = (
-    "ocnn world generate data/train-128x256 --split train --places 6 --size 128x256"
-)
+# The training sets the shipped checkpoints were trained on, and the command that renders each:
+TRAIN_DATA = "data/train-128x256"  # 5,712 panoramas of the 12 training scenes
+TRAINING_SETS = {
+    TRAIN_DATA: "ocnn world generate data/train-128x256 --split train --places 6 --size 128x256",
+}
+TRAIN_DATA_COMMAND = TRAINING_SETS[TRAIN_DATA]
 DEFAULT_RECIPE = "ocnn-clcr"
 # The settings of an O-CNN recipe, in the order `ocnn train` declares (and records) them.
 OCNN_SETTINGS = ("variant", "backbone", "size", "w", "d", "rows", "iterations", "batch",

@@ -14,7 +14,7 @@ from typer.testing import CliRunner
 
 from models.netvlad import NetVLADCard
 from models.ocnn import OCNNCard
-from models.recipes import DEFAULT_RECIPE, OCNN_RECIPES, RECIPES, OCNNRecipe
+from models.recipes import DEFAULT_RECIPE, OCNN_RECIPES, RECIPES, TRAINING_SETS, OCNNRecipe
 from models.training import CPU_CONFIGS, ocnn_config
 from models.zoo import list_models, load_card
 from ocnn_cli.cli import app
@@ -57,6 +57,13 @@ def test_every_shipped_card_names_a_recipe_with_its_settings(name):
     size = tuple(int(v) for v in recipe.size.split("x")) if recipe.size else None
     assert card.config == ocnn_config(recipe.backbone, size, recipe.w, recipe.d, recipe.rows,
                                       recipe.variant)
+
+
+def test_every_recipe_names_a_training_set_with_its_command():
+    for recipe in RECIPES.values():
+        command = shlex.split(TRAINING_SETS[recipe.data])
+        assert command[:4] == ["ocnn", "world", "generate", recipe.data], recipe.name
+        assert command[command.index("--split") + 1] == "train"
 
 
 def test_recipe_names_are_the_shipped_checkpoints():
