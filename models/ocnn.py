@@ -165,10 +165,12 @@ class OCNN(nn.Module):
                 f"input {tuple(images.shape[-2:])} != model input size {self.config.input_size}"
             )
         features = self.backbone((images - self.mean) / self.std)  # (B, C, h, W')
+        batch, channels, height, width = features.shape
         rows = self.config.rows
-        cells = F.avg_pool2d(features, (features.shape[2] // rows, features.shape[3] // self.w))
-        z = self.project(cells.permute(0, 3, 2, 1))  # (B, w, rows, d / rows)
-        z = z.flatten(2)  # (B, w, d)
+        bands = features.view(batch, channels * rows, height // rows, width).mean(dim=2)
+        cells = F.avg_pool1d(bands, width // self.w)  # (B, C * rows, w)
+        z = self.project(cells.view(batch, channels, rows * self.w).transpose(1, 2))
+        z = z.view(batch, rows, self.w, -1).transpose(1, 2).flatten(2)  # (B, w, d)
         return F.normalize(z.flatten(1), dim=1).view_as(z)
 
 
