@@ -167,8 +167,8 @@ class OCNN(nn.Module):
         features = self.backbone((images - self.mean) / self.std)  # (B, C, h, W')
         batch, channels, height, width = features.shape
         rows = self.config.rows
-        bands = features.view(batch, channels * rows, height // rows, width).mean(dim=2)
-        cells = F.avg_pool1d(bands, width // self.w)  # (B, C * rows, w)
+        bands = features.unflatten(2, (rows, height // rows)).mean(dim=3)  # (B, C, rows, W')
+        cells = F.avg_pool1d(bands.flatten(1, 2), width // self.w)  # (B, C * rows, w)
         z = self.project(cells.view(batch, channels, rows * self.w).transpose(1, 2))
         z = z.view(batch, rows, self.w, -1).transpose(1, 2).flatten(2)  # (B, w, d)
         return F.normalize(z.flatten(1), dim=1).view_as(z)

@@ -59,7 +59,10 @@ def test_height_bands_keep_the_vertical_layout_and_the_roll(images):
                           model.project(bottom.transpose(1, 2))], dim=2)
         hand = F.normalize(hand.flatten(1), dim=1).view_as(hand)
         turned = model(torch.roll(images, -2 * 8, dims=3))
+        # a batch in another memory layout (the map build's batches can be): the same z
+        strided = model(images.contiguous(memory_format=torch.channels_last))
     assert z.shape == (2, 20, 16) and torch.allclose(z, hand, atol=1e-6)
+    assert torch.allclose(strided, z, atol=1e-6)
     assert torch.allclose(turned, torch.roll(z, -2, dims=1), atol=1e-5)
     assert (turned - z).abs().max() > 1e-2
     with pytest.raises(ValueError, match="rows 3"):
