@@ -121,6 +121,19 @@ CONFIGS: dict[str, ModelConfig] = {
 }
 
 
+def check_shape(config: ModelConfig, stride: int) -> None:
+    """ValueError unless the input splits into exact column groups and height bands: W a
+    multiple of w x stride (exact roll equivariance), H of the stride, and rows dividing both
+    d and the feature map's height."""
+    height, width = config.input_size
+    if width % (config.w * stride) or height % stride:
+        raise ValueError(f"input {height}x{width} with w = {config.w}: W must be a multiple of "
+                         f"w x stride = {config.w * stride} and H of the stride {stride}")
+    if config.rows < 1 or config.d % config.rows or (height // stride) % config.rows:
+        raise ValueError(f"rows {config.rows}: must divide d = {config.d} and the feature "
+                         f"map's height {height // stride}")
+
+
 class OCNN(nn.Module):
     """Images (B, 3, H, W) float in [0, 1] -> descriptors z (B, w, d), ||z_b||_F = 1.
 
@@ -137,22 +150,12 @@ class OCNN(nn.Module):
         self.config = config
         self.switches = VARIANTS[config.variant]
         self.backbone = BACKBONES[config.backbone](config, self.switches.padding, pretrained)
-        height, width = config.input_size
-        step = config.w * self.backbone.stride
-        if width % step or height % self.backbone.stride:
-            raise ValueError(
-                f"input {height}x{width}: W must be a multiple of w * stride = {step} and H of "
-                f"the stride {self.backbone.stride} (exact column groups, exact roll equivariance)"
-            )
+        check_shape(config, self.backbone.stride)
         mean, std = (
             torch.tensor(v).view(1, 3, 1, 1) for v in (self.backbone.mean, self.backbone.std)
         )
         self.register_buffer("mean", mean, persistent=False)
         self.register_buffer("std", std, persistent=False)
-        map_height = height // self.backbone.stride
-        if config.rows < 1 or config.d % config.rows or map_height % config.rows:
-            raise ValueError(f"rows {config.rows}: must divide d = {config.d} and the feature "
-                             f"map's height {map_height}")
         self.project = nn.Linear(self.backbone.out_channels, config.d // config.rows)
 
     @property

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from models.losses import continuous_lifted_loss, lifted_structured_loss
-from models.ocnn import CONFIGS, OCNN, ModelConfig, OCNNCard, roll_distances
+from models.ocnn import CONFIGS, OCNN, ModelConfig, OCNNCard, check_shape, roll_distances
 from models.poses import PosesError, read_pose_rows
 from models.training_loop import Loop, TrainingLog, adamw
 from models.training_loop import run as run_loop
@@ -306,23 +306,13 @@ CPU_CONFIGS = {"efficientnet-lite0": CONFIGS["cpu-default"], "googlenet": CONFIG
 def ocnn_config(backbone: str = "efficientnet-lite0", input_size: tuple[int, int] | None = None,
                 w: int | None = None, d: int | None = None, rows: int = 1,
                 variant: str = "clcr") -> ModelConfig:
-    """The backbone's CPU configuration with these settings changed (None: keep its own).
-
-    ValueError when the input width is not a multiple of w x stride or the height of the
-    stride (the column groups and the roll equivariance must be exact).
-    """
+    """The backbone's CPU configuration with these settings changed (None: keep its own),
+    checked (`check_shape`, ValueError) before any network is built."""
     base = CPU_CONFIGS[backbone]
     config = dataclasses.replace(base, variant=variant,
                                  input_size=tuple(input_size or base.input_size),
                                  w=w or base.w, d=d or base.d, rows=rows)
-    height, width = config.input_size
-    stride = config.output_stride
-    if width % (config.w * stride) or height % stride:
-        raise ValueError(f"input {height}x{width} with w = {config.w}: W must be a multiple of "
-                         f"w x stride = {config.w * stride} and H of the stride {stride}")
-    if rows < 1 or config.d % rows or (height // stride) % rows:
-        raise ValueError(f"rows {rows}: must divide d = {config.d} and the feature map's "
-                         f"height {height // stride}")
+    check_shape(config, config.output_stride)  # the CPU configs all set their stride
     return config
 
 

@@ -18,6 +18,7 @@ from models.recipes import DEFAULT_RECIPE, OCNN_RECIPES, RECIPES, TRAINING_SETS,
 from models.training import CPU_CONFIGS, ocnn_config
 from models.zoo import list_models, load_card
 from ocnn_cli.cli import app
+from ocnn_cli.commands.common import parse_size
 
 # `ocnn train`'s --positive-radius default when the ablation checkpoints were trained (their
 # commands leave it out); their cards are older than recipes.
@@ -54,7 +55,7 @@ def test_every_shipped_card_names_a_recipe_with_its_settings(name):
                 **{k: TYPES.get(k, str)(v) for k, v in options.items() if k in recipe.settings()}}
     assert recorded == recipe.settings()
     assert card.iterations == recipe.iterations
-    size = tuple(int(v) for v in recipe.size.split("x")) if recipe.size else None
+    size = parse_size(recipe.size) if recipe.size else None
     assert card.config == ocnn_config(recipe.backbone, size, recipe.w, recipe.d, recipe.rows,
                                       recipe.variant)
 

@@ -128,10 +128,10 @@ def training_samples(scene: Scene, seed: int = 0, places_per_room: int = 14, nea
     for room in scene.rooms:
         centres = _free_points(scene, rng, places_per_room, room.index)
         for k, centre in enumerate(centres):
-            near_radius = radii[k % len(radii)]
+            radius = radii[k % len(radii)]
             groups = [("centre", centre[None]),
-                      ("near", _around(scene, rng, centre, room.index, near, near_radius, True)),
-                      ("far", _around(scene, rng, centre, room.index, far, 2 * near_radius,
+                      ("near", _around(scene, rng, centre, room.index, near, radius, True)),
+                      ("far", _around(scene, rng, centre, room.index, far, 2 * radius,
                                       False))]
             for role, pts in groups:
                 for x, y in pts:
