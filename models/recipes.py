@@ -14,9 +14,14 @@ from dataclasses import dataclass, field
 from models.netvlad_training import NetVLADTrainConfig
 
 # The training sets the shipped checkpoints were trained on, and the command that renders each:
-TRAIN_DATA = "data/train-128x256"  # 5,712 panoramas of the 12 training scenes
+TRAIN_DATA = "data/train-128x256-n0.1"  # 5,712 panoramas of the 12 training scenes
 TRAINING_SETS = {
-    TRAIN_DATA: "ocnn world generate data/train-128x256 --split train --places 6 --size 128x256",
+    # the first version's set: near samples within 0.5 m of their place
+    "data/train-128x256": "ocnn world generate data/train-128x256 --split train --places 6 "
+                          "--size 128x256",
+    # the same places with near samples within 0.1 m, so that the loss must separate them
+    TRAIN_DATA: "ocnn world generate data/train-128x256-n0.1 --split train --places 6 "
+                "--size 128x256 --near-radius 0.1",
 }
 TRAIN_DATA_COMMAND = TRAINING_SETS[TRAIN_DATA]
 DEFAULT_RECIPE = "ocnn-clcr"
@@ -62,15 +67,21 @@ class NetVLADRecipe:
 
 
 ABLATION = ("l", "lc", "lcr", "cl", "clc", "clr")
+# The default's descriptor and batch, which the ablation shares: 5 height bands of 32 channels,
+# 4 rooms x 2 places x 4 samples a batch.
+_DEFAULT_SHAPE = {"d": 160, "rows": 5, "samples_per_place": 4}
 _RECIPES: list[OCNNRecipe | NetVLADRecipe] = [
-    OCNNRecipe("ocnn-clcr", "the default: full O-CNN, EfficientNet-Lite0, 80x160, radius 3 m",
-               variant="clcr", iterations=1500, positive_radius=3.0),
-    *[OCNNRecipe(f"ocnn-{v}", f"the ablation's {v}: 600 steps, radius 1 m", variant=v,
-                 iterations=600, positive_radius=1.0) for v in ABLATION],
-    OCNNRecipe("ocnn-clcr-ablation", "CLCR at the ablation's budget (600 steps, radius 1 m)",
-               variant="clcr", iterations=600, positive_radius=1.0),
+    OCNNRecipe("ocnn-clcr", "the default: full O-CNN, EfficientNet-Lite0, 80x160, 5 height "
+               "bands, near samples within 0.1 m, radius 3 m", variant="clcr", iterations=1500,
+               positive_radius=3.0, **_DEFAULT_SHAPE),
+    *[OCNNRecipe(f"ocnn-{v}", f"the ablation's {v}: the default's data and shape, 600 steps",
+                 variant=v, iterations=600, positive_radius=3.0, **_DEFAULT_SHAPE)
+      for v in ABLATION],
+    OCNNRecipe("ocnn-clcr-ablation", "CLCR at the ablation's budget (600 steps)",
+               variant="clcr", iterations=600, positive_radius=3.0, **_DEFAULT_SHAPE),
     OCNNRecipe("ocnn-clcr-googlenet", "CLCR on GoogLeNet (half width, from scratch)",
-               variant="clcr", iterations=600, positive_radius=1.0, backbone="googlenet"),
+               variant="clcr", iterations=600, positive_radius=1.0, backbone="googlenet",
+               data="data/train-128x256"),
     NetVLADRecipe("netvlad", "the NetVLAD baseline: Lite0 trunk, K = 64, triplet loss"),
 ]
 RECIPES: dict[str, OCNNRecipe | NetVLADRecipe] = {r.name: r for r in _RECIPES}

@@ -70,8 +70,8 @@ def test_every_recipe_names_a_training_set_with_its_command():
 def test_recipe_names_are_the_shipped_checkpoints():
     assert set(RECIPES) == set(list_models())
     assert OCNN_RECIPES[DEFAULT_RECIPE].settings() == {
-        "variant": "clcr", "backbone": "efficientnet-lite0", "size": None, "w": None, "d": None,
-        "rows": 1, "iterations": 1500, "batch": 32, "samples_per_place": 2, "lr": 3e-4,
+        "variant": "clcr", "backbone": "efficientnet-lite0", "size": None, "w": None, "d": 160,
+        "rows": 5, "iterations": 1500, "batch": 32, "samples_per_place": 4, "lr": 3e-4,
         "distance_scale": 8.0, "positive_radius": 3.0, "seed": 0,
     }
 
@@ -96,43 +96,45 @@ def test_cli_defaults_are_the_default_recipe(tmp_path, monkeypatch):
     config = seen["config"]
     assert (config.iterations, config.lr, config.distance_scale, config.positive_radius,
             config.seed) == (1500, 3e-4, 8.0, 3.0, 0)
-    assert config.rooms_per_batch * config.places_per_room * config.samples_per_place == 32
-    assert seen["variant"] == "clcr" and seen["model_config"] == CPU_CONFIGS["efficientnet-lite0"]
+    assert (config.rooms_per_batch, config.places_per_room, config.samples_per_place) == (4, 2, 4)
+    assert seen["variant"] == "clcr"
+    assert seen["model_config"] == ocnn_config("efficientnet-lite0", None, None, 160, 5)
     assert seen["recipe"] == "ocnn-clcr"
     assert seen["command"].startswith("ocnn train --recipe ocnn-clcr --variant clcr ")
     assert "--positive-radius 3.0" in seen["command"] and "--iterations 1500" in seen["command"]
     # a changed setting makes it a custom run: the card names no recipe
-    result = runner.invoke(app, ["train", "--recipe", "ocnn-cl", "--iterations", "7",
+    result = runner.invoke(app, ["train", "--recipe", "ocnn-cl", "--positive-radius", "1.5",
                                  "--data", str(tmp_path), "--out", "x", "-q"])
     assert result.exit_code == 0, result.output
-    assert seen["config"].iterations == 7 and seen["variant"] == "cl" and seen["recipe"] == ""
-    assert seen["config"].positive_radius == 1.0  # the rest is still ocnn-cl's
-    result = runner.invoke(app, ["train", "--samples-per-place", "4", "--data", str(tmp_path),
+    assert seen["config"].positive_radius == 1.5 and seen["variant"] == "cl"
+    assert seen["recipe"] == ""
+    assert seen["config"].iterations == 600  # the rest is still ocnn-cl's
+    result = runner.invoke(app, ["train", "--samples-per-place", "2", "--data", str(tmp_path),
                                  "--out", "x", "-q"])
     assert result.exit_code == 0, result.output
     config = seen["config"]
-    assert (config.rooms_per_batch, config.places_per_room, config.samples_per_place) == (4, 2, 4)
-    assert "--samples-per-place 4" in seen["command"] and seen["recipe"] == ""
+    assert (config.rooms_per_batch, config.places_per_room, config.samples_per_place) == (4, 4, 2)
+    assert "--samples-per-place 2" in seen["command"] and seen["recipe"] == ""
     result = runner.invoke(app, ["train", "--samples-per-place", "3", "--data", str(tmp_path),
                                  "--out", "x", "-q"])
     assert result.exit_code == 2 and "--batch 32: must be a multiple of 12" in result.stderr
     result = runner.invoke(app, ["train", "--size", "128x256", "--w", "16", "--d", "96",
-                                 "--data", str(tmp_path), "--out", "x", "-q"])
+                                 "--rows", "1", "--data", str(tmp_path), "--out", "x", "-q"])
     assert result.exit_code == 0, result.output
     assert seen["model_config"].input_size == (128, 256)
     assert (seen["model_config"].w, seen["model_config"].d) == (16, 96)
-    result = runner.invoke(app, ["train", "--rows", "5", "--d", "160", "--data", str(tmp_path),
+    result = runner.invoke(app, ["train", "--rows", "1", "--d", "64", "--data", str(tmp_path),
                                  "--out", "x", "-q"])
-    assert result.exit_code == 0 and seen["model_config"].rows == 5, result.output
+    assert result.exit_code == 0 and seen["model_config"].rows == 1, result.output
     result = runner.invoke(app, ["train", "--rows", "3", "--data", str(tmp_path), "--out", "x"])
-    assert result.exit_code == 2 and "rows 3: must divide d = 64" in result.stderr
+    assert result.exit_code == 2 and "rows 3: must divide d = 160" in result.stderr
     result = runner.invoke(app, ["train", "--size", "128x256", "--data", str(tmp_path),
                                  "--out", "x", "-q"])  # w = 20: 256 is not a multiple of 160
     assert result.exit_code == 2 and "multiple of w x stride = 160" in result.stderr
     # without --data the recipe's training set is used, and named when it is missing
     monkeypatch.chdir(tmp_path)
     result = runner.invoke(app, ["train", "--out", "x"])
-    assert result.exit_code == 2 and "data/train-128x256: no poses.csv" in result.stderr
+    assert result.exit_code == 2 and "data/train-128x256-n0.1: no poses.csv" in result.stderr
     result = runner.invoke(app, ["train", "--recipe", "nope", "--out", "x"])
     assert result.exit_code == 2 and "--recipe 'nope'" in result.stderr
 

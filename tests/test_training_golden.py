@@ -1,4 +1,4 @@
-"""The shipped recipes' losses, bit for bit: training code may be restructured, not changed.
+"""The shipped recipes' losses: training code may be restructured, not changed.
 
 `training_golden.json` holds the losses every step of each shipped recipe (O-CNN `clcr`
 default, NetVLAD, PoseNet) gives on a small training set this file builds itself from the
@@ -7,6 +7,13 @@ them). They were recorded on the training code before it shared one loop skeleto
 6ae31c7, one thread: `OCNN_RECORD_GOLDEN=1 pytest tests/test_training_golden.py -m ''`).
 A mismatch means a refactor changed what training computes, and so what a rerun of a
 shipped recipe would give. The 50-step runs are `slow`; the 3-step runs are in `make test`.
+
+On the recording machine the losses repeat bit for bit, but not on every CPU: MKL and oneDNN
+pick their kernels by CPU vendor and instruction set, and round differently. On an AMD EPYC
+(AVX2) the 3-step losses differ from the recorded ones by at most 2.1e-5 of their value, so
+they are compared within `TOLERANCE`. A change of what training computes moves them by far
+more: on that machine, a learning rate 10% higher moves the default's third loss by 2.3e-3
+of its value, and a distance scale 1% larger moves every loss by 1.2e-2.
 """
 
 from __future__ import annotations
@@ -25,6 +32,10 @@ import torch
 GOLDEN = Path(__file__).with_name("training_golden.json")
 ASSETS = Path(__file__).resolve().parents[1] / "ocnn_cli" / "world" / "assets"
 RECORD = os.environ.get("OCNN_RECORD_GOLDEN") == "1"
+# Relative tolerance by number of steps: 10x the AMD machine's differences at 3 steps. Over
+# 50 steps they grow (NetVLAD's to 3.9e-4, PoseNet's to 1.7e-2 there), so the slow runs catch
+# a changed course of training, and the 3-step runs its small changes.
+TOLERANCE = {3: 2e-4, 50: 5e-2}
 SIZE = (80, 160)  # the shipped O-CNN and NetVLAD input: the loader resizes nothing
 
 
@@ -139,7 +150,7 @@ def _check(recipe: str, iterations: int, train_dir: Path, tmp_path: Path) -> Non
         golden[key] = losses
         GOLDEN.write_text(json.dumps(golden, indent=1, sort_keys=True) + "\n")
     expected = json.loads(GOLDEN.read_text())[key]
-    assert losses == expected  # exact float equality: bit for bit
+    assert losses == pytest.approx(expected, rel=TOLERANCE[iterations], abs=0.0)
 
 
 @pytest.mark.parametrize("recipe", sorted(RECIPES))
