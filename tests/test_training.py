@@ -148,12 +148,14 @@ def test_train_command_writes_a_loadable_checkpoint(train_dir, tmp_path, monkeyp
     out = tmp_path / "ckpt" / "mine"
     result = CliRunner().invoke(app, ["train", "--variant", "clcr", "--data", str(train_dir),
                                       "--out", str(out), "--iterations", "2", "--batch", "16",
+                                      "--samples-per-place", "2", "--d", "16", "--rows", "2",
                                       "--quiet"])
     assert result.exit_code == 0, result.output
     model, card = load_model(out.with_suffix(".safetensors"))
     assert card.iterations == 2
     assert card.command.startswith("ocnn train --recipe ocnn-clcr --variant clcr")
     assert card.recipe == ""  # --iterations 2 --batch 16: not the recipe's settings
+    assert (card.config.d, card.config.rows) == (16, 2) and model.config.rows == 2
     assert card.calibration["feature"] and card.data_fingerprint
     assert (out.with_suffix(".log.jsonl")).exists()
 
