@@ -100,9 +100,10 @@ BACKBONES: dict[str, Callable[[ModelConfig, str, bool], nn.Module]] = {
 }
 
 
-# The shipped CPU default: Lite0 through its 80-channel stage 4, run at stride 1 (total
-# stride 8), on 80 x 160 input -> 10 x 20 feature map -> 20 x 64 descriptor; the stem and
-# stages 1-2 stay at their ImageNet weights. Chosen with benchmarks/model.py (2-core CPU):
+# Lite0's CPU configuration: through its 80-channel stage 4, run at stride 1 (total stride
+# 8), on 80 x 160 input -> 10 x 20 feature map -> 20 x 64 descriptor; the stem and stages 1-2
+# stay at their ImageNet weights. The shipped default's recipe (models/recipes.py) changes
+# d to 160 in 5 height bands. Chosen with benchmarks/model.py (2-core CPU):
 # one image ~9 ms, a batch-32 training step ~0.36 s on 2 idle cores (0.7-0.9 s on 1 thread).
 CPU_DEFAULT = ModelConfig(
     variant="clcr", input_size=(80, 160), d=64, last_stage=4, output_stride=8, frozen_stages=2

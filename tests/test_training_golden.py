@@ -1,7 +1,7 @@
 """The shipped recipes' losses: training code may be restructured, not changed.
 
 `training_golden.json` holds the losses every step of each shipped recipe (O-CNN `clcr`
-default, NetVLAD, PoseNet) gives on a small training set this file builds itself from the
+default in its first shape, NetVLAD, PoseNet) gives on a small training set this file builds itself from the
 shipped photographs (not the world renderer, so that a change of the world does not move
 them). They were recorded on the training code before it shared one loop skeleton (commit
 6ae31c7, one thread: `OCNN_RECORD_GOLDEN=1 pytest tests/test_training_golden.py -m ''`).
@@ -78,7 +78,8 @@ def train_dir(tmp_path_factory) -> Path:
 
 
 def ocnn_losses(data_dir: Path, out: Path, iterations: int) -> list[float]:
-    """The shipped default's recipe (ocnn-clcr): its model and training settings."""
+    """The default's recipe (ocnn-clcr) as it was until 2026-12-18 (one band, d 64, 2 samples
+    a place; near samples are the training set's matter, not the code's)."""
     from models.ocnn import CPU_DEFAULT, OCNN
     from models.training import TrainConfig, load_training_set, train
 
