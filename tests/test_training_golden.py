@@ -1,10 +1,11 @@
 """The shipped recipes' losses: training code may be restructured, not changed.
 
 `training_golden.json` holds the losses every step of each shipped recipe (O-CNN `clcr`
-default in its first shape, NetVLAD, PoseNet) gives on a small training set this file builds itself from the
-shipped photographs (not the world renderer, so that a change of the world does not move
-them). They were recorded on the training code before it shared one loop skeleton (commit
-6ae31c7, one thread: `OCNN_RECORD_GOLDEN=1 pytest tests/test_training_golden.py -m ''`).
+default in its first shape, NetVLAD, PoseNet) gives on a small training set this file
+builds itself from the shipped photographs (not the world renderer, so that a change of the
+world does not move them). They were recorded on the training code before it shared one
+loop skeleton (commit 6ae31c7, one thread: `OCNN_RECORD_GOLDEN=1 pytest
+tests/test_training_golden.py -m ''`).
 A mismatch means a refactor changed what training computes, and so what a rerun of a
 shipped recipe would give. The 50-step runs are `slow`; the 3-step runs are in `make test`.
 
