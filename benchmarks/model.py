@@ -18,9 +18,8 @@ from collections.abc import Callable
 from dataclasses import replace
 
 import torch
-
-from models.losses import continuous_lifted_loss
-from models.ocnn import CONFIGS, CPU_DEFAULT, OCNN, ModelConfig
+from ocnn_cli.models.losses import continuous_lifted_loss
+from ocnn_cli.models.ocnn import CONFIGS, CPU_DEFAULT, OCNN, ModelConfig
 
 CANDIDATES: dict[str, ModelConfig] = {
     "cpu-default": CPU_DEFAULT,

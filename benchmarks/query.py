@@ -20,15 +20,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from ocnn_cli.db.store import MapStore
+from ocnn_cli.models.poses import read_poses
 
-from db.store import MapStore
-from models.poses import read_poses
-from ocnn_cli.bench.evalset import ensure_test_split
 from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+from ocnn_cli.lab.bench.evalset import ensure_test_split
+from ocnn_cli.lab.world.protocol import TestSplit
 from ocnn_cli.localize import search
 from ocnn_cli.mapping import build_map
 from ocnn_cli.panorama import list_images, load_panorama
-from ocnn_cli.world.protocol import TestSplit
 
 # The protocol's dense maps (0.1 m), without the NFoV views and the rearranged condition that
 # latency does not need: about a minute to render, where the whole evaluation split takes 20+.

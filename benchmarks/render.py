@@ -16,8 +16,8 @@ import time
 import numpy as np
 import torch
 
-from ocnn_cli.world.render import Appearance, render_nfov, render_panoramas
-from ocnn_cli.world.scenes import SCENE_IDS, load_scene
+from ocnn_cli.lab.world.render import Appearance, render_nfov, render_panoramas
+from ocnn_cli.lab.world.scenes import SCENE_IDS, load_scene
 
 
 def best_of(reps: int, fn) -> tuple[float, float]:

@@ -30,8 +30,7 @@ from pathlib import Path
 
 import faiss
 import numpy as np
-
-from db.store import MapStore
+from ocnn_cli.db.store import MapStore
 
 PLACES = 50  # exemplars a room
 RHO = 0.9  # correlation of neighbouring places' appearance along a path

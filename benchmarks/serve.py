@@ -38,8 +38,8 @@ QUERY_SIZE = (960, 1920)
 
 def world_exemplars(count: int, size: tuple[int, int]) -> Path:
     """``count`` mapping-path panoramas of the world's scenes, rendered once and cached."""
-    from ocnn_cli.world.datasets import mapping_samples, write_dataset
-    from ocnn_cli.world.scenes import SCENE_IDS, load_scene
+    from ocnn_cli.lab.world.datasets import mapping_samples, write_dataset
+    from ocnn_cli.lab.world.scenes import SCENE_IDS, load_scene
 
     folder = ROOT / "ocnn-data" / f"serve-bench-{count}-{size[0]}x{size[1]}"
     if (folder / "poses.csv").exists():
@@ -186,8 +186,8 @@ def main() -> None:
 
     limit_threads(DEFAULT_THREADS)  # as `ocnn` does, for the in-process figures
     from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+    from ocnn_cli.lab.world.protocol import PANORAMA_SIZE
     from ocnn_cli.mapping import build_map
-    from ocnn_cli.world.protocol import PANORAMA_SIZE
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", default=DEFAULT_MODEL)

@@ -6,7 +6,7 @@ import fcntl
 import os
 from pathlib import Path
 
-from db.errors import MapError, MapLocked
+from ocnn_cli.db.errors import MapError, MapLocked
 
 LOCK_NAME = "map.lock"
 

@@ -13,9 +13,8 @@ from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from ocnn_cli.db.errors import MapError
 from sqlite_utils import Database
-
-from db.errors import MapError
 
 FORMAT_VERSION = 1
 _TEXT = ("name", "source", "sha256", "scene", "room")

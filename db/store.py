@@ -38,10 +38,8 @@ from typing import Any
 
 import faiss
 import numpy as np
-from sqlite_utils import Database
-
-from db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
-from db.index import (
+from ocnn_cli.db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
+from ocnn_cli.db.index import (
     Hit,
     all_vectors,
     build_ivf,
@@ -56,8 +54,8 @@ from db.index import (
     tune_nprobe,
     write_index,
 )
-from db.lock import WriterLock
-from db.schema import (
+from ocnn_cli.db.lock import WriterLock
+from ocnn_cli.db.schema import (
     FORMAT_VERSION,
     check_records,
     check_user_meta,
@@ -67,6 +65,7 @@ from db.schema import (
     rows_in,
     write_meta,
 )
+from sqlite_utils import Database
 
 __all__ = [
     "Hit", "MapEmpty", "MapError", "MapLocked", "MapStore", "NameTaken", "UnknownExemplar"

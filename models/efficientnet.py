@@ -14,9 +14,8 @@ import contextlib
 
 import torch
 import torch.nn.functional as F
+from ocnn_cli.models.padding import SamePad2d
 from torch import Tensor, nn
-
-from models.padding import SamePad2d
 
 # (kernel, stride, expand ratio, in channels, out channels, repeats) of the 7 MBConv stages.
 STAGES = (

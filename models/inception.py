@@ -11,9 +11,8 @@ from __future__ import annotations
 from collections import OrderedDict
 
 import torch
+from ocnn_cli.models.padding import SamePad2d
 from torch import Tensor, nn
-
-from models.padding import SamePad2d
 
 # Inception modules: (1x1, 3x3 reduce, 3x3, 5x5 reduce, 5x5, pool projection), per stage.
 STAGES = {

@@ -13,9 +13,8 @@ A batch without positive pairs gives a loss of 0 (still attached to the graph).
 from __future__ import annotations
 
 import torch
+from ocnn_cli.models.ocnn import feature_distance, roll_distances
 from torch import Tensor
-
-from models.ocnn import feature_distance, roll_distances
 
 
 def _lifted(log_terms: Tensor, push: Tensor, pull: Tensor, pairs: Tensor) -> Tensor:

@@ -22,11 +22,10 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 import torch
 import torch.nn.functional as F
+from ocnn_cli.models.efficientnet import EfficientNetLite0
+from ocnn_cli.models.openset import check_rule
+from ocnn_cli.models.zoo import Card, register
 from torch import Tensor, nn
-
-from models.efficientnet import EfficientNetLite0
-from models.openset import check_rule
-from models.zoo import Card, register
 
 # The paper's triplet ranking loss margin, on squared distances of unit vectors (Sec. 4).
 MARGIN = 0.1

@@ -30,9 +30,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torch import nn
-
-from models.netvlad import (
+from ocnn_cli.models.netvlad import (
     MARGIN,
     NETVLAD_DEFAULT,
     NetVLADCard,
@@ -40,10 +38,11 @@ from models.netvlad import (
     NetVLADModel,
     triplet_loss,
 )
-from models.training import TrainingSet, augment_rolls, load_training_set, to_tensor
-from models.training_loop import Loop, TrainingLog, adamw
-from models.training_loop import run as run_loop
-from models.zoo import save_checkpoint
+from ocnn_cli.models.training import TrainingSet, augment_rolls, load_training_set, to_tensor
+from ocnn_cli.models.training_loop import Loop, TrainingLog, adamw
+from ocnn_cli.models.training_loop import run as run_loop
+from ocnn_cli.models.zoo import save_checkpoint
+from torch import nn
 
 POSITIVE_RADIUS = 1.0  # metres: potential positives (the evaluation's largest tolerance)
 NEGATIVE_RADIUS = 3.0  # metres: same-scene negatives lie beyond this

@@ -15,12 +15,11 @@ from dataclasses import asdict, dataclass, field, fields
 import numpy as np
 import torch
 import torch.nn.functional as F
+from ocnn_cli.models.efficientnet import EfficientNetLite0
+from ocnn_cli.models.inception import GoogLeNet
+from ocnn_cli.models.openset import check_rule
+from ocnn_cli.models.zoo import Card, register
 from torch import Tensor, nn
-
-from models.efficientnet import EfficientNetLite0
-from models.inception import GoogLeNet
-from models.openset import check_rule
-from models.zoo import Card, register
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ What the paper's PoseNet is, and what is kept or changed here:
   gets there in minutes on a CPU), seeded; light brightness/contrast jitter.
 
 `train_posenet` takes NFoV views already cut and labelled (the caller cuts them from the
-map's panoramas: ocnn_cli/posenet_maps.py); this module never imports ocnn_cli.
+map's panoramas: ocnn_cli/lab/posenet_maps.py); this module never imports ocnn_cli.
 Checkpoints are those of models/zoo.py, with a `PoseNetCard`.
 """
 
@@ -42,12 +42,11 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from ocnn_cli.models.efficientnet import EfficientNetLite0
+from ocnn_cli.models.training_loop import Loop, TrainingLog, adamw
+from ocnn_cli.models.training_loop import run as run_loop
+from ocnn_cli.models.zoo import Card, package_version, register
 from torch import Tensor, nn
-
-from models.efficientnet import EfficientNetLite0
-from models.training_loop import Loop, TrainingLog, adamw
-from models.training_loop import run as run_loop
-from models.zoo import Card, package_version, register
 
 # Bump when training or the architecture changes so that cached models are retrained.
 POSENET_CODE_VERSION = "1"

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from models.netvlad_training import NetVLADTrainConfig
+from ocnn_cli.models.netvlad_training import NetVLADTrainConfig
 
 # The training sets the shipped checkpoints were trained on, and the command that renders each:
 TRAIN_DATA = "data/train-128x256-n0.1"  # 5,712 panoramas of the 12 training scenes

@@ -16,13 +16,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-
-from models.losses import continuous_lifted_loss, lifted_structured_loss
-from models.ocnn import CONFIGS, OCNN, ModelConfig, OCNNCard, check_shape, roll_distances
-from models.poses import PosesError, read_pose_rows
-from models.training_loop import Loop, TrainingLog, adamw
-from models.training_loop import run as run_loop
-from models.zoo import save_checkpoint
+from ocnn_cli.models.losses import continuous_lifted_loss, lifted_structured_loss
+from ocnn_cli.models.ocnn import CONFIGS, OCNN, ModelConfig, OCNNCard, check_shape, roll_distances
+from ocnn_cli.models.poses import PosesError, read_pose_rows
+from ocnn_cli.models.training_loop import Loop, TrainingLog, adamw
+from ocnn_cli.models.training_loop import run as run_loop
+from ocnn_cli.models.zoo import save_checkpoint
 
 
 class TrainingSetError(ValueError):

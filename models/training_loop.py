@@ -20,9 +20,8 @@ from typing import Any
 
 import numpy as np
 import torch
+from ocnn_cli.models.zoo import CheckpointError
 from torch import nn
-
-from models.zoo import CheckpointError
 
 RECENT = 50  # the final loss is the mean of the last RECENT steps
 

@@ -31,7 +31,7 @@ from safetensors.torch import load_file, save_file
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 # Modules that register a kind of checkpoint when imported.
-MODEL_MODULES = ("models.ocnn", "models.netvlad", "models.posenet")
+MODEL_MODULES = ("ocnn_cli.models.ocnn", "ocnn_cli.models.netvlad", "ocnn_cli.models.posenet")
 
 
 class CheckpointError(Exception):

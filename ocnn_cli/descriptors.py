@@ -14,10 +14,10 @@ import cv2
 import numpy as np
 import torch
 
-from models.netvlad import NetVLADCard, NetVLADModel
-from models.ocnn import OCNN, OCNNCard
-from models.openset import OpenSetRule
-from models.zoo import CheckpointError, load_model
+from ocnn_cli.models.netvlad import NetVLADCard, NetVLADModel
+from ocnn_cli.models.ocnn import OCNN, OCNNCard
+from ocnn_cli.models.openset import OpenSetRule
+from ocnn_cli.models.zoo import CheckpointError, load_model
 from ocnn_cli.panorama import resize
 
 DEFAULT_MODEL = "ocnn-clcr"

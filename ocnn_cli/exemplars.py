@@ -16,8 +16,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from db.store import MapStore
-from models.poses import Pose
+from ocnn_cli.db.store import MapStore
+from ocnn_cli.models.poses import Pose
 from ocnn_cli.panorama import PanoramaError, check_equirectangular, decode_image, image_header
 
 if TYPE_CHECKING:  # descriptors imports torch

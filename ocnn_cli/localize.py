@@ -24,10 +24,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from db.errors import MapError, NameTaken, UnknownExemplar
-from db.store import DB_NAME, Hit, MapStore
-from models.openset import TOP_K, decide, metres_limit
-from models.poses import Pose
+from ocnn_cli.db.errors import MapError, NameTaken, UnknownExemplar
+from ocnn_cli.db.store import DB_NAME, Hit, MapStore
 from ocnn_cli.exemplars import (
     BuildReport,
     Source,
@@ -37,6 +35,8 @@ from ocnn_cli.exemplars import (
     map_meta,
     sha256_of,
 )
+from ocnn_cli.models.openset import TOP_K, decide, metres_limit
+from ocnn_cli.models.poses import Pose
 from ocnn_cli.panorama import (
     PanoramaError,
     check_equirectangular,
@@ -111,7 +111,7 @@ def query_rolls(z: np.ndarray, roll: bool) -> np.ndarray:
     """The (w, w*d) rolls z_0 .. z_{w-1} of one descriptor (CONVENTIONS.md), or just z_0."""
     import torch
 
-    from models.ocnn import roll_branches
+    from ocnn_cli.models.ocnn import roll_branches
 
     rolls = roll_branches(torch.from_numpy(z[None]))[0].numpy()
     return rolls if roll else rolls[:1]
@@ -126,7 +126,7 @@ def answer(store: MapStore, embedder: Embedder, hits: list[Hit], name: str,
            top_k: int | None = None, max_metres: float | None = None) -> Answer:
     """The answer to one query from its search hits, best first: the first ``top_k`` listed,
     all of them read by the "not in the map" rule, or ``max_metres`` deciding instead."""
-    from models.ocnn import rotation_from_roll_distances
+    from ocnn_cli.models.ocnn import rotation_from_roll_distances
 
     rows = {row["id"]: row for row in store.get([h.id for h in hits])}
     matches = []

@@ -13,9 +13,9 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from models.poses import read_poses
 from ocnn_cli.exemplars import BuildError, BuildReport, Source
 from ocnn_cli.localize import Localizer
+from ocnn_cli.models.poses import read_poses
 from ocnn_cli.panorama import list_images
 from ocnn_cli.video import DEFAULT_EVERY, TimedPoses, is_video, read_frames
 

@@ -26,12 +26,12 @@ from pydantic import BaseModel, ConfigDict
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
-from db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
-from models.openset import OpenSetError
-from models.poses import Pose
 from ocnn_cli import __version__
+from ocnn_cli.db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
 from ocnn_cli.exemplars import BuildError, ExemplarNameError
 from ocnn_cli.localize import Localizer
+from ocnn_cli.models.openset import OpenSetError
+from ocnn_cli.models.poses import Pose
 from ocnn_cli.panorama import PanoramaError
 
 DEFAULT_MAX_BODY = 32 * 1024 * 1024

@@ -16,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from models.poses import Pose, PosesError, parse_number, read_pose_rows
+from ocnn_cli.models.poses import Pose, PosesError, parse_number, read_pose_rows
 from ocnn_cli.panorama import ASPECT_TOLERANCE, MAX_PIXELS, PanoramaError
 
 # FFmpeg's own log lines ("moov atom not found") would follow our one-line error: quiet them.

@@ -14,7 +14,7 @@ import torch
 # machine (measured here); one thread keeps the suite's time predictable.
 torch.set_num_threads(1)
 
-ASSETS = Path(__file__).resolve().parents[1] / "ocnn_cli" / "world" / "assets"
+ASSETS = Path(__file__).resolve().parents[1] / "ocnn_cli" / "lab" / "world" / "assets"
 
 
 def write_rgb(path: Path, image: np.ndarray) -> Path:
@@ -36,8 +36,8 @@ def write_video(path: Path, frames: np.ndarray, fps: float) -> Path:
 def small_split(tmp_path_factory, name: str, **settings) -> Path:
     """home-11 as an evaluation split, small: 64x128, sparse lanes, no NFoV views, and
     ``settings`` (a `TestSplit` field each) for the queries."""
-    from ocnn_cli.world.datasets import generate_test_set
-    from ocnn_cli.world.protocol import SPARSE_SPACING, TestSplit
+    from ocnn_cli.lab.world.datasets import generate_test_set
+    from ocnn_cli.lab.world.protocol import SPARSE_SPACING, TestSplit
 
     folder = tmp_path_factory.mktemp(name)
     split = TestSplit(**{"spacing": SPARSE_SPACING, "nfov_size": 0, "size": (64, 128),
@@ -74,8 +74,8 @@ def pano_dir(tmp_path: Path) -> Path:
 @pytest.fixture
 def rendered_dir(tmp_path: Path) -> Path:
     """Eight rendered panoramas of an evaluation scene with their true poses."""
-    from ocnn_cli.world.render import render_panoramas
-    from ocnn_cli.world.scenes import load_scene
+    from ocnn_cli.lab.world.render import render_panoramas
+    from ocnn_cli.lab.world.scenes import load_scene
 
     scene = load_scene("home-11")
     xy = scene.sample_free(np.random.default_rng(3), 8)
@@ -94,8 +94,8 @@ def rendered_dir(tmp_path: Path) -> Path:
 @pytest.fixture(scope="session")
 def tiny_checkpoint(tmp_path_factory) -> Path:
     """An untrained circular-padded O-CNN (no pretrained weights) saved with a card."""
-    from models.ocnn import build_model
-    from models.zoo import save_checkpoint
+    from ocnn_cli.models.ocnn import build_model
+    from ocnn_cli.models.zoo import save_checkpoint
 
     model = build_model("clcr", input_size=(80, 160), d=16, last_stage=3, output_stride=8,
                         pretrained=False).eval()

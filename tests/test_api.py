@@ -11,11 +11,11 @@ import cv2
 import numpy as np
 import pytest
 from conftest import photo_panorama, write_rgb
+from ocnn_cli.db.errors import MapLocked, NameTaken, UnknownExemplar
+from ocnn_cli.db.store import MapStore
+from ocnn_cli.models.poses import Pose
 from typer.testing import CliRunner
 
-from db.errors import MapLocked, NameTaken, UnknownExemplar
-from db.store import MapStore
-from models.poses import Pose
 from ocnn_cli.cli import app
 from ocnn_cli.exemplars import ExemplarNameError
 from ocnn_cli.panorama import PanoramaError

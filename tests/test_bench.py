@@ -10,14 +10,14 @@ import pytest
 from conftest import small_split
 from typer.testing import CliRunner
 
-from ocnn_cli.bench.intervals import Interval
-from ocnn_cli.bench.methods import make_method
-from ocnn_cli.bench.recall import evaluate
-from ocnn_cli.bench.report import ordering
-from ocnn_cli.bench.run import BenchError, BenchSettings, run
-from ocnn_cli.bench.speed import WARM_UP
-from ocnn_cli.bench.suite import paper_numbers
 from ocnn_cli.cli import app
+from ocnn_cli.lab.bench.intervals import Interval
+from ocnn_cli.lab.bench.methods import make_method
+from ocnn_cli.lab.bench.recall import evaluate
+from ocnn_cli.lab.bench.report import ordering
+from ocnn_cli.lab.bench.run import BenchError, BenchSettings, run
+from ocnn_cli.lab.bench.speed import WARM_UP
+from ocnn_cli.lab.bench.suite import paper_numbers
 
 
 @pytest.fixture(scope="module")
@@ -185,7 +185,7 @@ def test_run_is_the_api_of_the_command(split):
 
 
 def test_suite_in_two_processes_answers_as_in_one(split):
-    from ocnn_cli.bench.suite import FULL, run_suite
+    from ocnn_cli.lab.bench.suite import FULL, run_suite
 
     settings = dataclasses.replace(FULL, episodes=1)
     runs = [run_suite(settings, split, ["pixels", "ocnn-clcr"], workers=w) for w in (1, 2)]

@@ -8,9 +8,9 @@ import pytest
 from conftest import small_split
 from typer.testing import CliRunner
 
-from ocnn_cli.bench.methods import make_method
-from ocnn_cli.bench.recall import Condition, evaluate_conditions
 from ocnn_cli.cli import app
+from ocnn_cli.lab.bench.methods import make_method
+from ocnn_cli.lab.bench.recall import Condition, evaluate_conditions
 
 
 @pytest.fixture(scope="module")
@@ -77,7 +77,7 @@ def test_condition_is_refused_for_navigation():
 
 
 def test_metric_all_reports_both_conditions(both, tmp_path):
-    from ocnn_cli.bench.run import BenchSettings, run
+    from ocnn_cli.lab.bench.run import BenchSettings, run
 
     report = run("all", ["pixels"], BenchSettings(data=both))
     payload = report.payload

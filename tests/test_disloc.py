@@ -10,8 +10,7 @@ import cv2
 import faiss
 import numpy as np
 import pytest
-
-from models.disloc import (
+from ocnn_cli.models.disloc import (
     BITS,
     DislocIndex,
     DislocSettings,
@@ -24,9 +23,10 @@ from models.disloc import (
     root_sift,
     sift_descriptors,
 )
-from ocnn_cli.bench.disloc_method import VOCABULARY, DislocMethod
-from ocnn_cli.world.render import render_nfov, render_panoramas
-from ocnn_cli.world.scenes import load_scene
+
+from ocnn_cli.lab.bench.disloc_method import VOCABULARY, DislocMethod
+from ocnn_cli.lab.world.render import render_nfov, render_panoramas
+from ocnn_cli.lab.world.scenes import load_scene
 
 cv2.setNumThreads(1)
 faiss.omp_set_num_threads(1)
@@ -219,9 +219,9 @@ def test_method_localizes_a_folder_against_itself(tmp_path):
 
 def test_train_disloc_vocabulary_command_writes_a_loadable_vocabulary(tmp_path):
     """`ocnn train disloc-vocabulary`, turned down: 8 words from one pose a training scene."""
+    from ocnn_cli.models.disloc import Vocabulary
     from typer.testing import CliRunner
 
-    from models.disloc import Vocabulary
     from ocnn_cli.cli import app
 
     out = tmp_path / "vocab.npz"

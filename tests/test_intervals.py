@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ocnn_cli.bench.intervals import (
+from ocnn_cli.lab.bench.intervals import (
     Interval,
     bootstrap_means,
     bootstrap_ratios,

@@ -5,8 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
-
-from models.losses import circular_gaussian, continuous_lifted_loss, lifted_structured_loss
+from ocnn_cli.models.losses import circular_gaussian, continuous_lifted_loss, lifted_structured_loss
 
 W, D = 4, 3
 

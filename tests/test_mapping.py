@@ -17,10 +17,10 @@ import cv2
 import numpy as np
 import pytest
 from conftest import photo_panorama, write_rgb
+from ocnn_cli.db.store import MapStore
+from ocnn_cli.models.poses import PosesError, read_poses
 from typer.testing import CliRunner
 
-from db.store import MapStore
-from models.poses import PosesError, read_poses
 from ocnn_cli.cli import app
 from ocnn_cli.descriptors import load_embedder
 from ocnn_cli.localize import localize_files

@@ -1,6 +1,6 @@
 import numpy as np
 
-from ocnn_cli.bench.metrics import (
+from ocnn_cli.lab.bench.metrics import (
     angle_error_deg,
     ground_truth_places,
     recall_distance,

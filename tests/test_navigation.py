@@ -9,14 +9,14 @@ import pytest
 import typer
 from typer.testing import CliRunner
 
-from ocnn_cli.bench import navigation as metric
-from ocnn_cli.bench.intervals import wilson
 from ocnn_cli.commands.navigate import navigate as navigate_command
 from ocnn_cli.descriptors import pixel_embedder
-from ocnn_cli.navigation import field as embedder_field
-from ocnn_cli.navigation import policy as nav
-from ocnn_cli.world.datasets import mapping_samples
-from ocnn_cli.world.scenes import BOX_KINDS, load_scene
+from ocnn_cli.lab.bench import navigation as metric
+from ocnn_cli.lab.bench.intervals import wilson
+from ocnn_cli.lab.navigation import field as embedder_field
+from ocnn_cli.lab.navigation import policy as nav
+from ocnn_cli.lab.world.datasets import mapping_samples
+from ocnn_cli.lab.world.scenes import BOX_KINDS, load_scene
 
 SMALL = (32, 64)  # renders for the embedder tests: the pixels thumbnail is 16 x 32
 

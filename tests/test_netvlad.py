@@ -6,11 +6,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 from conftest import photo_panorama, write_rgb
+from ocnn_cli.models.netvlad import NetVLAD, NetVLADCard, NetVLADConfig, NetVLADModel, triplet_loss
+from ocnn_cli.models.netvlad_training import Mining, NetVLADTrainConfig, mine, train_netvlad
+from ocnn_cli.models.zoo import CheckpointError, load_model, save_checkpoint
 from typer.testing import CliRunner
 
-from models.netvlad import NetVLAD, NetVLADCard, NetVLADConfig, NetVLADModel, triplet_loss
-from models.netvlad_training import Mining, NetVLADTrainConfig, mine, train_netvlad
-from models.zoo import CheckpointError, load_model, save_checkpoint
 from ocnn_cli.descriptors import NetVLADEmbedder, load_embedder
 
 SMALL = NetVLADConfig(clusters=8, input_size=(32, 64), last_stage=3)  # 40-D features
@@ -155,7 +155,8 @@ def _tiny_training_set(folder):
 
 
 def test_training_runs_resumes_and_the_cli_records_its_command(tmp_path, monkeypatch):
-    import models.netvlad_training as nt
+    import ocnn_cli.models.netvlad_training as nt
+
     from ocnn_cli.commands.train_netvlad import netvlad
 
     data = _tiny_training_set(tmp_path / "train")

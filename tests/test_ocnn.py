@@ -4,10 +4,9 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-
-from models.efficientnet import EfficientNetLite0, pretrained_state_dict
-from models.losses import continuous_lifted_loss
-from models.ocnn import (
+from ocnn_cli.models.efficientnet import EfficientNetLite0, pretrained_state_dict
+from ocnn_cli.models.losses import continuous_lifted_loss
+from ocnn_cli.models.ocnn import (
     CONFIGS,
     CPU_DEFAULT,
     OCNN,

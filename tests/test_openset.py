@@ -9,9 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from typer.testing import CliRunner
-
-from models.openset import (
+from ocnn_cli.models.openset import (
     OpenSetError,
     OpenSetRule,
     decide,
@@ -21,7 +19,9 @@ from models.openset import (
     ranked,
     threshold_for_precision,
 )
-from ocnn_cli.bench.precision_recall import (
+from typer.testing import CliRunner
+
+from ocnn_cli.lab.bench.precision_recall import (
     OpenSetScores,
     average_precision,
     operating_point,
@@ -98,7 +98,7 @@ def test_paired_bootstrap_sees_a_real_difference_and_none_between_equals():
 
 
 def test_each_rule_is_compared_with_its_own_score():
-    from ocnn_cli.bench.precision_recall import _compare, summarize
+    from ocnn_cli.lab.bench.precision_recall import _compare, summarize
 
     rng = np.random.default_rng(2)
     correct = rng.random(300) < 0.6
@@ -177,7 +177,7 @@ def test_bad_rules_are_refused(change):
 
 
 def test_card_with_a_bad_rule_is_a_checkpoint_error(tmp_path, tiny_checkpoint):
-    from models.zoo import CheckpointError, load_card
+    from ocnn_cli.models.zoo import CheckpointError, load_card
 
     for suffix in (".safetensors", ".json"):
         shutil.copy(tiny_checkpoint.with_suffix(suffix), tmp_path / f"t{suffix}")
@@ -227,9 +227,9 @@ def _copy_without_room(src: Path, dst: Path, room: str) -> list[str]:
 def split_without_room(tmp_path_factory) -> tuple[Path, Path, list[str], list[str]]:
     """home-11 rendered here (map and 60 queries), its map built without room 0."""
     from ocnn_cli.descriptors import load_embedder
+    from ocnn_cli.lab.world.datasets import generate_test_set
+    from ocnn_cli.lab.world.protocol import TestSplit
     from ocnn_cli.mapping import build_map
-    from ocnn_cli.world.datasets import generate_test_set
-    from ocnn_cli.world.protocol import TestSplit
 
     root = tmp_path_factory.mktemp("split")
     generate_test_set(root / "split", TestSplit(spacing=0.5, queries_per_scene=60, seed=7,
@@ -285,8 +285,8 @@ def test_cli_json_and_text_and_max_metres(split_without_room):
 
 @pytest.fixture(scope="module")
 def two_scenes(tmp_path_factory) -> Path:
-    from ocnn_cli.world.datasets import generate_test_set
-    from ocnn_cli.world.protocol import TestSplit
+    from ocnn_cli.lab.world.datasets import generate_test_set
+    from ocnn_cli.lab.world.protocol import TestSplit
 
     folder = tmp_path_factory.mktemp("two")
     generate_test_set(folder, TestSplit(spacing=0.5, queries_per_scene=20, nfov_size=0,
@@ -295,9 +295,9 @@ def two_scenes(tmp_path_factory) -> Path:
 
 
 def test_precision_recall_bench_masks_as_a_map_without_the_room_would(two_scenes, tmp_path):
-    from ocnn_cli.bench.precision_recall import load_scenes, make_trials
-    from ocnn_cli.bench.run import BenchSettings, run
     from ocnn_cli.descriptors import load_embedder
+    from ocnn_cli.lab.bench.precision_recall import load_scenes, make_trials
+    from ocnn_cli.lab.bench.run import BenchSettings, run
     from ocnn_cli.localize import localize_files
     from ocnn_cli.mapping import build_map
 
@@ -316,8 +316,8 @@ def test_precision_recall_bench_masks_as_a_map_without_the_room_would(two_scenes
     assert (tmp_path / "out" / "precision_recall.png").stat().st_size > 5000
     assert json.loads(written[0].read_text())["methods"][0]["name"] == "pixels"
     # The masked matrix answers as a real map built without the left-out room does.
-    from ocnn_cli.bench.methods import make_method
-    from ocnn_cli.bench.precision_recall import embedding_scores
+    from ocnn_cli.lab.bench.methods import make_method
+    from ocnn_cli.lab.bench.precision_recall import embedding_scores
 
     scores = embedding_scores(make_method("pixels"), scenes, trials[:1])
     room = trials[0].room
@@ -330,7 +330,7 @@ def test_precision_recall_bench_masks_as_a_map_without_the_room_would(two_scenes
 
 
 def test_rule_is_never_fitted_on_evaluation_scenes(two_scenes):
-    from ocnn_cli.open_set import fit_card_rule
+    from ocnn_cli.lab.open_set import fit_card_rule
 
     with pytest.raises(OpenSetError, match="evaluation scene"):
         fit_card_rule("ocnn-clcr", two_scenes)
@@ -341,7 +341,7 @@ def test_rule_is_never_fitted_on_evaluation_scenes(two_scenes):
 
 
 def test_fitted_rule_reaches_its_precision_on_its_own_answers():
-    from models.openset import fit_rule
+    from ocnn_cli.models.openset import fit_rule
 
     rng = np.random.default_rng(2)
     distance = rng.uniform(0.1, 1.0, 5000)

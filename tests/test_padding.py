@@ -1,8 +1,7 @@
 import pytest
 import torch
 import torch.nn.functional as F
-
-from models.padding import SamePad2d, same_amounts, spherical_pad, zero_pad
+from ocnn_cli.models.padding import SamePad2d, same_amounts, spherical_pad, zero_pad
 
 # 3 x 4 image: row 0 is the zenith side, column c looks at heading c * 90 deg.
 X = torch.tensor([[1.0, 2, 3, 4], [5, 6, 7, 8], [9, 10, 11, 12]])[None, None]

@@ -11,9 +11,7 @@ import numpy as np
 import pytest
 import torch
 import typer
-from typer.testing import CliRunner
-
-from models.posenet import (
+from ocnn_cli.models.posenet import (
     PoseNet,
     PoseNetCard,
     PoseNetConfig,
@@ -24,12 +22,14 @@ from models.posenet import (
     train_posenet,
     vector_heading,
 )
-from models.zoo import CheckpointError, load_model, save_checkpoint
-from ocnn_cli.bench.posenet_method import PoseNetMethod
+from ocnn_cli.models.zoo import CheckpointError, load_model, save_checkpoint
+from typer.testing import CliRunner
+
 from ocnn_cli.commands.train_posenet import posenet
-from ocnn_cli.posenet_maps import exemplar_views, view_headings
-from ocnn_cli.world.render import render_nfov, render_panoramas
-from ocnn_cli.world.scenes import load_scene
+from ocnn_cli.lab.bench.posenet_method import PoseNetMethod
+from ocnn_cli.lab.posenet_maps import exemplar_views, view_headings
+from ocnn_cli.lab.world.render import render_nfov, render_panoramas
+from ocnn_cli.lab.world.scenes import load_scene
 
 # Small enough for a few dozen steps in seconds on one thread.
 TINY = PoseNetConfig(
@@ -88,7 +88,7 @@ def test_training_lowers_the_loss_and_is_seeded():
 
 
 def test_training_resumes_from_its_state(tmp_path, monkeypatch):
-    import models.posenet as posenet_module
+    import ocnn_cli.models.posenet as posenet_module
 
     views, positions, yaws = synthetic_views()
     config = PoseNetConfig(**{**TINY.as_dict(), "iterations": 6, "dropout": 0.5})

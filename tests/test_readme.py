@@ -182,7 +182,7 @@ def test_every_readme_line_has_an_entry() -> None:
 def test_readme_split_folder_is_the_bench_default() -> None:
     """The `ocnn-data/...` folder a README line names is the one the bench renders (the
     runner gives those lines its small split instead, so it checks the name here)."""
-    from ocnn_cli.bench.evalset import default_test_dir
+    from ocnn_cli.lab.bench.evalset import default_test_dir
 
     named = {match.group(0).rstrip("/") for _, words in readme_lines(README.read_text())
              for word in words if (match := SPLIT_FOLDER.match(word))}
@@ -231,8 +231,8 @@ class Folder:
 
 
 def _render(folder: Path, poses: np.ndarray) -> np.ndarray:
-    from ocnn_cli.world.render import render_panoramas
-    from ocnn_cli.world.scenes import load_scene
+    from ocnn_cli.lab.world.render import render_panoramas
+    from ocnn_cli.lab.world.scenes import load_scene
 
     return render_panoramas(load_scene(SPLIT_SCENE), poses, (64, 128))
 
@@ -242,7 +242,7 @@ def _prepare_inputs(folder: Path) -> None:
     my_panoramas/ (six panoramas and a poses.csv); now.jpg (0.2 m from one of them, turned 40
     degrees) and the Python example's door.jpg, a.jpg, b.jpg; walk.mp4 (2 s at 5 fps along a
     line) with walk.csv (time_s,x,y,yaw_deg,room), and now.mp4 (1 s back along it)."""
-    from ocnn_cli.world.scenes import load_scene
+    from ocnn_cli.lab.world.scenes import load_scene
 
     xy = load_scene(SPLIT_SCENE).sample_free(np.random.default_rng(7), 10, room=0)
     poses = np.c_[xy[:6], np.zeros(6)]

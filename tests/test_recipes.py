@@ -10,13 +10,13 @@ import shlex
 import numpy as np
 import pytest
 from conftest import photo_panorama, write_rgb
+from ocnn_cli.models.netvlad import NetVLADCard
+from ocnn_cli.models.ocnn import OCNNCard
+from ocnn_cli.models.recipes import DEFAULT_RECIPE, OCNN_RECIPES, RECIPES, TRAINING_SETS, OCNNRecipe
+from ocnn_cli.models.training import CPU_CONFIGS, ocnn_config
+from ocnn_cli.models.zoo import list_models, load_card
 from typer.testing import CliRunner
 
-from models.netvlad import NetVLADCard
-from models.ocnn import OCNNCard
-from models.recipes import DEFAULT_RECIPE, OCNN_RECIPES, RECIPES, TRAINING_SETS, OCNNRecipe
-from models.training import CPU_CONFIGS, ocnn_config
-from models.zoo import list_models, load_card
 from ocnn_cli.cli import app
 from ocnn_cli.commands.common import parse_size
 
@@ -151,7 +151,7 @@ def _one_place_a_room(folder):
 
 
 def test_one_place_a_room_is_a_one_line_error_naming_the_flag(tmp_path, monkeypatch):
-    from models.ocnn import build_model
+    from ocnn_cli.models.ocnn import build_model
 
     tiny = build_model("clcr", input_size=(80, 160), d=16, last_stage=3, output_stride=8,
                        pretrained=False).config
@@ -168,8 +168,7 @@ def test_one_place_a_room_is_a_one_line_error_naming_the_flag(tmp_path, monkeypa
 def test_short_runs_have_a_schedule(iterations):
     """A 20-step smoke run used to end in ZeroDivisionError inside OneCycleLR."""
     import torch
-
-    from models.training import one_cycle_warmup
+    from ocnn_cli.models.training import one_cycle_warmup
 
     weight = torch.nn.Parameter(torch.zeros(1))
     optimizer = torch.optim.AdamW([weight], lr=3e-4)

@@ -19,8 +19,8 @@ import httpx
 import numpy as np
 import pytest
 from conftest import photo_panorama, write_rgb
+from ocnn_cli.db.store import MapStore
 
-from db.store import MapStore
 from ocnn_cli.descriptors import load_embedder
 from ocnn_cli.mapping import build_map
 

@@ -13,9 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-import db.index
-from db.store import MapEmpty, MapError, MapLocked, MapStore
+from ocnn_cli.db import index as db_index
+from ocnn_cli.db.store import MapEmpty, MapError, MapLocked, MapStore
 
 W, D = 20, 8
 DIM = W * D
@@ -160,7 +159,7 @@ def test_errors_for_missing_empty_and_misused_maps(tmp_path: Path) -> None:
 
 LOCK_CHILD = """
 import sys
-from db.store import MapLocked, MapStore
+from ocnn_cli.db.store import MapLocked, MapStore
 try:
     MapStore.open(sys.argv[1], writable=True)
 except MapLocked as e:
@@ -187,11 +186,11 @@ def test_second_writer_gets_map_locked(tmp_path: Path) -> None:
 KILL_CHILD = """
 import os, signal, sys
 import numpy as np
-import db.store
-from db.store import MapStore
+from ocnn_cli.db import store as db_store
+from ocnn_cli.db.store import MapStore
 
 path, stage = sys.argv[1], sys.argv[2]
-real_write = db.store.write_index
+real_write = db_store.write_index
 
 def die(*args):
     os.kill(os.getpid(), signal.SIGKILL)
@@ -205,9 +204,9 @@ def write_half_then_die(index, target):
     die()
 
 if stage == "index_written":
-    db.store.write_index = write_then_die
+    db_store.write_index = write_then_die
 elif stage == "mid_write":
-    db.store.write_index = write_half_then_die
+    db_store.write_index = write_half_then_die
 elif stage == "committed":
     os.replace = die
 store = MapStore.open(path, writable=True)
@@ -267,7 +266,7 @@ def test_sigkill_at_random_moments(tmp_path: Path) -> None:
 READ_ONLY_CHILD = """
 import sys
 import numpy as np
-from db.store import MapError, MapStore
+from ocnn_cli.db.store import MapError, MapStore
 try:
     MapStore.open(sys.argv[1], writable=True)
 except MapError as e:
@@ -358,7 +357,7 @@ def test_ivf_recall_against_exact(tmp_path: Path) -> None:
 def test_ivf_keeps_exact_index_when_data_has_no_clusters(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(db.index, "IVF_MIN_TRAIN", 2_000)
+    monkeypatch.setattr(db_index, "IVF_MIN_TRAIN", 2_000)
     z = descriptors(2_000, seed=6)  # independent random descriptors: nothing to cluster
     with MapStore.create(tmp_path / "map", META, DIM, index_type="ivf") as store:
         store.add(records(2_000), z.reshape(-1, DIM))

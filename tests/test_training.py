@@ -7,10 +7,8 @@ import json
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
-
-from models.ocnn import build_model
-from models.training import (
+from ocnn_cli.models.ocnn import build_model
+from ocnn_cli.models.training import (
     BatchSampler,
     TrainConfig,
     TrainingSet,
@@ -19,10 +17,12 @@ from models.training import (
     load_training_set,
     train,
 )
-from models.zoo import load_model
+from ocnn_cli.models.zoo import load_model
+from typer.testing import CliRunner
+
 from ocnn_cli.cli import app
-from ocnn_cli.world.datasets import training_samples, write_dataset
-from ocnn_cli.world.scenes import load_scene
+from ocnn_cli.lab.world.datasets import training_samples, write_dataset
+from ocnn_cli.lab.world.scenes import load_scene
 
 
 @pytest.fixture(scope="module")
@@ -141,7 +141,7 @@ def test_calibration_with_places_reaches_past_the_nearest_sample():
 
 
 def test_train_command_writes_a_loadable_checkpoint(train_dir, tmp_path, monkeypatch):
-    import models.training as training
+    import ocnn_cli.models.training as training
 
     monkeypatch.setitem(training.CPU_CONFIGS, "efficientnet-lite0",
                         _tiny_model().config)

@@ -31,7 +31,7 @@ import pytest
 import torch
 
 GOLDEN = Path(__file__).with_name("training_golden.json")
-ASSETS = Path(__file__).resolve().parents[1] / "ocnn_cli" / "world" / "assets"
+ASSETS = Path(__file__).resolve().parents[1] / "ocnn_cli" / "lab" / "world" / "assets"
 RECORD = os.environ.get("OCNN_RECORD_GOLDEN") == "1"
 # Relative tolerance by number of steps: 10x the AMD machine's differences at 3 steps. Over
 # 50 steps they grow (NetVLAD's to 3.9e-4, PoseNet's to 1.7e-2 there), so the slow runs catch
@@ -81,8 +81,8 @@ def train_dir(tmp_path_factory) -> Path:
 def ocnn_losses(data_dir: Path, out: Path, iterations: int) -> list[float]:
     """The default's recipe (ocnn-clcr) as it was until 2026-12-18 (one band, d 64, 2 samples
     a place; near samples are the training set's matter, not the code's)."""
-    from models.ocnn import CPU_DEFAULT, OCNN
-    from models.training import TrainConfig, load_training_set, train
+    from ocnn_cli.models.ocnn import CPU_DEFAULT, OCNN
+    from ocnn_cli.models.training import TrainConfig, load_training_set, train
 
     torch.manual_seed(0)
     model = OCNN(dataclasses.replace(CPU_DEFAULT, variant="clcr"), pretrained=True)
@@ -97,7 +97,7 @@ def ocnn_losses(data_dir: Path, out: Path, iterations: int) -> list[float]:
 
 def netvlad_losses(data_dir: Path, out: Path, iterations: int) -> list[float]:
     """The shipped netvlad's recipe (NetVLADTrainConfig's defaults)."""
-    from models.netvlad_training import NetVLADTrainConfig, train_netvlad
+    from ocnn_cli.models.netvlad_training import NetVLADTrainConfig, train_netvlad
 
     torch.manual_seed(0)
     losses: list[float] = []
@@ -108,7 +108,7 @@ def netvlad_losses(data_dir: Path, out: Path, iterations: int) -> list[float]:
 
 def posenet_losses(data_dir: Path, out: Path, iterations: int) -> list[float]:
     """The bench's PoseNet recipe (PoseNetConfig's defaults) on four square views a panorama."""
-    from models.posenet import PoseNetConfig, train_posenet
+    from ocnn_cli.models.posenet import PoseNetConfig, train_posenet
 
     config = PoseNetConfig(iterations=iterations)
     size = config.nfov_size

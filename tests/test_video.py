@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 from conftest import write_video
+from ocnn_cli.db.store import MapStore
 from typer.testing import CliRunner
 
-from db.store import MapStore
 from ocnn_cli.cli import app
 from ocnn_cli.localize import Localizer
 from ocnn_cli.video import TimedPoses, VideoError, read_frames
@@ -23,8 +23,8 @@ SIZE = (48, 96)
 def walks(tmp_path_factory):
     """Two walks along a lane of home-11 at 1 m/s, rendered by the world's renderer: the
     mapping walk, and a query walk 0.15 m to the side and 0.1 m ahead."""
-    from ocnn_cli.world.render import render_panoramas
-    from ocnn_cli.world.scenes import load_scene
+    from ocnn_cli.lab.world.render import render_panoramas
+    from ocnn_cli.lab.world.scenes import load_scene
 
     scene = load_scene("home-11")
     folder = tmp_path_factory.mktemp("walks")

@@ -14,18 +14,18 @@ import cv2
 import numpy as np
 import pytest
 import world_golden
+from ocnn_cli.models.poses import read_pose_rows
 from typer.testing import CliRunner
 
-from models.poses import read_pose_rows
-from ocnn_cli.bench.evalset import DATA_DIR, default_test_dir
 from ocnn_cli.cli import app
-from ocnn_cli.nfov import pose_views
-from ocnn_cli.world import datasets
-from ocnn_cli.world.furniture import MOVABLE
-from ocnn_cli.world.protocol import TestSplit
-from ocnn_cli.world.rearrange import rearranged_scene
-from ocnn_cli.world.render import Appearance, render_nfov, render_panoramas
-from ocnn_cli.world.scenes import (
+from ocnn_cli.lab.bench.evalset import DATA_DIR, default_test_dir
+from ocnn_cli.lab.nfov import pose_views
+from ocnn_cli.lab.world import datasets
+from ocnn_cli.lab.world.furniture import MOVABLE
+from ocnn_cli.lab.world.protocol import TestSplit
+from ocnn_cli.lab.world.rearrange import rearranged_scene
+from ocnn_cli.lab.world.render import Appearance, render_nfov, render_panoramas
+from ocnn_cli.lab.world.scenes import (
     BOX_KINDS,
     ROOM_COUNTS,
     SCENE_IDS,

@@ -2,11 +2,10 @@ import json
 
 import pytest
 import torch
+from ocnn_cli.models import zoo
+from ocnn_cli.models.ocnn import build_model
+from ocnn_cli.models.zoo import CheckpointError, list_models, load_card, load_model, save_checkpoint
 from safetensors.torch import load_file, save_file
-
-from models import zoo
-from models.ocnn import build_model
-from models.zoo import CheckpointError, list_models, load_card, load_model, save_checkpoint
 
 CALIBRATION = {"feature": [0.1, 0.4, 0.9], "metres": [0.2, 1.0, 3.0]}
 
@@ -129,8 +128,8 @@ def test_calibration_maps_feature_distance_to_metres(model, tmp_path):
 
 def test_every_listed_model_loads_as_its_cards_kind():
     """list_models and load_model agree: every shipped name loads, each as its format's kind."""
-    from models.netvlad import NetVLADCard, NetVLADModel
-    from models.ocnn import OCNN, OCNNCard
+    from ocnn_cli.models.netvlad import NetVLADCard, NetVLADModel
+    from ocnn_cli.models.ocnn import OCNN, OCNNCard
 
     names = list_models()
     assert "ocnn-clcr" in names and "netvlad" in names
@@ -152,7 +151,8 @@ def test_a_card_of_unknown_format_is_neither_listed_nor_loaded(model, tmp_path):
 
 
 def test_load_embedder_refuses_a_checkpoint_that_is_not_an_embedder(tmp_path):
-    from models.posenet import PoseNet, PoseNetConfig
+    from ocnn_cli.models.posenet import PoseNet, PoseNetConfig
+
     from ocnn_cli.descriptors import load_embedder
 
     config = PoseNetConfig(nfov_size=32, last_stage=2, output_stride=8, frozen_stages=0)

@@ -42,7 +42,7 @@ def _round(values) -> list:
 
 def geometry(scene) -> dict:
     """Counts and a sha256 of everything a scene is made of, rounded to 0.1 mm."""
-    from ocnn_cli.world.scenes import BOX_KINDS
+    from ocnn_cli.lab.world.scenes import BOX_KINDS
 
     rooms = [{"index": r.index, "name": r.name, "kind": r.kind, "rect": _round(r.rect),
               "wall": r.wall, "floor": r.floor,
@@ -61,8 +61,8 @@ def geometry(scene) -> dict:
 
 def render(scene) -> dict:
     """One small canonical panorama at the scene's first (sparse) mapping exemplar."""
-    from ocnn_cli.world.datasets import mapping_samples
-    from ocnn_cli.world.render import render_panoramas
+    from ocnn_cli.lab.world.datasets import mapping_samples
+    from ocnn_cli.lab.world.render import render_panoramas
 
     first = mapping_samples(scene, spacing=0.5)[0]
     image = render_panoramas(scene, [[first.x, first.y, first.yaw_deg]], RENDER_SIZE)[0]
@@ -86,7 +86,7 @@ def scenes_fingerprint() -> dict:
     """Geometry and one render of every scene (fast: what the cross-process test compares)."""
     import torch
 
-    from ocnn_cli.world.scenes import SCENE_IDS, load_scene
+    from ocnn_cli.lab.world.scenes import SCENE_IDS, load_scene
 
     torch.set_num_threads(1)
     return {s: {"geometry": geometry(load_scene(s)), "render": render(load_scene(s))}
@@ -96,8 +96,8 @@ def scenes_fingerprint() -> dict:
 def splits_fingerprint() -> dict:
     """The default training split, and per test scene the sparse split (`--spacing 0.5
     --queries 400`, the split the shipped results were measured on)."""
-    from ocnn_cli.world import datasets
-    from ocnn_cli.world.scenes import TEST_SCENES, TRAIN_SCENES, load_scene
+    from ocnn_cli.lab.world import datasets
+    from ocnn_cli.lab.world.scenes import TEST_SCENES, TRAIN_SCENES, load_scene
 
     train, first = [], 0
     for scene_id in TRAIN_SCENES:

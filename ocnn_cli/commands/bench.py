@@ -1,4 +1,4 @@
-"""`ocnn bench`: the paper's experiments on the evaluation split (`ocnn_cli.bench.run`)."""
+"""`ocnn bench`: the paper's experiments on the evaluation split (`ocnn_cli.lab.bench.run`)."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from pathlib import Path
 
 import typer
 
-from ocnn_cli.bench.run import DEFAULT_EPISODES, DEFAULT_METHODS, ConditionChoice, Metric
 from ocnn_cli.commands.common import fail, progress_bar, stderr, stdout_console, user_errors
+from ocnn_cli.lab.bench.run import DEFAULT_EPISODES, DEFAULT_METHODS, ConditionChoice, Metric
 
 console = stdout_console()
 
@@ -46,7 +46,7 @@ def bench(
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Run methods on the evaluation scenes and print the paper's tables."""
-    from ocnn_cli.bench.run import BenchError, BenchSettings, run
+    from ocnn_cli.lab.bench.run import BenchError, BenchSettings, run
 
     names = None if methods is None else [m.strip() for m in methods.split(",") if m.strip()]
     quiet = quiet or as_json

@@ -30,13 +30,13 @@ def fail(message: str, code: int = 2) -> None:
 
 
 USER_ERRORS = (  # (module, class): the library's errors that are the user's to fix
-    ("db.errors", "MapError"),
-    ("models.zoo", "CheckpointError"),
-    ("models.openset", "OpenSetError"),
+    ("ocnn_cli.db.errors", "MapError"),
+    ("ocnn_cli.models.zoo", "CheckpointError"),
+    ("ocnn_cli.models.openset", "OpenSetError"),
     ("ocnn_cli.exemplars", "BuildError"),
     ("ocnn_cli.exemplars", "ExemplarNameError"),
     ("ocnn_cli.panorama", "PanoramaError"),
-    ("models.poses", "PosesError"),
+    ("ocnn_cli.models.poses", "PosesError"),
 )
 
 

@@ -129,7 +129,7 @@ def remove(names: list[str], map_path: Path | None = MapOption) -> None:
 @app.command()
 def verify(map_path: Path | None = MapOption) -> None:
     """Check the index and the database against each other; exit 1 on any problem."""
-    from db.store import MapStore
+    from ocnn_cli.db.store import MapStore
 
     path = _map_path(map_path)
     with user_errors(), MapStore.open(path) as store:

@@ -9,9 +9,9 @@ import typer
 
 from ocnn_cli.commands.common import fail, progress_bar, user_errors
 from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
-from ocnn_cli.navigation.policy import MAX_STEPS, SPACING
-from ocnn_cli.world.datasets import mapping_samples
-from ocnn_cli.world.scenes import Scene, load_scene
+from ocnn_cli.lab.navigation.policy import MAX_STEPS, SPACING
+from ocnn_cli.lab.world.datasets import mapping_samples
+from ocnn_cli.lab.world.scenes import Scene, load_scene
 
 
 def _pose(text: str, option: str) -> np.ndarray:
@@ -53,11 +53,11 @@ def navigate(
     seed: int = typer.Option(0, "--seed", help="Seed of the robot's query-time look."),
 ) -> None:
     """Drive a robot to a target exemplar with the local gradient-based heuristic policy."""
-    from ocnn_cli.navigation.drawing import draw_episode
-    from ocnn_cli.navigation.field import EmbedderField
-    from ocnn_cli.navigation.policy import Episode
-    from ocnn_cli.navigation.policy import navigate as run_episode
-    from ocnn_cli.world.render import Appearance
+    from ocnn_cli.lab.navigation.drawing import draw_episode
+    from ocnn_cli.lab.navigation.field import EmbedderField
+    from ocnn_cli.lab.navigation.policy import Episode
+    from ocnn_cli.lab.navigation.policy import navigate as run_episode
+    from ocnn_cli.lab.world.render import Appearance
 
     if out.suffix.lower() != ".png":
         fail(f"--out {str(out)!r}: must be a .png file")

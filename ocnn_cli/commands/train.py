@@ -8,11 +8,11 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from models.ocnn import BACKBONES, VARIANTS
-from models.recipes import DEFAULT_RECIPE, OCNN_RECIPES, OCNN_SETTINGS, TRAIN_DATA_COMMAND
-from models.training import TrainConfig, TrainingSetError, ocnn_config, train_ocnn
-from ocnn_cli.command_line import command_line, parsed_settings
 from ocnn_cli.commands.common import fail, parse_size, progress_bar, user_errors
+from ocnn_cli.lab.command_line import command_line, parsed_settings
+from ocnn_cli.models.ocnn import BACKBONES, VARIANTS
+from ocnn_cli.models.recipes import DEFAULT_RECIPE, OCNN_RECIPES, OCNN_SETTINGS, TRAIN_DATA_COMMAND
+from ocnn_cli.models.training import TrainConfig, TrainingSetError, ocnn_config, train_ocnn
 
 console = Console(highlight=False)
 ROOMS_PER_BATCH = 4

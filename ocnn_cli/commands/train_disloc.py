@@ -29,7 +29,7 @@ def disloc_vocabulary(
     import faiss
     import torch
 
-    from ocnn_cli.disloc_vocabulary import SHIPPED, VocabularyConfig, build_vocabulary
+    from ocnn_cli.lab.disloc_vocabulary import SHIPPED, VocabularyConfig, build_vocabulary
 
     config = VocabularyConfig(words=words, poses_per_scene=poses_per_scene, nfov_size=nfov_size,
                               kmeans_sample=kmeans_sample, iterations=iterations, seed=seed)

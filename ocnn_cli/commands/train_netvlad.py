@@ -7,10 +7,10 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from models.netvlad_training import NetVLADTrainConfig, train_netvlad
-from models.recipes import RECIPES
-from ocnn_cli.command_line import command_line, parsed_settings
 from ocnn_cli.commands.common import fail, progress_bar, user_errors
+from ocnn_cli.lab.command_line import command_line, parsed_settings
+from ocnn_cli.models.netvlad_training import NetVLADTrainConfig, train_netvlad
+from ocnn_cli.models.recipes import RECIPES
 
 console = Console(highlight=False)
 RECIPE = RECIPES["netvlad"]  # the shipped models/weights/netvlad's

@@ -27,7 +27,7 @@ def open_set(
     """Fit the rule that says "not in the map" on training scenes (each room left out of its
     map in turn) and store it in the model card beside the metres calibration; the weights
     are not touched."""
-    from ocnn_cli.open_set import fit_card_rule, write_card_rule
+    from ocnn_cli.lab.open_set import fit_card_rule, write_card_rule
 
     if not 0.5 <= target_precision <= 1.0:
         fail(f"--target-precision {target_precision}: must be between 0.5 and 1")

@@ -11,9 +11,9 @@ from pathlib import Path
 import typer
 from rich.console import Console
 
-from models.posenet import PoseNetConfig
 from ocnn_cli.commands.common import fail, progress_bar, user_errors
-from ocnn_cli.posenet_maps import exemplar_views, posenet_command, train_map_posenet
+from ocnn_cli.lab.posenet_maps import exemplar_views, posenet_command, train_map_posenet
+from ocnn_cli.models.posenet import PoseNetConfig
 
 console = Console(highlight=False)
 DEFAULT = PoseNetConfig()

@@ -11,14 +11,14 @@ from rich.console import Console
 from rich.table import Table
 
 from ocnn_cli.commands.common import fail, parse_size, progress_bar
-from ocnn_cli.world.protocol import (
+from ocnn_cli.lab.world.protocol import (
     DENSE_SPACING,
     NFOV_SIZE,
     PANORAMA_SIZE,
     QUERIES_PER_ROOM,
     TestSplit,
 )
-from ocnn_cli.world.scenes import SCENE_IDS, TEST_SCENES, TRAIN_SCENES, Scene, load_scene
+from ocnn_cli.lab.world.scenes import SCENE_IDS, TEST_SCENES, TRAIN_SCENES, Scene, load_scene
 
 DEFAULT_SIZE = f"{PANORAMA_SIZE[0]}x{PANORAMA_SIZE[1]}"
 
@@ -69,7 +69,7 @@ def render(
                                    "side instead of the panorama."),
 ) -> None:
     """Render one panorama (or its four NFoV views) at a pose."""
-    from ocnn_cli.world.render import render_nfov, render_panoramas
+    from ocnn_cli.lab.world.render import render_nfov, render_panoramas
 
     scene = _scene(scene_id)
     if x is None or y is None:
@@ -149,8 +149,8 @@ def generate(
     train-maps: the test layout for the training scenes, on which `ocnn train open-set`
     fits a model's "not in the map" rule (never on the evaluation scenes).
     """
-    from ocnn_cli.bench.evalset import default_workers
-    from ocnn_cli.world import datasets
+    from ocnn_cli.lab.workers import default_workers
+    from ocnn_cli.lab.world import datasets
 
     if split not in ("train", "test", "train-maps"):
         fail(f"--split {split!r}: use train or test (or train-maps: the training scenes laid "
@@ -195,7 +195,7 @@ def preview(
     panoramas: int = typer.Option(4, "--panoramas", min=1, max=8, help="Panoramas shown."),
 ) -> None:
     """Floor plan (rooms, walls, doors, furniture, lamps, mapping path, queries) and panoramas."""
-    from ocnn_cli.world.preview import save_preview
+    from ocnn_cli.lab.world.preview import save_preview
 
     scene = _scene(scene_id)
     typer.echo(str(save_preview(scene, out, seed, panoramas)))

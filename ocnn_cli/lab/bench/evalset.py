@@ -1,0 +1,52 @@
+"""The evaluation splits on disk: generated once, then reused by every bench run.
+
+A split's folder is named after every setting that decides it (`TestSplit.name`), so a
+changed protocol never silently reuses an old split.
+"""
+
+from __future__ import annotations
+
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+from ocnn_cli.lab.workers import default_workers
+from ocnn_cli.lab.world.datasets import generate_test_set
+from ocnn_cli.lab.world.protocol import SPARSE_SPACING, TestSplit
+
+DATA_DIR = Path("ocnn-data")
+COMPLETE = ".complete"
+# The paper's protocol, both conditions (`ocnn bench`'s default).
+EVAL_SPLIT = TestSplit(rearranged=True)
+# `bench --metric all --quick`: a small split of its own, sparse lanes, 8 queries a room
+# (152 in all, as many as the 50 a scene it had before), views cut from the panoramas (a
+# smoke run, not the results).
+QUICK_SPLIT = TestSplit(spacing=SPARSE_SPACING, queries_per_room=8, nfov_size=0,
+                        rearranged=True)
+
+
+def default_test_dir(split: TestSplit = EVAL_SPLIT) -> Path:
+    return DATA_DIR / split.name
+
+
+def ensure_test_split(
+    data: Path | None,
+    split: TestSplit = EVAL_SPLIT,
+    progress: Callable[[int, int], None] | None = None,
+) -> Path:
+    """``data`` as given, or ``split`` rendered into place atomically if missing (in one
+    render process a core)."""
+    if data is not None:
+        if not Path(data).is_dir():
+            raise FileNotFoundError(f"{data}: no such evaluation folder")
+        return Path(data)
+    target = default_test_dir(split)
+    if (target / COMPLETE).exists():
+        return target
+    staging = target.with_name(target.name + ".partial")
+    shutil.rmtree(staging, ignore_errors=True)
+    generate_test_set(staging, split, progress=progress, workers=default_workers())
+    (staging / COMPLETE).touch()
+    shutil.rmtree(target, ignore_errors=True)
+    staging.rename(target)
+    return target
