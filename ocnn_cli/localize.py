@@ -48,6 +48,7 @@ from ocnn_cli.video import DEFAULT_EVERY, is_video, read_frames
 
 if TYPE_CHECKING:  # descriptors imports torch: loaded when a model is, not with this module
     from ocnn_cli.descriptors import Embedder
+    from ocnn_cli.tracking import Tracker
 
 DEFAULT_MAP = "ocnn-map"
 KEPT_IMAGES = "images"  # inside the map directory: panoramas added through the API
@@ -87,8 +88,11 @@ class Answer:
     # lies within 1 m of it (models/openset.py); None where the model has no rule.
     in_map: bool | None = None
     confidence: float | None = None
+    # A tracked frame's filtered answer (ocnn_cli/tracking.py); only in tracked answers.
+    filtered: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
+        tracked = {} if self.filtered is None else {"filtered": self.filtered}
         return {
             "query": self.query,
             "exemplar": self.best.name,
@@ -104,6 +108,7 @@ class Answer:
             "in_map": self.in_map,
             "confidence": None if self.confidence is None else round(self.confidence, 4),
             "top": [asdict(m) for m in self.top],
+            **tracked,
         }
 
 
@@ -288,6 +293,13 @@ class Localizer:
             result = self.query(frame.image, top_k, name=frame.name, max_metres=max_metres)
             result.time_s = frame.time_s
             yield result
+
+    def track(self, top_k: int = 5, *, force: bool = False) -> Tracker:
+        """A tracker for one stream of frames: ``.update(image, time_s, odometry=None)``
+        answers each frame with its filtered answer too (ocnn_cli/tracking.py)."""
+        from ocnn_cli.tracking import Tracker, Tracking
+
+        return Tracker(Tracking(self), top_k, force)
 
     def info(self) -> dict[str, Any]:
         """What `ocnn map info --json` says: meta, path, exemplar count, index."""

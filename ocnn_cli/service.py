@@ -32,7 +32,16 @@ from ocnn_cli.exemplars import BuildError, ExemplarNameError
 from ocnn_cli.localize import Localizer
 from ocnn_cli.models.openset import OpenSetError
 from ocnn_cli.models.poses import Pose
+from ocnn_cli.models.tracking import Odometry, TrackError
 from ocnn_cli.panorama import PanoramaError
+from ocnn_cli.track_store import (
+    DEFAULT_IDLE_S,
+    DEFAULT_MAX_TRACKS,
+    TooManyTracks,
+    TrackStore,
+    UnknownTrack,
+)
+from ocnn_cli.tracking import Tracking
 
 DEFAULT_MAX_BODY = 32 * 1024 * 1024
 RETRY_AFTER_S = 2  # a map build adds a batch in about that time
@@ -40,6 +49,9 @@ ENV_MAP = "OCNN_SERVE_MAP"
 ENV_TOKEN_FILE = "OCNN_SERVE_TOKEN_FILE"
 ENV_MAX_BODY = "OCNN_SERVE_MAX_BODY"
 ENV_THREADS = "OCNN_SERVE_THREADS"
+ENV_TRACKS = "OCNN_SERVE_TRACKS"  # the tracks' SQLite file, shared by the workers
+ENV_MAX_TRACKS = "OCNN_SERVE_MAX_TRACKS"
+ENV_TRACK_IDLE_S = "OCNN_SERVE_TRACK_IDLE_S"
 IMAGE_BODY = {
     "requestBody": {
         "required": True,
@@ -100,6 +112,18 @@ class HealthModel(BaseModel):
     index_generation: int
 
 
+class TrackModel(BaseModel):
+    track: str
+    idle_s: float  # closed after this long without a frame
+    note: str | None  # why the track's frames are answered per frame, if they are
+
+
+class ClosedTrackModel(BaseModel):
+    track: str
+    deleted: bool
+    frames: int
+
+
 class ErrorModel(BaseModel):
     error: str
 
@@ -121,12 +145,17 @@ ERROR_STATUS: tuple[tuple[type[Exception], int], ...] = (
     (BuildError, 503),
     (MapError, 503),
     (OpenSetError, 400),
+    (TrackError, 422),
+    (UnknownTrack, 404),
+    (TooManyTracks, 429),
 )
 
 
 def _library_error(request: Request, exc: Exception) -> JSONResponse:
     if isinstance(exc, MapLocked):
         return _error(409, exc, {"Retry-After": str(RETRY_AFTER_S)})
+    if isinstance(exc, TooManyTracks):
+        return _error(429, exc, {"Retry-After": str(RETRY_AFTER_S)})
     status = next(code for kind, code in ERROR_STATUS if isinstance(exc, kind))
     return _error(status, exc)
 
@@ -212,9 +241,11 @@ async def _image_body(request: Request) -> bytes:
 
 
 def create_app(
-    localizer: Localizer, token: str | None = None, max_body: int = DEFAULT_MAX_BODY
+    localizer: Localizer, token: str | None = None, max_body: int = DEFAULT_MAX_BODY,
+    tracks: TrackStore | None = None,
 ) -> FastAPI:
-    """The service over ``localizer``; with ``token`` every request needs it as a Bearer."""
+    """The service over ``localizer``; with ``token`` every request needs it as a Bearer.
+    ``tracks`` holds the open tracks (default: in this process's memory)."""
     auth = [Depends(_bearer(token))] if token else []
     app = FastAPI(title="ocnn", version=__version__, docs_url=None, redoc_url=None,
                   openapi_url=None, dependencies=auth,
@@ -224,7 +255,8 @@ def create_app(
         app.add_exception_handler(kind, _library_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
-    errors = {code: {"model": ErrorModel} for code in (400, 401, 404, 409, 413, 415, 422, 503)}
+    errors = {code: {"model": ErrorModel}
+              for code in (400, 401, 404, 409, 413, 415, 422, 429, 503)}
 
     @app.post("/v1/query", response_model=AnswerModel, responses=errors,
               openapi_extra=IMAGE_BODY)
@@ -292,6 +324,51 @@ def create_app(
         info = await run_in_threadpool(localizer.info)
         return JSONResponse(json.loads(json.dumps(info, default=str)))
 
+    # ------------------------------------------------------------ tracks (ocnn_cli/tracking.py)
+    tracks = tracks or TrackStore()
+    tracking = Tracking(localizer)
+
+    @app.post("/v1/tracks", response_model=TrackModel, status_code=201, responses=errors)
+    async def create_track() -> dict[str, Any]:
+        """Open a track for one stream of frames (at most `--max-tracks` open at once)."""
+        track = await run_in_threadpool(tracks.create)
+        note = await run_in_threadpool(tracking.note)
+        return {"track": track, "idle_s": tracks.idle_s, "note": note}
+
+    @app.post("/v1/tracks/{track}/frames", response_model=AnswerModel, responses=errors,
+              openapi_extra=IMAGE_BODY)
+    async def track_frame(
+        request: Request,
+        track: str,
+        time_s: float = Query(..., description="When the frame was taken, in seconds."),
+        dx: float | None = Query(None, description="Odometry since the last frame: metres "
+                                 "forward (give dx, dy and dyaw_deg, or none)."),
+        dy: float | None = Query(None, description="Metres to the right."),
+        dyaw_deg: float | None = Query(None, description="Degrees turned clockwise."),
+        top_k: int = Query(5, ge=1, le=1000),
+        name: str | None = Query(None, description="The answer's `query` label."),
+        force: bool = Query(False, description="Accept a panorama that is not 2:1."),
+    ) -> JSONResponse:
+        """One frame of a track: its answer alone and, in `filtered`, the track's."""
+        given = [v is not None for v in (dx, dy, dyaw_deg)]
+        if any(given) and not all(given):
+            raise HTTPException(422, "odometry: give dx, dy and dyaw_deg together, or none")
+        odometry = Odometry(dx, dy, dyaw_deg) if all(given) else None
+        data = await _image_body(request)
+        frame = await run_in_threadpool(tracking.frame, data, time_s, name, force)
+
+        def step() -> dict[str, Any]:
+            with tracks.update(track) as state:
+                return tracking.step(state, frame, odometry, top_k).to_dict()
+
+        return JSONResponse(await run_in_threadpool(step))
+
+    @app.delete("/v1/tracks/{track}", response_model=ClosedTrackModel, responses=errors)
+    async def delete_track(track: str) -> dict[str, Any]:
+        """Close a track."""
+        frames = await run_in_threadpool(tracks.delete, track)
+        return {"track": track, "deleted": True, "frames": frames}
+
     @app.get("/healthz", response_model=HealthModel)
     async def health() -> dict[str, Any]:
         info = await run_in_threadpool(localizer.info)
@@ -320,17 +397,26 @@ class ServeSettings:
     token_file: Path | None = None
     max_body: int = DEFAULT_MAX_BODY
     threads: int = 1  # torch threads per worker (`ocnn --threads`)
+    tracks_path: Path | None = None  # the tracks' file, shared by the workers
+    max_tracks: int = DEFAULT_MAX_TRACKS
+    track_idle_s: float = DEFAULT_IDLE_S
 
     def to_env(self) -> dict[str, str]:
         return {ENV_MAP: str(self.map_path), ENV_TOKEN_FILE: str(self.token_file or ""),
-                ENV_MAX_BODY: str(self.max_body), ENV_THREADS: str(self.threads)}
+                ENV_MAX_BODY: str(self.max_body), ENV_THREADS: str(self.threads),
+                ENV_TRACKS: str(self.tracks_path or ""), ENV_MAX_TRACKS: str(self.max_tracks),
+                ENV_TRACK_IDLE_S: str(self.track_idle_s)}
 
     @classmethod
     def from_env(cls) -> ServeSettings:
         token_file = os.environ.get(ENV_TOKEN_FILE) or None
+        tracks_path = os.environ.get(ENV_TRACKS) or None
         return cls(Path(os.environ[ENV_MAP]), Path(token_file) if token_file else None,
                    int(os.environ.get(ENV_MAX_BODY, DEFAULT_MAX_BODY)),
-                   int(os.environ.get(ENV_THREADS, 1)))
+                   int(os.environ.get(ENV_THREADS, 1)),
+                   Path(tracks_path) if tracks_path else None,
+                   int(os.environ.get(ENV_MAX_TRACKS, DEFAULT_MAX_TRACKS)),
+                   float(os.environ.get(ENV_TRACK_IDLE_S, DEFAULT_IDLE_S)))
 
 
 def read_token(path: Path) -> str:
@@ -354,4 +440,6 @@ def app_from_env() -> FastAPI:
     embedder = localizer.embedder
     embedder.embed([np.zeros((*embedder.input_size, 3), np.uint8)])  # first query at speed
     token = read_token(settings.token_file) if settings.token_file else None
-    return create_app(localizer, token, settings.max_body)
+    tracks = TrackStore(settings.tracks_path or ":memory:", settings.max_tracks,
+                        settings.track_idle_s)
+    return create_app(localizer, token, settings.max_body, tracks)

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from ocnn_cli.commands.common import stderr, stdout_console, user_errors
+from ocnn_cli.commands.common import fail, stderr, stdout_console, user_errors
 
 if TYPE_CHECKING:
     from rich.table import Table
@@ -38,17 +38,35 @@ def query(
         help="Judge 'in the map' by the metres estimate being at most this, instead of the "
         "model's rule (within its calibration's range).",
     ),
+    sequence: bool = typer.Option(
+        False, "--sequence",
+        help="Track each video's frames as one stream: add the filtered answer "
+        "(`filtered`: the frames before, the time between them, and any odometry).",
+    ),
+    odometry: Path | None = typer.Option(
+        None, "--odometry", help="With --sequence: a CSV time_s,dx,dy,dyaw_deg of the "
+        "robot's motion since the row before (docs/CONVENTIONS.md)."
+    ),
 ) -> None:
     """The closest exemplar, feature distance, metres and relative rotation of each image.
 
     Also whether its place is in the map at all (`in_map`, with the model's confidence)."""
     from ocnn_cli.localize import default_map_path, localize_files
     from ocnn_cli.panorama import PanoramaError
+    from ocnn_cli.tracking import track_files
 
+    if odometry is not None and not sequence:
+        fail("--odometry needs --sequence (odometry moves a track)")
+    if sequence and max_metres is not None:
+        fail("--max-metres cannot be used with --sequence (the filter judges in_map)")
     failed = 0
     with user_errors():
-        results = localize_files(images, map_path or default_map_path(), top_k, force, every,
-                                 max_metres)
+        if sequence:
+            results = track_files(images, map_path or default_map_path(), top_k, force, every,
+                                  odometry)
+        else:
+            results = localize_files(images, map_path or default_map_path(), top_k, force,
+                                     every, max_metres)
         for result in results:
             if isinstance(result, PanoramaError):
                 failed += 1
@@ -65,6 +83,17 @@ def _fmt(value: float | None, digits: int = 2, unit: str = "") -> str:
     return "?" if value is None else f"{value:.{digits}f}{unit}"
 
 
+def _filtered(filtered: dict) -> str:
+    """The tracked line of a table's title: the filtered answer, or why there is none."""
+    if filtered["note"]:
+        return f"not filtered: {filtered['note']}"
+    where = "in the map" if filtered["in_map"] else "not in the map"
+    reset = ", restarted after a gap" if filtered["reset"] else ""
+    return (f"filtered: {filtered['exemplar']} (room {filtered['room'] or '?'}, turn "
+            f"{_fmt(filtered['rotation_deg'], 1, ' deg')}), {where} (confidence "
+            f"{_fmt(filtered['confidence'])}{reset})")
+
+
 def _table(answer: Answer) -> Table:
     from rich.table import Table
 
@@ -79,6 +108,8 @@ def _table(answer: Answer) -> Table:
                  "the closest exemplars, not to be trusted:")
     elif answer.in_map:
         title += f"\nin the map (confidence {_fmt(answer.confidence)})"
+    if answer.filtered is not None:
+        title += f"\n{_filtered(answer.filtered)}"
     table = Table("rank", "exemplar", "room", "x", "y", "feature dist", "rotation", title=title,
                   title_justify="left")
     for rank, match in enumerate(answer.top, start=1):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import tempfile
 from pathlib import Path
 
 import typer
@@ -34,10 +35,15 @@ def serve(
     ),
     max_body_mb: float = typer.Option(32.0, "--max-body-mb", min=0.001,
                                       help="Largest request body (413 above it)."),
+    max_tracks: int = typer.Option(64, "--max-tracks", min=1,
+                                   help="Most tracks open at once (429 above it)."),
+    track_idle_s: float = typer.Option(300.0, "--track-idle-s", min=1.0,
+                                       help="A track without a frame this long is closed."),
 ) -> None:
     """Serve queries and map changes over HTTP (API: /docs, docs/API.md)."""
     from ocnn_cli.localize import Localizer, default_map_path
     from ocnn_cli.service import ServeSettings, read_token
+    from ocnn_cli.track_store import TRACKS_DB
 
     map_path = map_path or default_map_path()
     if not is_loopback(host) and token_file is None:
@@ -52,12 +58,15 @@ def serve(
         count = localizer.info()["exemplars"]
     import torch  # loaded by the root callback, which set its threads
 
-    settings = ServeSettings(map_path.resolve(), token_file.resolve() if token_file else None,
-                             int(max_body_mb * 1024 * 1024), torch.get_num_threads())
-    os.environ.update(settings.to_env())
-    stderr.print(f"serving {map_path} ({count} exemplars) on http://{host}:{port} "
-                 f"with {workers} worker(s); API at /docs", markup=False)
-    import uvicorn
+    with tempfile.TemporaryDirectory(prefix="ocnn-tracks-") as tracks_dir:
+        settings = ServeSettings(map_path.resolve(),
+                                 token_file.resolve() if token_file else None,
+                                 int(max_body_mb * 1024 * 1024), torch.get_num_threads(),
+                                 Path(tracks_dir) / TRACKS_DB, max_tracks, track_idle_s)
+        os.environ.update(settings.to_env())
+        stderr.print(f"serving {map_path} ({count} exemplars) on http://{host}:{port} "
+                     f"with {workers} worker(s); API at /docs", markup=False)
+        import uvicorn
 
-    uvicorn.run("ocnn_cli.service:app_from_env", factory=True, host=host, port=port,
-                workers=workers, log_level="warning", access_log=False)
+        uvicorn.run("ocnn_cli.service:app_from_env", factory=True, host=host, port=port,
+                    workers=workers, log_level="warning", access_log=False)
