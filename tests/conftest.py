@@ -103,3 +103,21 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
     save_checkpoint(model, path, command="test fixture", data_fingerprint="none", iterations=0,
                     final_loss=None, calibration={"feature": [0.0, 1.0], "metres": [0.0, 3.0]})
     return path
+
+
+@pytest.fixture(scope="session")
+def ruled_checkpoint(tmp_path_factory) -> Path:
+    """The tiny O-CNN with a "not in the map" rule in its card (what calibrates a track's
+    filter, ocnn_cli/tracking.py)."""
+    from ocnn_cli.models.ocnn import build_model
+    from ocnn_cli.models.zoo import save_checkpoint
+
+    rule = {"format": "ocnn-open-set-rule/1", "features": ["distance"], "mean": [0.3],
+            "scale": [0.1], "weights": [-2.0], "bias": 0.0, "threshold": 0.5, "fitted": {}}
+    model = build_model("clcr", input_size=(80, 160), d=16, last_stage=3, output_stride=8,
+                        pretrained=False).eval()
+    path = tmp_path_factory.mktemp("ruled") / "ruled.safetensors"
+    save_checkpoint(model, path, command="test fixture", data_fingerprint="none", iterations=0,
+                    final_loss=None, calibration={"feature": [0.0, 1.0], "metres": [0.0, 3.0]},
+                    openset=rule)
+    return path
