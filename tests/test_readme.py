@@ -81,6 +81,7 @@ COMMANDS: dict[str, list[Run]] = {
         Run(_args("map remove pano-05.png")), Run(_args("map verify"))],
     "map build walk.mp4 --every 0.2 --poses walk.csv": [Run()],
     "query now.mp4 --every 0.5 --json": [Run()],
+    "query now.mp4 --every 0.2 --sequence --json": [Run()],
     "serve --map ocnn-map": [Run(serve=True)],
     "curl --data-binary @now.jpg -H Content-Type: image/jpeg "
     "http://127.0.0.1:8765/v1/query?top_k=3": [Run(curl=True)],
