@@ -43,6 +43,10 @@ def bench(
         None, min=1, help="all: processes the methods' recall, precision-recall and navigation "
                           "runs are spread over, one thread each (default: one a CPU core).",
     ),
+    walks: int | None = typer.Option(
+        None, min=2, help="sequence: robot walks an evaluation scene (default: 20; the "
+                          "validation scenes get half).",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Run methods on the evaluation scenes and print the paper's tables."""
@@ -57,7 +61,7 @@ def bench(
 
     with user_errors(), progress_bar("bench", 0, quiet) as update:
         settings = BenchSettings(data=data, episodes=episodes, quick=quick, progress=update,
-                                 on_stage=stage, workers=workers,
+                                 on_stage=stage, workers=workers, walks=walks,
                                  condition=None if condition is None else condition.value)
         try:
             result = run(metric, names, settings)

@@ -128,3 +128,37 @@ def plot_navigation_table(results: list[NavigationResult], paper: dict, path: Pa
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return Path(path)
+
+
+def plot_trajectory(walk: dict, path: Path) -> Path:
+    """A walk over its scene's floor plan: the true path, the per-frame answers and the
+    filtered ones (`ocnn bench --metric sequence`); the room left out of the map hatched."""
+    from matplotlib.patches import Rectangle
+
+    from ocnn_cli.lab.world.preview import draw_floor_plan
+    from ocnn_cli.lab.world.scenes import load_scene
+
+    scene = load_scene(walk["scene"])
+    fig, ax = plt.subplots(figsize=(9, 8))
+    draw_floor_plan(ax, scene, queries=0)
+    x0, y0, x1, y1 = scene.rooms[walk["left_out"]].rect
+    ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, hatch="//", zorder=7,
+                           color="#555555", label="left out of the map"))
+    truth, kidnap = walk["truth"], walk["kidnap"]
+    legs = [truth] if kidnap is None else [truth[:kidnap], truth[kidnap:]]
+    for i, leg in enumerate(legs):
+        ax.plot(leg[:, 0], leg[:, 1], "-", color="black", lw=2.5, zorder=9,
+                label="true path" if i == 0 else None)
+    if kidnap is not None:
+        ax.plot(*truth[kidnap], "*", color="black", ms=14, zorder=10, label="kidnapped here")
+    ax.plot(walk["per-frame"][:, 0], walk["per-frame"][:, 1], "o", color="tab:orange", ms=3,
+            alpha=0.7, zorder=9, label="per-frame answers")
+    ax.plot(walk["filtered"][:, 0], walk["filtered"][:, 1], "-", color="tab:green", lw=1.5,
+            zorder=9, label="filtered answers")
+    ax.set_title(f"{walk['method']}: a walk in {walk['scene']} ({walk['condition']}), "
+                 f"{len(truth)} frames at 5 Hz")
+    ax.legend(loc="upper right", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return Path(path)

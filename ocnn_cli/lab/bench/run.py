@@ -35,6 +35,7 @@ class BenchSettings:
     # has them (None) or the one named
     condition: str | None = None
     workers: int | None = None  # --metric all: processes (None: one a CPU core)
+    walks: int | None = None  # --metric sequence: walks a scene (None: its default)
     progress: Callable[[int, int], None] | None = field(default=None, compare=False)
     on_stage: Callable[[str], None] | None = field(default=None, compare=False)
 
@@ -228,6 +229,31 @@ def _all(names: list[str] | None, settings: BenchSettings) -> BenchReport:
     return BenchReport("all", result.to_dict(), tables, lambda out: write_suite(result, out))
 
 
+def _sequence(names: list[str], settings: BenchSettings) -> BenchReport:
+    """Robot walks: per-frame answers against the track's filter (issue 26)."""
+    from ocnn_cli.lab.bench.figures import plot_trajectory
+    from ocnn_cli.lab.bench.sequence import SequenceSettings, run_sequence
+    from ocnn_cli.lab.bench.sequence_report import sequence_table
+
+    if settings.data is not None:
+        raise BenchError("--metric sequence renders its own walks and maps (no --data)")
+    walks = SequenceSettings() if settings.walks is None else SequenceSettings(
+        walks=settings.walks, validation_walks=max(2, settings.walks // 2))
+    try:
+        result = run_sequence(names, walks, settings.on_stage, settings.progress)
+    except ValueError as exc:
+        raise BenchError(str(exc)) from None
+
+    def write(out: Path) -> list[Path]:
+        paths = _write_json(result.payload, "sequence.json")(out)
+        if result.figure is not None:
+            paths.append(plot_trajectory(result.figure, out / "sequence_walk.png"))
+        return paths
+
+    return BenchReport("sequence", result.payload, [sequence_table(result.payload)], write)
+
+
+SEQUENCE_METHODS = ("ocnn-clcr", "netvlad")
 RECALL_METRICS = ("recall-tolerance", "recall-distance")
 MetricFunction = Callable[[list[str] | None, BenchSettings], BenchReport]
 METRICS: dict[str, MetricFunction] = {
@@ -236,6 +262,7 @@ METRICS: dict[str, MetricFunction] = {
     "navigation": _navigation,
     "speed": _speed,
     "precision-recall": _precision_recall,
+    "sequence": _sequence,
     "all": _all,
 }
 # The metric choices of `ocnn bench --metric` (a Typer enum), one per row of METRICS.
@@ -266,6 +293,8 @@ def run(metric: str, methods: list[str] | None = None,
                 check_method_name(name)
             except ValueError as exc:
                 raise BenchError(str(exc)) from None
+    if settings.walks is not None and metric != "sequence":
+        raise BenchError(f"--walks: only with --metric sequence ({metric} has no walks)")
     if metric != "all" and methods is None:
-        methods = list(DEFAULT_METHODS)
+        methods = list(SEQUENCE_METHODS if metric == "sequence" else DEFAULT_METHODS)
     return METRICS[metric](methods, settings)
