@@ -57,6 +57,24 @@ def photo_panorama(index: int, size: tuple[int, int] = (64, 128)) -> np.ndarray:
     return np.roll(np.concatenate(tiles, axis=1), index * 7, axis=1)
 
 
+def photo_map(root: Path, model: str) -> Path:
+    """A map of eight photo panoramas (80x160) at x = 0..7 m, y = 0, rooms 0 and 1, built by
+    ``model`` under ``root``; returns the map's path (the panoramas are in ``root/panos``)."""
+    from ocnn_cli.descriptors import load_embedder
+    from ocnn_cli.mapping import build_map
+
+    panos = root / "panos"
+    panos.mkdir()
+    rows = ["name,scene,room,x,y,yaw_deg"]
+    for i in range(8):
+        write_rgb(panos / f"p{i}.png", photo_panorama(i, (80, 160)))
+        rows.append(f"p{i}.png,test,{i // 4},{float(i)},0,0")
+    (panos / "poses.csv").write_text("\n".join(rows) + "\n")
+    map_path = root / "map"
+    build_map(panos, map_path, load_embedder(model))
+    return map_path
+
+
 @pytest.fixture
 def pano_dir(tmp_path: Path) -> Path:
     """Eight distinct photo panoramas with a poses.csv (x = index, y = 0, yaw = 0)."""

@@ -18,7 +18,7 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from conftest import photo_panorama, write_rgb
+from conftest import photo_map, photo_panorama, write_rgb
 from ocnn_cli.db.store import MapStore
 
 from ocnn_cli.descriptors import load_embedder
@@ -96,15 +96,8 @@ def _add(url: str, data: bytes, **params) -> httpx.Response:
 def served(tmp_path_factory, tiny_checkpoint):
     """A server over an 8-exemplar map built with the tiny O-CNN (the CLI's query path)."""
     root = tmp_path_factory.mktemp("served")
+    map_path = photo_map(root, str(tiny_checkpoint))
     panos = root / "panos"
-    panos.mkdir()
-    rows = ["name,scene,room,x,y,yaw_deg"]
-    for i in range(8):
-        write_rgb(panos / f"p{i}.png", photo_panorama(i, (80, 160)))
-        rows.append(f"p{i}.png,test,{i // 4},{float(i)},0,0")
-    (panos / "poses.csv").write_text("\n".join(rows) + "\n")
-    map_path = root / "map"
-    build_map(panos, map_path, load_embedder(str(tiny_checkpoint)))
     with running_server(map_path, "--max-body-mb", "1") as (url, _):
         yield url, map_path, panos
 

@@ -7,11 +7,8 @@ import time
 import cv2
 import httpx
 import pytest
-from conftest import photo_panorama, write_rgb
+from conftest import photo_map, photo_panorama
 from test_service import running_server
-
-from ocnn_cli.descriptors import load_embedder
-from ocnn_cli.mapping import build_map
 
 MAX_TRACKS = 3
 
@@ -25,16 +22,7 @@ def _png(image) -> bytes:
 def tracked(tmp_path_factory, ruled_checkpoint):
     """Two workers over an 8-exemplar map (x = 0..7 m) whose model can filter, a cap of
     three tracks and a 3-second idle timeout."""
-    root = tmp_path_factory.mktemp("tracked")
-    panos = root / "panos"
-    panos.mkdir()
-    rows = ["name,scene,room,x,y,yaw_deg"]
-    for i in range(8):
-        write_rgb(panos / f"p{i}.png", photo_panorama(i, (80, 160)))
-        rows.append(f"p{i}.png,test,{i // 4},{float(i)},0,0")
-    (panos / "poses.csv").write_text("\n".join(rows) + "\n")
-    map_path = root / "map"
-    build_map(panos, map_path, load_embedder(str(ruled_checkpoint)))
+    map_path = photo_map(tmp_path_factory.mktemp("tracked"), str(ruled_checkpoint))
     with running_server(map_path, "--workers", "2", "--max-tracks", str(MAX_TRACKS),
                         "--track-idle-s", "3") as (url, _):
         yield url

@@ -50,8 +50,8 @@ PRECISION = 0.99
 STABLE = 5  # a recovery counts once this many answers in a row are right
 RENDER_BATCH = 64
 # The grid searched on the validation walks (the rest of FilterSettings as it is).
-GRID = tuple({"emission_scale": s, "p_jump": j} for s in (0.5, 1.0, 2.0)
-             for j in (0.005, 0.02, 0.05))
+GRID = tuple({"emission_scale": s, "sigma_m": m} for s in (0.5, 1.0, 2.0)
+             for m in (0.1, 0.2, 0.3))
 KINDS = ("per-frame", "filtered", "filtered, no odometry")
 
 

@@ -7,20 +7,14 @@ from rich.table import Table
 from ocnn_cli.lab.bench.sequence import KINDS
 
 
-def _pct(value: dict) -> str:
+def _pct(value: dict | None, signed: bool = False) -> str:
+    """A share in percent with its interval (``signed``: a difference, in points)."""
     if value is None or value.get("estimate") is None:
         return "-"
+    form = "+.1f" if signed else ".1f"
     low, high = value.get("low"), value.get("high")
-    span = "" if low is None else f" [{100 * low:.1f}, {100 * high:.1f}]"
-    return f"{100 * value['estimate']:.1f}{span}"
-
-
-def _diff(value: dict) -> str:
-    if value is None or value.get("estimate") is None:
-        return "-"
-    low, high = value.get("low"), value.get("high")
-    span = "" if low is None else f" [{100 * low:+.1f}, {100 * high:+.1f}]"
-    return f"{100 * value['estimate']:+.1f}{span}"
+    span = "" if low is None else f" [{100 * low:{form}}, {100 * high:{form}}]"
+    return f"{100 * value['estimate']:{form}}{span}"
 
 
 def sequence_table(payload: dict) -> Table:
@@ -42,6 +36,7 @@ def sequence_table(payload: dict) -> Table:
                               f"{recovery['median']:.0f} / {recovery['p90']:.0f}")
                 if "minus_per_frame" in entry:
                     minus = entry["minus_per_frame"]
-                    table.add_row("", "", f"  {kind} - per-frame", _diff(minus["mean"]),
-                                  _diff(minus["e0"]), _diff(minus["recall_at_99"]), "")
+                    table.add_row("", "", f"  {kind} - per-frame", _pct(minus["mean"], True),
+                                  _pct(minus["e0"], True), _pct(minus["recall_at_99"], True),
+                                  "")
     return table
