@@ -119,6 +119,9 @@ COMMANDS: dict[str, list[Run]] = {
     "bench --metric precision-recall --methods ocnn-clcr,netvlad,disloc,pixels": [
         Run(_args(f"bench --metric precision-recall --methods ocnn-clcr,pixels --data {SPLIT} "
                   "--quiet"), slow=True, needs_split=True)],
+    "bench --metric sequence --methods ocnn-clcr,netvlad --out results/": [
+        Run(_args("bench --metric sequence --methods ocnn-clcr --walks 2 --out results/ "
+                  "--quiet"), slow=True)],
     "bench --metric all --out results/": [
         Run(_args(f"bench --metric all --out results/ --quick --methods ocnn-clcr,pixels "
                   f"--data {SPLIT} --quiet"), slow=True, needs_split=True)],

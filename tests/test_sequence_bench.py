@@ -80,3 +80,18 @@ def test_recovery_counts_frames_until_answers_stay_right():
     assert recovery(pool, scored).tolist() == [6]  # frame 16 starts five right in a row
     never = Scored(scored.hits, np.r_[right[:10], np.zeros(16, bool)], scored.confidence)
     assert recovery(pool, never).tolist() == [16]  # the rest of the walk, a lower bound
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--metric", "sequence", "--data", "somewhere"], "renders its own walks"),
+    (["--metric", "recall-tolerance", "--walks", "4"], "--walks: only with --metric sequence"),
+    (["--metric", "sequence", "--methods", "pixels"], "no 'not in the map' rule"),
+])
+def test_sequence_bench_refuses_what_it_cannot_run(args, message):
+    from typer.testing import CliRunner
+
+    from ocnn_cli.cli import app
+
+    result = CliRunner().invoke(app, ["bench", *args, "--quiet"])
+    assert result.exit_code == 2, result.output
+    assert message in result.output and "Traceback" not in result.output
