@@ -355,6 +355,7 @@ def create_app(
             raise HTTPException(422, "odometry: give dx, dy and dyaw_deg together, or none")
         odometry = Odometry(dx, dy, dyaw_deg) if all(given) else None
         data = await _image_body(request)
+        await run_in_threadpool(tracks.touch, track)  # 404 before the query's cost
         frame = await run_in_threadpool(tracking.frame, data, time_s, name, force)
 
         def step() -> dict[str, Any]:

@@ -98,6 +98,15 @@ class TrackStore:
             db.execute("update tracks set state = ?, touched = ? where id = ?",
                        (state.to_bytes(), now, track))
 
+    def touch(self, track: str) -> None:
+        """Mark a track used now (a frame is arriving); UnknownTrack if it is not open."""
+        now = time.time()
+        with self._transaction() as db:
+            self._expire(db, now)
+            if not db.execute("update tracks set touched = ? where id = ?",
+                              (now, track)).rowcount:
+                raise UnknownTrack(self._unknown(track))
+
     def delete(self, track: str) -> int:
         """Close a track; the number of frames it took. UnknownTrack if it is not open."""
         with self._transaction() as db:

@@ -11,6 +11,7 @@ from conftest import photo_map, photo_panorama
 from test_service import running_server
 
 MAX_TRACKS = 3
+IDLE_S = 8
 
 
 def _png(image) -> bytes:
@@ -21,10 +22,10 @@ def _png(image) -> bytes:
 @pytest.fixture(scope="module")
 def tracked(tmp_path_factory, ruled_checkpoint):
     """Two workers over an 8-exemplar map (x = 0..7 m) whose model can filter, a cap of
-    three tracks and a 3-second idle timeout."""
+    three tracks and an idle timeout of `IDLE_S` (long enough for a frame on a busy machine)."""
     map_path = photo_map(tmp_path_factory.mktemp("tracked"), str(ruled_checkpoint))
     with running_server(map_path, "--workers", "2", "--max-tracks", str(MAX_TRACKS),
-                        "--track-idle-s", "3") as (url, _):
+                        "--track-idle-s", str(IDLE_S)) as (url, _):
         yield url
 
 
@@ -114,7 +115,7 @@ def test_the_cap_holds_across_workers_and_idle_tracks_expire(tracked):
         again = httpx.post(f"{url}/v1/tracks", timeout=10)
         assert again.status_code == 201
         tracks.append(again.json()["track"])
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 3 * IDLE_S
         while (response := httpx.post(f"{url}/v1/tracks", timeout=10)).status_code == 429:
             assert time.monotonic() < deadline, "idle tracks did not expire"
             time.sleep(0.5)
