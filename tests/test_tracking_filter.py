@@ -25,6 +25,9 @@ from ocnn_cli.models.tracking import (
 )
 
 EMISSION = Emission(beta=12.0, off_distance=0.6)
+# The hand-made frames below are noisier than the world's (a frame's evidence is weaker), so
+# the filter trusts them more than its defaults (chosen on the world's walks) do.
+SETTINGS = FilterSettings(emission_scale=1.0, sigma_m=0.3)
 
 
 def two_rooms(spacing: float = 0.1) -> Exemplars:
@@ -135,7 +138,7 @@ def test_emission_from_rule_is_the_rules_even_odds_and_slope():
 
 
 def test_the_filter_beats_per_frame_answers_in_look_alike_rooms():
-    exemplars, settings = two_rooms(), FilterSettings()
+    exemplars, settings = two_rooms(), SETTINGS
     path = [np.array([0.5 + 0.1 * t, 0.0]) for t in range(80)]
     for odometry in (True, False):
         filtered, single, _ = run(exemplars, path, settings, odometry)
@@ -145,7 +148,7 @@ def test_the_filter_beats_per_frame_answers_in_look_alike_rooms():
 
 
 def test_off_the_map_is_found_and_left():
-    exemplars, settings = two_rooms(), FilterSettings()
+    exemplars, settings = two_rooms(), SETTINGS
     path = ([np.array([0.5 + 0.1 * t, 0.0]) for t in range(20)] + [None] * 15
             + [np.array([5.0 + 0.1 * t, 0.0]) for t in range(20)])
     filtered, _, p_off = run(exemplars, path, settings, twin=False)
@@ -156,7 +159,7 @@ def test_off_the_map_is_found_and_left():
 
 
 def test_a_kidnapped_robot_is_found_again():
-    exemplars, settings = two_rooms(), FilterSettings()
+    exemplars, settings = two_rooms(), SETTINGS
     path = ([np.array([0.5 + 0.1 * t, 0.0]) for t in range(30)]
             + [np.array([8.0 - 0.1 * t, 20.0]) for t in range(40)])
     filtered, _, _ = run(exemplars, path, settings, odometry=False, twin=False)
@@ -199,7 +202,7 @@ def test_smoothing_equals_summing_every_path():
 
 
 def test_a_state_round_trips_and_goes_on_as_before():
-    exemplars, settings = two_rooms(), FilterSettings()
+    exemplars, settings = two_rooms(), SETTINGS
     rng = np.random.default_rng(2)
     state = TrackState()
     for t in range(6):
@@ -221,7 +224,7 @@ def test_a_state_round_trips_and_goes_on_as_before():
 
 
 def test_bad_frames_are_refused_and_change_nothing():
-    exemplars, settings = two_rooms(), FilterSettings()
+    exemplars, settings = two_rooms(), SETTINGS
     rng = np.random.default_rng(3)
     state = TrackState()
     obs = look(exemplars, np.array([1.0, 0.0]), rng)

@@ -50,8 +50,8 @@ PRECISION = 0.99
 STABLE = 5  # a recovery counts once this many answers in a row are right
 RENDER_BATCH = 64
 # The grid searched on the validation walks (the rest of FilterSettings as it is).
-GRID = tuple({"emission_scale": s, "sigma_m": m} for s in (0.5, 1.0, 2.0)
-             for m in (0.1, 0.2, 0.3))
+GRID = tuple({"emission_scale": s, "sigma_m": m} for s in (0.25, 0.5, 1.0, 2.0, 4.0)
+             for m in (0.05, 0.1, 0.3, 0.5))
 KINDS = ("per-frame", "filtered", "filtered, no odometry")
 
 
@@ -450,19 +450,29 @@ def run_sequence(names: list[str], settings: SequenceSettings = SequenceSettings
         if progress is not None:
             progress(done[0], batches)
 
-    payload: dict = {"settings": dataclasses.asdict(settings), "methods": {},
-                     "validation_scenes": list(VALIDATION_SCENES),
-                     "evaluation_scenes": list(TEST_SCENES),
-                     "left_out_rooms": {d.scene: d.left_out for d in evaluation}}
     loaded = [load(name) for name in names]
     embedders = [embedder for embedder, _ in loaded]
     stage(f"validation walks ({', '.join(VALIDATION_SCENES)})")
     valid = answer_split(embedders, validation, ("as-mapped",), settings.seed, tick)
     stage(f"evaluation walks ({', '.join(TEST_SCENES)})")
     frames = answer_split(embedders, evaluation, settings.conditions, settings.seed, tick)
+    stage("the filter's settings on validation, then the evaluation walks")
+    return score_all(names, [e for _, e in loaded], settings, validation, evaluation, valid,
+                     frames)
+
+
+def score_all(names: list[str], emissions: list[Emission], settings: SequenceSettings,
+              validation: list[SceneWalks], evaluation: list[SceneWalks],
+              valid: list[dict[str, list[Frames]]], frames: list[dict[str, list[Frames]]]
+              ) -> SequenceResult:
+    """Each method's settings chosen on its validation frames, then its evaluation frames
+    answered per frame and filtered, scored per condition."""
+    payload: dict = {"settings": dataclasses.asdict(settings), "methods": {},
+                     "validation_scenes": [d.scene for d in validation],
+                     "evaluation_scenes": [d.scene for d in evaluation],
+                     "left_out_rooms": {d.scene: d.left_out for d in evaluation}}
     figure = None
-    for i, (name, (_, emission)) in enumerate(zip(names, loaded)):
-        stage(f"{name}: the filter's settings on validation, then the evaluation walks")
+    for i, (name, emission) in enumerate(zip(names, emissions)):
         chosen, tried = choose_settings(validation, valid[i]["as-mapped"], emission)
         entry = {"emission": dataclasses.asdict(emission),
                  "filter_settings": dataclasses.asdict(chosen), "validation": tried,
