@@ -47,7 +47,7 @@ NO_RULE = ("the model has no 'not in the map' rule to calibrate the filter's emi
 
 
 @dataclass
-class Frame:
+class QueriedFrame:
     """One frame answered alone: its answer (shortlist in ``top``) and its pixel size."""
 
     answer: Answer
@@ -96,15 +96,15 @@ class Tracking:
         return NO_POSITIONS if exemplars is None else None
 
     def frame(self, image: ImageInput, time_s: float, name: str | None = None,
-              force: bool = False) -> Frame:
+              force: bool = False) -> QueriedFrame:
         """The query half of a frame: its answer alone, with a shortlist the filter reads."""
         label = name or f"frame@{time_s}"
         pixels = self.localizer._pixels(image, label, force)
         result = self.localizer.query(pixels, TOP_K, name=label)
         result.time_s = float(time_s)
-        return Frame(result, pixels.shape[:2], float(time_s))
+        return QueriedFrame(result, pixels.shape[:2], float(time_s))
 
-    def step(self, state: TrackState, frame: Frame, odometry: Odometry | None,
+    def step(self, state: TrackState, frame: QueriedFrame, odometry: Odometry | None,
              top_k: int) -> Answer:
         """The filter half: ``frame`` taken into ``state`` (changed in place); the answer
         trimmed to ``top_k`` with its ``filtered`` fields. TrackError for a bad stream."""
