@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import io
 import math
+import numbers
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -47,8 +48,10 @@ class Odometry:
     def __post_init__(self) -> None:
         for name in ("dx", "dy", "dyaw_deg"):
             value = getattr(self, name)
-            if not isinstance(value, (int, float)) or not math.isfinite(value):
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) or \
+                    not math.isfinite(value):
                 raise TrackError(f"odometry {name} must be a finite number, not {value!r}")
+            object.__setattr__(self, name, float(value))
 
     @property
     def metres(self) -> float:
