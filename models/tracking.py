@@ -457,7 +457,7 @@ class TrackState:
         """Count in a frame taken at ``time_s`` of ``size`` (H, W); whether it comes over
         ``max_gap_s`` after the last. TrackError (nothing changed) for a time that is not a
         finite number, a frame not after the last, or a size other than the track's."""
-        if isinstance(time_s, bool) or not isinstance(time_s, (int, float)) or \
+        if isinstance(time_s, bool) or not isinstance(time_s, numbers.Real) or \
                 not math.isfinite(time_s):
             raise TrackError(f"frame time must be a finite number of seconds, not {time_s!r}")
         last = self.last_time_s
