@@ -438,6 +438,14 @@ def advance(state: TrackState, exemplars: Exemplars, observation: Observation, t
 # ------------------------------------------------------------------ a track's whole state
 
 
+def frame_time(time_s: object) -> float:
+    """A frame's time as a float; TrackError unless it is a finite number of seconds."""
+    if isinstance(time_s, bool) or not isinstance(time_s, numbers.Real) or \
+            not math.isfinite(time_s):
+        raise TrackError(f"frame time must be a finite number of seconds, not {time_s!r}")
+    return float(time_s)
+
+
 @dataclass
 class TrackState:
     """A track's filter state between frames: the last ``lag + 1`` steps (newest last) and
@@ -457,9 +465,7 @@ class TrackState:
         """Count in a frame taken at ``time_s`` of ``size`` (H, W); whether it comes over
         ``max_gap_s`` after the last. TrackError (nothing changed) for a time that is not a
         finite number, a frame not after the last, or a size other than the track's."""
-        if isinstance(time_s, bool) or not isinstance(time_s, numbers.Real) or \
-                not math.isfinite(time_s):
-            raise TrackError(f"frame time must be a finite number of seconds, not {time_s!r}")
+        time_s = frame_time(time_s)
         last = self.last_time_s
         if last is not None and time_s <= last:
             raise TrackError(f"frame at {time_s:g} s is not after the track's last frame "

@@ -34,6 +34,7 @@ from ocnn_cli.models.tracking import (
     Update,
     advance,
     emission_from_rule,
+    frame_time,
 )
 from ocnn_cli.video import DEFAULT_EVERY, read_frames
 
@@ -98,7 +99,8 @@ class Tracking:
     def frame(self, image: ImageInput, time_s: float, name: str | None = None,
               force: bool = False) -> QueriedFrame:
         """The query half of a frame: its answer alone, with a shortlist the filter reads."""
-        label = name or f"frame@{time_s}"
+        time_s = frame_time(time_s)  # before the query's cost
+        label = name or f"frame@{time_s:g}"
         pixels = self.localizer._pixels(image, label, force)
         result = self.localizer.query(pixels, TOP_K, name=label)
         result.time_s = float(time_s)
