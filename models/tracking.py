@@ -94,7 +94,7 @@ class FilterSettings:
     ``emission_scale`` and ``sigma_m`` are what `ocnn bench --metric sequence` chose for
     ocnn-clcr on its validation walks in training scenes (home-01, office-01; 20 settings by
     the filtered answers' mean recall-tolerance); the bench chooses them per method (NetVLAD,
-    which gives no rotation to turn the odometry by, chose 4.0 and 0.5)."""
+    which gives no rotation to turn the odometry by, chose 2.0 and 0.5 m)."""
 
     speed_mps: float = 1.0  # without odometry: how fast the robot may move
     sigma_m: float = 0.05  # spread of a step's position beyond the motion's own
