@@ -91,10 +91,7 @@ class Tracking:
 
     def note(self) -> str | None:
         """Why this map and model answer per frame instead of filtered, or None."""
-        if self.emission is None:
-            return NO_RULE
-        exemplars, _ = self.exemplars()
-        return NO_POSITIONS if exemplars is None else None
+        return _why_not(self.emission, self.exemplars()[0])
 
     def frame(self, image: ImageInput, time_s: float, name: str | None = None,
               force: bool = False) -> QueriedFrame:
@@ -113,7 +110,7 @@ class Tracking:
         result = frame.answer
         exemplars, rows = self.exemplars()
         emission = self.emission
-        note = NO_RULE if emission is None else NO_POSITIONS if exemplars is None else None
+        note = _why_not(emission, exemplars)
         if note is not None:
             update = None
             state.admit(frame.time_s, frame.size, self.settings.max_gap_s)
@@ -128,6 +125,10 @@ class Tracking:
         result.top = result.top[:top_k]
         result.filtered = filtered_fields(result, update, rows, note)
         return result
+
+
+def _why_not(emission: Emission | None, exemplars: Exemplars | None) -> str | None:
+    return NO_RULE if emission is None else NO_POSITIONS if exemplars is None else None
 
 
 def _place(name: str, rows: dict[str, dict[str, Any]]) -> dict[str, Any]:
