@@ -7,8 +7,8 @@ A map of home-11 (its mapping path, an exemplar every 0.1 m, through the product
 odometry) are rendered at the model's input size. Each frame goes through
 `Tracking.frame` (the query: decode, embed, search, answer) and `Tracking.step` (the filter);
 the service's extra cost a frame, the state's round trip through bytes, is timed too. Then
-the same again with ``--load`` busy processes beside it (a loaded machine). Medians on this
-machine, in one run.
+the same again with ``--load`` more busy processes beside it. Medians on this machine, in
+one run.
 """
 
 from __future__ import annotations
@@ -56,10 +56,10 @@ def _pass(tracking: Tracking, frames: np.ndarray, odometry: np.ndarray) -> dict[
 
 
 def _report(label: str, times: dict[str, list]) -> None:
-    query = np.median(times["query"])
+    query = np.median(times["query"][5:])  # the first frames warm caches
     print(label)
     for name, samples in times.items():
-        a = np.asarray(samples[5:]) * 1000  # the first frames warm caches
+        a = np.asarray(samples[5:]) * 1000
         p10, p90 = np.percentile(a, [10, 90])
         print(f"  {name:17s} {np.median(a):8.3f} ms (p10 {p10:.3f}, p90 {p90:.3f}); "
               f"{np.median(a) / (query * 1000):6.3f} x the query")
@@ -95,7 +95,7 @@ def main() -> None:
             tracking = Tracking(localizer)
             print(f"model {embedder.name}, {len(mapping)} exemplars, {args.frames} frames, "
                   f"torch threads {torch.get_num_threads()}")
-            _report("idle machine", _pass(tracking, frames, odometry))
+            _report("the machine as it is", _pass(tracking, frames, odometry))
             stop = multiprocessing.Event()
             busy = [multiprocessing.Process(target=_busy, args=(stop,))
                     for _ in range(args.load)]
