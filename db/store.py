@@ -30,6 +30,7 @@ import os
 import sqlite3
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from contextlib import suppress
 from datetime import datetime, timezone
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -68,7 +69,8 @@ from ocnn_cli.db.schema import (
 from sqlite_utils import Database
 
 __all__ = [
-    "Hit", "MapEmpty", "MapError", "MapLocked", "MapStore", "NameTaken", "UnknownExemplar"
+    "Hit", "MapEmpty", "MapError", "MapLocked", "MapStore", "NameTaken", "UnknownExemplar",
+    "replace_map",
 ]
 
 DB_NAME = "map.db"
@@ -87,6 +89,55 @@ def _fsync_dir(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def _generation_of(path: Path) -> int:
+    """The index generation that the map.db in ``path`` committed (0: none readable)."""
+    try:
+        db = Database(sqlite3.connect(path / DB_NAME))
+    except sqlite3.Error:
+        return 0
+    try:
+        return int(read_meta(db).get("index_generation", 0)) if is_map_db(db) else 0
+    except (sqlite3.Error, ValueError, TypeError):
+        return 0
+    finally:
+        db.close()
+
+
+def replace_map(new: str | os.PathLike[str], path: str | os.PathLike[str]) -> None:
+    """Make the finished, closed map in ``new`` the map in ``path``, in place (the caller
+    holds ``path``'s writer lock): ``path`` itself is never renamed, so this works where it
+    cannot be (a mount point), and the files in it that are not the map's stay.
+
+    The new index goes in as a pending generation above the old map's (module docstring),
+    then the new map.db replaces the old in one rename: the commit. A reader sees the old
+    map or the new one, never a mix. An error (raised) leaves the old map and no file of the
+    new one in ``path``; after the commit nothing is raised: what a crash or an error leaves
+    undone, the next writable open finishes.
+    """
+    new, path = Path(new), Path(path)
+    generation = max(_generation_of(new), _generation_of(path) + 1)
+    db = Database(sqlite3.connect(new / DB_NAME))
+    try:
+        with db.atomic():
+            write_meta(db, {"index_generation": generation})
+    finally:
+        db.close()
+    for stale in path.glob(f"{INDEX_NAME}.*.tmp"):  # the old map's: it is being replaced
+        stale.unlink()
+    pending = _pending(path, generation)
+    try:
+        os.replace(new / INDEX_NAME, pending)
+        _fsync_dir(path)
+        os.replace(new / DB_NAME, path / DB_NAME)
+    except BaseException:
+        pending.unlink(missing_ok=True)
+        raise
+    with suppress(OSError):  # committed: what is left, the next writable open finishes
+        _fsync_dir(path)
+        os.replace(pending, path / INDEX_NAME)
+        _fsync_dir(path)
 
 
 def _now() -> str:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import math
+import numbers
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +31,17 @@ class Pose:
     yaw_deg: float | None = None
     scene: str | None = None
     room: str | None = None
+
+    def __post_init__(self) -> None:
+        """A position and yaw are finite numbers (z and yaw may be unknown: None)."""
+        for column in NUMERIC:
+            value = getattr(self, column)
+            if value is None and column not in REQUIRED:
+                continue
+            if isinstance(value, bool) or not isinstance(value, numbers.Real) \
+                    or not math.isfinite(value):
+                raise PosesError(f"pose of {self.name!r}: {column}={value!r} is not a finite "
+                                 "number")
 
 
 def poses_path(path: str | Path) -> Path:

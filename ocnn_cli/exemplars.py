@@ -59,6 +59,7 @@ class BuildReport:
     already: list[str] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (source, reason)
     total: int = 0
+    kept: list[str] = field(default_factory=list)  # added through the API, kept by a rebuild
 
 
 def check_name(name: str) -> str:

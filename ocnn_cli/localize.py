@@ -17,6 +17,7 @@ import os
 import sqlite3
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager, suppress
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -24,7 +25,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ocnn_cli.db.errors import MapError, NameTaken, UnknownExemplar
+from ocnn_cli.db.errors import MapError, MapLocked, NameTaken, UnknownExemplar
+from ocnn_cli.db.lock import WriterLock
 from ocnn_cli.db.store import DB_NAME, Hit, MapStore
 from ocnn_cli.exemplars import (
     BuildReport,
@@ -51,9 +53,14 @@ if TYPE_CHECKING:  # descriptors imports torch: loaded when a model is, not with
 
 DEFAULT_MAP = "ocnn-map"
 KEPT_IMAGES = "images"  # inside the map directory: panoramas added through the API
+MODEL_RETRIES = 3  # a query embedded again when the map is rebuilt with another model meanwhile
 
 # A panorama: a JPEG/PNG file path, encoded JPEG/PNG bytes, or RGB uint8 pixels (H, W, 3).
 ImageInput = str | os.PathLike | bytes | np.ndarray
+
+
+class ModelChanged(MapError):
+    """The map kept being rebuilt with other models while a query was embedded; retry."""
 
 
 def default_map_path() -> Path:
@@ -178,7 +185,7 @@ class Localizer:
         self._store = store
         self._generation = int(store.meta["index_generation"])
         self._db_key = self._stat_db()
-        self._model = model
+        self._model = model  # None: whichever model built the map, followed across rebuilds
         self._embedder: Embedder | None = None if _is_model_name(model) else model
         self._lock = threading.Lock()  # the snapshot and its SQLite connection
         self._model_lock = threading.Lock()
@@ -231,17 +238,26 @@ class Localizer:
 
     @property
     def embedder(self) -> Embedder:
-        """The model (loaded on first use), checked against the one that built the map."""
+        """The model of the map as it is now (loaded on first use, and again after the map
+        was rebuilt with another model), checked against the one that built the map."""
+        with self._lock:
+            store = self._fresh_store()
+        return self._embedder_for(store)
+
+    def _embedder_for(self, store: MapStore) -> Embedder:
+        """The model for ``store``'s descriptors: the map's own unless one was given at open
+        (then `BuildError` if the map was built with another)."""
         from ocnn_cli.descriptors import load_embedder
 
         with self._model_lock:
-            if self._embedder is None:
-                meta = self._store.meta
-                embedder = load_embedder(
-                    self._model or meta.get("model_source") or meta["model"]
-                )
-                check_model(self._store, embedder)
-                self._embedder = embedder
+            meta = store.meta
+            stale = self._embedder is not None and self._embedder.sha256 != meta.get(
+                "model_sha256")
+            if self._embedder is None or (stale and self._model is None):
+                self._embedder = None  # the old model's memory goes before the new one loads
+                self._embedder = load_embedder(
+                    self._model or meta.get("model_source") or meta["model"])
+            check_model(store, self._embedder)
             return self._embedder
 
     # ---------------------------------------------------------------------------- queries
@@ -264,20 +280,30 @@ class Localizer:
         force: bool = False,
         max_metres: float | None = None,
     ) -> list[Answer]:
-        """`query` for several panoramas in one forward pass; any bad image raises."""
-        embedder = self.embedder
-        if max_metres is not None:
-            metres_limit(embedder.calibration, max_metres)
+        """`query` for several panoramas in one forward pass; any bad image raises.
+
+        The map's snapshot is taken again after embedding: a map rebuilt with another model
+        meanwhile is never searched with the old model's descriptors (they are embedded
+        again with the new one)."""
         labels = list(names) if names is not None else [_label(im, i) for i, im in
                                                         enumerate(images)]
-        pixels = [self._pixels(im, label, force) for im, label in zip(images, labels)]
-        z = embedder.embed(pixels)
-        rolls = np.stack([query_rolls(zi, embedder.roll) for zi in z])
-        with self._lock:
-            store = self._fresh_store()
-            hits = store.search_batch(rolls, k=search_depth(embedder, top_k))
-            return [answer(store, embedder, h, label, top_k, max_metres)
-                    for h, label in zip(hits, labels)]
+        for _ in range(MODEL_RETRIES):
+            embedder = self.embedder
+            if max_metres is not None:
+                metres_limit(embedder.calibration, max_metres)
+            pixels = [self._pixels(im, label, force, embedder.input_size)
+                      for im, label in zip(images, labels)]
+            z = embedder.embed(pixels)
+            rolls = np.stack([query_rolls(zi, embedder.roll) for zi in z])
+            with self._lock:
+                store = self._fresh_store()
+                if store.meta.get("model_sha256") != embedder.sha256:
+                    continue  # rebuilt with another model while embedding
+                hits = store.search_batch(rolls, k=search_depth(embedder, top_k))
+                return [answer(store, embedder, h, label, top_k, max_metres)
+                        for h, label in zip(hits, labels)]
+        raise ModelChanged(f"{self.path}: the map was rebuilt with another model "
+                           f"{MODEL_RETRIES} times during this query; retry")
 
     def query_video(
         self, path: str | os.PathLike, every: float = DEFAULT_EVERY, top_k: int = 5,
@@ -317,14 +343,18 @@ class Localizer:
         check_equirectangular(pixels, name, force)
         sha = sha256_of(data)
         with self._write_lock, MapStore.open(self.path, writable=True) as store:
-            check_model(store, embedder)
+            if self._embedder_for(store) is not embedder:  # the map was rebuilt meanwhile
+                embedder = self._embedder_for(store)
+                pixels = decode_image(data, name, at_least=embedder.input_size)
             if store.has_sha256(sha):
                 return False
             if _holds_name(store, name):
                 raise NameTaken(f"{self.path}: {name!r} is already in the map (another image)")
-            kept = self._keep(data, sha)
-            add_sources(store, embedder, [Source(name=name, source=kept, pose=pose,
-                                                 data=data, image=pixels)], 1, force)
+            with self._keeping(data, sha) as kept:
+                report = add_sources(store, embedder, [Source(name=name, source=kept, pose=pose,
+                                                              data=data, image=pixels)], 1, force)
+                if report.skipped:
+                    raise PanoramaError(f"{name}: {report.skipped[0][1]}")
         return True
 
     def add_many(
@@ -336,21 +366,62 @@ class Localizer:
     ) -> BuildReport:
         """Add every source the map does not hold yet (by sha256), in atomic batches; bad
         images and names taken by other images are skipped and reported, not raised."""
-        embedder = self.embedder
         with self._write_lock, MapStore.open(self.path, writable=True) as store:
-            check_model(store, embedder)
-            return add_sources(store, embedder, sources, total, force, progress)
+            return add_sources(store, self._embedder_for(store), sources, total, force,
+                               progress)
 
     def remove(self, names: str | Iterable[str]) -> int:
-        """Remove exemplars by name (`UnknownExemplar` if one is not there; then none goes)."""
+        """Remove exemplars by name, and the images kept for them (`UnknownExemplar` if one
+        is not there; then none goes)."""
         names = [names] if isinstance(names, str) else list(names)
         with self._write_lock, MapStore.open(self.path, writable=True) as store:
-            return store.remove(names)
+            kept = [self.kept_image(row) for row in store.get(names)]
+            removed = store.remove(names)
+            for path in kept:
+                if path is not None:
+                    path.unlink(missing_ok=True)
+        return removed
+
+    def kept_image(self, row: dict[str, Any]) -> Path | None:
+        """Where the image of an exemplar added through the API is kept; None for others."""
+        source = row.get("source") or ""
+        return self.path / source if source.startswith(f"{KEPT_IMAGES}/") else None
+
+    def verify(self) -> list[str]:
+        """`MapStore.verify`'s problems, and kept images without an exemplar or exemplars
+        whose kept image is gone. Under the writer lock where the map is writable, so that an
+        add in progress (its image written, its row not yet committed) is not a problem."""
+        try:
+            lock: WriterLock | None = WriterLock(self.path)
+        except MapLocked:
+            raise
+        except MapError:  # a read-only map: nobody can be adding to it
+            lock = None
+        try:
+            with self._lock:
+                store = self._fresh_store()
+                problems = store.verify()
+                rows = store.list()
+        finally:
+            if lock is not None:
+                lock.release()
+        kept = {self.kept_image(row): row["name"] for row in rows}
+        kept.pop(None, None)
+        folder = self.path / KEPT_IMAGES
+        on_disk = set(folder.iterdir()) if folder.is_dir() else set()
+        problems += [f"{KEPT_IMAGES}/{path.name}: a kept image no exemplar uses (left by a "
+                     "failed or interrupted add); remove it"
+                     for path in sorted(on_disk - set(kept))]
+        problems += [f"{name!r}: its kept image {path.relative_to(self.path)} is missing, so "
+                     "a rebuild cannot keep it"
+                     for path, name in kept.items() if path not in on_disk]
+        return problems
 
     # --------------------------------------------------------------------------- internals
 
-    def _pixels(self, image: ImageInput, label: str, force: bool) -> np.ndarray:
-        at_least = self.embedder.input_size
+    @staticmethod
+    def _pixels(image: ImageInput, label: str, force: bool,
+                at_least: tuple[int, int]) -> np.ndarray:
         if isinstance(image, np.ndarray):
             pixels = _checked_array(image, label)
         elif isinstance(image, bytes):
@@ -360,21 +431,28 @@ class Localizer:
         check_equirectangular(pixels, label, force)
         return pixels
 
-    def _keep(self, data: bytes, sha: str) -> str:
-        """Write the image into the map directory (atomically); its path relative to it."""
+    @contextmanager
+    def _keeping(self, data: bytes, sha: str) -> Iterator[str]:
+        """The image written into the map directory (atomically) for the change in the block,
+        and removed again if the change fails; yields its path relative to the map."""
         folder = self.path / KEPT_IMAGES
-        folder.mkdir(exist_ok=True)
+        made_folder = not folder.is_dir()
         suffix = "png" if data.startswith(b"\x89PNG") else "jpg"
         relative = f"{KEPT_IMAGES}/{sha}.{suffix}"
         target = self.path / relative
-        if not target.exists():
-            partial = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-            with open(partial, "wb") as handle:
-                handle.write(data)
-                handle.flush()
-                os.fsync(handle.fileno())
-            os.replace(partial, target)
-        return relative
+        wrote = not target.exists()  # one there already (an orphan) stays as it was
+        try:
+            folder.mkdir(exist_ok=True)
+            if wrote:
+                _write_file(target, data)
+            yield relative
+        except BaseException:
+            if wrote:
+                target.unlink(missing_ok=True)
+            if made_folder:
+                with suppress(OSError):
+                    folder.rmdir()
+            raise
 
     def _stat_db(self) -> tuple[int, int] | None:
         try:
@@ -386,7 +464,7 @@ class Localizer:
     def _fresh_store(self) -> MapStore:
         """The newest committed snapshot (call with ``_lock`` held); see the module docstring."""
         key = self._stat_db()
-        if key is None:  # a rebuild is swapping the directory: keep the last snapshot
+        if key is None:  # map.db is gone (the directory moved or deleted): keep the snapshot
             return self._store
         if key == self._db_key:
             try:
@@ -402,10 +480,21 @@ class Localizer:
         old.close()
         self._generation = int(store.meta["index_generation"])
         self._db_key = key
-        if self._embedder is not None and self._embedder.sha256 != store.meta.get(
-                "model_sha256"):
-            self._embedder = None  # rebuilt with another model: load that one next
         return store
+
+
+def _write_file(target: Path, data: bytes) -> None:
+    """``data`` as ``target``, whole or not at all (a partial file never stays)."""
+    partial = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+    try:
+        with open(partial, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(partial, target)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
 
 
 def _holds_name(store: MapStore, name: str) -> bool:

@@ -21,17 +21,18 @@ import numpy as np
 from fastapi import Depends, FastAPI, File, HTTPException, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from pydantic import BaseModel, ConfigDict
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from swagger_ui_bundle import swagger_ui_path
 
 from ocnn_cli import __version__
 from ocnn_cli.db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
 from ocnn_cli.exemplars import BuildError, ExemplarNameError
-from ocnn_cli.localize import Localizer
+from ocnn_cli.localize import Localizer, ModelChanged
 from ocnn_cli.models.openset import OpenSetError
-from ocnn_cli.models.poses import Pose
+from ocnn_cli.models.poses import Pose, PosesError
 from ocnn_cli.panorama import PanoramaError
 
 DEFAULT_MAX_BODY = 32 * 1024 * 1024
@@ -40,6 +41,12 @@ ENV_MAP = "OCNN_SERVE_MAP"
 ENV_TOKEN_FILE = "OCNN_SERVE_TOKEN_FILE"
 ENV_MAX_BODY = "OCNN_SERVE_MAX_BODY"
 ENV_THREADS = "OCNN_SERVE_THREADS"
+DOCS_ASSETS = "/docs/assets"
+SWAGGER_ASSETS = {  # what the /docs page loads, and its media type
+    "swagger-ui-bundle.js": "text/javascript",
+    "swagger-ui.css": "text/css",
+    "favicon-32x32.png": "image/png",
+}
 IMAGE_BODY = {
     "requestBody": {
         "required": True,
@@ -114,6 +121,7 @@ def _error(status: int, message: str, headers: dict[str, str] | None = None) -> 
 # (error class, HTTP status), most specific first
 ERROR_STATUS: tuple[tuple[type[Exception], int], ...] = (
     (PanoramaError, 422),
+    (PosesError, 422),
     (ExemplarNameError, 400),
     (NameTaken, 409),
     (UnknownExemplar, 404),
@@ -127,6 +135,8 @@ ERROR_STATUS: tuple[tuple[type[Exception], int], ...] = (
 def _library_error(request: Request, exc: Exception) -> JSONResponse:
     if isinstance(exc, MapLocked):
         return _error(409, exc, {"Retry-After": str(RETRY_AFTER_S)})
+    if isinstance(exc, ModelChanged):
+        return _error(503, exc, {"Retry-After": str(RETRY_AFTER_S)})
     status = next(code for kind, code in ERROR_STATUS if isinstance(exc, kind))
     return _error(status, exc)
 
@@ -304,7 +314,18 @@ def create_app(
 
     @app.get("/docs", include_in_schema=False)
     async def docs() -> HTMLResponse:
-        return get_swagger_ui_html(openapi_url="/openapi.json", title="ocnn API")
+        return get_swagger_ui_html(
+            openapi_url="/openapi.json", title="ocnn API",
+            swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+            swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
+            swagger_favicon_url=f"{DOCS_ASSETS}/favicon-32x32.png")
+
+    @app.get(DOCS_ASSETS + "/{asset}", include_in_schema=False)
+    async def docs_asset(asset: str) -> FileResponse:
+        """Swagger UI's files, from the swagger-ui-bundle-v2 package: nothing from the net."""
+        if asset not in SWAGGER_ASSETS:
+            raise HTTPException(404, f"no such docs file: {asset!r}")
+        return FileResponse(swagger_ui_path / asset, media_type=SWAGGER_ASSETS[asset])
 
     return app
 

@@ -98,12 +98,13 @@ def test_add_remove_and_their_errors(built_pixels, pano_dir):
             localizer.query(b"GIF89a....")
         with MapStore.open(built, writable=True), pytest.raises(MapLocked):
             localizer.add(photo_panorama(24), "while locked")
+        kept = list((built / "images").iterdir())
+        assert len(kept) == 1 and kept[0].suffix == ".png"  # the refused adds kept nothing
         assert localizer.remove("hall") == 1
+        assert not kept[0].exists()  # a removal removes what the add kept
         with pytest.raises(UnknownExemplar):
             localizer.remove(["p1.png", "nope"])
         assert localizer.info()["exemplars"] == 8  # nothing removed by the refused call
-        kept = list((built / "images").iterdir())
-    assert len(kept) == 1 and kept[0].suffix == ".png"
 
 
 def test_sees_another_process_changes_without_reopening(built_pixels, pano_dir, tmp_path):

@@ -68,9 +68,10 @@ def build(
     for path, reason in report.skipped:
         stderr.print(f"skipped: {path}: {reason}", markup=False)
     if not quiet:
+        kept = f"; kept {len(report.kept)} added through the API" if report.kept else ""
         console.print(
             f"{map_path}: added {len(report.added)}, already there {len(report.already)}, "
-            f"skipped {len(report.skipped)} of {report.total} files"
+            f"skipped {len(report.skipped)} of {report.total} files{kept}"
         )
     if report.skipped:
         raise typer.Exit(SKIPPED_EXIT)
@@ -129,11 +130,11 @@ def remove(names: list[str], map_path: Path | None = MapOption) -> None:
 @app.command()
 def verify(map_path: Path | None = MapOption) -> None:
     """Check the index and the database against each other; exit 1 on any problem."""
-    from ocnn_cli.db.store import MapStore
+    from ocnn_cli.localize import Localizer
 
     path = _map_path(map_path)
-    with user_errors(), MapStore.open(path) as store:
-        problems = store.verify()
+    with user_errors(), Localizer.open(path) as localizer:
+        problems = localizer.verify()
     for problem in problems:
         stderr.print(f"problem: {problem}", markup=False)
     if problems:
