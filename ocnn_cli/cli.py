@@ -117,16 +117,22 @@ def main(
 # machine their default 2 spinning threads made a 1,000-exemplar search cost 20 ms of CPU
 # instead of 4.5 (benchmarks/serve.py).
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+# OpenMP threads that wait for work sleep instead of spinning (GNU OpenMP spins ~300,000
+# times first): on busy cores a spinning thread takes the core the one with work needs, and
+# `--threads 2` ran a 60-image query 10x slower than one thread (benchmarks/threads.py).
+WAIT_POLICY = ("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def limit_threads(threads: int) -> None:
     """OpenMP/BLAS libraries that load later (torch, FAISS, numpy's OpenBLAS), in this
-    process and its workers, to ``threads`` threads.
+    process and its workers, to ``threads`` threads, waiting passively (unless the
+    environment already sets ``OMP_WAIT_POLICY``).
 
     torch reads ``OMP_NUM_THREADS`` when it loads, so a command that never needs torch
     (`map info`, `world list`) does not pay for importing it here; one already loaded is set.
     """
     for variable in THREAD_VARIABLES:
         os.environ[variable] = str(threads)
+    os.environ.setdefault(*WAIT_POLICY)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(threads)

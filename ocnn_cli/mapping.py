@@ -111,7 +111,7 @@ def _rebuild(map_path, embedder, index_type, sources, total, force, progress) ->
             report = _add(staging, embedder, index_type, sources, total, force, progress)
             if kept:  # accepted once, so not refused as not 2:1 now
                 again = _add(staging, embedder, index_type, kept, len(kept), True, None)
-                _refuse_losses(map_path, again.skipped)
+                _refuse_losses(map_path, kept, again.skipped)
                 report.kept = again.added + again.already
             replace_map(staging, map_path)
         except OSError as exc:
@@ -149,10 +149,11 @@ def _pose(row: dict) -> Pose | None:
                 yaw_deg=row.get("yaw_deg"), scene=row.get("scene"), room=row.get("room"))
 
 
-def _refuse_losses(map_path: Path, skipped: list[tuple[str, str]]) -> None:
+def _refuse_losses(map_path: Path, kept: list[Source], skipped: list[tuple[str, str]]) -> None:
     """A rebuild that cannot keep an exemplar added through the API does not happen."""
     if skipped:
-        first = "; ".join(f"{source}: {reason}" for source, reason in skipped[:3])
+        names = {source.source: source.name for source in kept}
+        first = "; ".join(f"{names[source]!r}: {reason}" for source, reason in skipped[:3])
         raise BuildError(
             f"{map_path}: the rebuild would lose {len(skipped)} exemplar(s) added through the "
             f"API ({first}); remove them first (ocnn map remove NAME) or keep their images; "

@@ -91,15 +91,28 @@ def rendered_dir(tmp_path: Path) -> Path:
     return folder
 
 
-@pytest.fixture(scope="session")
-def tiny_checkpoint(tmp_path_factory) -> Path:
+def _tiny(tmp_path_factory, name: str, seed: int | None = None) -> Path:
     """An untrained circular-padded O-CNN (no pretrained weights) saved with a card."""
     from ocnn_cli.models.ocnn import build_model
     from ocnn_cli.models.zoo import save_checkpoint
 
-    model = build_model("clcr", input_size=(80, 160), d=16, last_stage=3, output_stride=8,
-                        pretrained=False).eval()
-    path = tmp_path_factory.mktemp("ckpt") / "tiny.safetensors"
+    with torch.random.fork_rng(enabled=seed is not None):  # the suite's random state stays
+        if seed is not None:
+            torch.manual_seed(seed)
+        model = build_model("clcr", input_size=(80, 160), d=16, last_stage=3, output_stride=8,
+                            pretrained=False).eval()
+    path = tmp_path_factory.mktemp("ckpt") / f"{name}.safetensors"
     save_checkpoint(model, path, command="test fixture", data_fingerprint="none", iterations=0,
                     final_loss=None, calibration={"feature": [0.0, 1.0], "metres": [0.0, 3.0]})
     return path
+
+
+@pytest.fixture(scope="session")
+def tiny_checkpoint(tmp_path_factory) -> Path:
+    return _tiny(tmp_path_factory, "tiny")
+
+
+@pytest.fixture(scope="session")
+def other_tiny_checkpoint(tmp_path_factory) -> Path:
+    """The same network as `tiny_checkpoint` with other weights: same descriptor size."""
+    return _tiny(tmp_path_factory, "other-tiny", seed=7)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import json
 import subprocess
 import sys
@@ -11,13 +12,14 @@ import cv2
 import numpy as np
 import pytest
 from conftest import photo_panorama, write_rgb
-from ocnn_cli.db.errors import MapLocked, NameTaken, UnknownExemplar
+from ocnn_cli.db.errors import MapError, MapLocked, NameTaken, UnknownExemplar
 from ocnn_cli.db.store import MapStore
-from ocnn_cli.models.poses import Pose
+from ocnn_cli.models.poses import Pose, PosesError
 from typer.testing import CliRunner
 
 from ocnn_cli.cli import app
-from ocnn_cli.exemplars import ExemplarNameError
+from ocnn_cli.descriptors import load_embedder
+from ocnn_cli.exemplars import BuildError, ExemplarNameError
 from ocnn_cli.panorama import PanoramaError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -130,6 +132,52 @@ def test_sees_another_process_changes_without_reopening(built_pixels, pano_dir, 
         assert rebuilt.exit_code == 0  # the directory is swapped for a new one
         assert localizer.info()["exemplars"] == 1
         assert localizer.query(pano_dir / "p3.png", top_k=1).best.name == "late.png"
+
+
+def test_a_held_localizer_searches_a_map_rebuilt_with_another_model_with_that_model(
+        tmp_path, pano_dir, tiny_checkpoint, other_tiny_checkpoint):
+    from ocnn_cli import Localizer
+    from ocnn_cli.mapping import build_map
+
+    built = _build(pano_dir, tmp_path / "map", str(tiny_checkpoint))
+    query = photo_panorama(21)[::-1].copy()  # in no map
+    other = load_embedder(str(other_tiny_checkpoint))
+    assert other.dim == load_embedder(str(tiny_checkpoint)).dim  # same shape: no error to see
+    with Localizer.open(built) as held, Localizer.open(built, str(tiny_checkpoint)) as pinned:
+        before = held.query(query, top_k=3).to_dict()
+        pinned.query(query)
+        build_map(pano_dir, built, other, rebuild=True)
+        after = held.query(query, top_k=3).to_dict()
+        assert held.embedder.sha256 == other.sha256
+        with pytest.raises(BuildError, match="built with model"):  # its model is not the map's
+            pinned.query(query)
+    with Localizer.open(built) as fresh:
+        expected = fresh.query(query, top_k=3).to_dict()
+    assert after == expected and after["feature_distance"] != before["feature_distance"]
+
+
+def test_a_failed_add_leaves_no_file(built_pixels, monkeypatch):
+    import ocnn_cli.db.store as store_module
+
+    from ocnn_cli import Localizer
+
+    def disk_full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(store_module, "write_index", disk_full)
+    with Localizer.open(built_pixels) as localizer:
+        with pytest.raises(MapError, match="No space left"):
+            localizer.add(photo_panorama(21)[::-1].copy(), "door")
+        assert localizer.info()["exemplars"] == 8
+    assert not (built_pixels / "images").exists()
+
+
+def test_pose_must_be_finite():
+    for bad in ({"x": float("nan"), "y": 1.0}, {"x": 1.0, "y": float("inf")},
+                {"x": 1.0, "y": 1.0, "yaw_deg": float("-inf")}, {"x": "1", "y": 1.0}):
+        with pytest.raises(PosesError, match="not a finite number"):
+            Pose(name="door", **bad)
+    assert Pose(name="door", x=np.float32(1.0), y=2).y == 2
 
 
 def test_index_option_is_a_choice(tmp_path, pano_dir):

@@ -289,3 +289,191 @@ def test_build_killed_halfway_then_verify_and_rerun(tmp_path, pano_dir):
     report = build_map(pano_dir, map_path, load_embedder("pixels"))
     assert len(report.added) == 140 - 64 and len(report.already) == 64
     shutil.rmtree(map_path)
+
+
+# --------------------------------------------------------------- rebuilds: in place, losing nothing
+
+
+def _rebuild(pano_dir: Path, map_path: Path, *extra: str):
+    return runner.invoke(app, ["map", "build", str(pano_dir), "--map", str(map_path),
+                               "--model", "pixels", "--rebuild", *extra])
+
+
+def _debris(map_path: Path) -> list[str]:
+    """What a rebuild may leave beside or inside the map: staging folders, temp files."""
+    return sorted(p.name for p in [*map_path.parent.iterdir(), *map_path.iterdir()]
+                  if "rebuild" in p.name or p.name.endswith((".tmp", ".old")))
+
+
+def _map_files(map_path: Path) -> dict[str, bytes]:
+    return {k: v for k, v in _snapshot(map_path).items() if k != "map.lock"}
+
+
+def _add_door(map_path: Path) -> np.ndarray:
+    from ocnn_cli import Localizer, Pose
+
+    door = photo_panorama(21)[::-1].copy()  # upside down: unlike every folder image
+    with Localizer.open(map_path) as localizer:
+        assert localizer.add(door, "door", Pose(name="door", x=1.5, y=2.5, room="hall"))
+    return door
+
+
+@pytest.mark.parametrize("refusal", ["map is a mount point", "parent is read-only"])
+def test_rebuild_works_where_the_map_directory_cannot_be_renamed(tmp_path, pano_dir,
+                                                                 monkeypatch, refusal):
+    """A Docker volume: renaming the mount point fails with EBUSY; writing its parent, EROFS
+    (simulated: the tests run as root, to whom nothing is read-only)."""
+    import errno
+
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    (pano_dir / "p7.png").unlink()
+    real_rename, real_replace, real_mkdtemp = os.rename, os.replace, tempfile.mkdtemp
+
+    def refused(src, dst) -> bool:
+        if refusal == "map is a mount point":
+            return map_path in (Path(src), Path(dst))
+        return map_path.parent in (Path(src).parent, Path(dst).parent)
+
+    def rename(src, dst, **kwargs):
+        if refused(src, dst):
+            raise OSError(errno.EBUSY if "mount" in refusal else errno.EROFS, refusal, str(src))
+        return real_rename(src, dst, **kwargs)
+
+    def replace(src, dst, **kwargs):
+        if refused(src, dst):
+            raise OSError(errno.EBUSY if "mount" in refusal else errno.EROFS, refusal, str(src))
+        return real_replace(src, dst, **kwargs)
+
+    def mkdtemp(suffix=None, prefix=None, dir=None):
+        if refusal == "parent is read-only" and dir is not None and Path(dir) == tmp_path:
+            raise OSError(errno.EROFS, "Read-only file system", str(dir))
+        return real_mkdtemp(suffix, prefix, dir)
+
+    monkeypatch.setattr(os, "rename", rename)
+    monkeypatch.setattr(os, "replace", replace)
+    monkeypatch.setattr(tempfile, "mkdtemp", mkdtemp)
+    result = _rebuild(pano_dir, map_path, "-q")
+    assert result.exit_code == 0, result.output
+    with MapStore.open(map_path) as store:
+        assert len(store) == 7 and store.verify() == []
+    assert _debris(map_path) == []
+
+
+@pytest.mark.parametrize("step", ["staging folder", "swap"])
+def test_rebuild_that_truly_cannot_write_says_so_and_changes_nothing(tmp_path, pano_dir,
+                                                                     monkeypatch, step):
+    import errno
+
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    (pano_dir / "p7.png").unlink()
+    before = _map_files(map_path)
+    real_replace = os.replace
+
+    def read_only(*args, **kwargs):
+        raise OSError(errno.EROFS, "Read-only file system")
+
+    def replace(src, dst, **kwargs):
+        if Path(dst) == map_path / "map.db":
+            read_only()
+        return real_replace(src, dst, **kwargs)
+
+    if step == "swap":
+        monkeypatch.setattr(os, "replace", replace)
+    else:
+        monkeypatch.setattr(tempfile, "mkdtemp", read_only)
+    result = _rebuild(pano_dir, map_path)
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and "Read-only" in lines[0]
+    assert _map_files(map_path) == before and _debris(map_path) == []
+
+
+def test_sigterm_during_a_rebuild_leaves_the_old_map_and_no_folder(tmp_path, pano_dir):
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    for i in range(8, 80):  # several batches
+        write_rgb(pano_dir / f"p{i}.png", photo_panorama(i))
+    before = _map_files(map_path)
+    script = textwrap.dedent(
+        f"""
+        import time
+        import ocnn_cli.exemplars as m
+        from ocnn_cli.descriptors import load_embedder
+        real = m._add_batch
+        def slow(*a):
+            real(*a)
+            print("one batch", flush=True)
+            time.sleep(60)
+        m._add_batch = slow
+        from ocnn_cli.mapping import build_map
+        build_map({str(pano_dir)!r}, {str(map_path)!r}, load_embedder("pixels"), rebuild=True)
+        """
+    )
+    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    assert child.stdout.readline().strip() == "one batch", child.stderr.read()
+    child.send_signal(signal.SIGTERM)
+    assert child.wait(60) == 128 + signal.SIGTERM, child.stderr.read()
+    assert "Traceback" not in child.stderr.read()
+    assert _debris(map_path) == [] and _map_files(map_path) == before
+
+
+def test_rebuild_keeps_the_exemplars_added_through_the_api(tmp_path, pano_dir):
+    from ocnn_cli import Localizer
+
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    door = _add_door(map_path)
+    result = _rebuild(pano_dir, map_path)
+    assert result.exit_code == 0, result.output
+    assert "added 8" in result.stdout and "kept 1 added through the API" in result.stdout
+    with Localizer.open(map_path) as localizer:
+        best = localizer.query(door, top_k=1).best
+        assert best.name == "door" and best.feature_distance < 1e-4
+        assert (best.x, best.y, best.room) == (1.5, 2.5, "hall")
+        assert localizer.info()["exemplars"] == 9 and localizer.verify() == []
+
+
+@pytest.mark.parametrize("loss", ["kept image gone", "name taken by a folder image"])
+def test_rebuild_that_would_lose_an_api_exemplar_refuses(tmp_path, pano_dir, loss):
+    from ocnn_cli import Localizer
+
+    map_path = tmp_path / "map"
+    (pano_dir / "p7.png").rename(tmp_path / "p7.png")
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    _add_door(map_path)
+    if loss == "kept image gone":
+        for kept in (map_path / "images").iterdir():
+            kept.unlink()
+    else:  # an API add named p7.png, then the folder's own p7.png (another image) comes back
+        with Localizer.open(map_path) as localizer:
+            assert localizer.add(photo_panorama(22)[::-1].copy(), "p7.png")
+        (tmp_path / "p7.png").rename(pano_dir / "p7.png")
+    before = _map_files(map_path)
+    result = _rebuild(pano_dir, map_path)
+    assert result.exit_code == 2, result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "would lose 1 exemplar(s) added through the API" in lines[0]
+    assert _map_files(map_path) == before and _debris(map_path) == []
+
+
+def test_verify_reports_stray_and_missing_kept_images(tmp_path, pano_dir):
+    from ocnn_cli import Localizer
+
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    _add_door(map_path)
+    assert runner.invoke(app, ["map", "verify", "--map", str(map_path)]).exit_code == 0
+    with Localizer.open(map_path) as localizer:
+        assert localizer.add(photo_panorama(23)[:, ::-1].copy(), "window")
+        window = next(localizer.kept_image(r) for r in localizer.list() if r["name"] == "window")
+    window.unlink()
+    (map_path / "images" / f"{'0' * 64}.png").write_bytes(b"left by a crash")
+    result = runner.invoke(app, ["map", "verify", "--map", str(map_path)])
+    assert result.exit_code == 1
+    problems = result.stderr.strip().splitlines()
+    assert len(problems) == 2
+    assert any(f"{'0' * 64}.png" in p and "no exemplar uses" in p for p in problems)
+    assert any("'window'" in p and "missing" in p for p in problems)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -167,6 +168,7 @@ def test_add_then_query_finds_it_and_delete_removes_it(served):
     assert taken.status_code == 409 and "already in the map" in taken.json()["error"]
     gone = httpx.delete(f"{url}/v1/exemplars/kitchen door", timeout=60)
     assert gone.status_code == 200 and gone.json()["removed"] == 1
+    assert not (map_path / kept[0]).exists()  # the removal removes the image it kept
     top = _post_image(url, png.tobytes(), top_k=9).json()["top"]
     assert "kitchen door" not in [m["name"] for m in top] and len(top) == 8
     assert httpx.get(f"{url}/v1/map").json()["exemplars"] == 8
@@ -211,6 +213,70 @@ def test_bad_inputs_get_their_status_and_a_json_error(served):
     assert MapStore.open(map_path).info()["index_generation"] == before
     assert not list(map_path.rglob("outside.png")) and not (map_path.parent /
                                                             "outside.png").exists()
+
+
+def test_adds_at_a_position_that_is_not_finite_are_bad_input_and_leave_no_file(served):
+    url, map_path, _ = served
+    png = cv2.imencode(".png", photo_panorama(14, (80, 160))[::-1])[1].tobytes()
+    for position in ({"x": "nan", "y": "1"}, {"x": "1", "y": "inf"},
+                     {"x": "0", "y": "0", "yaw_deg": "-inf"}):
+        response = _add(url, png, name="n", **position)
+        assert response.status_code == 422, response.text
+        assert "not a finite number" in response.json()["error"]
+    assert httpx.get(f"{url}/healthz").json()["exemplars"] == 8
+    kept = map_path / "images"
+    assert not kept.exists() or list(kept.iterdir()) == []
+    assert _ocnn("map", "verify", "--map", str(map_path)).returncode == 0
+
+
+def test_docs_page_loads_only_what_the_app_serves(tmp_path, pano_dir):
+    """`/docs` offline: every script, style and icon of the page comes from the app."""
+    from fastapi.testclient import TestClient
+
+    from ocnn_cli.localize import Localizer
+    from ocnn_cli.service import create_app
+
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    with Localizer.open(map_path) as localizer, TestClient(create_app(localizer)) as client:
+        page = client.get("/docs")
+        assert page.status_code == 200
+        urls = re.findall(r'(?:src|href)="([^"]+)"', page.text)
+        urls += re.findall(r"url: '([^']+)'", page.text)
+        assert len(urls) == 4 and all(u.startswith("/") for u in urls), urls
+        assert "http" not in page.text.lower().replace("http-equiv", "")
+        for url in urls:
+            response = client.get(url)
+            assert response.status_code == 200 and len(response.content) > 500, url
+        script = next(u for u in urls if u.endswith(".js"))
+        assert "SwaggerUIBundle" in client.get(script).text
+        assert client.get("/docs/assets/..%2Fmap.db").status_code == 404
+    with Localizer.open(map_path) as localizer, TestClient(create_app(localizer, "t0k")) as c:
+        assert c.get(script).status_code == 401  # with a token, the docs' files need it too
+
+
+@pytest.mark.slow
+def test_a_map_rebuilt_with_another_model_is_served_with_that_model(tmp_path, pano_dir,
+                                                                    tiny_checkpoint,
+                                                                    other_tiny_checkpoint):
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder(str(tiny_checkpoint)))
+    query = cv2.imencode(".png", photo_panorama(21, (80, 160))[::-1])[1].tobytes()
+    (tmp_path / "q.png").write_bytes(query)
+    with running_server(map_path) as (url, _):
+        before = _post_image(url, query, name="q.png", top_k=3)
+        assert before.status_code == 200, before.text
+        rebuilt = _ocnn("map", "build", str(pano_dir), "--map", str(map_path), "--model",
+                        str(other_tiny_checkpoint), "--rebuild", "-q")
+        assert rebuilt.returncode == 0, rebuilt.stderr
+        cli = _ocnn("query", str(tmp_path / "q.png"), "--map", str(map_path), "--json",
+                    "--top-k", "3")
+        assert cli.returncode == 0, cli.stderr
+        after = _post_image(url, query, name="q.png", top_k=3)
+        assert after.status_code == 200, after.text
+        assert after.json() == json.loads(cli.stdout) != before.json()
+        model = httpx.get(f"{url}/v1/map").json()["model_sha256"]
+        assert model == load_embedder(str(other_tiny_checkpoint)).sha256
 
 
 def test_add_while_another_process_writes_gets_409_and_queries_go_on(served):
