@@ -5,10 +5,13 @@ roll, refined below one bin from the exact per-roll distances, is the relative r
 
 The Localizer keeps the model and a read-only snapshot of the map (index and rows) in
 memory. Before each query it compares the generation that map.db last committed (one
-indexed SQLite read) and map.db's inode (one stat, for a `--rebuild` that swapped the
-directory) with its snapshot's, and reopens the map when either changed, so a change made by
-another process is seen by the next query and a half-written change never is. Changes take
-the map's writer lock for their duration (`MapLocked` while another process holds it).
+indexed SQLite read) and map.db's inode (one stat, for a `--rebuild` that swapped the map's
+files) with its snapshot's, and reopens the map when either changed, so a change made by
+another process is seen by the next query and a half-written change never is. A map rebuilt
+with another model is searched only with that model's descriptors (`query_many`). Changes
+take the map's writer lock for their duration (`MapLocked` while another process holds it);
+an add keeps its image in the map directory, a failed one keeps nothing, and a removal
+deletes what was kept.
 """
 
 from __future__ import annotations

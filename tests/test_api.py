@@ -129,7 +129,7 @@ def test_sees_another_process_changes_without_reopening(built_pixels, pano_dir, 
         assert localizer.query(more / "late.png", top_k=1).best.name != "late.png"
         rebuilt = runner.invoke(app, ["map", "build", str(more), "--map", str(built), "--model",
                                       model, "--rebuild", "-q"])
-        assert rebuilt.exit_code == 0  # the directory is swapped for a new one
+        assert rebuilt.exit_code == 0  # the map's files are swapped for new ones
         assert localizer.info()["exemplars"] == 1
         assert localizer.query(pano_dir / "p3.png", top_k=1).best.name == "late.png"
 
@@ -148,12 +148,12 @@ def test_a_held_localizer_searches_a_map_rebuilt_with_another_model_with_that_mo
         pinned.query(query)
         build_map(pano_dir, built, other, rebuild=True)
         after = held.query(query, top_k=3).to_dict()
+        with Localizer.open(built) as fresh:
+            expected = fresh.query(query, top_k=3).to_dict()
+        assert after == expected and after["feature_distance"] != before["feature_distance"]
         assert held.embedder.sha256 == other.sha256
         with pytest.raises(BuildError, match="built with model"):  # its model is not the map's
             pinned.query(query)
-    with Localizer.open(built) as fresh:
-        expected = fresh.query(query, top_k=3).to_dict()
-    assert after == expected and after["feature_distance"] != before["feature_distance"]
 
 
 def test_a_failed_add_leaves_no_file(built_pixels, monkeypatch):
