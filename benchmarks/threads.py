@@ -6,10 +6,11 @@ One `ocnn query DIR --json` process over ``--images`` 1024x512 JPEG panoramas (t
 photographs side by side, shifted) against a map of half as many, for each thread setting,
 timed from start to exit (model loading included). Busy: one busy-loop process per core
 (`os.cpu_count()` of them, `while True: pass`) runs during every timed run. Within a round
-the settings run one after the other; each is reported as the median of the rounds and as a
-ratio to one thread under the same load. "spinning" is how OpenMP threads waited before
-`ocnn` set OMP_WAIT_POLICY=PASSIVE: GNU OpenMP's default of 300,000 spins
-(GOMP_SPINCOUNT=300000 restores it).
+the settings run one after the other; each is reported as the median of the rounds, as a
+ratio to one thread's median under the same load, and as its ratio to one thread in each
+round (the runs next to each other, under the same outside load). "spinning" is how OpenMP
+threads waited before `ocnn` set OMP_WAIT_POLICY=PASSIVE: GNU OpenMP's default of 300,000
+spins (GOMP_SPINCOUNT=300000 restores it).
 """
 
 from __future__ import annotations
@@ -107,13 +108,16 @@ def main() -> None:
 
     print(f"\n`ocnn query` over {args.images} {SIZE[1]}x{SIZE[0]} JPEGs, model {args.model}, "
           f"{os.cpu_count()} CPUs; median of {args.rounds} rounds (start to exit)")
-    print(f"{'cores':<6} {'setting':<30} {'seconds':>8} {'vs 1 thread':>12}")
+    print(f"{'cores':<6} {'setting':<30} {'seconds':>8} {'vs 1 thread':>12} "
+          f"{'per round':>24}")
     for busy in (False, True):
-        one = float(np.median(times[(busy, SETTINGS[0][0])]))
+        one = times[(busy, SETTINGS[0][0])]
         for label, _, _ in SETTINGS:
             median = float(np.median(times[(busy, label)]))
+            paired = np.array(times[(busy, label)]) / np.array(one)  # the same round's 1 thread
+            rounds = ", ".join(f"{r:.2f}" for r in paired)
             print(f"{'busy' if busy else 'idle':<6} {label:<30} {median:8.2f} "
-                  f"{median / one:11.2f}x")
+                  f"{median / float(np.median(one)):11.2f}x {rounds:>24}")
     print(f"busy: {os.cpu_count()} busy-loop processes beside each run; load average "
           f"{os.getloadavg()[0]:.1f} at the end")
 

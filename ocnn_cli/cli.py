@@ -118,8 +118,9 @@ def main(
 # instead of 4.5 (benchmarks/serve.py).
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 # OpenMP threads that wait for work sleep instead of spinning (GNU OpenMP spins ~300,000
-# times first): on busy cores a spinning thread takes the core the one with work needs, and
-# `--threads 2` ran a 60-image query 10x slower than one thread (benchmarks/threads.py).
+# times first): on busy cores a spinning thread takes the core the one with work needs.
+# benchmarks/threads.py, 2 cores each with a busy loop, `--threads 2 query` over 20 images:
+# 2.8x one thread's time spinning, 1.04x (0.97-1.06 a round) passive.
 WAIT_POLICY = ("OMP_WAIT_POLICY", "PASSIVE")
 
 

@@ -400,18 +400,18 @@ class Localizer:
             raise
         except MapError:  # a read-only map: nobody can be adding to it
             lock = None
+        folder = self.path / KEPT_IMAGES
         try:
             with self._lock:
                 store = self._fresh_store()
                 problems = store.verify()
                 rows = store.list()
+            on_disk = set(folder.iterdir()) if folder.is_dir() else set()
         finally:
             if lock is not None:
                 lock.release()
         kept = {self.kept_image(row): row["name"] for row in rows}
         kept.pop(None, None)
-        folder = self.path / KEPT_IMAGES
-        on_disk = set(folder.iterdir()) if folder.is_dir() else set()
         problems += [f"{KEPT_IMAGES}/{path.name}: a kept image no exemplar uses (left by a "
                      "failed or interrupted add); remove it"
                      for path in sorted(on_disk - set(kept))]
