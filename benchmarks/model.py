@@ -1,7 +1,7 @@
 """Time O-CNN configurations on this CPU: one-image forward and a batch-32 training step.
 
     .venv/bin/python benchmarks/model.py            # the candidate table
-    .venv/bin/python benchmarks/model.py --only cpu-default --reps 10
+    .venv/bin/python benchmarks/model.py --only lite0-base --reps 10
 
 The training step is forward + backward + AdamW on the continuous lifted loss, with a batch
 laid out like the training sampler's (4 rooms x 4 places x 2 samples). Each figure is the
@@ -19,17 +19,17 @@ from dataclasses import replace
 
 import torch
 from ocnn_cli.models.losses import continuous_lifted_loss
-from ocnn_cli.models.ocnn import CONFIGS, CPU_DEFAULT, OCNN, ModelConfig
+from ocnn_cli.models.ocnn import CONFIGS, LITE0_BASE, OCNN, ModelConfig
 
 CANDIDATES: dict[str, ModelConfig] = {
-    "cpu-default": CPU_DEFAULT,
-    "default-zero-padding": replace(CPU_DEFAULT, variant="cl"),
-    "default-d32": replace(CPU_DEFAULT, d=32),
-    "default-unfrozen": replace(CPU_DEFAULT, frozen_stages=0),
-    "stage5-frozen2": replace(CPU_DEFAULT, last_stage=5),
-    "stage5-frozen3": replace(CPU_DEFAULT, last_stage=5, frozen_stages=3),
-    "160x320-stage4-os16": replace(CPU_DEFAULT, input_size=(160, 320), output_stride=16),
-    "googlenet-cpu": CONFIGS["googlenet-cpu"],
+    "lite0-base": LITE0_BASE,
+    "base-zero-padding": replace(LITE0_BASE, variant="cl"),
+    "base-d32": replace(LITE0_BASE, d=32),
+    "base-unfrozen": replace(LITE0_BASE, frozen_stages=0),
+    "stage5-frozen2": replace(LITE0_BASE, last_stage=5),
+    "stage5-frozen3": replace(LITE0_BASE, last_stage=5, frozen_stages=3),
+    "160x320-stage4-os16": replace(LITE0_BASE, input_size=(160, 320), output_stride=16),
+    "googlenet-base": CONFIGS["googlenet-base"],
 }
 
 

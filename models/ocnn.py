@@ -99,24 +99,26 @@ BACKBONES: dict[str, Callable[[ModelConfig, str, bool], nn.Module]] = {
 }
 
 
-# Lite0's CPU configuration: through its 80-channel stage 4, run at stride 1 (total stride
-# 8), on 80 x 160 input -> 10 x 20 feature map -> 20 x 64 descriptor; the stem and stages 1-2
-# stay at their ImageNet weights. The shipped default's recipe (models/recipes.py) changes
-# d to 160 in 5 height bands. Chosen with benchmarks/model.py (2-core CPU):
+# The Lite0 trunk's base configuration, which every Lite0 recipe starts from and changes (it
+# is not the default model: the default recipe, `ocnn-clcr` in models/recipes.py, sets d 160
+# in 5 height bands): through its 80-channel stage 4, run at stride 1 (total stride 8), on
+# 80 x 160 input -> 10 x 20 feature map -> 20 x 64 descriptor in one band; the stem and
+# stages 1-2 stay at their ImageNet weights. Chosen with benchmarks/model.py (2-core CPU):
 # one image ~9 ms, a batch-32 training step ~0.36 s on 2 idle cores (0.7-0.9 s on 1 thread).
-CPU_DEFAULT = ModelConfig(
+LITE0_BASE = ModelConfig(
     variant="clcr", input_size=(80, 160), d=64, last_stage=4, output_stride=8, frozen_stages=2
 )
-# The paper's backbone on the same budget: GoogLeNet at half width through inception 4e,
-# stride 8 (pool 3 at stride 1), 80 x 160 -> 10 x 20; from scratch (1.2 s a step, 1 thread).
-GOOGLENET_CPU = ModelConfig(
+# GoogLeNet's base configuration, the paper's backbone on the same budget: at half width
+# through inception 4e, stride 8 (pool 3 at stride 1), 80 x 160 -> 10 x 20; from scratch (1.2 s
+# a step, 1 thread).
+GOOGLENET_BASE = ModelConfig(
     variant="lcr", backbone="googlenet", width=0.5, last_stage=4, output_stride=8
 )
 # The paper's setting: full GoogLeNet, 384 x 640 input, stride 32 -> 12 x 20 map.
 PAPER = ModelConfig(variant="clcr", backbone="googlenet", input_size=(384, 640), d=128)
 CONFIGS: dict[str, ModelConfig] = {
-    "cpu-default": CPU_DEFAULT,
-    "googlenet-cpu": GOOGLENET_CPU,
+    "lite0-base": LITE0_BASE,
+    "googlenet-base": GOOGLENET_BASE,
     "paper": PAPER,
 }
 
@@ -180,9 +182,9 @@ class OCNN(nn.Module):
 def build_model(
     variant: str,
     backbone: str = "efficientnet-lite0",
-    input_size: tuple[int, int] = CPU_DEFAULT.input_size,
+    input_size: tuple[int, int] = LITE0_BASE.input_size,
     w: int = 20,
-    d: int = CPU_DEFAULT.d,
+    d: int = LITE0_BASE.d,
     width: float = 1.0,
     last_stage: int | None = None,
     output_stride: int | None = None,

@@ -32,8 +32,10 @@ OCNN_SETTINGS = ("variant", "backbone", "size", "w", "d", "rows", "iterations", 
 
 @dataclass(frozen=True)
 class OCNNRecipe:
-    """An O-CNN training run: `ocnn train`'s settings (batch 32 = 4 rooms x 4 places x 2
-    samples a place)."""
+    """An O-CNN training run: `ocnn train`'s settings. A batch is 4 rooms x places x
+    ``samples_per_place`` (the default's 32 = 4 rooms x 2 places x 4 samples); ``size``, ``w``
+    and ``d`` left None take the backbone's base configuration (`BASE_CONFIGS` in
+    models/training.py)."""
 
     name: str
     summary: str
@@ -41,9 +43,9 @@ class OCNNRecipe:
     iterations: int
     positive_radius: float
     backbone: str = "efficientnet-lite0"
-    size: str | None = None  # HxW model input; None: the backbone's CPU default (80x160)
-    w: int | None = None  # descriptor columns; None: the backbone's CPU default (20)
-    d: int | None = None  # descriptor channels; None: the backbone's CPU default (64)
+    size: str | None = None  # HxW model input; None: the backbone's base (Lite0: 80x160)
+    w: int | None = None  # descriptor columns; None: the backbone's base (20)
+    d: int | None = None  # descriptor channels; None: the backbone's base (Lite0: 64)
     rows: int = 1  # bands of the feature map's height kept in the descriptor
     batch: int = 32
     samples_per_place: int = 2

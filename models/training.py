@@ -299,15 +299,16 @@ def fit_distance_calibration(
 
 
 CALIBRATION_SAMPLES = 1500
-CPU_CONFIGS = {"efficientnet-lite0": CONFIGS["cpu-default"], "googlenet": CONFIGS["googlenet-cpu"]}
+BASE_CONFIGS = {"efficientnet-lite0": CONFIGS["lite0-base"],
+                "googlenet": CONFIGS["googlenet-base"]}
 
 
 def ocnn_config(backbone: str = "efficientnet-lite0", input_size: tuple[int, int] | None = None,
                 w: int | None = None, d: int | None = None, rows: int = 1,
                 variant: str = "clcr") -> ModelConfig:
-    """The backbone's CPU configuration with these settings changed (None: keep its own),
+    """The backbone's base configuration with these settings changed (None: keep its own),
     checked (`check_shape`, ValueError) before any network is built."""
-    base = CPU_CONFIGS[backbone]
+    base = BASE_CONFIGS[backbone]
     config = dataclasses.replace(base, variant=variant,
                                  input_size=tuple(input_size or base.input_size),
                                  w=w or base.w, d=d or base.d, rows=rows)
@@ -326,7 +327,7 @@ def train_ocnn(
     recipe: str = "",
     on_step: Callable[[int, float], None] | None = None,
 ) -> OCNNCard:
-    """Train a variant (on ``model_config``, the CPU default if None) on a world training
+    """Train a variant (on ``model_config``, the Lite0 base if None) on a world training
     set, calibrate metres, save the checkpoint.
 
     Progress and resume state live beside ``out``: ``OUT.log.jsonl`` and ``OUT.state.pt``.

@@ -14,13 +14,12 @@ import cv2
 import numpy as np
 import torch
 
+from ocnn_cli.defaults import DEFAULT_MODEL
 from ocnn_cli.models.netvlad import NetVLADCard, NetVLADModel
 from ocnn_cli.models.ocnn import OCNN, OCNNCard
 from ocnn_cli.models.openset import OpenSetRule
 from ocnn_cli.models.zoo import CheckpointError, load_model
 from ocnn_cli.panorama import resize
-
-DEFAULT_MODEL = "ocnn-clcr"
 
 
 @dataclass

@@ -26,6 +26,7 @@ import numpy as np
 
 from ocnn_cli.db.errors import MapError, NameTaken, UnknownExemplar
 from ocnn_cli.db.store import DB_NAME, Hit, MapStore
+from ocnn_cli.defaults import DEFAULT_EVERY, DEFAULT_MODEL, DEFAULT_TOP_K
 from ocnn_cli.exemplars import (
     BuildReport,
     Source,
@@ -44,21 +45,15 @@ from ocnn_cli.panorama import (
     list_images,
     read_image,
 )
-from ocnn_cli.video import DEFAULT_EVERY, is_video, read_frames
+from ocnn_cli.video import is_video, read_frames
 
 if TYPE_CHECKING:  # descriptors imports torch: loaded when a model is, not with this module
     from ocnn_cli.descriptors import Embedder
 
-DEFAULT_MAP = "ocnn-map"
 KEPT_IMAGES = "images"  # inside the map directory: panoramas added through the API
 
 # A panorama: a JPEG/PNG file path, encoded JPEG/PNG bytes, or RGB uint8 pixels (H, W, 3).
 ImageInput = str | os.PathLike | bytes | np.ndarray
-
-
-def default_map_path() -> Path:
-    """``$OCNN_MAP`` or ``./ocnn-map``: so `map build` then `query` needs no flag."""
-    return Path(os.environ.get("OCNN_MAP") or DEFAULT_MAP)
 
 
 @dataclass
@@ -201,7 +196,7 @@ class Localizer:
         With ``create``, a missing map is created empty for ``model`` (default ocnn-clcr)
         with a ``flat`` (exact) or ``ivf`` (approximate) index.
         """
-        from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+        from ocnn_cli.descriptors import load_embedder
 
         path = Path(map_dir)
         if create and not (path / DB_NAME).exists():
@@ -247,8 +242,8 @@ class Localizer:
     # ---------------------------------------------------------------------------- queries
 
     def query(
-        self, image: ImageInput, top_k: int = 5, *, name: str | None = None, force: bool = False,
-        max_metres: float | None = None,
+        self, image: ImageInput, top_k: int = DEFAULT_TOP_K, *, name: str | None = None,
+        force: bool = False, max_metres: float | None = None,
     ) -> Answer:
         """Where was this panorama taken? ``name`` labels the answer (default: the file name);
         ``max_metres`` judges `in_map` by the metres estimate instead of the model's rule."""
@@ -258,7 +253,7 @@ class Localizer:
     def query_many(
         self,
         images: Sequence[ImageInput],
-        top_k: int = 5,
+        top_k: int = DEFAULT_TOP_K,
         *,
         names: Sequence[str] | None = None,
         force: bool = False,
@@ -280,7 +275,7 @@ class Localizer:
                     for h, label in zip(hits, labels)]
 
     def query_video(
-        self, path: str | os.PathLike, every: float = DEFAULT_EVERY, top_k: int = 5,
+        self, path: str | os.PathLike, every: float = DEFAULT_EVERY, top_k: int = DEFAULT_TOP_K,
         force: bool = False, max_metres: float | None = None,
     ) -> Iterator[Answer]:
         """One answer for each frame sampled every ``every`` seconds, with its ``time_s``."""
@@ -460,7 +455,7 @@ def expand_queries(paths: list[Path]) -> list[Path]:
 def localize_files(
     paths: list[Path],
     map_path: Path,
-    top_k: int = 5,
+    top_k: int = DEFAULT_TOP_K,
     force: bool = False,
     every: float = DEFAULT_EVERY,
     max_metres: float | None = None,

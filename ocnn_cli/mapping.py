@@ -13,11 +13,12 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ocnn_cli.defaults import DEFAULT_EVERY
 from ocnn_cli.exemplars import BuildError, BuildReport, Source
 from ocnn_cli.localize import Localizer
 from ocnn_cli.models.poses import read_poses
 from ocnn_cli.panorama import list_images
-from ocnn_cli.video import DEFAULT_EVERY, TimedPoses, is_video, read_frames
+from ocnn_cli.video import TimedPoses, is_video, read_frames
 
 if TYPE_CHECKING:
     from ocnn_cli.descriptors import Embedder

@@ -28,13 +28,13 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from ocnn_cli import __version__
 from ocnn_cli.db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
+from ocnn_cli.defaults import DEFAULT_MAX_BODY, DEFAULT_TOP_K
 from ocnn_cli.exemplars import BuildError, ExemplarNameError
 from ocnn_cli.localize import Localizer
 from ocnn_cli.models.openset import OpenSetError
 from ocnn_cli.models.poses import Pose
 from ocnn_cli.panorama import PanoramaError
 
-DEFAULT_MAX_BODY = 32 * 1024 * 1024
 RETRY_AFTER_S = 2  # a map build adds a batch in about that time
 ENV_MAP = "OCNN_SERVE_MAP"
 ENV_TOKEN_FILE = "OCNN_SERVE_TOKEN_FILE"
@@ -230,7 +230,7 @@ def create_app(
               openapi_extra=IMAGE_BODY)
     async def query(
         request: Request,
-        top_k: int = Query(5, ge=1, le=1000),
+        top_k: int = Query(DEFAULT_TOP_K, ge=1, le=1000),
         name: str = Query("upload", description="The answer's `query` label."),
         force: bool = Query(False, description="Accept a panorama that is not 2:1."),
         max_metres: float | None = Query(
@@ -245,7 +245,7 @@ def create_app(
     @app.post("/v1/query/batch", response_model=BatchModel, responses=errors)
     async def query_batch(
         images: list[UploadFile] = File(..., description="Panoramas (multipart files)."),
-        top_k: int = Query(5, ge=1, le=1000),
+        top_k: int = Query(DEFAULT_TOP_K, ge=1, le=1000),
         force: bool = Query(False),
         max_metres: float | None = Query(
             None, gt=0, description="Judge `in_map` by the metres estimate instead of the rule."),

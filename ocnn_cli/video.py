@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ocnn_cli.defaults import DEFAULT_EVERY
 from ocnn_cli.models.poses import Pose, PosesError, parse_number, read_pose_rows
 from ocnn_cli.panorama import ASPECT_TOLERANCE, MAX_PIXELS, PanoramaError
 
@@ -23,7 +24,6 @@ from ocnn_cli.panorama import ASPECT_TOLERANCE, MAX_PIXELS, PanoramaError
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
 VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm")
-DEFAULT_EVERY = 0.5
 
 
 class VideoError(PanoramaError):

@@ -8,7 +8,7 @@ from ocnn_cli.models.efficientnet import EfficientNetLite0, pretrained_state_dic
 from ocnn_cli.models.losses import continuous_lifted_loss
 from ocnn_cli.models.ocnn import (
     CONFIGS,
-    CPU_DEFAULT,
+    LITE0_BASE,
     OCNN,
     VARIANTS,
     build_model,
@@ -49,7 +49,7 @@ def test_height_bands_keep_the_vertical_layout_and_the_roll(images):
     """rows = 2 on a 4-row map: each column's first d / 2 channels project the top two rows'
     mean, the rest the bottom two (a hand computation); a roll still rolls z."""
     torch.manual_seed(0)
-    model = OCNN(dataclasses.replace(CPU_DEFAULT, input_size=(32, 160), d=16, rows=2)).eval()
+    model = OCNN(dataclasses.replace(LITE0_BASE, input_size=(32, 160), d=16, rows=2)).eval()
     with torch.no_grad():
         z = model(images)
         features = model.backbone((images - model.mean) / model.std)  # (2, C, 4, 20)
@@ -65,7 +65,7 @@ def test_height_bands_keep_the_vertical_layout_and_the_roll(images):
     assert torch.allclose(turned, torch.roll(z, -2, dims=1), atol=1e-5)
     assert (turned - z).abs().max() > 1e-2
     with pytest.raises(ValueError, match="rows 3"):
-        OCNN(dataclasses.replace(CPU_DEFAULT, input_size=(32, 160), d=16, rows=3))
+        OCNN(dataclasses.replace(LITE0_BASE, input_size=(32, 160), d=16, rows=3))
 
 
 def test_zero_padded_network_is_not_required_to_be(images):
@@ -101,7 +101,7 @@ def test_variants_and_configs():
     assert model.switches == VARIANTS["cl"] and model.config.variant == "cl"
     for config in CONFIGS.values():  # each has exact column groups (else OCNN refuses)
         assert OCNN(config, pretrained=False).config == config
-    assert CPU_DEFAULT.input_size[1] == 2 * CPU_DEFAULT.input_size[0]
+    assert LITE0_BASE.input_size[1] == 2 * LITE0_BASE.input_size[0]
 
 
 def test_bad_sizes_and_names_are_refused():
@@ -217,12 +217,12 @@ def test_rotation_is_refined_below_one_bin_and_wraps():
 def test_ocnn_from_config_equals_build_model():
     """build_model's keyword arguments reach the config: the same network, weight for weight."""
     torch.manual_seed(0)
-    from_config = OCNN(CPU_DEFAULT, pretrained=False).eval()
+    from_config = OCNN(LITE0_BASE, pretrained=False).eval()
     torch.manual_seed(0)
     built = build_model("clcr", input_size=(80, 160), d=64, last_stage=4, output_stride=8,
                         frozen_stages=2, pretrained=False).eval()
-    assert built.config == from_config.config == CPU_DEFAULT
-    assert built.backbone.stride == CPU_DEFAULT.output_stride
+    assert built.config == from_config.config == LITE0_BASE
+    assert built.backbone.stride == LITE0_BASE.output_stride
     ours, theirs = from_config.state_dict(), built.state_dict()
     assert list(ours) == list(theirs) and all(torch.equal(ours[k], theirs[k]) for k in ours)
     frozen = [n for n, p in built.named_parameters() if not p.requires_grad]

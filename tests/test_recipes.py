@@ -13,7 +13,7 @@ from conftest import photo_panorama, write_rgb
 from ocnn_cli.models.netvlad import NetVLADCard
 from ocnn_cli.models.ocnn import OCNNCard
 from ocnn_cli.models.recipes import DEFAULT_RECIPE, OCNN_RECIPES, RECIPES, TRAINING_SETS, OCNNRecipe
-from ocnn_cli.models.training import CPU_CONFIGS, ocnn_config
+from ocnn_cli.models.training import BASE_CONFIGS, ocnn_config
 from ocnn_cli.models.zoo import list_models, load_card
 from typer.testing import CliRunner
 
@@ -81,7 +81,7 @@ def _fake_training(monkeypatch):
 
     def fake(variant, data, out, **kw):
         seen.update(kw, variant=variant, data=data)
-        return OCNNCard(config=CPU_CONFIGS["efficientnet-lite0"], iterations=1, final_loss=1.0)
+        return OCNNCard(config=BASE_CONFIGS["efficientnet-lite0"], iterations=1, final_loss=1.0)
 
     monkeypatch.setattr("ocnn_cli.commands.train.train_ocnn", fake)
     return seen
@@ -155,7 +155,7 @@ def test_one_place_a_room_is_a_one_line_error_naming_the_flag(tmp_path, monkeypa
 
     tiny = build_model("clcr", input_size=(80, 160), d=16, last_stage=3, output_stride=8,
                        pretrained=False).config
-    monkeypatch.setitem(CPU_CONFIGS, "efficientnet-lite0", tiny)
+    monkeypatch.setitem(BASE_CONFIGS, "efficientnet-lite0", tiny)
     data = _one_place_a_room(tmp_path / "train")
     result = CliRunner().invoke(app, ["train", "--data", str(data), "--out",
                                       str(tmp_path / "m"), "--iterations", "2", "-q"])

@@ -143,7 +143,7 @@ def test_calibration_with_places_reaches_past_the_nearest_sample():
 def test_train_command_writes_a_loadable_checkpoint(train_dir, tmp_path, monkeypatch):
     import ocnn_cli.models.training as training
 
-    monkeypatch.setitem(training.CPU_CONFIGS, "efficientnet-lite0",
+    monkeypatch.setitem(training.BASE_CONFIGS, "efficientnet-lite0",
                         _tiny_model().config)
     out = tmp_path / "ckpt" / "mine"
     result = CliRunner().invoke(app, ["train", "--variant", "clcr", "--data", str(train_dir),

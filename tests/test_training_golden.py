@@ -36,7 +36,8 @@ RECORD = os.environ.get("OCNN_RECORD_GOLDEN") == "1"
 # Relative tolerance by number of steps: 10x the AMD machine's differences at 3 steps. Over
 # 50 steps they grow (NetVLAD's to 3.9e-4, PoseNet's to 1.7e-2 there), so the slow runs catch
 # a changed course of training, and the 3-step runs its small changes.
-TOLERANCE = {3: 2e-4, 50: 5e-2}
+TOLERANCE_3 = 2e-4
+TOLERANCE_50 = {recipe: 5e-2 for recipe in ('ocnn-clcr', 'ocnn-default', 'netvlad', 'posenet')}
 SIZE = (80, 160)  # the shipped O-CNN and NetVLAD input: the loader resizes nothing
 
 
@@ -53,10 +54,9 @@ def _panorama(photos: list[np.ndarray], scene: int, room: int, place: int, sampl
     return np.roll(image.clip(0, 255).astype(np.uint8), -shift, axis=1), shift * 360.0 / width
 
 
-@pytest.fixture(scope="module")
-def train_dir(tmp_path_factory) -> Path:
-    """2 scenes x 4 rooms x 4 places x 3 samples (96 panoramas, 80x160) with a poses.csv."""
-    folder = tmp_path_factory.mktemp("golden-train")
+def build_training_set(folder: Path, samples: int) -> Path:
+    """2 scenes x 4 rooms x 4 places x ``samples`` samples (80x160 PNGs) with a poses.csv; with
+    3 samples the set every recipe was first recorded on."""
     photos = [cv2.imread(str(p))[..., ::-1] for p in sorted(ASSETS.glob("*.jpg"))]
     rng = np.random.default_rng(0)
     with (folder / "poses.csv").open("w", newline="") as handle:
@@ -67,7 +67,7 @@ def train_dir(tmp_path_factory) -> Path:
             for room in range(4):
                 for place in range(4):
                     centre = np.array([6.0 * room + 1.5 * place, 1.0 + place % 2])
-                    for sample in range(3):
+                    for sample in range(samples):
                         image, yaw = _panorama(photos, scene, room, place, sample, rng)
                         name = f"s{scene}-{place_id:03d}-{sample}.png"
                         assert cv2.imwrite(str(folder / name), image[..., ::-1])
@@ -78,39 +78,82 @@ def train_dir(tmp_path_factory) -> Path:
     return folder
 
 
-def ocnn_losses(data_dir: Path, out: Path, iterations: int) -> list[float]:
+@pytest.fixture(scope="module")
+def train_dir(tmp_path_factory) -> Path:
+    """The recorded set: 3 samples a place (96 panoramas)."""
+    return build_training_set(tmp_path_factory.mktemp("golden-train"), 3)
+
+
+@pytest.fixture(scope="module")
+def default_dir(tmp_path_factory) -> Path:
+    """The default's shape draws 4 samples a place: 4 of each (128 panoramas)."""
+    return build_training_set(tmp_path_factory.mktemp("golden-default"), 4)
+
+
+def ocnn_losses(data_dir: Path, out: Path, iterations: int, lr_factor: float = 1.0
+                ) -> list[float]:
     """The default's recipe (ocnn-clcr) as it was until 2026-12-18 (one band, d 64, 2 samples
     a place; near samples are the training set's matter, not the code's)."""
-    from ocnn_cli.models.ocnn import CPU_DEFAULT, OCNN
+    from ocnn_cli.models.ocnn import LITE0_BASE, OCNN
     from ocnn_cli.models.training import TrainConfig, load_training_set, train
 
     torch.manual_seed(0)
-    model = OCNN(dataclasses.replace(CPU_DEFAULT, variant="clcr"), pretrained=True)
+    model = OCNN(dataclasses.replace(LITE0_BASE, variant="clcr"), pretrained=True)
     data = load_training_set(data_dir, model.config.input_size)
-    config = TrainConfig(iterations=iterations, lr=3e-4, rooms_per_batch=4, places_per_room=4,
-                         samples_per_place=2, positive_radius=3.0, distance_scale=8.0, seed=0)
+    config = TrainConfig(iterations=iterations, lr=3e-4 * lr_factor, rooms_per_batch=4,
+                         places_per_room=4, samples_per_place=2, positive_radius=3.0,
+                         distance_scale=8.0, seed=0)
     losses: list[float] = []
     train(model, data, config, out.with_suffix(".state.pt"), out.with_suffix(".log.jsonl"),
           on_step=lambda step, loss: losses.append(loss))
     return losses
 
 
-def netvlad_losses(data_dir: Path, out: Path, iterations: int) -> list[float]:
+def default_losses(data_dir: Path, out: Path, iterations: int, lr_factor: float = 1.0
+                   ) -> list[float]:
+    """The shipped default's recipe (`DEFAULT_RECIPE`, read from models/recipes.py: d 160,
+    rows 5, 4 samples a place) with fewer steps."""
+    from ocnn_cli.models.ocnn import OCNN
+    from ocnn_cli.models.recipes import DEFAULT_RECIPE, OCNN_RECIPES
+    from ocnn_cli.models.training import TrainConfig, load_training_set, ocnn_config, train
+
+    recipe = OCNN_RECIPES[DEFAULT_RECIPE]
+    torch.manual_seed(0)
+    model = OCNN(ocnn_config(recipe.backbone, None, recipe.w, recipe.d, recipe.rows,
+                             recipe.variant), pretrained=True)
+    data = load_training_set(data_dir, model.config.input_size)
+    rooms = 4
+    config = TrainConfig(iterations=iterations, lr=recipe.lr * lr_factor, rooms_per_batch=rooms,
+                         places_per_room=recipe.batch // (rooms * recipe.samples_per_place),
+                         samples_per_place=recipe.samples_per_place,
+                         positive_radius=recipe.positive_radius,
+                         distance_scale=recipe.distance_scale, seed=recipe.seed)
+    losses: list[float] = []
+    train(model, data, config, out.with_suffix(".state.pt"), out.with_suffix(".log.jsonl"),
+          on_step=lambda step, loss: losses.append(loss))
+    return losses
+
+
+def netvlad_losses(data_dir: Path, out: Path, iterations: int, lr_factor: float = 1.0
+                   ) -> list[float]:
     """The shipped netvlad's recipe (NetVLADTrainConfig's defaults)."""
     from ocnn_cli.models.netvlad_training import NetVLADTrainConfig, train_netvlad
 
     torch.manual_seed(0)
     losses: list[float] = []
-    train_netvlad(data_dir, out, "golden", NetVLADTrainConfig(iterations=iterations),
-                  on_step=lambda step, loss: losses.append(loss))
+    config = NetVLADTrainConfig(iterations=iterations)
+    config = dataclasses.replace(config, lr=config.lr * lr_factor)
+    train_netvlad(data_dir, out, "golden", config, on_step=lambda step, loss: losses.append(loss))
     return losses
 
 
-def posenet_losses(data_dir: Path, out: Path, iterations: int) -> list[float]:
+def posenet_losses(data_dir: Path, out: Path, iterations: int, lr_factor: float = 1.0
+                   ) -> list[float]:
     """The bench's PoseNet recipe (PoseNetConfig's defaults) on four square views a panorama."""
     from ocnn_cli.models.posenet import PoseNetConfig, train_posenet
 
     config = PoseNetConfig(iterations=iterations)
+    config = dataclasses.replace(config, lr=config.lr * lr_factor)
     size = config.nfov_size
     views, positions, yaws = [], [], []
     with (data_dir / "poses.csv").open(newline="") as handle:
@@ -131,7 +174,9 @@ def posenet_losses(data_dir: Path, out: Path, iterations: int) -> list[float]:
     return losses
 
 
-RECIPES = {"ocnn-clcr": ocnn_losses, "netvlad": netvlad_losses, "posenet": posenet_losses}
+# recipe -> (losses function, its training set's fixture)
+RECIPES = {"ocnn-clcr": (ocnn_losses, "train_dir"), "ocnn-default": (default_losses, "default_dir"),
+           "netvlad": (netvlad_losses, "train_dir"), "posenet": (posenet_losses, "train_dir")}
 
 
 @pytest.fixture
@@ -143,26 +188,29 @@ def one_thread():
     torch.set_num_threads(before)
 
 
-def _check(recipe: str, iterations: int, train_dir: Path, tmp_path: Path) -> None:
-    losses = RECIPES[recipe](train_dir, tmp_path / recipe, iterations)
+def _check(recipe: str, iterations: int, request: pytest.FixtureRequest, tmp_path: Path) -> None:
+    losses_of, fixture = RECIPES[recipe]
+    losses = losses_of(request.getfixturevalue(fixture), tmp_path / recipe, iterations)
     assert len(losses) == iterations
     key = f"{recipe}/{iterations}"
     if RECORD:
         golden = json.loads(GOLDEN.read_text()) if GOLDEN.exists() else {}
         golden[key] = losses
         GOLDEN.write_text(json.dumps(golden, indent=1, sort_keys=True) + "\n")
+        pytest.skip(f"recorded {key} in {GOLDEN.name}; rerun without OCNN_RECORD_GOLDEN to compare")
     expected = json.loads(GOLDEN.read_text())[key]
-    assert losses == pytest.approx(expected, rel=TOLERANCE[iterations], abs=0.0)
+    tolerance = TOLERANCE_3 if iterations == 3 else TOLERANCE_50[recipe]
+    assert losses == pytest.approx(expected, rel=tolerance, abs=0.0)
 
 
 @pytest.mark.parametrize("recipe", sorted(RECIPES))
-def test_three_steps_of_each_shipped_recipe_give_the_recorded_losses(recipe, train_dir,
+def test_three_steps_of_each_shipped_recipe_give_the_recorded_losses(recipe, request,
                                                                      tmp_path, one_thread):
-    _check(recipe, 3, train_dir, tmp_path)
+    _check(recipe, 3, request, tmp_path)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("recipe", sorted(RECIPES))
-def test_fifty_steps_of_each_shipped_recipe_give_the_recorded_losses(recipe, train_dir,
+def test_fifty_steps_of_each_shipped_recipe_give_the_recorded_losses(recipe, request,
                                                                      tmp_path, one_thread):
-    _check(recipe, 50, train_dir, tmp_path)
+    _check(recipe, 50, request, tmp_path)

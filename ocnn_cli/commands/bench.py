@@ -18,17 +18,19 @@ def bench(
         Metric.recall_tolerance.value, help="Which of the paper's Sec. V experiments to run."
     ),
     methods: str | None = typer.Option(
-        None, help=f"Comma-separated method names (default: {','.join(DEFAULT_METHODS)}; "
-                   "all: every one)."
+        None, help="Comma-separated method names.",
+        show_default=f"{','.join(DEFAULT_METHODS)}; all: every one",
     ),
     data: Path | None = typer.Option(
-        None, help="Evaluation split folder (default: generated once under ./ocnn-data/)."
+        None, help="Evaluation split folder.", show_default="generated once under ./ocnn-data/"
     ),
-    out: Path | None = typer.Option(None, help="Write the JSON and PNG figures here."),
+    out: Path | None = typer.Option(None, help="Write the JSON and PNG figures here.",
+                                    show_default="none: print the tables only"),
     as_json: bool = typer.Option(False, "--json", help="Print results as JSON."),
     episodes: int | None = typer.Option(
         None, min=1,
-        help=f"Navigation episodes a scene (default: {DEFAULT_EPISODES}; all: 34; quick: 1).",
+        help="Navigation episodes a scene.",
+        show_default=f"{DEFAULT_EPISODES}; all: 34; quick: 1",
     ),
     quick: bool = typer.Option(
         False, "--quick",
@@ -36,12 +38,13 @@ def bench(
     ),
     condition: ConditionChoice | None = typer.Option(
         None, help="Recall metrics: score the queries as mapped, rearranged (furniture moved "
-                   "after mapping) or both (default: as-mapped; all: both where the split "
-                   "has them).",
+                   "after mapping) or both.",
+        show_default="as-mapped; all: both where the split has them",
     ),
     workers: int | None = typer.Option(
         None, min=1, help="all: processes the methods' recall, precision-recall and navigation "
-                          "runs are spread over, one thread each (default: one a CPU core).",
+                          "runs are spread over, one thread each.",
+        show_default="one a CPU core",
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:

@@ -1,4 +1,4 @@
-"""What every command shares: one-line user errors, progress bars, size options.
+"""What every command shares: one-line user errors, progress bars, the --map and size options.
 
 Light on purpose (typer and rich only): every command module imports it, and `ocnn --help`
 must not pay for torch, FAISS or OpenCV. The library's error types load when a command runs.
@@ -9,10 +9,13 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import typer
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+from ocnn_cli.defaults import DEFAULT_MAP_HELP, default_map_path
 
 stderr = Console(stderr=True, highlight=False, soft_wrap=True)
 
@@ -21,6 +24,15 @@ def stdout_console() -> Console:
     """Tables on stdout: the terminal's width, or wide enough when piped to a file."""
     probe = Console()
     return Console(highlight=False, width=None if probe.is_terminal else 160)
+
+
+# `--map DIR`, declared once for every command that opens a map; None: `map_path_or_default`.
+MapOption = typer.Option(None, "--map", help="Map directory.", show_default=DEFAULT_MAP_HELP)
+
+
+def map_path_or_default(map_path: Path | None) -> Path:
+    """The map directory a command was given, else ``$OCNN_MAP`` or ``./ocnn-map``."""
+    return map_path or default_map_path()
 
 
 def fail(message: str, code: int = 2) -> None:

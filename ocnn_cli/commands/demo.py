@@ -8,7 +8,7 @@ import typer
 from rich.table import Table
 
 from ocnn_cli.commands.common import stderr, stdout_console, user_errors
-from ocnn_cli.descriptors import DEFAULT_MODEL
+from ocnn_cli.defaults import DEFAULT_MODEL
 from ocnn_cli.lab.bench.metrics import ROTATION_BIN_DEG, TOLERANCES
 from ocnn_cli.lab.bench.recall import ROTATION_WITHIN_M
 from ocnn_cli.lab.demo import DEMO_QUERIES, DEMO_SCENE, run_demo

@@ -8,12 +8,19 @@ from pathlib import Path
 
 import typer
 
-from ocnn_cli.commands.common import progress_bar, stderr, stdout_console, user_errors
+from ocnn_cli.commands.common import (
+    MapOption,
+    map_path_or_default,
+    progress_bar,
+    stderr,
+    stdout_console,
+    user_errors,
+)
+from ocnn_cli.defaults import DEFAULT_EVERY, DEFAULT_MODEL
 
 app = typer.Typer(help="The exemplar map: build, info, list, remove, verify.", no_args_is_help=True)
 console = stdout_console()
 
-MapOption = typer.Option(None, "--map", help="Map directory [default: $OCNN_MAP or ./ocnn-map].")
 SKIPPED_EXIT = 3
 
 
@@ -22,27 +29,19 @@ class IndexKind(str, Enum):
     ivf = "ivf"
 
 
-def _map_path(map_path: Path | None) -> Path:
-    from ocnn_cli.localize import default_map_path
-
-    return map_path or default_map_path()
-
-
 @app.command()
 def build(
     source: Path = typer.Argument(
         ..., help="Folder of equirectangular JPEG/PNG panoramas, or a 360 video."
     ),
     map_path: Path | None = MapOption,
-    model: str | None = typer.Option(
-        None, help="Shipped model name or checkpoint path [default: ocnn-clcr]."
-    ),
+    model: str = typer.Option(DEFAULT_MODEL, help="Shipped model name or checkpoint path."),
     poses: Path | None = typer.Option(
-        None, help="poses.csv [default: DIR/poses.csv if present]; for a video a CSV "
-        "time_s,x,y[,yaw_deg,room]."
+        None, help="poses.csv; for a video a CSV time_s,x,y\\[,yaw_deg,room].",
+        show_default="SOURCE/poses.csv if present",
     ),
     every: float = typer.Option(
-        0.5, "--every", min=0.001, help="Seconds between the frames taken from a video."
+        DEFAULT_EVERY, "--every", min=0.001, help="Seconds between the frames taken from a video."
     ),
     index: IndexKind = typer.Option(
         IndexKind.flat, help="flat (exact) or ivf (approximate, for 100k+)."
@@ -56,12 +55,12 @@ def build(
     A video gives one exemplar every --every seconds, named VIDEO@TIME (walk.mp4@12.40).
     Exit status 3 when some files were skipped (each is listed with its reason).
     """
-    map_path = _map_path(map_path)
+    map_path = map_path_or_default(map_path)
     with user_errors():
-        from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+        from ocnn_cli.descriptors import load_embedder
         from ocnn_cli.mapping import build_map
 
-        embedder = load_embedder(model or DEFAULT_MODEL)
+        embedder = load_embedder(model)
         with progress_bar("embedding", 0, quiet) as update:
             report = build_map(source, map_path, embedder, poses, index.value, rebuild, force,
                                update, every)
@@ -81,7 +80,7 @@ def info(map_path: Path | None = MapOption, as_json: bool = typer.Option(False, 
     """What the map holds and which model built it."""
     from ocnn_cli.localize import Localizer
 
-    with user_errors(), Localizer.open(_map_path(map_path)) as localizer:
+    with user_errors(), Localizer.open(map_path_or_default(map_path)) as localizer:
         details = localizer.info()
     if as_json:
         typer.echo(json.dumps(details, default=str))
@@ -99,7 +98,7 @@ def list_(map_path: Path | None = MapOption, as_json: bool = typer.Option(False,
     """Every exemplar: name, scene, room, position, yaw."""
     from ocnn_cli.localize import Localizer
 
-    with user_errors(), Localizer.open(_map_path(map_path)) as localizer:
+    with user_errors(), Localizer.open(map_path_or_default(map_path)) as localizer:
         rows = localizer.list()
     if as_json:
         for row in rows:
@@ -121,7 +120,7 @@ def remove(names: list[str], map_path: Path | None = MapOption) -> None:
     """Remove exemplars by name."""
     from ocnn_cli.localize import Localizer
 
-    with user_errors(), Localizer.open(_map_path(map_path)) as localizer:
+    with user_errors(), Localizer.open(map_path_or_default(map_path)) as localizer:
         removed = localizer.remove(names)
     console.print(f"removed {removed} exemplar(s)")
 
@@ -131,7 +130,7 @@ def verify(map_path: Path | None = MapOption) -> None:
     """Check the index and the database against each other; exit 1 on any problem."""
     from ocnn_cli.db.store import MapStore
 
-    path = _map_path(map_path)
+    path = map_path_or_default(map_path)
     with user_errors(), MapStore.open(path) as store:
         problems = store.verify()
     for problem in problems:

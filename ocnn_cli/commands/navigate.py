@@ -8,7 +8,8 @@ import numpy as np
 import typer
 
 from ocnn_cli.commands.common import fail, progress_bar, user_errors
-from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+from ocnn_cli.defaults import DEFAULT_MODEL
+from ocnn_cli.descriptors import load_embedder
 from ocnn_cli.lab.navigation.policy import MAX_STEPS, SPACING
 from ocnn_cli.lab.world.datasets import mapping_samples
 from ocnn_cli.lab.world.scenes import Scene, load_scene

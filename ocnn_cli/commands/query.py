@@ -8,7 +8,14 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from ocnn_cli.commands.common import stderr, stdout_console, user_errors
+from ocnn_cli.commands.common import (
+    MapOption,
+    map_path_or_default,
+    stderr,
+    stdout_console,
+    user_errors,
+)
+from ocnn_cli.defaults import DEFAULT_EVERY, DEFAULT_TOP_K
 
 if TYPE_CHECKING:
     from rich.table import Table
@@ -22,12 +29,10 @@ def query(
     images: list[Path] = typer.Argument(
         ..., help="Panoramas, folders of them, or equirectangular videos."
     ),
-    map_path: Path | None = typer.Option(
-        None, "--map", help="Map directory [default: $OCNN_MAP or ./ocnn-map]."
-    ),
-    top_k: int = typer.Option(5, "--top-k", min=1, help="How many exemplars to list."),
+    map_path: Path | None = MapOption,
+    top_k: int = typer.Option(DEFAULT_TOP_K, "--top-k", min=1, help="How many exemplars to list."),
     every: float = typer.Option(
-        0.5, "--every", min=0.001, help="Seconds between the frames sampled from a video."
+        DEFAULT_EVERY, "--every", min=0.001, help="Seconds between the frames sampled from a video."
     ),
     as_json: bool = typer.Option(
         False, "--json", help="One JSON object a query or video frame (NDJSON)."
@@ -36,18 +41,18 @@ def query(
     max_metres: float | None = typer.Option(
         None, "--max-metres",
         help="Judge 'in the map' by the metres estimate being at most this, instead of the "
-        "model's rule (within its calibration's range).",
+        "model's rule (within its calibration's range).", show_default="none: the model's rule",
     ),
 ) -> None:
     """The closest exemplar, feature distance, metres and relative rotation of each image.
 
     Also whether its place is in the map at all (`in_map`, with the model's confidence)."""
-    from ocnn_cli.localize import default_map_path, localize_files
+    from ocnn_cli.localize import localize_files
     from ocnn_cli.panorama import PanoramaError
 
     failed = 0
     with user_errors():
-        results = localize_files(images, map_path or default_map_path(), top_k, force, every,
+        results = localize_files(images, map_path_or_default(map_path), top_k, force, every,
                                  max_metres)
         for result in results:
             if isinstance(result, PanoramaError):

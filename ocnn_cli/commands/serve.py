@@ -8,7 +8,8 @@ from pathlib import Path
 
 import typer
 
-from ocnn_cli.commands.common import fail, stderr, user_errors
+from ocnn_cli.commands.common import MapOption, fail, map_path_or_default, stderr, user_errors
+from ocnn_cli.defaults import DEFAULT_HOST, DEFAULT_MAX_BODY_MB, DEFAULT_PORT
 
 
 def is_loopback(host: str) -> bool:
@@ -22,24 +23,23 @@ def is_loopback(host: str) -> bool:
 
 
 def serve(
-    map_path: Path | None = typer.Option(
-        None, "--map", help="Map directory [default: $OCNN_MAP or ./ocnn-map]."
-    ),
-    host: str = typer.Option("127.0.0.1", help="Address to bind; loopback unless a token."),
-    port: int = typer.Option(8765, min=0, max=65535, help="TCP port (0: any free port)."),
+    map_path: Path | None = MapOption,
+    host: str = typer.Option(DEFAULT_HOST, help="Address to bind; loopback unless a token."),
+    port: int = typer.Option(DEFAULT_PORT, min=0, max=65535, help="TCP port (0: any free port)."),
     workers: int = typer.Option(1, min=1, help="Processes, each with the model and the map."),
     token_file: Path | None = typer.Option(
         None, "--token-file", help="File holding a token every request must send as "
-        "'Authorization: Bearer TOKEN'; required to bind a non-loopback address."
+        "'Authorization: Bearer TOKEN'; required to bind a non-loopback address.",
+        show_default="none: no token, loopback only",
     ),
-    max_body_mb: float = typer.Option(32.0, "--max-body-mb", min=0.001,
-                                      help="Largest request body (413 above it)."),
+    max_body_mb: float = typer.Option(DEFAULT_MAX_BODY_MB, "--max-body-mb", min=0.001,
+                                      help="Largest request body in MiB (413 above it)."),
 ) -> None:
     """Serve queries and map changes over HTTP (API: /docs, docs/API.md)."""
-    from ocnn_cli.localize import Localizer, default_map_path
+    from ocnn_cli.localize import Localizer
     from ocnn_cli.service import ServeSettings, read_token
 
-    map_path = map_path or default_map_path()
+    map_path = map_path_or_default(map_path)
     if not is_loopback(host) and token_file is None:
         fail(f"--host {host} is not a loopback address: refusing to serve the map to the "
              "network without --token-file")

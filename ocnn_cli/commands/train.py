@@ -21,7 +21,23 @@ app = typer.Typer(
     help="Train O-CNN (`ocnn train --recipe ocnn-clcr --out PATH`) or a baseline.",
     add_completion=False,
 )
-_FROM_RECIPE = "[default: the recipe's]"
+
+
+def _default_settings() -> dict:
+    """The default recipe's settings, those it leaves to the backbone's base configuration
+    (size, w) resolved, for the help texts."""
+    recipe = OCNN_RECIPES[DEFAULT_RECIPE]
+    base = ocnn_config(recipe.backbone, None, recipe.w, recipe.d, recipe.rows, recipe.variant)
+    height, width = base.input_size
+    return {**recipe.settings(), "size": f"{height}x{width}", "w": base.w, "data": recipe.data}
+
+
+_DEFAULTS = _default_settings()
+
+
+def _from_recipe(setting: str) -> str:
+    """The default shown in --help for a recipe setting: the recipe's, and the default's."""
+    return f"the recipe's; {DEFAULT_RECIPE}: {_DEFAULTS[setting]}"
 
 
 @app.callback(invoke_without_command=True)
@@ -34,40 +50,46 @@ def train(
         None, help="Checkpoint path (.safetensors; a .json card beside it). Required."
     ),
     data: Path | None = typer.Option(
-        None, help=f"World training set (`{TRAIN_DATA_COMMAND}`) {_FROM_RECIPE}."
+        None, help=f"World training set (`{TRAIN_DATA_COMMAND}`).",
+        show_default=_from_recipe("data"),
     ),
-    variant: str | None = typer.Option(None, help=f"One of {', '.join(VARIANTS)} {_FROM_RECIPE}."),
-    backbone: str | None = typer.Option(
-        None, help=f"One of {', '.join(BACKBONES)} {_FROM_RECIPE}."
-    ),
-    size: str | None = typer.Option(None, help="Model input HxW [default: the CPU default]."),
+    variant: str | None = typer.Option(None, help=f"One of {', '.join(VARIANTS)}.",
+                                       show_default=_from_recipe("variant")),
+    backbone: str | None = typer.Option(None, help=f"One of {', '.join(BACKBONES)}.",
+                                        show_default=_from_recipe("backbone")),
+    size: str | None = typer.Option(None, help="Model input HxW.",
+                                    show_default=_from_recipe("size")),
     w: int | None = typer.Option(
         None, "--w", min=1, help="Descriptor columns (roll bins); the input width must be a "
-        "multiple of w x stride [default: the CPU default]."
+        "multiple of w x stride.", show_default=_from_recipe("w"),
     ),
-    d: int | None = typer.Option(
-        None, "--d", min=1, help="Descriptor channels [default: the CPU default]."
-    ),
+    d: int | None = typer.Option(None, "--d", min=1, help="Descriptor channels.",
+                                 show_default=_from_recipe("d")),
     rows: int | None = typer.Option(
         None, "--rows", min=1, help="Bands of the feature map's height kept in the descriptor, "
-        f"each d / rows channels {_FROM_RECIPE}."
+        "each d / rows channels.", show_default=_from_recipe("rows"),
     ),
-    iterations: int | None = typer.Option(None, min=1, help=f"Training steps {_FROM_RECIPE}."),
+    iterations: int | None = typer.Option(None, min=1, help="Training steps.",
+                                          show_default=_from_recipe("iterations")),
     batch: int | None = typer.Option(
-        None, help=f"Batch size: 4 rooms x places x samples a place {_FROM_RECIPE}."
+        None, help="Batch size: 4 rooms x places x samples a place.",
+        show_default=_from_recipe("batch"),
     ),
     samples_per_place: int | None = typer.Option(
-        None, min=1, help=f"Samples of each place in a batch {_FROM_RECIPE}."
+        None, min=1, help="Samples of each place in a batch.",
+        show_default=_from_recipe("samples_per_place"),
     ),
-    lr: float | None = typer.Option(None, help=f"Peak one-cycle learning rate {_FROM_RECIPE}."),
+    lr: float | None = typer.Option(None, help="Peak one-cycle learning rate.",
+                                    show_default=_from_recipe("lr")),
     distance_scale: float | None = typer.Option(
-        None, help=f"Descriptor scale inside the loss (distances lie in [0, 2]) {_FROM_RECIPE}."
+        None, help="Descriptor scale inside the loss (distances lie in \\[0, 2]).",
+        show_default=_from_recipe("distance_scale"),
     ),
     positive_radius: float | None = typer.Option(
-        None, min=0.0,
-        help=f"Continuous loss: same-room pairs closer than this (m) are positives {_FROM_RECIPE}.",
+        None, min=0.0, help="Continuous loss: same-room pairs closer than this (m) are positives.",
+        show_default=_from_recipe("positive_radius"),
     ),
-    seed: int | None = typer.Option(None, help=f"Random seed {_FROM_RECIPE}."),
+    seed: int | None = typer.Option(None, help="Random seed.", show_default=_from_recipe("seed")),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
     """Train an O-CNN recipe (or change its settings: a custom run), calibrate feature

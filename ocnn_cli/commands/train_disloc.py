@@ -12,7 +12,7 @@ from ocnn_cli.commands.common import fail, progress_bar, user_errors
 
 def disloc_vocabulary(
     out: Path | None = typer.Option(
-        None, help="Output .npz [default: the shipped models/weights/disloc-vocabulary.npz]."
+        None, help="Output .npz.", show_default="the shipped models/weights/disloc-vocabulary.npz"
     ),
     words: int = typer.Option(4096, help="Visual words (k-means clusters)."),
     poses_per_scene: int = typer.Option(40, help="Random poses rendered a training scene."),

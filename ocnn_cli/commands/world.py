@@ -58,12 +58,12 @@ def list_scenes() -> None:
 def render(
     scene_id: str = typer.Argument(..., metavar="SCENE", help="Scene id, e.g. home-11."),
     out: Path = typer.Argument(..., help="Output PNG."),
-    x: float = typer.Option(None, "--x", help="East, metres (default: a free spot)."),
-    y: float = typer.Option(None, "--y", help="North, metres (default: a free spot)."),
+    x: float = typer.Option(None, "--x", help="East, metres.", show_default="a free spot"),
+    y: float = typer.Option(None, "--y", help="North, metres.", show_default="a free spot"),
     yaw: float = typer.Option(0.0, "--yaw", help="Heading in degrees, 0 = north, 90 = east."),
     size: str = typer.Option(None, "--size",
-                             help=f"HxW panorama (default {DEFAULT_SIZE}); with --nfov S or SxS "
-                                  "(default 256)."),
+                             help="HxW panorama; with --nfov S or SxS.",
+                             show_default=f"{DEFAULT_SIZE}; with --nfov 256"),
     nfov: bool = typer.Option(False, "--nfov",
                               help="Write the four 90-degree views (yaw+0/90/180/270) side by "
                                    "side instead of the panorama."),
@@ -127,11 +127,13 @@ def generate(
                                                 "samples and queries)."),
     nfov_size: int = typer.Option(None, "--nfov-size",
                                   help="Also render each image's four NFoV views at this size "
-                                       "into nfov/ (0: none) [default: test 256, train 0]."),
-    scenes: list[str] = typer.Option(None, "--scene", help="Only these scenes (repeatable)."),
+                                       "into nfov/ (0: none).",
+                                  show_default="test 256, train 0"),
+    scenes: list[str] = typer.Option(None, "--scene", help="Only these scenes (repeatable).",
+                                     show_default="every scene of the split"),
     workers: int = typer.Option(None, "--workers", min=1,
-                                help="test: render processes, one thread each [default: one "
-                                     "a CPU core, as the bench renders it]."),
+                                help="test: render processes, one thread each.",
+                                show_default="one a CPU core, as the bench renders it"),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
 ) -> None:
     """Render a dataset: PNG panoramas plus poses.csv (name,scene,room,x,y,yaw_deg,stage,...).

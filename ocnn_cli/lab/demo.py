@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+from ocnn_cli.defaults import DEFAULT_MODEL
+from ocnn_cli.descriptors import load_embedder
 from ocnn_cli.lab.bench.method import Predictions
 from ocnn_cli.lab.bench.metrics import DISTANCE_TOLERANCE, correct_within
 from ocnn_cli.lab.bench.recall import MethodResult, score_scene
