@@ -8,12 +8,14 @@ import json
 import numpy as np
 import pytest
 from conftest import small_split
+from ocnn_cli.models.poses import read_poses
 from typer.testing import CliRunner
 
 from ocnn_cli.cli import app
 from ocnn_cli.lab.bench.intervals import Interval
 from ocnn_cli.lab.bench.methods import make_method
-from ocnn_cli.lab.bench.recall import evaluate
+from ocnn_cli.lab.bench.metrics import TOLERANCES
+from ocnn_cli.lab.bench.recall import evaluate, scene_dirs
 from ocnn_cli.lab.bench.report import ordering
 from ocnn_cli.lab.bench.run import BenchError, BenchSettings, run
 from ocnn_cli.lab.bench.speed import WARM_UP
@@ -25,13 +27,30 @@ def split(tmp_path_factory):
     return small_split(tmp_path_factory, "split", queries_per_scene=30)
 
 
-def test_pixels_recall_is_a_proper_curve(split):
+def test_pixels_is_scored_against_the_nearest_exemplar_and_beats_chance(split):
+    """The scores recomputed from the split's own poses.csv files, by brute force: the true
+    place is the map exemplar nearest the query, the error the distance from the answered
+    exemplar to it; and pixels beats a random answer by far (a broken embedder would not)."""
     result = evaluate(make_method("pixels"), split)
+    ((mapping, queries),) = scene_dirs(split)
+    exemplars, asked = read_poses(mapping / "poses.csv"), read_poses(queries / "poses.csv")
+    names = list(exemplars)
+    xy = np.asarray([[exemplars[n].x, exemplars[n].y] for n in names])
+    assert result.query == list(asked) and result.queries == 30
+    for k, query in enumerate(result.query):
+        gaps = np.hypot(*(xy - [asked[query].x, asked[query].y]).T)
+        assert gaps[names.index(result.truth[k])] == pytest.approx(gaps.min())  # ties either
+        assert result.distance_m[k] == pytest.approx(gaps.min())
+        answered, true = exemplars[result.predicted[k]], exemplars[result.truth[k]]
+        assert result.error_m[k] == pytest.approx(np.hypot(answered.x - true.x,
+                                                           answered.y - true.y))
     recall = np.asarray(result.recall_tolerance)
-    assert result.queries == 30 and len(recall) == 11
-    assert np.all(np.diff(recall) >= 0) and 0 <= recall[0] <= recall[-1] <= 1
-    assert result.mean_recall_tolerance == pytest.approx(recall.mean())
-    assert sum(result.recall_distance_counts) == 30
+    np.testing.assert_allclose(recall, [(result.error_m <= e + 1e-6).mean() for e in TOLERANCES])
+    truth_xy = np.asarray([[exemplars[t].x, exemplars[t].y] for t in result.truth])
+    within_1m = np.hypot(*(xy[None] - truth_xy[:, None]).transpose(2, 0, 1)) <= 1.0 + 1e-6
+    chance = within_1m.mean()  # a uniformly random exemplar's recall at 1 m
+    assert recall[-1] > 5 * chance, (recall[-1], chance)
+    assert sum(result.recall_distance_counts) == 30  # every query is 0 to 3 m from the path
     assert result.rotation_within_bin is not None and result.metres_within_half_m is None
 
 

@@ -1,28 +1,51 @@
 """The shipped recipes' losses: training code may be restructured, not changed.
 
-`training_golden.json` holds the losses every step of each shipped recipe (O-CNN `clcr`
-default in its first shape, NetVLAD, PoseNet) gives on a small training set this file
-builds itself from the shipped photographs (not the world renderer, so that a change of the
-world does not move them). They were recorded on the training code before it shared one
-loop skeleton (commit 6ae31c7, one thread: `OCNN_RECORD_GOLDEN=1 pytest
-tests/test_training_golden.py -m ''`).
-A mismatch means a refactor changed what training computes, and so what a rerun of a
-shipped recipe would give. The 50-step runs are `slow`; the 3-step runs are in `make test`.
+`training_golden.json` holds the losses every step of each shipped recipe gives on a small
+training set this file builds itself from the shipped photographs (not the world renderer, so
+that a change of the world does not move them): O-CNN `clcr` in the default's first shape (d
+64, one band, 2 samples a place), the shipped default's own shape (`ocnn-default`: d 160, 5
+bands, 4 samples a place, its settings read from models/recipes.py), NetVLAD and PoseNet. The
+first three were recorded on the training code before it shared one loop skeleton (commit
+6ae31c7); `ocnn-default` on 2026-12-18, on the machine below. One thread; to record (the
+tests then skip, they compare nothing): `OCNN_RECORD_GOLDEN=1 pytest
+tests/test_training_golden.py -m ''`. A mismatch means a change of what training computes,
+and so of what a rerun of a shipped recipe would give. The 50-step runs are `slow`; the
+3-step runs are in `make test`.
 
 On the recording machine the losses repeat bit for bit, but not on every CPU: MKL and oneDNN
-pick their kernels by CPU vendor and instruction set, and round differently. On an AMD EPYC
-(AVX2) the 3-step losses differ from the recorded ones by at most 2.1e-5 of their value, so
-they are compared within `TOLERANCE`. A change of what training computes moves them by far
-more: on that machine, a learning rate 10% higher moves the default's third loss by 2.3e-3
-of its value, and a distance scale 1% larger moves every loss by 1.2e-2.
-"""
+pick their kernels by CPU vendor and instruction set, and round differently. Each recipe's
+tolerance (relative, on every step) lies between two measurements, made with
+`python tests/training_drift.py` on an AMD EPYC (AVX2, 2 cores), the largest relative
+difference of a step's loss
 
+- from the recorded losses there (drift: what another CPU does), and
+- from that machine's own run with the learning rate 1% higher (sensitivity: what the
+  smallest change of a setting does),
+
+near their geometric mean:
+
+| recipe | steps | drift | sensitivity | tolerance |
+|---|---|---|---|---|
+| ocnn-clcr | 3 | 3.5e-7 | 2.3e-4 | 1e-5 |
+| ocnn-clcr | 50 | 2.7e-5 | 2.3e-3 | 2.5e-4 |
+| ocnn-default | 3 | (recorded there) | 5.0e-5 | 4e-6 |
+| ocnn-default | 50 | (recorded there) | 1.6e-3 | 2e-4 |
+| netvlad | 3 | 5.6e-7 | 5.9e-5 | 6e-6 |
+| netvlad | 50 | 3.9e-4 | 5.0e-3 | 1.5e-3 |
+| posenet | 3 | 2.1e-5 | 2.4e-3 | 2e-4 |
+| posenet | 50 | 1.8e-2 | 4.5e-2 | 3e-2 |
+
+`ocnn-default` was recorded on that machine, so its drift is taken to be `ocnn-clcr`'s (the
+same code at another shape). The former 5e-2 for every recipe at 50 steps let a 1% change of
+PoseNet's learning rate pass, and 2e-4 at 3 steps one of NetVLAD's or the default's.
+"""
 from __future__ import annotations
 
 import csv
 import dataclasses
 import json
 import os
+import sys
 from pathlib import Path
 
 import cv2
@@ -33,11 +56,13 @@ import torch
 GOLDEN = Path(__file__).with_name("training_golden.json")
 ASSETS = Path(__file__).resolve().parents[1] / "ocnn_cli" / "lab" / "world" / "assets"
 RECORD = os.environ.get("OCNN_RECORD_GOLDEN") == "1"
-# Relative tolerance by number of steps: 10x the AMD machine's differences at 3 steps. Over
-# 50 steps they grow (NetVLAD's to 3.9e-4, PoseNet's to 1.7e-2 there), so the slow runs catch
-# a changed course of training, and the 3-step runs its small changes.
-TOLERANCE_3 = 2e-4
-TOLERANCE_50 = {recipe: 5e-2 for recipe in ('ocnn-clcr', 'ocnn-default', 'netvlad', 'posenet')}
+# Relative tolerance by (recipe, steps): between the drift and the sensitivity (docstring).
+TOLERANCE = {
+    ("ocnn-clcr", 3): 1e-5, ("ocnn-clcr", 50): 2.5e-4,
+    ("ocnn-default", 3): 4e-6, ("ocnn-default", 50): 2e-4,
+    ("netvlad", 3): 6e-6, ("netvlad", 50): 1.5e-3,
+    ("posenet", 3): 2e-4, ("posenet", 50): 3e-2,
+}
 SIZE = (80, 160)  # the shipped O-CNN and NetVLAD input: the loader resizes nothing
 
 
@@ -199,8 +224,7 @@ def _check(recipe: str, iterations: int, request: pytest.FixtureRequest, tmp_pat
         GOLDEN.write_text(json.dumps(golden, indent=1, sort_keys=True) + "\n")
         pytest.skip(f"recorded {key} in {GOLDEN.name}; rerun without OCNN_RECORD_GOLDEN to compare")
     expected = json.loads(GOLDEN.read_text())[key]
-    tolerance = TOLERANCE_3 if iterations == 3 else TOLERANCE_50[recipe]
-    assert losses == pytest.approx(expected, rel=tolerance, abs=0.0)
+    assert losses == pytest.approx(expected, rel=TOLERANCE[recipe, iterations], abs=0.0)
 
 
 @pytest.mark.parametrize("recipe", sorted(RECIPES))
@@ -214,3 +238,15 @@ def test_three_steps_of_each_shipped_recipe_give_the_recorded_losses(recipe, req
 def test_fifty_steps_of_each_shipped_recipe_give_the_recorded_losses(recipe, request,
                                                                      tmp_path, one_thread):
     _check(recipe, 50, request, tmp_path)
+
+
+def test_record_mode_records_and_skips(monkeypatch, tmp_path, request):
+    """Recording writes the losses and compares nothing: a run that records cannot pass by
+    comparing its losses with themselves."""
+    golden = tmp_path / "golden.json"
+    monkeypatch.setattr(sys.modules[__name__], "RECORD", True)
+    monkeypatch.setattr(sys.modules[__name__], "GOLDEN", golden)
+    monkeypatch.setitem(RECIPES, "made-up", (lambda data, out, steps: [1.0, 2.0, 3.0], "tmp_path"))
+    with pytest.raises(pytest.skip.Exception, match="recorded made-up/3"):
+        _check("made-up", 3, request, tmp_path)
+    assert json.loads(golden.read_text()) == {"made-up/3": [1.0, 2.0, 3.0]}

@@ -157,10 +157,10 @@ def _md_ci(d: dict | None, signed: bool = False) -> str:
     return "-" if d is None else _ci(_interval(d), signed)
 
 
-def _markdown_recall(recall: list[dict], ref: str, paper: dict, speed_rows: list[dict],
+def _markdown_recall(recall: list[dict], ref: str, paper: dict,
                      with_paper: bool = True) -> list[str]:
-    """The recall tables of one condition (the paper's numbers are as mapped)."""
-    speed = {s["name"]: s for s in speed_rows}
+    """The recall tables of one condition (the paper's numbers are as mapped); the times are
+    each row's own: the warm queries of that condition's run."""
     half = recall[0]["tolerances_m"].index(0.5)
     lines = [f"| method | mean recall-tolerance (%) | minus {ref} (points) | paper "
              "| recall at 0.5 m (%) | rotation within 18 deg (%) | metres within 0.5 m (%) "
@@ -175,7 +175,7 @@ def _markdown_recall(recall: list[dict], ref: str, paper: dict, speed_rows: list
             f"{'-' if theirs is None else theirs} | "
             f"{_md_ci(r['intervals']['recall_tolerance'][half])} | "
             f"{_md(r['rotation_within_18deg'])} | {_md(r['metres_within_0.5m'])} | "
-            f"{speed[r['name']]['median_ms']:.1f} |")
+            f"{r['speed']['median_ms']:.1f} |")
     tolerances = [f"{e:g} m" for e in recall[0]["tolerances_m"]]
     lines += ["", "Recall (%) at each tolerance e [95% interval]:", "",
               "| method | " + " | ".join(tolerances) + " |",
@@ -210,10 +210,10 @@ def markdown_summary(results: dict) -> str:
         lines += ["Recall under two conditions on the same query poses and looks: as mapped, "
                   "and rearranged (movable furniture moved, removed or added after mapping).",
                   "", "## As mapped", ""]
-    lines += _markdown_recall(recall, ref, paper, results["speed"])
+    lines += _markdown_recall(recall, ref, paper)
     if rearranged:
         lines += ["", "## Rearranged", ""]
-        lines += _markdown_recall(rearranged, ref, paper, results["speed"], with_paper=False)
+        lines += _markdown_recall(rearranged, ref, paper, with_paper=False)
     if results["navigation"]:
         nav_ref = next((n["versus_reference"]["reference"] for n in results["navigation"]
                         if n["versus_reference"]), results["navigation"][0]["name"])
