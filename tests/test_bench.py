@@ -15,8 +15,9 @@ from ocnn_cli.cli import app
 from ocnn_cli.lab.bench.intervals import Interval
 from ocnn_cli.lab.bench.methods import make_method
 from ocnn_cli.lab.bench.metrics import TOLERANCES
-from ocnn_cli.lab.bench.recall import evaluate, scene_dirs
+from ocnn_cli.lab.bench.recall import Condition, evaluate, scene_dirs
 from ocnn_cli.lab.bench.report import ordering
+from ocnn_cli.lab.bench.rows import ROWS_FILE, load_recall
 from ocnn_cli.lab.bench.run import BenchError, BenchSettings, run
 from ocnn_cli.lab.bench.speed import WARM_UP
 from ocnn_cli.lab.bench.suite import paper_numbers
@@ -114,6 +115,9 @@ def test_metric_all_writes_every_table_and_figure(split, tmp_path):
         assert speed[r["name"]]["queries"] == 30 - WARM_UP
     assert payload["paper"] == paper_numbers() and paper_numbers()["navigation"]
     assert json.loads((out / "results.json").read_text())["recall"] == payload["recall"]
+    pixels, ocnn = load_recall(out / ROWS_FILE)[Condition.as_mapped]  # the per-query rows
+    assert json.dumps(pixels.difference_to(ocnn).to_dict()) == json.dumps(
+        {k: v for k, v in payload["recall"][0]["versus_reference"].items() if k != "reference"})
     summary = (out / "summary.md").read_text()
     for r in payload["recall"]:  # the summary shows this run's numbers, the paper's beside
         mean = r["intervals"]["mean_recall_tolerance"]

@@ -10,7 +10,9 @@ from typer.testing import CliRunner
 
 from ocnn_cli.cli import app
 from ocnn_cli.lab.bench.methods import make_method
+from ocnn_cli.lab.bench.precision_recall import average_precision, pr_curve, recall_at_precision
 from ocnn_cli.lab.bench.recall import Condition, evaluate_conditions
+from ocnn_cli.lab.bench.rows import load_open_set, load_recall
 
 
 @pytest.fixture(scope="module")
@@ -84,10 +86,24 @@ def test_metric_all_reports_both_conditions(both, tmp_path):
     assert payload["conditions"] == ["as-mapped", "rearranged"]
     (mapped,), (moved,) = payload["recall"], payload["recall_rearranged"]
     assert (mapped["condition"], moved["condition"]) == ("as-mapped", "rearranged")
-    assert mapped["per_query"]["query"] == moved["per_query"]["query"]
+    assert "per_query" not in mapped  # the rows are in rows.npz, beside results.json
     written = {p.name for p in report.write(tmp_path)}
     assert {"recall_tolerance.png", "recall_tolerance_rearranged.png",
-            "recall_distance_rearranged.png"} <= written
+            "recall_distance_rearranged.png", "rows.npz"} <= written
+    rows = load_recall(tmp_path / "rows.npz")
+    (mapped_rows,), (moved_rows,) = rows[Condition.as_mapped], rows[Condition.rearranged]
+    assert mapped_rows.query == moved_rows.query and mapped_rows.queries == mapped["queries"]
+    results = json.loads((tmp_path / "results.json").read_text())
+    for entry, again in ((results["recall"][0], mapped_rows),
+                         (results["recall_rearranged"][0], moved_rows)):
+        # every figure, interval and time of the entry, recomputed from its rows alone
+        assert json.dumps(again.to_dict(again, rows=False)) == json.dumps(entry)
+    (open_set,) = load_open_set(tmp_path / "rows.npz")
+    summary = results["precision_recall"]["methods"][0]
+    assert (open_set.name, len(open_set.score)) == ("pixels", summary["rows"])
+    curve = pr_curve(open_set.score, open_set.correct, open_set.in_map)
+    assert recall_at_precision(curve, 0.99) == summary["recall_at"]["99"]
+    assert average_precision(curve) == summary["average_precision"]
     summary = (tmp_path / "summary.md").read_text()
     rearranged = summary.split("## Rearranged")[1]
     moved_mean = moved["intervals"]["mean_recall_tolerance"]

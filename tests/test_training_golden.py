@@ -115,48 +115,51 @@ def default_dir(tmp_path_factory) -> Path:
     return build_training_set(tmp_path_factory.mktemp("golden-default"), 4)
 
 
-def ocnn_losses(data_dir: Path, out: Path, iterations: int, lr_factor: float = 1.0
-                ) -> list[float]:
-    """The default's recipe (ocnn-clcr) as it was until 2026-12-18 (one band, d 64, 2 samples
-    a place; near samples are the training set's matter, not the code's)."""
-    from ocnn_cli.models.ocnn import LITE0_BASE, OCNN
-    from ocnn_cli.models.training import TrainConfig, load_training_set, train
+def _ocnn_run(model_config, config, data_dir: Path, out: Path) -> list[float]:
+    """The losses of training an O-CNN of ``model_config`` with ``config``."""
+    from ocnn_cli.models.ocnn import OCNN
+    from ocnn_cli.models.training import load_training_set, train
 
     torch.manual_seed(0)
-    model = OCNN(dataclasses.replace(LITE0_BASE, variant="clcr"), pretrained=True)
+    model = OCNN(model_config, pretrained=True)
     data = load_training_set(data_dir, model.config.input_size)
-    config = TrainConfig(iterations=iterations, lr=3e-4 * lr_factor, rooms_per_batch=4,
-                         places_per_room=4, samples_per_place=2, positive_radius=3.0,
-                         distance_scale=8.0, seed=0)
     losses: list[float] = []
     train(model, data, config, out.with_suffix(".state.pt"), out.with_suffix(".log.jsonl"),
           on_step=lambda step, loss: losses.append(loss))
     return losses
+
+
+def ocnn_losses(data_dir: Path, out: Path, iterations: int, lr_factor: float = 1.0
+                ) -> list[float]:
+    """The default's recipe (ocnn-clcr) as it was until 2026-12-18 (one band, d 64, 2 samples
+    a place; near samples are the training set's matter, not the code's)."""
+    from ocnn_cli.models.ocnn import LITE0_BASE
+    from ocnn_cli.models.training import TrainConfig
+
+    config = TrainConfig(iterations=iterations, lr=3e-4 * lr_factor, rooms_per_batch=4,
+                         places_per_room=4, samples_per_place=2, positive_radius=3.0,
+                         distance_scale=8.0, seed=0)
+    return _ocnn_run(dataclasses.replace(LITE0_BASE, variant="clcr"), config, data_dir, out)
 
 
 def default_losses(data_dir: Path, out: Path, iterations: int, lr_factor: float = 1.0
                    ) -> list[float]:
     """The shipped default's recipe (`DEFAULT_RECIPE`, read from models/recipes.py: d 160,
     rows 5, 4 samples a place) with fewer steps."""
-    from ocnn_cli.models.ocnn import OCNN
     from ocnn_cli.models.recipes import DEFAULT_RECIPE, OCNN_RECIPES
-    from ocnn_cli.models.training import TrainConfig, load_training_set, ocnn_config, train
+    from ocnn_cli.models.training import TrainConfig, ocnn_config
 
     recipe = OCNN_RECIPES[DEFAULT_RECIPE]
-    torch.manual_seed(0)
-    model = OCNN(ocnn_config(recipe.backbone, None, recipe.w, recipe.d, recipe.rows,
-                             recipe.variant), pretrained=True)
-    data = load_training_set(data_dir, model.config.input_size)
     rooms = 4
     config = TrainConfig(iterations=iterations, lr=recipe.lr * lr_factor, rooms_per_batch=rooms,
                          places_per_room=recipe.batch // (rooms * recipe.samples_per_place),
                          samples_per_place=recipe.samples_per_place,
                          positive_radius=recipe.positive_radius,
                          distance_scale=recipe.distance_scale, seed=recipe.seed)
-    losses: list[float] = []
-    train(model, data, config, out.with_suffix(".state.pt"), out.with_suffix(".log.jsonl"),
-          on_step=lambda step, loss: losses.append(loss))
-    return losses
+    size = None if recipe.size is None else tuple(int(v) for v in recipe.size.split("x"))
+    model_config = ocnn_config(recipe.backbone, size, recipe.w, recipe.d, recipe.rows,
+                               recipe.variant)
+    return _ocnn_run(model_config, config, data_dir, out)
 
 
 def netvlad_losses(data_dir: Path, out: Path, iterations: int, lr_factor: float = 1.0

@@ -170,9 +170,10 @@ class MethodResult:
         distance = paired_difference(mine, theirs, self.scene, weights=inside)
         return RecallIntervals(tolerance[:-1], tolerance[-1], distance)
 
-    def to_dict(self, reference: MethodResult | None = None) -> dict:
+    def to_dict(self, reference: MethodResult | None = None, rows: bool = True) -> dict:
         """Figures, intervals, the paired difference to ``reference`` (unless it is this
-        method), speed and every query's outcome."""
+        method), speed and, with ``rows``, every query's outcome (``per_query``; a suite keeps
+        them in its rows.npz instead, bench/rows.py)."""
         versus = None
         if reference is not None and reference is not self:
             versus = {"reference": reference.name, **self.difference_to(reference).to_dict()}
@@ -191,7 +192,7 @@ class MethodResult:
             "intervals": self.intervals().to_dict(),
             "versus_reference": versus,
             "speed": speed_of(self.name, self.seconds).to_dict(),
-            "per_query": self.per_query(),
+            **({"per_query": self.per_query()} if rows else {}),
         }
 
     def per_query(self) -> dict:

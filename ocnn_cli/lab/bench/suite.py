@@ -32,6 +32,7 @@ from ocnn_cli.lab.bench.method import reference_method
 from ocnn_cli.lab.bench.methods import make_method
 from ocnn_cli.lab.bench.navigation import NavigationResult, run_navigation
 from ocnn_cli.lab.bench.recall import Condition, MethodResult, evaluate_conditions
+from ocnn_cli.lab.bench.rows import ROWS_FILE, save_rows
 from ocnn_cli.lab.bench.speed import SpeedResult, speed_of, with_ratios
 from ocnn_cli.lab.world.protocol import TestSplit
 
@@ -75,6 +76,7 @@ class SuiteResult:
     navigation: list[NavigationResult]
     precision_recall: dict | None = None  # "not in the map" (bench/precision_recall.py)
     rearranged: list[MethodResult] | None = None  # the same queries, furniture rearranged
+    open_set: list[OpenSetScores] | None = None  # the rows precision_recall is computed from
 
     def conditions(self) -> dict[Condition, list[MethodResult]]:
         """The recall results of each condition run (as mapped first)."""
@@ -111,7 +113,7 @@ class SuiteResult:
                          "episodes_per_scene": self.settings.episodes},
             "reference": self.reference,
             "conditions": [c.value for c in self.conditions()],
-            "recall": [r.to_dict(reference) for r in self.recall],
+            "recall": [r.to_dict(reference, rows=False) for r in self.recall],
             "recall_rearranged": _with_reference(self.rearranged, self.reference),
             "navigation": [n.to_dict(navigator) for n in self.navigation],
             "speed": [s.to_dict() for s in self.speed()],
@@ -124,7 +126,7 @@ def _with_reference(results: list[MethodResult] | None, reference: str) -> list[
     if not results:
         return None
     ref = next(r for r in results if r.name == reference)
-    return [r.to_dict(ref) for r in results]
+    return [r.to_dict(ref, rows=False) for r in results]
 
 
 def suite_methods() -> list[str]:
@@ -211,20 +213,21 @@ def run_suite(
                                     (name, settings.episodes))
     results = dict(zip(jobs, _run_jobs(list(jobs.values()), workers, on_stage, progress)))
     precision_recall = None
+    open_set = [results["precision-recall", n] for n in scored]
     if scored:
         from ocnn_cli.lab.bench.precision_recall import report
 
-        precision_recall = report([results["precision-recall", n] for n in scored], data,
-                                  names, main=reference_method(names))
+        precision_recall = report(open_set, data, names, main=reference_method(names))
     by_method = [results["recall", n] for n in names]
     navigation = [results["navigation", n] for n in navigators]
     recall = {c: [r[c] for r in by_method] for c in conditions}
     return SuiteResult(str(data), settings, recall.get(Condition.as_mapped, []), navigation,
-                       precision_recall, recall.get(Condition.rearranged))
+                       precision_recall, recall.get(Condition.rearranged), open_set)
 
 
 def write_suite(result: SuiteResult, out: Path) -> list[Path]:
-    """results.json, summary.md and the figures; returns the files written."""
+    """results.json, summary.md, the per-query rows (rows.npz, bench/rows.py) and the
+    figures; returns the files written."""
     from ocnn_cli.lab.bench import figures, report  # matplotlib: only when figures are drawn
     from ocnn_cli.lab.navigation.drawing import draw_episode
 
@@ -233,6 +236,7 @@ def write_suite(result: SuiteResult, out: Path) -> list[Path]:
     written = [out / "results.json", out / "summary.md"]
     written[0].write_text(json.dumps(payload, indent=2) + "\n")
     written[1].write_text(report.markdown_summary(payload))
+    written.append(save_rows(out / ROWS_FILE, result.conditions(), result.open_set or []))
     for condition, recall in result.conditions().items():
         by_name = {r.name: r for r in recall}
         baselines = [by_name[n] for n in BASELINES if n in by_name]
