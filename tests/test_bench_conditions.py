@@ -110,3 +110,21 @@ def test_metric_all_reports_both_conditions(both, tmp_path):
     assert f"| pixels | {100 * moved_mean['estimate']:.1f} [" in rearranged
     assert f"| pixels | {100 * mapped['mean_recall_tolerance']:.1f} [" in summary.split(
         "## Rearranged")[0]
+
+
+def test_each_conditions_table_shows_the_times_of_its_own_run():
+    """On the full run's results (docs/results.json) the rearranged queries took other times
+    than the as-mapped ones; each table shows its own."""
+    from pathlib import Path
+
+    from ocnn_cli.lab.bench.report import markdown_summary
+
+    results = json.loads((Path(__file__).resolve().parents[1] / "docs" / "results.json")
+                         .read_text())
+    mapped, rearranged = markdown_summary(results).split("## Rearranged")
+    for rows, text in ((results["recall"], mapped), (results["recall_rearranged"], rearranged)):
+        for r in rows:
+            line = next(t for t in text.splitlines() if t.startswith(f"| {r['name']} | "))
+            assert line.endswith(f"| {r['speed']['median_ms']:.1f} |"), line
+    assert {f"{r['speed']['median_ms']:.1f}" for r in results["recall"]} != {
+        f"{r['speed']['median_ms']:.1f}" for r in results["recall_rearranged"]}
