@@ -22,15 +22,16 @@ difference of a step's loss
 - from that machine's own run with the learning rate 1% higher (sensitivity: what the
   smallest change of a setting does),
 
-near their geometric mean:
+near their geometric mean (the 3-step tolerances of `ocnn-default` and `netvlad` a little
+wider, 4x under their sensitivity, for CPUs not yet measured):
 
 | recipe | steps | drift | sensitivity | tolerance |
 |---|---|---|---|---|
 | ocnn-clcr | 3 | 3.5e-7 | 2.3e-4 | 1e-5 |
 | ocnn-clcr | 50 | 2.7e-5 | 2.3e-3 | 2.5e-4 |
-| ocnn-default | 3 | (recorded there) | 5.0e-5 | 4e-6 |
+| ocnn-default | 3 | (recorded there) | 5.0e-5 | 1e-5 |
 | ocnn-default | 50 | (recorded there) | 1.6e-3 | 2e-4 |
-| netvlad | 3 | 5.6e-7 | 5.9e-5 | 6e-6 |
+| netvlad | 3 | 5.6e-7 | 5.9e-5 | 1.5e-5 |
 | netvlad | 50 | 3.9e-4 | 5.0e-3 | 1.5e-3 |
 | posenet | 3 | 2.1e-5 | 2.4e-3 | 2e-4 |
 | posenet | 50 | 1.8e-2 | 4.5e-2 | 3e-2 |
@@ -59,8 +60,8 @@ RECORD = os.environ.get("OCNN_RECORD_GOLDEN") == "1"
 # Relative tolerance by (recipe, steps): between the drift and the sensitivity (docstring).
 TOLERANCE = {
     ("ocnn-clcr", 3): 1e-5, ("ocnn-clcr", 50): 2.5e-4,
-    ("ocnn-default", 3): 4e-6, ("ocnn-default", 50): 2e-4,
-    ("netvlad", 3): 6e-6, ("netvlad", 50): 1.5e-3,
+    ("ocnn-default", 3): 1e-5, ("ocnn-default", 50): 2e-4,
+    ("netvlad", 3): 1.5e-5, ("netvlad", 50): 1.5e-3,
     ("posenet", 3): 2e-4, ("posenet", 50): 3e-2,
 }
 SIZE = (80, 160)  # the shipped O-CNN and NetVLAD input: the loader resizes nothing
