@@ -24,11 +24,12 @@ from typing import TYPE_CHECKING
 from ocnn_cli.db.errors import MapError
 from ocnn_cli.db.lock import WriterLock
 from ocnn_cli.db.store import DB_NAME, replace_map
+from ocnn_cli.defaults import DEFAULT_EVERY
 from ocnn_cli.exemplars import BuildError, BuildReport, Source
 from ocnn_cli.localize import KEPT_IMAGES, Localizer
 from ocnn_cli.models.poses import Pose, read_poses
 from ocnn_cli.panorama import list_images
-from ocnn_cli.video import DEFAULT_EVERY, TimedPoses, is_video, read_frames
+from ocnn_cli.video import TimedPoses, is_video, read_frames
 
 if TYPE_CHECKING:
     from ocnn_cli.descriptors import Embedder
