@@ -18,10 +18,9 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from ocnn_cli.defaults import DEFAULT_MAX_TRACKS, DEFAULT_TRACK_IDLE_S
 from ocnn_cli.models.tracking import TrackState
 
-DEFAULT_MAX_TRACKS = 64
-DEFAULT_IDLE_S = 300.0
 TRACKS_DB = "tracks.db"
 
 
@@ -40,7 +39,7 @@ class TrackStore:
     """Open tracks in ``path`` (a file, or ``":memory:"`` for one process)."""
 
     def __init__(self, path: str | Path = ":memory:", max_tracks: int = DEFAULT_MAX_TRACKS,
-                 idle_s: float = DEFAULT_IDLE_S) -> None:
+                 idle_s: float = DEFAULT_TRACK_IDLE_S) -> None:
         self.max_tracks, self.idle_s = max_tracks, idle_s
         self._lock = threading.Lock()  # one connection per process, shared by its threads
         self._db = sqlite3.connect(str(path), timeout=30, isolation_level=None,

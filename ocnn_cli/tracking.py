@@ -98,7 +98,8 @@ class Tracking:
         """The query half of a frame: its answer alone, with a shortlist the filter reads."""
         time_s = frame_time(time_s)  # before the query's cost
         label = name or f"frame@{time_s:g}"
-        pixels = self.localizer._pixels(image, label, force)
+        pixels = self.localizer._pixels(image, label, force,
+                                        self.localizer.embedder.input_size)
         result = self.localizer.query(pixels, TOP_K, name=label)
         result.time_s = float(time_s)
         return QueriedFrame(result, pixels.shape[:2], float(time_s))
