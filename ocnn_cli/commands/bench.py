@@ -47,8 +47,8 @@ def bench(
         show_default="one a CPU core",
     ),
     walks: int | None = typer.Option(
-        None, min=2, help="sequence: robot walks an evaluation scene (default: 20; the "
-                          "validation scenes get half).",
+        None, min=2, help="sequence: robot walks an evaluation scene (the validation scenes "
+                          "get half).", show_default="20",
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:

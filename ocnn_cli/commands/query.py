@@ -51,7 +51,8 @@ def query(
     ),
     odometry: Path | None = typer.Option(
         None, "--odometry", help="With --sequence: a CSV time_s,dx,dy,dyaw_deg of the "
-        "robot's motion since the row before (docs/CONVENTIONS.md)."
+        "robot's motion since the row before (docs/CONVENTIONS.md).",
+        show_default="none: the filter goes by the time between frames",
     ),
 ) -> None:
     """The closest exemplar, feature distance, metres and relative rotation of each image.
