@@ -7,6 +7,10 @@ equivariant to horizontal rolls of its input.
 
 Every convolution and pooling of the backbones pads explicitly with `SamePad2d` and itself
 uses padding=0, so the kind of padding is one switch for the whole network.
+
+The exporter (models/export.py) cannot trace a custom autograd function, so while
+`torch.onnx.export` runs the same copies are made with roll, flip and cat instead
+(`spherical_pad_traceable`: the same numbers, tested; about 2x slower to train through).
 """
 
 from __future__ import annotations
@@ -80,7 +84,27 @@ def spherical_pad(x: Tensor, left: int, right: int, top: int, bottom: int) -> Te
         raise ValueError(
             f"padding ({left}, {right}, {top}, {bottom}) exceeds input {height}x{width}"
         )
+    if torch.onnx.is_in_onnx_export():
+        return spherical_pad_traceable(x, left, right, top, bottom)
     return _SphericalPad.apply(x, left, right, top, bottom)
+
+
+def spherical_pad_traceable(x: Tensor, left: int, right: int, top: int, bottom: int) -> Tensor:
+    """`spherical_pad` from roll, flip and cat only: the form an exporter can trace."""
+    height, width = x.shape[-2:]
+    half = width // 2
+    rows = [x]
+    if top:
+        rows.insert(0, torch.roll(x[..., :top, :].flip(-2), half, -1))
+    if bottom:
+        rows.append(torch.roll(x[..., height - bottom :, :].flip(-2), half, -1))
+    y = torch.cat(rows, -2) if len(rows) > 1 else x
+    columns = [y]
+    if left:
+        columns.insert(0, y[..., width - left :])
+    if right:
+        columns.append(y[..., :right])
+    return torch.cat(columns, -1) if len(columns) > 1 else y
 
 
 def zero_pad(x: Tensor, left: int, right: int, top: int, bottom: int, value: float = 0.0) -> Tensor:

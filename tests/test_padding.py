@@ -1,7 +1,13 @@
 import pytest
 import torch
 import torch.nn.functional as F
-from ocnn_cli.models.padding import SamePad2d, same_amounts, spherical_pad, zero_pad
+from ocnn_cli.models.padding import (
+    SamePad2d,
+    same_amounts,
+    spherical_pad,
+    spherical_pad_traceable,
+    zero_pad,
+)
 
 # 3 x 4 image: row 0 is the zenith side, column c looks at heading c * 90 deg.
 X = torch.tensor([[1.0, 2, 3, 4], [5, 6, 7, 8], [9, 10, 11, 12]])[None, None]
@@ -76,3 +82,30 @@ def test_bad_padding_is_refused():
         spherical_pad(X, 0, 0, 4, 0)
     with pytest.raises(ValueError, match="unknown padding"):
         SamePad2d("reflect", 3, 1)
+
+
+@pytest.mark.parametrize("amounts", [(1, 1, 1, 1), (0, 1, 0, 1), (2, 2, 2, 2), (3, 0, 1, 2),
+                                     (0, 0, 1, 0), (2, 0, 0, 0)])
+def test_traceable_spherical_pad_gives_the_same_numbers(amounts):
+    x = torch.randn(2, 3, 5, 8)
+    assert torch.equal(spherical_pad_traceable(x, *amounts), spherical_pad(x, *amounts))
+
+
+def test_onnx_export_traces_the_padding():
+    """A circular-padded convolution exports (the autograd function does not trace) and the
+    runtime gives the numbers of torch's padding."""
+    ort = pytest.importorskip("onnxruntime")
+    import io
+    import warnings
+
+    import numpy as np
+
+    layer = torch.nn.Sequential(SamePad2d("circular", 3, 2), torch.nn.Conv2d(3, 4, 3, 2))
+    x = torch.rand(1, 3, 8, 16)
+    buffer = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(layer, (x,), buffer, dynamo=False, input_names=["x"])
+    session = ort.InferenceSession(buffer.getvalue(), providers=["CPUExecutionProvider"])
+    got = session.run(None, {"x": x.numpy()})[0]
+    np.testing.assert_allclose(got, layer(x).detach().numpy(), atol=1e-6)
