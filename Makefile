@@ -1,5 +1,6 @@
 # make demo: install into .venv, then run the demo on the embedded defaults.
 # make test: install into .venv, then run the whole (non-slow) test suite.
+# Both install everything (`.[dev,train]`: PyTorch included); `pip install .` is the slim one.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -13,7 +14,7 @@ $(BIN)/python:
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet -e '.[dev,train]'
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -370,4 +370,5 @@ class PoseNetCard(Card):
         return cls(config=PoseNetConfig.from_dict(data["config"]), **cls.fields_from_json(data))
 
 
-register(PoseNetCard, PoseNet)
+register(PoseNetCard)
+PoseNet.CARD = PoseNetCard

@@ -1,15 +1,18 @@
 """Checkpoints of every kind of model: safetensors weights with a JSON card beside them.
 
-`NAME.safetensors` holds the tensors (float32, or float16 to halve the size) and `NAME.json`
-says what they are: the card's ``format`` names the kind of model (O-CNN, NetVLAD, PoseNet),
-then the architecture (enough to rebuild the network), how it was trained, and the sha256
-of the weights file. Loading never unpickles, and refuses (CheckpointError, naming the file)
-weights that do not match their card. `load_model("ocnn-clcr")` looks in models/weights/; a
-path loads that file.
+`NAME.safetensors` holds the tensors (float32, or float16 to halve the size), `NAME.onnx` the
+network exported for inference (embedders only: what the query path runs, models/runtime.py)
+and `NAME.json` says what they are: the card's ``format`` names the kind of model (O-CNN,
+NetVLAD, PoseNet), then the architecture (enough to rebuild the network), how it was trained,
+and the sha256 of the weights file and of the exported graph. Loading never unpickles, and
+refuses (CheckpointError, naming the file) weights or graphs that do not match their card.
+`load_model("ocnn-clcr")` looks in models/weights/; a path loads that file.
 
-Kinds register themselves (timm-style): a model module defines a `Card` subclass with its
-``FORMAT`` and `build_model`, and calls `register(CardClass, ModelClass)`. The modules that
-do are `MODEL_MODULES`; the zoo imports them when it first needs to know the kinds.
+Kinds register themselves (timm-style): a card module defines a `Card` subclass with its
+``FORMAT`` and `build_model`, and calls `register(CardClass)`; the model class names its card
+as ``CARD``. The card modules of the embedders are `CARD_MODULES` (no torch: cards and graphs
+load without it); the zoo imports them when it first needs to know the kinds. Reading a card
+or a graph needs no torch; building, loading or saving a network imports it.
 """
 
 from __future__ import annotations
@@ -23,15 +26,19 @@ import json
 import os
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
-import torch
+import numpy as np
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.numpy import load_file
+
+if TYPE_CHECKING:
+    import torch
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-# Modules that register a kind of checkpoint when imported.
-MODEL_MODULES = ("ocnn_cli.models.ocnn", "ocnn_cli.models.netvlad", "ocnn_cli.models.posenet")
+# Modules that register a kind of checkpoint when imported (PoseNet's, models/posenet.py, is
+# registered by importing it: only the bench and its training use PoseNet).
+CARD_MODULES = ("ocnn_cli.models.ocnn_card", "ocnn_cli.models.netvlad_card")
 
 
 class CheckpointError(Exception):
@@ -54,6 +61,7 @@ class Card:
     """
 
     FORMAT: ClassVar[str] = ""
+    EXPORTED: ClassVar[bool] = False  # an embedder: its network ships as NAME.onnx too
 
     config: Any
     command: str = ""  # the exact training command line
@@ -63,6 +71,7 @@ class Card:
     code_version: str = ""
     dtype: str = "float32"
     sha256: str = ""
+    onnx_sha256: str = ""  # of NAME.onnx, for the kinds that are EXPORTED
 
     @classmethod
     def for_model(cls, model: torch.nn.Module, **values: Any) -> Card:
@@ -95,29 +104,26 @@ class Card:
         raise NotImplementedError
 
 
-# format -> card class, and model class -> card class (filled by `register`).
+# format -> card class (filled by `register`).
 _CARDS: dict[str, type[Card]] = {}
-_BY_MODEL: dict[type, type[Card]] = {}
 
 
-def register(card: type[Card], model: type) -> None:
-    """Make a kind of checkpoint known: cards of ``card.FORMAT`` rebuild ``model``s."""
+def register(card: type[Card]) -> None:
+    """Make a kind of checkpoint known: cards of ``card.FORMAT`` parse as ``card``."""
     _CARDS[card.FORMAT] = card
-    _BY_MODEL[model] = card
 
 
 def _kinds() -> dict[str, type[Card]]:
-    for module in MODEL_MODULES:
+    for module in CARD_MODULES:
         importlib.import_module(module)
     return _CARDS
 
 
 def card_class(model: torch.nn.Module) -> type[Card]:
-    _kinds()
-    for cls in type(model).__mro__:
-        if cls in _BY_MODEL:
-            return _BY_MODEL[cls]
-    raise TypeError(f"no checkpoint kind is registered for {type(model).__name__}")
+    card = getattr(type(model), "CARD", None)
+    if card is None:
+        raise TypeError(f"no checkpoint kind is registered for {type(model).__name__}")
+    return card
 
 
 def sha256_of(path: Path) -> str:
@@ -132,8 +138,15 @@ def card_path(weights: Path) -> Path:
     return Path(weights).with_suffix(".json")
 
 
+def graph_path(weights: Path) -> Path:
+    return Path(weights).with_suffix(".onnx")
+
+
 def write_weights(model: torch.nn.Module, path: str | Path, fp16: bool = False) -> Path:
     """PATH.safetensors from a module's state dict, atomically (float16 if asked)."""
+    import torch
+    from safetensors.torch import save_file
+
     weights = Path(path).with_suffix(".safetensors")
     weights.parent.mkdir(parents=True, exist_ok=True)
     dtype = torch.float16 if fp16 else torch.float32
@@ -155,23 +168,38 @@ def write_card(weights: Path, card: dict) -> None:
     os.replace(tmp, path)
 
 
-def read_weights(weights: Path, sha256: str) -> dict[str, torch.Tensor]:
-    """The tensors of a weights file whose sha256 is the card's; CheckpointError otherwise."""
-    if not weights.exists():
-        raise CheckpointError(f"{weights}: weights file missing")
-    digest = sha256_of(weights)
+def check_sha256(path: Path, sha256: str, what: str) -> None:
+    """CheckpointError unless ``path`` exists and its sha256 is the card's."""
+    if not path.exists():
+        raise CheckpointError(f"{path}: {what} missing")
+    digest = sha256_of(path)
     if digest != sha256:
         raise CheckpointError(
-            f"{weights}: sha256 {digest[:12]}... does not match its card's {str(sha256)[:12]}..."
+            f"{path}: sha256 {digest[:12]}... does not match its card's {str(sha256)[:12]}..."
             " (file changed or replaced)"
         )
+
+
+def read_weights(weights: Path, sha256: str) -> dict[str, np.ndarray]:
+    """The tensors of a weights file whose sha256 is the card's; CheckpointError otherwise."""
+    check_sha256(weights, sha256, "weights file")
     try:
         return load_file(str(weights))
     except SafetensorError as exc:
         raise CheckpointError(f"{weights}: unreadable safetensors: {exc}") from exc
 
 
-def load_weights_into(model: torch.nn.Module, tensors: dict[str, torch.Tensor],
+def read_graph(weights: Path, card: Card) -> Path:
+    """The exported graph beside ``weights``, checked against the card (CheckpointError)."""
+    graph = graph_path(weights)
+    if not card.onnx_sha256:
+        raise CheckpointError(f"{card_path(weights)}: no exported network in the card "
+                              f"(export it: ocnn train export {weights})")
+    check_sha256(graph, card.onnx_sha256, "exported network")
+    return graph
+
+
+def load_weights_into(model: torch.nn.Module, tensors: dict[str, np.ndarray],
                       weights: Path) -> None:
     """Copy tensors into a freshly built model, refusing names or shapes it does not have."""
     expected = model.state_dict()
@@ -188,15 +216,19 @@ def load_weights_into(model: torch.nn.Module, tensors: dict[str, torch.Tensor],
             f"{weights}: {len(wrong)} tensor shape(s) differ from the card's architecture, "
             f"e.g. {k}: {tuple(tensors[k].shape)} vs {tuple(expected[k].shape)}"
         )
-    model.load_state_dict(tensors, strict=True)  # copies into the model's own dtype
+    import torch
+
+    # Copies into the model's own dtype.
+    model.load_state_dict({k: torch.from_numpy(v) for k, v in tensors.items()}, strict=True)
 
 
 def save_checkpoint(model: torch.nn.Module, path: str | Path, *, fp16: bool = False,
                     **values: Any) -> Card:
-    """Write PATH.safetensors and PATH.json (both atomically); return the card.
+    """Write PATH.safetensors, PATH.onnx (an embedder's) and PATH.json, each atomically;
+    return the card.
 
     ``values`` are the card's fields (command, data_fingerprint, ...) for the model's kind;
-    the date, dtype, sha256 and (unless given) code version are filled in here.
+    the date, dtype, sha256s and (unless given) code version are filled in here.
     """
     cls = card_class(model)
     card = cls.for_model(model, **values)
@@ -208,6 +240,27 @@ def save_checkpoint(model: torch.nn.Module, path: str | Path, *, fp16: bool = Fa
         dtype="float16" if fp16 else "float32",
         sha256=sha256_of(weights),
     )
+    if cls.EXPORTED:  # the network as the runtime will run it: the weights as loaded
+        loaded, _ = _loaded(weights, card)
+        card = dataclasses.replace(card, onnx_sha256=_export(loaded, weights))
+    write_card(weights, card.to_json())
+    return card
+
+
+def _export(model: torch.nn.Module, weights: Path) -> str:
+    from ocnn_cli.models.export import export_onnx
+
+    return sha256_of(export_onnx(model, graph_path(weights)))
+
+
+def export_checkpoint(name_or_path: str | Path) -> Card:
+    """(Re-)export a checkpoint's network to NAME.onnx beside it and record it in its card."""
+    weights = resolve(name_or_path)
+    model, card = load_model(weights)
+    if not card.EXPORTED:
+        raise CheckpointError(f"{weights}: a {card.FORMAT} checkpoint is not an embedder; "
+                              "only embedders are exported")
+    card = dataclasses.replace(card, onnx_sha256=_export(model, weights))
     write_card(weights, card.to_json())
     return card
 
@@ -256,6 +309,10 @@ def load_model(name_or_path: str | Path,
             f"{card_path(weights)}: trained on data {card.data_fingerprint!r}, "
             f"not {data_fingerprint!r}"
         )
+    return _loaded(weights, card)
+
+
+def _loaded(weights: Path, card: Card) -> tuple[torch.nn.Module, Card]:
     tensors = read_weights(weights, card.sha256)
     try:
         model = card.build_model()

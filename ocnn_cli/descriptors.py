@@ -1,7 +1,8 @@
 """Embedders: anything that turns panoramas into roll-able (w, d) descriptors.
 
 The map and the query path only see this interface, so the O-CNN checkpoints and the
-``pixels`` floor baseline share one code path for search and rotation.
+``pixels`` floor baseline share one code path for search and rotation. A checkpoint's network
+runs in ONNX Runtime (no torch), or in torch with ``backend="torch"`` (models/runtime.py).
 """
 
 from __future__ import annotations
@@ -12,12 +13,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
-from ocnn_cli.models.netvlad import NetVLADCard, NetVLADModel
-from ocnn_cli.models.ocnn import OCNN, OCNNCard
+from ocnn_cli.models.netvlad_card import NetVLADCard
+from ocnn_cli.models.ocnn_card import VARIANTS, OCNNCard
 from ocnn_cli.models.openset import OpenSetRule
-from ocnn_cli.models.zoo import CheckpointError, load_model
+from ocnn_cli.models.runtime import OnnxNetwork, TorchNetwork, load_network
+from ocnn_cli.models.zoo import CheckpointError, load_card, resolve
 from ocnn_cli.panorama import resize
 
 DEFAULT_MODEL = "ocnn-clcr"
@@ -56,25 +57,24 @@ class Embedder:
 
 @dataclass
 class ModelEmbedder(Embedder):
-    """An O-CNN checkpoint: resize to its input size, then one batched forward pass."""
+    """A checkpoint (O-CNN or NetVLAD): resize to its input size, then its network."""
 
-    model: OCNN | None = None
-    batch_size: int = 32
+    network: OnnxNetwork | TorchNetwork | None = None
+    batch_size: int = 32  # panoramas resized at a time (the memory a batch holds)
 
-    def prepare(self, images: list[np.ndarray] | np.ndarray) -> torch.Tensor:
+    def prepare(self, images: list[np.ndarray] | np.ndarray) -> np.ndarray:
+        """uint8 (B, H, W, 3) panoramas -> the network's (B, 3, H', W') float32 in [0, 1]."""
         batch = np.stack([resize(image, self.input_size) for image in images])
-        return torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0)
-
-    @torch.inference_mode()
-    def forward(self, batch: torch.Tensor) -> np.ndarray:
-        return self.model(batch).numpy().astype(np.float32)
+        return batch.transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0)
 
     def embed(self, images: list[np.ndarray] | np.ndarray) -> np.ndarray:
         out = [
-            self.forward(self.prepare(images[i : i + self.batch_size]))
+            self.network(self.prepare(images[i : i + self.batch_size]))
             for i in range(0, len(images), self.batch_size)
         ]
-        return np.concatenate(out) if out else np.zeros((0, self.w, self.d), np.float32)
+        if not out:
+            return np.zeros((0, self.w, self.d), np.float32)
+        return np.concatenate(out).reshape(-1, self.w, self.d)  # NetVLAD's (B, K * D): w = 1
 
 
 @dataclass
@@ -89,17 +89,6 @@ class PixelEmbedder(Embedder):
             z -= z.mean()
             out[i] = z / max(float(np.linalg.norm(z)), 1e-8)
         return out
-
-
-@dataclass
-class NetVLADEmbedder(ModelEmbedder):
-    """A NetVLAD checkpoint: one (1, K * D) unit descriptor a panorama, no rotation."""
-
-    model: NetVLADModel | None = None
-
-    @torch.inference_mode()
-    def forward(self, batch: torch.Tensor) -> np.ndarray:
-        return self.model(batch).numpy().astype(np.float32)[:, None, :]
 
 
 def pixel_embedder(height: int = 16, width: int = 32) -> PixelEmbedder:
@@ -118,33 +107,35 @@ def _rule(stored: dict | None) -> OpenSetRule | None:
     return None if stored is None else OpenSetRule.from_json(stored)
 
 
-def _ocnn_embedder(model: OCNN, card: OCNNCard, **names: str) -> ModelEmbedder:
+def _ocnn_embedder(card: OCNNCard, network: OnnxNetwork | TorchNetwork,
+                   **names: str) -> ModelEmbedder:
     config = card.config
     return ModelEmbedder(
         sha256=card.sha256,
         w=config.w,
         d=config.d,
-        roll=model.switches.roll,
+        roll=VARIANTS[config.variant].roll,
         input_size=tuple(config.input_size),
         calibration=card.calibration or None,
         openset=_rule(card.openset),
         meta={"variant": config.variant, "backbone": config.backbone},
-        model=model,
+        network=network,
         **names,
     )
 
 
-def _netvlad_embedder(model: NetVLADModel, card: NetVLADCard, **names: str) -> NetVLADEmbedder:
-    return NetVLADEmbedder(
+def _netvlad_embedder(card: NetVLADCard, network: OnnxNetwork | TorchNetwork,
+                      **names: str) -> ModelEmbedder:
+    return ModelEmbedder(
         sha256=card.sha256,
         w=1,
-        d=model.dim,
+        d=int(np.prod(network.output_shape)),
         roll=False,
         input_size=tuple(card.config.input_size),
         calibration=None,
         openset=_rule(card.openset),
         meta={"variant": "netvlad", "backbone": card.config.backbone},
-        model=model,
+        network=network,
         **names,
     )
 
@@ -157,16 +148,19 @@ BY_FORMAT: dict[str, Callable[..., Embedder]] = {
 }
 
 
-def load_embedder(name: str = DEFAULT_MODEL) -> Embedder:
-    """``pixels``, a shipped model's name (``ocnn-clcr``, ``netvlad``), or a checkpoint path.
+def load_embedder(name: str = DEFAULT_MODEL, backend: str | None = None) -> Embedder:
+    """``pixels``, a shipped model's name (``ocnn-clcr``, ``netvlad``), or a checkpoint path;
+    its network on ``backend`` ("onnx" or "torch"; default ``$OCNN_BACKEND`` or "onnx").
 
     The checkpoint's card says which kind of embedder it is; one that is not an embedder
     (a PoseNet) is refused with CheckpointError.
     """
     if name in UNTRAINED:
         return UNTRAINED[name]()
-    model, card = load_model(name)
+    weights = resolve(name)
+    card = load_card(weights)
     if card.FORMAT not in BY_FORMAT:
         raise CheckpointError(f"{name}: a {card.FORMAT} checkpoint is not an embedder")
+    network = load_network(weights, card, tuple(card.config.input_size), backend)
     source = str(Path(name).resolve()) if Path(name).exists() else name
-    return BY_FORMAT[card.FORMAT](model, card, name=Path(name).stem, source=source)
+    return BY_FORMAT[card.FORMAT](card, network, name=Path(name).stem, source=source)

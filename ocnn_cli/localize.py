@@ -37,6 +37,7 @@ from ocnn_cli.exemplars import (
 )
 from ocnn_cli.models.openset import TOP_K, decide, metres_limit
 from ocnn_cli.models.poses import Pose
+from ocnn_cli.models.rolls import roll_branches, rotation_from_roll_distances
 from ocnn_cli.panorama import (
     PanoramaError,
     check_equirectangular,
@@ -46,7 +47,7 @@ from ocnn_cli.panorama import (
 )
 from ocnn_cli.video import DEFAULT_EVERY, is_video, read_frames
 
-if TYPE_CHECKING:  # descriptors imports torch: loaded when a model is, not with this module
+if TYPE_CHECKING:  # descriptors loads a runtime: imported when a model is, not with this module
     from ocnn_cli.descriptors import Embedder
 
 DEFAULT_MAP = "ocnn-map"
@@ -109,11 +110,7 @@ class Answer:
 
 def query_rolls(z: np.ndarray, roll: bool) -> np.ndarray:
     """The (w, w*d) rolls z_0 .. z_{w-1} of one descriptor (CONVENTIONS.md), or just z_0."""
-    import torch
-
-    from ocnn_cli.models.ocnn import roll_branches
-
-    rolls = roll_branches(torch.from_numpy(z[None]))[0].numpy()
+    rolls = roll_branches(z[None])[0]
     return rolls if roll else rolls[:1]
 
 
@@ -126,8 +123,6 @@ def answer(store: MapStore, embedder: Embedder, hits: list[Hit], name: str,
            top_k: int | None = None, max_metres: float | None = None) -> Answer:
     """The answer to one query from its search hits, best first: the first ``top_k`` listed,
     all of them read by the "not in the map" rule, or ``max_metres`` deciding instead."""
-    from ocnn_cli.models.ocnn import rotation_from_roll_distances
-
     rows = {row["id"]: row for row in store.get([h.id for h in hits])}
     matches = []
     for hit in hits[:top_k]:

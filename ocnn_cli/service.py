@@ -346,10 +346,9 @@ def read_token(path: Path) -> str:
 
 def app_from_env() -> FastAPI:
     """uvicorn's app factory: the map opened, the model loaded and warmed, per worker."""
-    import torch
-
     settings = ServeSettings.from_env()
-    torch.set_num_threads(settings.threads)  # a spawned worker does not run the CLI's root
+    # A spawned worker does not run the CLI's root: its threads come from the settings.
+    os.environ["OMP_NUM_THREADS"] = str(settings.threads)
     localizer = Localizer.open(settings.map_path)
     embedder = localizer.embedder
     embedder.embed([np.zeros((*embedder.input_size, 3), np.uint8)])  # first query at speed

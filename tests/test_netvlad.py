@@ -11,7 +11,7 @@ from ocnn_cli.models.netvlad_training import Mining, NetVLADTrainConfig, mine, t
 from ocnn_cli.models.zoo import CheckpointError, load_model, save_checkpoint
 from typer.testing import CliRunner
 
-from ocnn_cli.descriptors import NetVLADEmbedder, load_embedder
+from ocnn_cli.descriptors import ModelEmbedder, load_embedder
 
 SMALL = NetVLADConfig(clusters=8, input_size=(32, 64), last_stage=3)  # 40-D features
 
@@ -131,13 +131,17 @@ def test_tampered_or_missing_weights_are_refused(model, tmp_path):
 
 def test_load_embedder_on_a_netvlad_checkpoint(model, tmp_path):
     _save(model, tmp_path / "nv")
-    embedder = load_embedder(str(tmp_path / "nv.safetensors"))
-    assert isinstance(embedder, NetVLADEmbedder)
-    assert (embedder.w, embedder.d, embedder.roll, embedder.calibration) == (1, 320, False, None)
     images = [photo_panorama(i, (64, 128)) for i in range(3)]
-    z = embedder.embed(images)
-    assert z.shape == (3, 1, 320) and z.dtype == np.float32
-    assert np.allclose(np.linalg.norm(z.reshape(3, -1), axis=1), 1.0, atol=1e-5)
+    found = {}
+    for backend in ("onnx", "torch"):
+        embedder = load_embedder(str(tmp_path / "nv.safetensors"), backend=backend)
+        assert isinstance(embedder, ModelEmbedder)
+        assert (embedder.w, embedder.d, embedder.roll, embedder.calibration) == (
+            1, 320, False, None)
+        found[backend] = z = embedder.embed(images)
+        assert z.shape == (3, 1, 320) and z.dtype == np.float32
+        assert np.allclose(np.linalg.norm(z.reshape(3, -1), axis=1), 1.0, atol=1e-5)
+    np.testing.assert_allclose(found["onnx"], found["torch"], atol=1e-5)
 
 
 def _tiny_training_set(folder):

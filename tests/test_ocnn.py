@@ -12,11 +12,7 @@ from ocnn_cli.models.ocnn import (
     OCNN,
     VARIANTS,
     build_model,
-    feature_distance,
-    relative_rotation_deg,
     roll_branches,
-    roll_distances,
-    rotation_from_roll_distances,
 )
 
 # Tiny but real: Lite0 to stage 4 at stride 8, 32 x 160 input -> 4 x 20 map.
@@ -174,44 +170,6 @@ def test_roll_branches_follow_the_convention():
     rows = roll_branches(z)
     for k in (0, 1, 7):
         assert torch.equal(rows[0, k], torch.roll(z[0], -k, dims=0).flatten())
-
-
-def test_roll_distances_match_loops():
-    rng = np.random.default_rng(0)
-    zq, ze = _unit(rng, 3, w=6, d=4), _unit(rng, 2, w=6, d=4)
-    r = roll_distances(zq, ze)
-    assert isinstance(r, np.ndarray) and r.shape == (3, 2, 6)
-    for b in range(3):
-        for n in range(2):
-            for k in range(6):
-                expected = np.linalg.norm(np.roll(zq[b], -k, axis=0) - ze[n])
-                assert r[b, n, k] == pytest.approx(expected, abs=1e-6)
-    no_roll = feature_distance(zq, ze, roll=False)
-    assert np.allclose(no_roll, r[..., 0], atol=1e-6)
-    assert np.allclose(feature_distance(zq, ze), r.min(axis=2), atol=1e-6)
-
-
-def test_rolled_descriptor_gives_54_degrees_and_zero_distance():
-    rng = np.random.default_rng(1)
-    ze = _unit(rng, 4)
-    zq = np.roll(ze, 3, axis=1)  # rolling the query left by 3 matches the exemplar
-    assert np.allclose(np.diagonal(feature_distance(zq, ze)), 0.0, atol=1e-6)
-    rotation = np.diagonal(relative_rotation_deg(zq, ze))
-    assert np.allclose(rotation, 54.0, atol=1e-4)
-    zt = torch.from_numpy(zq)
-    assert torch.is_tensor(relative_rotation_deg(zt, torch.from_numpy(ze)))
-
-
-def test_rotation_is_refined_below_one_bin_and_wraps():
-    k = torch.arange(20, dtype=torch.float64)
-    parabola = (k - 3.3) ** 2  # exact parabola: its vertex is recovered
-    assert rotation_from_roll_distances(parabola).item() == pytest.approx(3.3 * 18)
-    wrapped = torch.minimum((k + 0.25) ** 2, (k - 19.75) ** 2)  # minimum at -0.25 bins
-    assert rotation_from_roll_distances(wrapped).item() == pytest.approx(360 - 0.25 * 18)
-    plateau = torch.ones(20)
-    plateau[4:7] = 0  # flat bottom: the parabola through bins 3-5 puts its vertex at 4.5
-    assert rotation_from_roll_distances(plateau).item() == pytest.approx(4.5 * 18)
-    assert rotation_from_roll_distances(torch.ones(20)).item() == 0.0  # no curvature
 
 
 def test_ocnn_from_config_equals_build_model():

@@ -50,10 +50,10 @@ def serve(
             fail(str(exc))
     with user_errors(), Localizer.open(map_path) as localizer:
         count = localizer.info()["exemplars"]
-    import torch  # loaded by the root callback, which set its threads
+    from ocnn_cli.models.runtime import default_threads  # the root callback's --threads
 
     settings = ServeSettings(map_path.resolve(), token_file.resolve() if token_file else None,
-                             int(max_body_mb * 1024 * 1024), torch.get_num_threads())
+                             int(max_body_mb * 1024 * 1024), default_threads())
     os.environ.update(settings.to_env())
     stderr.print(f"serving {map_path} ({count} exemplars) on http://{host}:{port} "
                  f"with {workers} worker(s); API at /docs", markup=False)

@@ -129,7 +129,7 @@ def train(
                  f"(`ocnn world generate DIR --split train --places 2` or more)")
     if not quiet:
         console.print(
-            f"saved {Path(out).with_suffix('.safetensors')} ({recipe}"
+            f"saved {Path(out).with_suffix('.safetensors')} and its .onnx ({recipe}"
             f"{' with changed settings' if custom else ''}, variant {settings['variant']}, "
             f"{card.iterations} iterations, final loss {card.final_loss:.4f})"
         )
@@ -137,6 +137,7 @@ def train(
 
 def _mount_baselines() -> None:
     from ocnn_cli.commands.train_disloc import disloc_vocabulary
+    from ocnn_cli.commands.train_export import export
     from ocnn_cli.commands.train_netvlad import netvlad
     from ocnn_cli.commands.train_openset import open_set
     from ocnn_cli.commands.train_posenet import posenet
@@ -145,6 +146,7 @@ def _mount_baselines() -> None:
     app.command("posenet")(posenet)
     app.command("disloc-vocabulary")(disloc_vocabulary)
     app.command("open-set")(open_set)
+    app.command("export")(export)
 
 
 _mount_baselines()

@@ -60,6 +60,6 @@ def netvlad(
             fail(" ".join(str(exc).split()))
     if not quiet:
         console.print(
-            f"saved {Path(out).with_suffix('.safetensors')} (netvlad, K={clusters}, "
+            f"saved {Path(out).with_suffix('.safetensors')} and its .onnx (netvlad, K={clusters}, "
             f"{card.iterations} iterations, final loss {card.final_loss:.4f})"
         )

@@ -28,9 +28,9 @@ import numpy as np
 from ocnn_cli.lab.bench.intervals import RESAMPLES, resample_counts
 from ocnn_cli.lab.bench.methods import EmbeddingMethod, Method
 from ocnn_cli.lab.bench.recall import scene_dirs
-from ocnn_cli.models.ocnn import feature_distance
 from ocnn_cli.models.openset import NEAR_M, match_features, ranked
 from ocnn_cli.models.poses import read_poses
+from ocnn_cli.models.rolls import feature_distance
 from ocnn_cli.panorama import load_panorama
 
 PER_OTHER_SCENE = 200  # queries of each other evaluation scene asked of every reduced map

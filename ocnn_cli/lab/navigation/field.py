@@ -11,7 +11,7 @@ from ocnn_cli.descriptors import Embedder
 from ocnn_cli.lab.navigation.policy import Episode
 from ocnn_cli.lab.world.protocol import PANORAMA_SIZE
 from ocnn_cli.lab.world.render import render_panoramas
-from ocnn_cli.models.ocnn import feature_distance, roll_distances, rotation_from_roll_distances
+from ocnn_cli.models.rolls import feature_distance, roll_distances, rotation_from_roll_distances
 
 
 class EmbedderField:
