@@ -56,16 +56,16 @@ class OnnxNetwork:
 
 
 class TorchNetwork:
-    """A checkpoint's network in PyTorch (eval mode, no gradients), on ``threads`` threads."""
+    """A checkpoint's network in PyTorch (eval mode, no gradients), on torch's own threads
+    (``ocnn --threads`` sets them through OMP_NUM_THREADS before torch loads)."""
 
-    def __init__(self, weights: Path, input_size: tuple[int, int], threads: int) -> None:
+    def __init__(self, weights: Path, input_size: tuple[int, int]) -> None:
         try:
             import torch
         except ModuleNotFoundError:
             raise CheckpointError("the torch backend needs PyTorch, which this install lacks: "
                                   "pip install 'ocnn[train]'") from None
-
-        torch.set_num_threads(threads)
+        del torch  # imported here only to say what is missing
         self.model, _ = load_model(weights)
         self.output_shape = tuple(self(np.zeros((1, 3, *input_size), np.float32)).shape[1:])
 
@@ -79,11 +79,11 @@ class TorchNetwork:
 def load_network(weights: Path, card: Card, input_size: tuple[int, int],
                  backend: str | None = None,
                  threads: int | None = None) -> OnnxNetwork | TorchNetwork:
-    """The network of the checkpoint ``weights`` (its card ``card``) on ``backend``."""
+    """The network of the checkpoint ``weights`` (its card ``card``) on ``backend``; ONNX
+    Runtime's on ``threads`` (default: `default_threads`)."""
     backend = backend or default_backend()
-    threads = threads or default_threads()
     if backend == "onnx":
-        return OnnxNetwork(read_graph(weights, card), threads)
+        return OnnxNetwork(read_graph(weights, card), threads or default_threads())
     if backend == "torch":
-        return TorchNetwork(weights, input_size, threads)
+        return TorchNetwork(weights, input_size)
     raise ValueError(f"unknown backend {backend!r}; choose from {', '.join(BACKENDS)}")
