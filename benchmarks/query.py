@@ -1,10 +1,12 @@
 """Query latency by stage, and `map build` throughput, with the shipped default model.
 
     .venv/bin/python benchmarks/query.py [--model ocnn-clcr] [--queries 200] [--search]
+        [--backends onnx torch]
 
 Warm per-query latency is split into decode (read + validate the file), preprocess (resize,
-to tensor), network (one forward pass) and search (FAISS over the w rolls + the answer), on
-a dense split's home-11 (`LATENCY_SPLIT`, rendered into ./ocnn-data/ if missing). ``--search``
+to an array), network (one forward pass) and search (FAISS over the w rolls + the answer), on
+a dense split's home-11 (`LATENCY_SPLIT`, rendered into ./ocnn-data/ if missing); each backend
+(models/runtime.py: ONNX Runtime, torch) in turn, on the same maps and queries. ``--search``
 then runs benchmarks/search.py for search latency and recall@1 at 10k-1M synthetic descriptors.
 All times are medians on this machine, measured in one run.
 """
@@ -12,6 +14,7 @@ All times are medians on this machine, measured in one run.
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -19,11 +22,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 from ocnn_cli.db.store import MapStore
 from ocnn_cli.models.poses import read_poses
+from ocnn_cli.models.runtime import BACKENDS
 
-from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+from ocnn_cli.cli import DEFAULT_THREADS, limit_threads
+from ocnn_cli.descriptors import DEFAULT_MODEL, Embedder, load_embedder
 from ocnn_cli.lab.bench.evalset import ensure_test_split
 from ocnn_cli.lab.world.protocol import TestSplit
 from ocnn_cli.localize import search
@@ -47,15 +51,27 @@ def main() -> None:
     parser.add_argument("--queries", type=int, default=200)
     parser.add_argument("--scene", default="home-11")
     parser.add_argument("--search", action="store_true", help="also run benchmarks/search.py")
+    parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
     args = parser.parse_args()
+    limit_threads(DEFAULT_THREADS)  # as `ocnn` does
 
     data = ensure_test_split(None, LATENCY_SPLIT)
-    mapping_dir = data / args.scene / "mapping"
-    queries_dir = data / args.scene / "localization"
-    embedder = load_embedder(args.model)
-    print(f"model {embedder.name} ({embedder.input_size[0]}x{embedder.input_size[1]} input, "
-          f"{embedder.w}x{embedder.d} descriptor), torch threads {torch.get_num_threads()}")
+    for backend in args.backends:
+        measure(load_embedder(args.model, backend=backend), data, args.scene, args.queries)
+    print(f"\nload average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs at the end")
+    if args.search:
+        here = Path(__file__).resolve().parent
+        subprocess.run([sys.executable, str(here / "search.py"), "--sizes", "10000", "100000",
+                        "1000000"], check=True)
 
+
+def measure(embedder: Embedder, data: Path, scene: str, queries: int) -> None:
+    """One backend's map build throughput and warm query latency by stage."""
+    mapping_dir = data / scene / "mapping"
+    queries_dir = data / scene / "localization"
+    print(f"\nmodel {embedder.name} ({embedder.input_size[0]}x{embedder.input_size[1]} input, "
+          f"{embedder.w}x{embedder.d} descriptor) on {type(embedder.network).__name__}, "
+          f"{DEFAULT_THREADS} thread")
     with tempfile.TemporaryDirectory() as tmp:
         map_path = Path(tmp) / "map"
         all_mapping = [d / "mapping" for d in sorted(data.iterdir()) if (d / "mapping").is_dir()]
@@ -65,10 +81,10 @@ def main() -> None:
             build_map(folder, Path(tmp) / f"build{i}", embedder)
         elapsed = time.perf_counter() - start
         print(f"map build: {count} panoramas in {elapsed:.1f} s = {count / elapsed:.1f} panoramas/s"
-              " (read, validate, embed in batches of 32, atomic adds)")
+              " (read, validate, embed, atomic adds)")
 
         build_map(mapping_dir, map_path, embedder)
-        names = list(read_poses(queries_dir / "poses.csv"))[: args.queries]
+        names = list(read_poses(queries_dir / "poses.csv"))[:queries]
         stages: dict[str, list[float]] = {"decode": [], "preprocess": [], "network": [],
                                           "search": [], "total": []}
         with MapStore.open(map_path) as store:
@@ -79,7 +95,7 @@ def main() -> None:
                 t1 = time.perf_counter()
                 batch = embedder.prepare([image])
                 t2 = time.perf_counter()
-                z = embedder.forward(batch)[0]
+                z = embedder.network(batch).reshape(embedder.w, embedder.d)
                 t3 = time.perf_counter()
                 search(store, embedder, z, path.name, top_k=5)
                 t4 = time.perf_counter()
@@ -90,11 +106,6 @@ def main() -> None:
                   f"exemplars ({store.info()['index']}):")
         for key, values in stages.items():
             print(f"  {key:<10} {_ms(values)}")
-
-    if args.search:
-        here = Path(__file__).resolve().parent
-        subprocess.run([sys.executable, str(here / "search.py"), "--sizes", "10000", "100000",
-                        "1000000"], check=True)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
 """`ocnn serve` under a real HTTP client, beside the in-process `Localizer.query`, in one run.
 
     .venv/bin/python benchmarks/serve.py [--model ocnn-clcr] [--exemplars 1000] [--queries 200]
+        [--workers 1] [--backends onnx torch]
 
 A map of world exemplars (the mapping paths of the world's scenes, rendered once at the
 evaluation split's 128x256 into ./ocnn-data/serve-bench-<N>-128x256/), queried with 1920x960
@@ -10,7 +11,10 @@ Reports:
 - in-process `Localizer.query(jpeg_bytes)` p50/p99 (decode, embed, search, answer);
 - one `ocnn serve` process on 127.0.0.1 (a free port), one httpx client: p50/p99 latency;
 - throughput with 1, 2 and 4 concurrent clients (each its own connection);
+- the server's CPU a query at each of those (all its processes, from /proc);
 - the cold time of one `ocnn query img.jpg` process (start to answer) and of `ocnn --help`.
+
+Each backend (models/runtime.py: ONNX Runtime, torch) in turn, on the same map and JPEGs.
 """
 
 from __future__ import annotations
@@ -181,10 +185,48 @@ def cold(command: list[str], repeats: int = 3) -> float:
     return float(np.median(times))
 
 
+def measure(backend: str, map_path: Path, image: Path, jpegs: list[bytes],
+            args: argparse.Namespace) -> list[tuple[str, str]]:
+    """Every figure of one backend: (measure, value) rows."""
+    os.environ["OCNN_BACKEND"] = backend  # in process, and the servers' and cold runs' env
+    local_times, local_cpu = in_process(map_path, jpegs, args.queries)
+    local = _ms(local_times)
+    process, url = start_server(map_path, args.workers)
+    try:
+        before = cpu_seconds(process.pid)
+        http = _ms(one_client(url, jpegs, args.queries))
+        server_cpu = (cpu_seconds(process.pid) - before) / (args.queries + 3)  # + warm-ups
+        rates, cpus = {}, {}
+        for n in (1, 2, 4):
+            per_client = max(25, args.queries // 2)
+            before = cpu_seconds(process.pid)
+            rates[n] = throughput(url, jpegs, n, per_client)
+            cpus[n] = (cpu_seconds(process.pid) - before) / (n * (per_client + 1))
+    finally:
+        process.send_signal(signal.SIGTERM)
+        process.wait(30)
+    ocnn = [sys.executable, "-m", "ocnn_cli"]
+    cold_query = cold([*ocnn, "query", str(image), "--map", str(map_path), "--json"])
+    cold_help = cold([*ocnn, "--help"])
+    return [
+        ("Localizer.query in process, p50 / p99", f"{local[0]:.1f} / {local[1]:.1f} ms"),
+        ("HTTP, 1 client, p50 / p99", f"{http[0]:.1f} / {http[1]:.1f} ms"),
+        ("HTTP overhead at p50", f"{http[0] - local[0]:+.1f} ms"),
+        ("CPU a query: in process / in the server (1 client)",
+         f"{local_cpu * 1000:.1f} / {server_cpu * 1000:.1f} ms"),
+        *((f"throughput, {n} client{'s' * (n > 1)} (server CPU a query)",
+           f"{rate:.1f} queries/s ({cpus[n] * 1000:.1f} ms)") for n, rate in rates.items()),
+        ("cold `ocnn query img.jpg` (process start to answer)", f"{cold_query:.2f} s"),
+        ("cold `ocnn --help`", f"{cold_help:.2f} s"),
+    ]
+
+
 def main() -> None:
     from ocnn_cli.cli import DEFAULT_THREADS, limit_threads
 
     limit_threads(DEFAULT_THREADS)  # as `ocnn` does, for the in-process figures
+    from ocnn_cli.models.runtime import BACKENDS
+
     from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
     from ocnn_cli.lab.world.protocol import PANORAMA_SIZE
     from ocnn_cli.mapping import build_map
@@ -194,6 +236,7 @@ def main() -> None:
     parser.add_argument("--exemplars", type=int, default=1000)
     parser.add_argument("--queries", type=int, default=200, help="per latency measurement")
     parser.add_argument("--workers", type=int, default=1, help="ocnn serve --workers")
+    parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
     args = parser.parse_args()
 
     embedder = load_embedder(args.model)
@@ -207,40 +250,17 @@ def main() -> None:
         print(f"map: {args.exemplars} world exemplars, model {embedder.name} "
               f"({embedder.input_size[0]}x{embedder.input_size[1]} input); queries: 1920x960 "
               f"JPEG, {len(jpegs[0]) // 1024} KB; {os.cpu_count()} CPUs", flush=True)
-        local_times, local_cpu = in_process(map_path, jpegs, args.queries)
-        local = _ms(local_times)
-        process, url = start_server(map_path, args.workers)
-        try:
-            before = cpu_seconds(process.pid)
-            http = _ms(one_client(url, jpegs, args.queries))
-            server_cpu = (cpu_seconds(process.pid) - before) / (args.queries + 3)  # + warm-ups
-            rates = {n: throughput(url, jpegs, n, max(25, args.queries // 2)) for n in (1, 2, 4)}
-        finally:
-            process.send_signal(signal.SIGTERM)
-            process.wait(30)
-        ocnn = [sys.executable, "-m", "ocnn_cli"]
-        cold_query = cold([*ocnn, "query", str(image), "--map", str(map_path), "--json"])
-        cold_help = cold([*ocnn, "--help"])
+        results = {backend: measure(backend, map_path, image, jpegs, args)
+                   for backend in args.backends}
 
     load = os.getloadavg()[0]
-    rows = [
-        ("Localizer.query in process, p50 / p99", f"{local[0]:.1f} / {local[1]:.1f} ms", ""),
-        ("HTTP, 1 client, p50 / p99", f"{http[0]:.1f} / {http[1]:.1f} ms", "p50 <= 30 ms"),
-        ("HTTP overhead at p50", f"{http[0] - local[0]:+.1f} ms", "<= 5 ms"),
-        ("CPU a query: in process / in the server (1 client)",
-         f"{local_cpu * 1000:.1f} / {server_cpu * 1000:.1f} ms", ""),
-        *((f"throughput, {n} client{'s' * (n > 1)}", f"{rate:.1f} queries/s",
-           ">= 60/s" if n == 4 else "") for n, rate in rates.items()),
-        ("cold `ocnn query img.jpg` (process start to answer)", f"{cold_query:.2f} s",
-         "<= 2.0 s"),
-        ("cold `ocnn --help`", f"{cold_help:.2f} s", "<= 0.5 s"),
-    ]
     print(f"\nload average {load:.1f} on {os.cpu_count()} CPUs at the end (wall times grow "
           "with it; CPU times do not)")
-    print(f"\n| measure (ocnn serve --workers {args.workers}) | value | target |")
-    print("|---|---|---|")
-    for name, value, target in rows:
-        print(f"| {name} | {value} | {target} |")
+    print(f"\n| measure (ocnn serve --workers {args.workers}) | "
+          + " | ".join(f"--backend {b}" for b in results) + " |")
+    print("|---|" + "---|" * len(results))
+    for k, (name, _) in enumerate(next(iter(results.values()))):
+        print(f"| {name} | " + " | ".join(rows[k][1] for rows in results.values()) + " |")
 
 
 if __name__ == "__main__":
