@@ -11,6 +11,7 @@ then runs benchmarks/search.py for search latency and recall@1 at 10k-1M synthet
 All times are medians on this machine, measured in one run.
 """
 
+# ruff: noqa: E402  (the thread count is set before the libraries that read it load)
 from __future__ import annotations
 
 import argparse
@@ -21,12 +22,15 @@ import tempfile
 import time
 from pathlib import Path
 
+from ocnn_cli.cli import DEFAULT_THREADS, limit_threads
+
+limit_threads(DEFAULT_THREADS)  # as `ocnn` does, before FAISS's OpenMP loads and reads it
+
 import numpy as np
 from ocnn_cli.db.store import MapStore
 from ocnn_cli.models.poses import read_poses
 from ocnn_cli.models.runtime import BACKENDS
 
-from ocnn_cli.cli import DEFAULT_THREADS, limit_threads
 from ocnn_cli.descriptors import DEFAULT_MODEL, Embedder, load_embedder
 from ocnn_cli.lab.bench.evalset import ensure_test_split
 from ocnn_cli.lab.world.protocol import TestSplit
@@ -53,7 +57,6 @@ def main() -> None:
     parser.add_argument("--search", action="store_true", help="also run benchmarks/search.py")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
     args = parser.parse_args()
-    limit_threads(DEFAULT_THREADS)  # as `ocnn` does
 
     data = ensure_test_split(None, LATENCY_SPLIT)
     for backend in args.backends:

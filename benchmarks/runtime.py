@@ -10,6 +10,7 @@ installed (it is not a dependency: `pip install openvino` to measure it). Then t
 import time of each runtime, in fresh processes. Medians and best runs, ms a panorama.
 """
 
+# ruff: noqa: E402  (the thread count is set before the libraries that read it load)
 from __future__ import annotations
 
 import argparse
@@ -23,11 +24,11 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from ocnn_cli.models.export import INPUT, OPSET  # noqa: E402
-from ocnn_cli.models.runtime import OnnxNetwork  # noqa: E402
-from ocnn_cli.models.zoo import graph_path, load_model, resolve  # noqa: E402
+import numpy as np
+import torch
+from ocnn_cli.models.export import INPUT, OPSET
+from ocnn_cli.models.runtime import OnnxNetwork
+from ocnn_cli.models.zoo import graph_path, load_model, resolve
 
 
 def dynamic_graph(model: torch.nn.Module, folder: Path) -> Path:

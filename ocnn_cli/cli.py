@@ -136,14 +136,17 @@ def main(
     os.environ["OCNN_BACKEND"] = backend.value  # models/runtime.py; serve's workers inherit it
 
 
-# OpenMP (FAISS, torch) and OpenBLAS (numpy) read these when they load; on a busy 2-core
-# machine their default 2 spinning threads made a 1,000-exemplar search cost 20 ms of CPU
-# instead of 4.5 (benchmarks/serve.py).
-THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+# OpenMP (FAISS, torch), OpenBLAS (numpy) and OpenCV's own pool (decoding and resizing a
+# query) read these when they load; ONNX Runtime's pool takes OMP_NUM_THREADS from
+# models/runtime.py. On a busy 2-core machine their default 2 spinning threads made a
+# 1,000-exemplar search cost 20 ms of CPU instead of 4.5 (benchmarks/serve.py); OpenCV's
+# pool, a second one in every server worker, see benchmarks/threads.py.
+THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                    "OPENCV_FOR_THREADS_NUM")
 
 
 def limit_threads(threads: int) -> None:
-    """OpenMP/BLAS libraries that load later (torch, FAISS, numpy's OpenBLAS), in this
+    """OpenMP/BLAS libraries and OpenCV, loaded later (torch, FAISS, numpy's OpenBLAS), in this
     process and its workers, to ``threads`` threads.
 
     torch reads ``OMP_NUM_THREADS`` when it loads, so a command that never needs torch
@@ -153,3 +156,5 @@ def limit_threads(threads: int) -> None:
         os.environ[variable] = str(threads)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(threads)
+    if "cv2" in sys.modules:
+        sys.modules["cv2"].setNumThreads(threads)
