@@ -3,7 +3,7 @@ processes at once (one `ocnn serve` worker, or two).
 
     .venv/bin/python benchmarks/threads.py [--queries 200]
 
-Each process decodes a 1920x960 JPEG and resizes it to the model's input, as
+Each process decodes a 1920x960 JPEG (at 1/8 scale) and resizes it to the model's input, as
 `Localizer.query` does before the network (`ocnn_cli.panorama`), ``--queries`` times; its
 CPU seconds (user + system, all its threads) and wall time a query are reported. OpenCV's
 pool defaults to one thread a core and its threads wait actively; `ocnn --threads`
@@ -29,11 +29,11 @@ def work(threads: int, queries: int, start: multiprocessing.Event, out) -> None:
     rng = np.random.default_rng(0)
     image = cv2.resize(rng.integers(0, 255, (120, 240, 3), np.uint8), (1920, 960))
     data = cv2.imencode(".jpg", image)[1].tobytes()
-    resize(decode_image(data, "query.jpg"), (80, 160))  # warm
+    resize(decode_image(data, "query.jpg", at_least=(80, 160)), (80, 160))  # warm
     start.wait()
     cpu, wall = time.process_time(), time.perf_counter()
     for _ in range(queries):
-        resize(decode_image(data, "query.jpg"), (80, 160))
+        resize(decode_image(data, "query.jpg", at_least=(80, 160)), (80, 160))
     out.put(((time.process_time() - cpu) / queries, (time.perf_counter() - wall) / queries))
 
 

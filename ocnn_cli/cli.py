@@ -139,8 +139,9 @@ def main(
 # OpenMP (FAISS, torch), OpenBLAS (numpy) and OpenCV's own pool (decoding and resizing a
 # query) read these when they load; ONNX Runtime's pool takes OMP_NUM_THREADS from
 # models/runtime.py. On a busy 2-core machine their default 2 spinning threads made a
-# 1,000-exemplar search cost 20 ms of CPU instead of 4.5 (benchmarks/serve.py); OpenCV's
-# pool, a second one in every server worker, see benchmarks/threads.py.
+# 1,000-exemplar search cost 20 ms of CPU instead of 4.5 (benchmarks/serve.py). OpenCV's pool
+# (one thread a core by default) is held to the same count, though benchmarks/threads.py saw
+# no difference in CPU a query between 1 and 2 of its threads, in one process or two.
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                     "OPENCV_FOR_THREADS_NUM")
 

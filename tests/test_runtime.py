@@ -105,3 +105,23 @@ def test_torch_backend_is_refused_without_torch(monkeypatch):
     monkeypatch.setitem(sys.modules, "torch", None)  # import torch raises ImportError
     with pytest.raises(CheckpointError, match=r"needs PyTorch.*ocnn\[train\]"):
         load_embedder("ocnn-clcr", backend="torch")
+
+
+def test_backend_option_queries_a_map_built_by_the_runtime(pano_dir, tmp_path, monkeypatch):
+    from ocnn_cli.cli import app
+
+    monkeypatch.setenv("OCNN_BACKEND", "onnx")  # restored afterwards: the option sets it
+    map_args = ["--map", str(tmp_path / "map")]
+    runner = CliRunner()
+    assert runner.invoke(app, ["map", "build", str(pano_dir), *map_args]).exit_code == 0
+    answers = {}
+    for backend in ("onnx", "torch"):
+        done = runner.invoke(app, ["--backend", backend, "query", str(pano_dir / "p5.png"),
+                                   "--json", *map_args])
+        assert done.exit_code == 0, done.output
+        answers[backend] = json.loads(done.stdout)
+    assert answers["onnx"]["exemplar"] == answers["torch"]["exemplar"] == "p5.png"
+    assert abs(answers["onnx"]["top"][1]["feature_distance"]
+               - answers["torch"]["top"][1]["feature_distance"]) < 1e-5
+    bad = runner.invoke(app, ["--backend", "tensorflow", "map", "info", *map_args])
+    assert bad.exit_code == 2 and "--backend" in bad.output
