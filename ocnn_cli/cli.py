@@ -140,21 +140,29 @@ def main(
 # query) read these when they load; ONNX Runtime's pool takes OMP_NUM_THREADS from
 # models/runtime.py. On a busy 2-core machine their default 2 spinning threads made a
 # 1,000-exemplar search cost 20 ms of CPU instead of 4.5 (benchmarks/serve.py). OpenCV's pool
-# (one thread a core by default) is held to the same count, though benchmarks/threads.py saw
-# no difference in CPU a query between 1 and 2 of its threads, in one process or two.
+# (one thread a core by default) is held to the same count, though
+# benchmarks/opencv_threads.py saw no difference in CPU a query between 1 and 2 of its
+# threads, in one process or two.
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
                     "OPENCV_FOR_THREADS_NUM")
+# OpenMP threads that wait for work sleep instead of spinning (GNU OpenMP spins ~300,000
+# times first): on busy cores a spinning thread takes the core the one with work needs.
+# benchmarks/threads.py, 2 cores each with a busy loop, `--threads 2 query` over 20 images:
+# 2.8x one thread's time spinning, 1.04x (0.97-1.06 a round) passive.
+WAIT_POLICY = ("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def limit_threads(threads: int) -> None:
     """OpenMP/BLAS libraries and OpenCV, loaded later (torch, FAISS, numpy's OpenBLAS), in this
-    process and its workers, to ``threads`` threads.
+    process and its workers, to ``threads`` threads, OpenMP's waiting passively (unless the
+    environment already sets ``OMP_WAIT_POLICY``).
 
     torch reads ``OMP_NUM_THREADS`` when it loads, so a command that never needs torch
     (`map info`, `world list`) does not pay for importing it here; one already loaded is set.
     """
     for variable in THREAD_VARIABLES:
         os.environ[variable] = str(threads)
+    os.environ.setdefault(*WAIT_POLICY)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(threads)
     if "cv2" in sys.modules:

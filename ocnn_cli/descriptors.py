@@ -14,14 +14,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ocnn_cli.defaults import DEFAULT_MODEL
 from ocnn_cli.models.netvlad_card import NetVLADCard
 from ocnn_cli.models.ocnn_card import VARIANTS, OCNNCard
 from ocnn_cli.models.openset import OpenSetRule
 from ocnn_cli.models.runtime import OnnxNetwork, TorchNetwork, load_network
 from ocnn_cli.models.zoo import CheckpointError, load_card, resolve
 from ocnn_cli.panorama import resize
-
-DEFAULT_MODEL = "ocnn-clcr"
 
 
 @dataclass

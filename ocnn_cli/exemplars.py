@@ -20,7 +20,7 @@ from ocnn_cli.db.store import MapStore
 from ocnn_cli.models.poses import Pose
 from ocnn_cli.panorama import PanoramaError, check_equirectangular, decode_image, image_header
 
-if TYPE_CHECKING:  # descriptors imports torch
+if TYPE_CHECKING:  # descriptors loads a runtime
     from ocnn_cli.descriptors import Embedder
 
 BATCH = 32
@@ -59,6 +59,7 @@ class BuildReport:
     already: list[str] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (source, reason)
     total: int = 0
+    kept: list[str] = field(default_factory=list)  # added through the API, kept by a rebuild
 
 
 def check_name(name: str) -> str:

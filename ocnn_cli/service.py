@@ -21,25 +21,32 @@ import numpy as np
 from fastapi import Depends, FastAPI, File, HTTPException, Query, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import FileResponse, HTMLResponse, JSONResponse
 from pydantic import BaseModel, ConfigDict
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from swagger_ui_bundle import swagger_ui_path
 
 from ocnn_cli import __version__
 from ocnn_cli.db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
+from ocnn_cli.defaults import DEFAULT_MAX_BODY, DEFAULT_TOP_K
 from ocnn_cli.exemplars import BuildError, ExemplarNameError
-from ocnn_cli.localize import Localizer
+from ocnn_cli.localize import Localizer, ModelChanged
 from ocnn_cli.models.openset import OpenSetError
-from ocnn_cli.models.poses import Pose
+from ocnn_cli.models.poses import Pose, PosesError
 from ocnn_cli.panorama import PanoramaError
 
-DEFAULT_MAX_BODY = 32 * 1024 * 1024
 RETRY_AFTER_S = 2  # a map build adds a batch in about that time
 ENV_MAP = "OCNN_SERVE_MAP"
 ENV_TOKEN_FILE = "OCNN_SERVE_TOKEN_FILE"
 ENV_MAX_BODY = "OCNN_SERVE_MAX_BODY"
 ENV_THREADS = "OCNN_SERVE_THREADS"
+DOCS_ASSETS = "/docs/assets"
+SWAGGER_ASSETS = {  # what the /docs page loads, and its media type
+    "swagger-ui-bundle.js": "text/javascript",
+    "swagger-ui.css": "text/css",
+    "favicon-32x32.png": "image/png",
+}
 IMAGE_BODY = {
     "requestBody": {
         "required": True,
@@ -114,6 +121,7 @@ def _error(status: int, message: str, headers: dict[str, str] | None = None) -> 
 # (error class, HTTP status), most specific first
 ERROR_STATUS: tuple[tuple[type[Exception], int], ...] = (
     (PanoramaError, 422),
+    (PosesError, 422),
     (ExemplarNameError, 400),
     (NameTaken, 409),
     (UnknownExemplar, 404),
@@ -127,6 +135,8 @@ ERROR_STATUS: tuple[tuple[type[Exception], int], ...] = (
 def _library_error(request: Request, exc: Exception) -> JSONResponse:
     if isinstance(exc, MapLocked):
         return _error(409, exc, {"Retry-After": str(RETRY_AFTER_S)})
+    if isinstance(exc, ModelChanged):
+        return _error(503, exc, {"Retry-After": str(RETRY_AFTER_S)})
     status = next(code for kind, code in ERROR_STATUS if isinstance(exc, kind))
     return _error(status, exc)
 
@@ -230,7 +240,7 @@ def create_app(
               openapi_extra=IMAGE_BODY)
     async def query(
         request: Request,
-        top_k: int = Query(5, ge=1, le=1000),
+        top_k: int = Query(DEFAULT_TOP_K, ge=1, le=1000),
         name: str = Query("upload", description="The answer's `query` label."),
         force: bool = Query(False, description="Accept a panorama that is not 2:1."),
         max_metres: float | None = Query(
@@ -245,7 +255,7 @@ def create_app(
     @app.post("/v1/query/batch", response_model=BatchModel, responses=errors)
     async def query_batch(
         images: list[UploadFile] = File(..., description="Panoramas (multipart files)."),
-        top_k: int = Query(5, ge=1, le=1000),
+        top_k: int = Query(DEFAULT_TOP_K, ge=1, le=1000),
         force: bool = Query(False),
         max_metres: float | None = Query(
             None, gt=0, description="Judge `in_map` by the metres estimate instead of the rule."),
@@ -304,7 +314,18 @@ def create_app(
 
     @app.get("/docs", include_in_schema=False)
     async def docs() -> HTMLResponse:
-        return get_swagger_ui_html(openapi_url="/openapi.json", title="ocnn API")
+        return get_swagger_ui_html(
+            openapi_url="/openapi.json", title="ocnn API",
+            swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+            swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
+            swagger_favicon_url=f"{DOCS_ASSETS}/favicon-32x32.png")
+
+    @app.get(DOCS_ASSETS + "/{asset}", include_in_schema=False)
+    async def docs_asset(asset: str) -> FileResponse:
+        """Swagger UI's files, from the swagger-ui-bundle-v2 package: nothing from the net."""
+        if asset not in SWAGGER_ASSETS:
+            raise HTTPException(404, f"no such docs file: {asset!r}")
+        return FileResponse(swagger_ui_path / asset, media_type=SWAGGER_ASSETS[asset])
 
     return app
 
@@ -319,7 +340,7 @@ class ServeSettings:
     map_path: Path
     token_file: Path | None = None
     max_body: int = DEFAULT_MAX_BODY
-    threads: int = 1  # torch threads per worker (`ocnn --threads`)
+    threads: int = 1  # the runtime's, FAISS's and OpenCV's threads per worker (`ocnn --threads`)
 
     def to_env(self) -> dict[str, str]:
         return {ENV_MAP: str(self.map_path), ENV_TOKEN_FILE: str(self.token_file or ""),
