@@ -2,6 +2,8 @@
 
     .venv/bin/python benchmarks/agreement.py [--model ocnn-clcr] [--queries-per-room 40]
 
+(from the repository root: the split renders into ./ocnn-data/, as for query.py)
+
 For every scene of the evaluation split (maps with an exemplar every 0.1 m, the protocol's
 localization queries; `benchmarks/query.py`'s `LATENCY_SPLIT` unless --queries-per-room
 changes it), each backend embeds the map and the queries; reported: the share of queries
