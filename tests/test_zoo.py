@@ -159,3 +159,18 @@ def test_load_embedder_refuses_a_checkpoint_that_is_not_an_embedder(tmp_path):
     save_checkpoint(PoseNet(config, pretrained=False), tmp_path / "pn", command="x")
     with pytest.raises(CheckpointError, match="ocnn-posenet-card/1 checkpoint is not an embedder"):
         load_embedder(str(tmp_path / "pn"))
+
+
+def test_a_saved_embedder_ships_its_exported_network(model, images, tmp_path):
+    """What `ocnn train` writes at the end: the graph beside the weights, its sha256 in the
+    card, giving the network's descriptors in the runtime."""
+    from ocnn_cli.models.runtime import OnnxNetwork
+    from ocnn_cli.models.zoo import graph_path, sha256_of
+
+    card = _save(model, tmp_path / "m")
+    graph = graph_path(tmp_path / "m.safetensors")
+    assert card.onnx_sha256 == sha256_of(graph)
+    assert json.loads((tmp_path / "m.json").read_text())["onnx_sha256"] == card.onnx_sha256
+    got = OnnxNetwork(graph, threads=1)(images.numpy())
+    with torch.no_grad():
+        assert abs(got - model(images).numpy()).max() < 1e-5
