@@ -417,7 +417,7 @@ class ServeSettings:
     map_path: Path
     token_file: Path | None = None
     max_body: int = DEFAULT_MAX_BODY
-    threads: int = 1  # torch threads per worker (`ocnn --threads`)
+    threads: int = 1  # the runtime's, FAISS's and OpenCV's threads per worker (`ocnn --threads`)
     tracks_path: Path | None = None  # the tracks' file, shared by the workers
     max_tracks: int = DEFAULT_MAX_TRACKS
     track_idle_s: float = DEFAULT_TRACK_IDLE_S
@@ -453,10 +453,9 @@ def read_token(path: Path) -> str:
 
 def app_from_env() -> FastAPI:
     """uvicorn's app factory: the map opened, the model loaded and warmed, per worker."""
-    import torch
-
     settings = ServeSettings.from_env()
-    torch.set_num_threads(settings.threads)  # a spawned worker does not run the CLI's root
+    # A spawned worker does not run the CLI's root: its threads come from the settings.
+    os.environ["OMP_NUM_THREADS"] = str(settings.threads)
     localizer = Localizer.open(settings.map_path)
     embedder = localizer.embedder
     embedder.embed([np.zeros((*embedder.input_size, 3), np.uint8)])  # first query at speed

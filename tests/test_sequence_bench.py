@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ocnn_cli.models.ocnn import roll_distances
+from ocnn_cli.models.rolls import roll_distances
 from ocnn_cli.models.tracking import Odometry, moved
 
 from ocnn_cli.lab.bench.sequence import Pool, Scored, recovery, shortlists

@@ -32,8 +32,8 @@ from ocnn_cli.lab.world.rearrange import rearranged_scene
 from ocnn_cli.lab.world.render import Appearance, render_panoramas
 from ocnn_cli.lab.world.scenes import TEST_SCENES, Scene, load_scene
 from ocnn_cli.lab.world.walks import Walk, noisy_odometry, random_walk
-from ocnn_cli.models.ocnn import rotation_from_roll_distances
 from ocnn_cli.models.openset import NEAR_M, TOP_K, match_features
+from ocnn_cli.models.rolls import rotation_from_roll_distances
 from ocnn_cli.models.tracking import (
     Emission,
     Exemplars,
