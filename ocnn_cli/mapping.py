@@ -17,6 +17,7 @@ from ocnn_cli.exemplars import BuildError, BuildReport, Source
 from ocnn_cli.localize import Localizer
 from ocnn_cli.models.poses import read_poses
 from ocnn_cli.panorama import list_images
+from ocnn_cli.sfm.poses import SfmPoses
 from ocnn_cli.video import DEFAULT_EVERY, TimedPoses, is_video, read_frames
 
 if TYPE_CHECKING:
@@ -27,13 +28,18 @@ __all__ = ["BuildError", "BuildReport", "build_map", "map_sources"]
 
 def map_sources(
     source: Path,
-    poses_path: Path | None = None,
+    poses_path: Path | SfmPoses | None = None,
     every: float = DEFAULT_EVERY,
     force: bool = False,
-) -> tuple[Iterator[Source], int]:
-    """The panoramas of a folder (with its poses.csv) or of a video (frames every ``every``
-    seconds, posed from a ``time_s,x,y`` CSV), and how many there are (0: unknown)."""
+) -> tuple[Iterator[Source], int, list[tuple[str, str]]]:
+    """The panoramas of a folder (with its poses.csv, or a reconstruction's poses) or of a
+    video (frames every ``every`` seconds, posed from a ``time_s,x,y`` CSV), how many there
+    are (0: unknown), and the (file or name, reason) of those left out: with a
+    reconstruction, the images without a camera and the cameras without an image."""
     source = Path(source)
+    if isinstance(poses_path, SfmPoses) and not source.is_dir():
+        raise BuildError(f"{poses_path.path}: a reconstruction poses a folder of panoramas, "
+                         f"not {source}")
     if is_video(source):
         poses = TimedPoses(poses_path) if poses_path else None
         video = str(source.resolve())
@@ -46,19 +52,26 @@ def map_sources(
                 yield Source(name=frame.name, source=f"{video}@{frame.time_s:.2f}",
                              pose=pose, image=frame.image)
 
-        return frames(), 0
+        return frames(), 0, []
     if not source.is_dir():
         raise BuildError(f"{source}: not a directory or a video file")
     files = list_images(source)
     if not files:
         raise BuildError(f"{source}: no JPEG or PNG images")
-    if poses_path is None and (source / "poses.csv").exists():
-        poses_path = source / "poses.csv"
-    poses = read_poses(poses_path) if poses_path else {}
+    if isinstance(poses_path, SfmPoses):
+        posed, skipped = poses_path.match(files)
+        if not posed:
+            raise BuildError(f"{source}: no image has a camera in {poses_path.path}")
+    else:
+        if poses_path is None and (source / "poses.csv").exists():
+            poses_path = source / "poses.csv"
+        poses = read_poses(poses_path) if poses_path else {}
+        posed, skipped = [(p, poses.get(p.name)) for p in files], []
     return (
-        (Source(name=p.name, source=str(p.resolve()), pose=poses.get(p.name), read=p.read_bytes)
-         for p in files),
-        len(files),
+        (Source(name=p.name, source=str(p.resolve()), pose=pose, read=p.read_bytes)
+         for p, pose in posed),
+        len(posed),
+        skipped,
     )
 
 
@@ -66,7 +79,7 @@ def build_map(
     source: Path,
     map_path: Path,
     embedder: Embedder,
-    poses_path: Path | None = None,
+    poses_path: Path | SfmPoses | None = None,
     index_type: str = "flat",
     rebuild: bool = False,
     force: bool = False,
@@ -74,9 +87,18 @@ def build_map(
     every: float = DEFAULT_EVERY,
 ) -> BuildReport:
     """Embed every panorama of ``source`` (a folder or a video) into the map at ``map_path``
-    (created if missing) with ``embedder``; see the module docstring."""
+    (created if missing) with ``embedder``; ``poses_path`` is a poses CSV or the poses of a
+    reconstruction (`ocnn_cli.sfm.poses.read_reconstruction`); see the module docstring."""
     source, map_path = Path(source), Path(map_path)
-    sources, total = map_sources(source, poses_path, every, force)
+    sources, total, left_out = map_sources(source, poses_path, every, force)
+    report = _build(map_path, embedder, index_type, rebuild, force, progress, sources, total)
+    report.skipped[:0] = left_out
+    report.total += len(left_out)
+    return report
+
+
+def _build(map_path, embedder, index_type, rebuild, force, progress, sources,
+           total) -> BuildReport:
     if rebuild and map_path.exists():
         staging = Path(tempfile.mkdtemp(prefix=f".{map_path.name}.rebuild-", dir=map_path.parent))
         try:

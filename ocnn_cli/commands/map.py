@@ -8,7 +8,7 @@ from pathlib import Path
 
 import typer
 
-from ocnn_cli.commands.common import progress_bar, stderr, stdout_console, user_errors
+from ocnn_cli.commands.common import fail, progress_bar, stderr, stdout_console, user_errors
 
 app = typer.Typer(help="The exemplar map: build, info, list, remove, verify.", no_args_is_help=True)
 console = stdout_console()
@@ -39,7 +39,29 @@ def build(
     ),
     poses: Path | None = typer.Option(
         None, help="poses.csv [default: DIR/poses.csv if present]; for a video a CSV "
-        "time_s,x,y[,yaw_deg,room]."
+        "time_s,x,y[,yaw_deg,room]; or a reconstruction: OpenSfM's reconstruction.json, or "
+        "a COLMAP model (images.txt, images.bin or its folder)."
+    ),
+    reconstruction: int | None = typer.Option(
+        None, "--reconstruction", min=0, help="Which reconstruction of reconstruction.json "
+        "(0, 1, ...), or which numbered COLMAP model of a folder (default: the largest)."
+    ),
+    scale: str | None = typer.Option(
+        None, "--scale", help="Metres per reconstruction unit: a factor, or NAME_A,NAME_B,"
+        "METRES (the known distance between two images' cameras)."
+    ),
+    level: bool = typer.Option(
+        False, "--level", help="Take the cameras' mean up axis as up (a reconstruction that "
+        "is not gravity-aligned, cameras carried upright)."
+    ),
+    view_prefix: str | None = typer.Option(
+        None, "--view-prefix", help="COLMAP perspective views cut from the panoramas: use "
+        "the images named PREFIX + panorama name (panorama_sfm.py: pano_camera0/)."
+    ),
+    view_heading: float | None = typer.Option(
+        None, "--view-heading", help="For COLMAP perspective views: the heading of the "
+        "panorama's column 0, degrees clockwise from the view's optical axis (default 180: "
+        "the view looks at the panorama's centre column)."
     ),
     every: float = typer.Option(
         0.5, "--every", min=0.001, help="Seconds between the frames taken from a video."
@@ -60,7 +82,18 @@ def build(
     with user_errors():
         from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
         from ocnn_cli.mapping import build_map
+        from ocnn_cli.sfm.poses import SfmOptions, is_reconstruction, read_reconstruction
 
+        options = SfmOptions(reconstruction, scale, level, view_prefix, view_heading)
+        if poses is not None and is_reconstruction(poses):
+            poses = read_reconstruction(poses, options)
+            for line in poses.notes:
+                stderr.print(f"note: {line}", markup=False)
+            for line in poses.warnings:
+                stderr.print(f"warning: {line}", markup=False)
+        elif options != SfmOptions():
+            fail("--reconstruction, --scale, --level, --view-prefix and --view-heading apply "
+                 "to a reconstruction given with --poses")
         embedder = load_embedder(model or DEFAULT_MODEL)
         with progress_bar("embedding", 0, quiet) as update:
             report = build_map(source, map_path, embedder, poses, index.value, rebuild, force,
