@@ -555,6 +555,10 @@ class MapStore:
         """Every exemplar row, by id."""
         return list(self._db.table("exemplars").rows_where(order_by="id"))
 
+    def vectors(self) -> tuple[np.ndarray, np.ndarray]:
+        """(ids, vectors) of every exemplar, ids sorted (the order of `list`)."""
+        return all_vectors(self._index)
+
     def has_sha256(self, sha256: str) -> bool:
         """Whether an exemplar with this image sha256 is in the map."""
         row = self._db.execute("select 1 from exemplars where sha256 = ? limit 1", [sha256])

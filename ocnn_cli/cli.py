@@ -31,6 +31,9 @@ COMMANDS: dict[str, tuple[str, str, str]] = {
     "query": ("ocnn_cli.commands.query", "query",
               "The closest exemplar, feature distance, metres and relative rotation of each "
               "image."),
+    "export": ("ocnn_cli.commands.export", "app",
+               "The map in other tools' formats: hloc's global descriptors and retrieval "
+               "pairs."),
     "serve": ("ocnn_cli.commands.serve", "serve",
               "Serve queries and map changes over HTTP (API: /docs, docs/API.md)."),
     "train": ("ocnn_cli.commands.train", "app",

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import csv
+import json
+import struct
 from pathlib import Path
 
 import cv2
@@ -103,3 +105,120 @@ def tiny_checkpoint(tmp_path_factory) -> Path:
     save_checkpoint(model, path, command="test fixture", data_fingerprint="none", iterations=0,
                     final_loss=None, calibration={"feature": [0.0, 1.0], "metres": [0.0, 3.0]})
     return path
+
+
+# --- reconstructions written from the formats' published specifications ---------------------
+# OpenSfM (docs "Reconstruction file format"): shots with `rotation` (axis-angle) and
+# `translation`, world to camera, x_cam = R x_world + t. COLMAP ("Output Format"): images.txt
+# `IMAGE_ID QW QX QY QZ TX TY TZ CAMERA_ID NAME` then a POINTS2D line; images.bin / cameras.bin
+# the same fields little-endian. Both camera frames are x right, y down, z forward, and an
+# equirectangular camera's centre column looks along +z.
+
+
+def heading_vector(heading_deg: float) -> np.ndarray:
+    """The unit ground direction of a compass heading (docs/CONVENTIONS.md)."""
+    h = np.radians(heading_deg)
+    return np.array([np.sin(h), np.cos(h), 0.0])
+
+
+def camera_looking(heading_deg: float, x: float, y: float, z: float):
+    """(R, t) world to camera of an upright camera at (x, y, z) whose optical axis (+z) looks
+    along ``heading_deg``."""
+    forward = heading_vector(heading_deg)
+    right = heading_vector(heading_deg + 90.0)
+    down = np.array([0.0, 0.0, -1.0])
+    rotation = np.stack([right, down, forward])  # rows: the camera's axes in the world
+    return rotation, -rotation @ np.array([x, y, z], float)
+
+
+def panorama_camera(x: float, y: float, z: float, yaw_deg: float):
+    """(R, t) of an equirectangular camera whose column 0 looks along ``yaw_deg``: its centre
+    column (+z) looks the other way."""
+    return camera_looking(yaw_deg + 180.0, x, y, z)
+
+
+def axis_angle(rotation: np.ndarray) -> list[float]:
+    return cv2.Rodrigues(np.asarray(rotation, np.float64))[0].ravel().tolist()
+
+
+def quaternion(rotation: np.ndarray) -> list[float]:
+    """(w, x, y, z) of a rotation matrix (Shepperd's method)."""
+    m = np.asarray(rotation, np.float64)
+    trace = np.trace(m)
+    if trace > 0:
+        s = 2.0 * np.sqrt(trace + 1.0)
+        q = [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2.0 * np.sqrt(1.0 + m[i, i] - m[j, j] - m[k, k])
+        q = [0.0] * 4
+        q[0] = (m[k, j] - m[j, k]) / s
+        q[1 + i] = 0.25 * s
+        q[1 + j] = (m[j, i] + m[i, j]) / s
+        q[1 + k] = (m[k, i] + m[i, k]) / s
+    return q
+
+
+def write_opensfm(path: Path, reconstructions: list[dict]) -> Path:
+    """reconstruction.json from [{name: (R, t)}, ...] (spherical cameras, no GPS) or from
+    ready-made reconstruction objects."""
+    data = []
+    for shots in reconstructions:
+        if "shots" in shots:
+            data.append(shots)
+            continue
+        data.append({
+            "cameras": {"v2 ricoh theta 1024 512 spherical": {
+                "projection_type": "spherical", "width": 1024, "height": 512}},
+            "shots": {name: {"camera": "v2 ricoh theta 1024 512 spherical",
+                             "rotation": axis_angle(r), "translation": list(map(float, t)),
+                             "capture_time": 0.0, "orientation": 1}
+                      for name, (r, t) in shots.items()},
+            "points": {},
+        })
+    path.write_text(json.dumps(data))
+    return path
+
+
+COLMAP_MODEL_IDS = {"SIMPLE_PINHOLE": (0, 3), "PINHOLE": (1, 4), "EQUIRECTANGULAR": (17, 2)}
+
+
+def write_colmap(folder: Path, views: dict, camera: str = "EQUIRECTANGULAR",
+                 binary: bool = False, size: tuple[int, int] = (128, 64)) -> Path:
+    """A COLMAP sparse model in ``folder`` (cameras + images, text or binary) from
+    {name: (R, t)}, every image on one camera of model ``camera``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    model_id, n_params = COLMAP_MODEL_IDS[camera]
+    width, height = size
+    params = [float(width), float(height)] if camera == "EQUIRECTANGULAR" else (
+        [width / 2.0, width / 2.0, height / 2.0] + [height / 2.0] * (n_params - 3))
+    items = [(i, name, [float(v) for v in quaternion(r)], [float(v) for v in t])
+             for i, (name, (r, t)) in enumerate(views.items(), start=1)]
+    if binary:
+        with (folder / "cameras.bin").open("wb") as handle:
+            handle.write(struct.pack("<Q", 1))
+            handle.write(struct.pack("<iiQQ", 1, model_id, width, height))
+            handle.write(struct.pack(f"<{n_params}d", *params))
+        with (folder / "images.bin").open("wb") as handle:
+            handle.write(struct.pack("<Q", len(items)))
+            for image_id, name, q, t in items:
+                handle.write(struct.pack("<I7dI", image_id, *q, *t, 1))
+                handle.write(name.encode() + b"\x00")
+                points = [(10.5, 20.5, -1), (30.0, 40.0, 7)][: image_id % 3]
+                handle.write(struct.pack("<Q", len(points)))
+                for px, py, pid in points:
+                    handle.write(struct.pack("<ddq", px, py, pid))
+        return folder / "images.bin"
+    (folder / "cameras.txt").write_text(
+        "# Camera list with one line of data per camera:\n"
+        "#   CAMERA_ID, MODEL, WIDTH, HEIGHT, PARAMS[]\n# Number of cameras: 1\n"
+        f"1 {camera} {width} {height} {' '.join(map(str, params))}\n")
+    lines = ["# Image list with two lines of data per image:",
+             "#   IMAGE_ID, QW, QX, QY, QZ, TX, TY, TZ, CAMERA_ID, NAME",
+             "#   POINTS2D[] as (X, Y, POINT3D_ID)", f"# Number of images: {len(items)}"]
+    for image_id, name, q, t in items:
+        lines.append(" ".join(map(repr, [image_id, *q, *t, 1])) + f" {name}")
+        lines.append("" if image_id % 2 else "10.5 20.5 -1 30.0 40.0 7")
+    (folder / "images.txt").write_text("\n".join(lines) + "\n")
+    return folder / "images.txt"

@@ -18,7 +18,7 @@ import textwrap
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-PRODUCT_COMMANDS = ("common", "map", "query", "serve")
+PRODUCT_COMMANDS = ("common", "export", "map", "query", "serve")
 
 
 def imported_modules(path: Path) -> set[str]:
@@ -38,7 +38,7 @@ def sources(folder: Path) -> list[Path]:
 
 
 def product_files() -> list[Path]:
-    top = sorted((ROOT / "ocnn_cli").glob("*.py"))
+    top = sorted((ROOT / "ocnn_cli").glob("*.py")) + sources(ROOT / "ocnn_cli" / "sfm")
     commands = [ROOT / "ocnn_cli" / "commands" / f"{name}.py" for name in PRODUCT_COMMANDS]
     return [p for p in top if p.name != "cli.py"] + commands
 

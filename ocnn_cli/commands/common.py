@@ -37,6 +37,7 @@ USER_ERRORS = (  # (module, class): the library's errors that are the user's to 
     ("ocnn_cli.exemplars", "ExemplarNameError"),
     ("ocnn_cli.panorama", "PanoramaError"),
     ("ocnn_cli.models.poses", "PosesError"),
+    ("ocnn_cli.hloc", "ExportError"),
 )
 
 

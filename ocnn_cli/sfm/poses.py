@@ -82,9 +82,9 @@ def read_reconstruction(path: str | Path, options: SfmOptions | None = None) -> 
         model = read_colmap(path, options.reconstruction)
     views = _named_views(model, options.view_prefix)
     if not views:
-        hint = "" if options.view_prefix else (
-            "; views of a panorama named like pano_camera0/NAME need --view-prefix")
-        raise ReconstructionError(f"{model.path}: no registered images{hint}")
+        what = (f"no registered image's name starts with --view-prefix {options.view_prefix!r}"
+                if options.view_prefix else "no registered images")
+        raise ReconstructionError(f"{model.path}: {what}")
     scale, warnings = _scale(model, views, options.scale)
     level = _levelling(model, views, options.level)
     poses = {name: _pose(model.path, name, view, level, scale, options.view_heading)
@@ -157,7 +157,7 @@ def _levelling(model: Model, views: dict[str, View], level: bool) -> np.ndarray:
 
 def _pose(path: Path, name: str, view: View, level: np.ndarray, scale: float,
           view_heading: float | None) -> Pose:
-    centre = level @ view.centre * scale
+    centre = np.round(level @ view.centre * scale, 9)  # nanometres: no -0.0 or 0.999...9
     axis = level @ view.rotation[2]  # the camera's z in the (levelled) world
     horizontal = math.hypot(axis[0], axis[1])
     if horizontal < MIN_HORIZONTAL:
@@ -169,5 +169,6 @@ def _pose(path: Path, name: str, view: View, level: np.ndarray, scale: float,
     else:
         offset = DEFAULT_VIEW_HEADING if view_heading is None else view_heading
     yaw = (heading + offset) % 360.0
-    return Pose(name=name, x=float(centre[0]), y=float(centre[1]), z=float(centre[2]),
+    return Pose(name=name, x=float(centre[0]) + 0.0, y=float(centre[1]) + 0.0,
+                z=float(centre[2]) + 0.0,
                 yaw_deg=0.0 if yaw >= 360.0 else yaw)

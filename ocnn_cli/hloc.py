@@ -1,0 +1,133 @@
+"""hloc's file formats out of a map: global descriptors (HDF5) and retrieval pairs (text).
+
+hloc (cvg/Hierarchical-Localization) keeps global descriptors in an HDF5 file with one group
+per image name (its path relative to the image folder) holding ``global_descriptor`` (1-D)
+and ``image_size`` (width, height): `hloc/extract_features.py`; `pairs_from_retrieval.py`
+reads ``fd[name]["global_descriptor"]`` and ranks by the inner product. O-CNN's z depends on
+the heading, so the file holds its rotation-invariant key (`models/roll_key.py`: |DFT| of z
+along the roll axis, unit-norm like z, so the inner product ranks like the key's distance, a
+lower bound of ocnn's min-over-rolls distance); a model without roll branching writes z.
+
+The pairs file is hloc's `pairs-*.txt`: one ``query exemplar`` line a retrieved pair, each
+query's best first, from ocnn's own search over all rolls (the `Localizer`), so hloc's local
+matching runs on ocnn's shortlist. Both files are written whole or not at all.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ocnn_cli.db.store import MapStore
+from ocnn_cli.localize import Localizer, expand_queries
+from ocnn_cli.models.roll_key import roll_key
+from ocnn_cli.panorama import PanoramaError, check_equirectangular, image_header, read_image
+
+DESCRIPTOR = "global_descriptor"
+IMAGE_SIZE = "image_size"
+KIND = "ocnn_descriptor"  # a root attribute saying what the descriptors are (hloc ignores it)
+
+
+class ExportError(ValueError):
+    """An export that cannot be made (names that collide, nothing to write); nothing written."""
+
+
+@dataclass
+class ExportReport:
+    written: int = 0
+    skipped: list[tuple[str, str]] = field(default_factory=list)  # (file, reason)
+
+
+def global_descriptors(z: np.ndarray, roll: bool) -> np.ndarray:
+    """What hloc's file holds for descriptors ``z`` (N, w, d): the key, or z flattened."""
+    z = np.asarray(z, np.float32)
+    return roll_key(z) if roll else z.reshape(len(z), -1)
+
+
+def export_global_features(map_path: Path, out: Path, queries: list[Path] | None = None,
+                           force: bool = False) -> ExportReport:
+    """Every exemplar's global descriptor (and each query image's, embedded by the map's
+    model) into ``out`` in hloc's global-features layout; bad query images are skipped."""
+    import h5py
+
+    with Localizer.open(map_path) as localizer, MapStore.open(map_path) as store:
+        meta = store.meta
+        rows = store.list()
+        ids, vectors = store.vectors()
+        roll = bool(meta["roll"])
+        z = vectors.reshape(len(vectors), int(meta["w"]), int(meta["d"]))
+        by_id = dict(zip(ids.tolist(), global_descriptors(z, roll)))
+        entries = {row["name"]: (by_id[row["id"]], (row["width"], row["height"])) for row in rows}
+        report = ExportReport()
+        for path in expand_queries(list(queries or [])):
+            try:
+                entry = _describe(localizer, path, force)
+            except PanoramaError as exc:
+                report.skipped.append((str(path), str(exc).removeprefix(f"{path}: ")))
+                continue
+            if path.name in entries:
+                raise ExportError(f"{path}: the map holds an exemplar named {path.name!r} too; "
+                                  "hloc needs one name an image")
+            entries[path.name] = entry
+    if not entries:
+        raise ExportError(f"{map_path}: nothing to export (the map is empty)")
+    kind = (f"ocnn roll key: |DFT| along the roll axis of {meta['model']}'s z "
+            f"(w {meta['w']}, d {meta['d']}), rotation-invariant" if roll
+            else f"{meta['model']}'s descriptor as the map holds it")
+    with _replacing(out) as partial, h5py.File(partial, "w", libver="latest") as fd:
+        fd.attrs[KIND] = kind
+        for name, (descriptor, size) in entries.items():
+            group = fd.create_group(name)
+            group.create_dataset(DESCRIPTOR, data=descriptor)
+            group.create_dataset(IMAGE_SIZE, data=np.array(size, np.int64))
+    report.written = len(entries)
+    return report
+
+
+def export_pairs(map_path: Path, queries: list[Path], out: Path, top_k: int,
+                 force: bool = False) -> ExportReport:
+    """hloc's pairs file: each query's ``top_k`` exemplars by ocnn's search, best first."""
+    lines, report = [], ExportReport()
+    with Localizer.open(map_path) as localizer:
+        for path in expand_queries(queries):
+            try:
+                answer = localizer.query(path, top_k, name=path.name, force=force)
+            except PanoramaError as exc:
+                report.skipped.append((str(path), str(exc).removeprefix(f"{path}: ")))
+                continue
+            lines.extend(f"{path.name} {match.name}" for match in answer.top)
+            report.written += 1
+    if not report.written:
+        raise ExportError(f"no query image could be read among {', '.join(map(str, queries))}")
+    with _replacing(out) as partial:
+        partial.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return report
+
+
+def _describe(localizer: Localizer, path: Path, force: bool) -> tuple[np.ndarray, tuple]:
+    embedder = localizer.embedder
+    pixels = read_image(path, at_least=embedder.input_size)
+    check_equirectangular(pixels, str(path), force)
+    _, width, height = image_header(path.read_bytes(), str(path))
+    return global_descriptors(embedder.embed([pixels]), embedder.roll)[0], (width, height)
+
+
+@contextmanager
+def _replacing(out: Path) -> Iterator[Path]:
+    """A temporary path beside ``out`` that replaces it when the block succeeds."""
+    out = Path(out)
+    if out.is_dir():
+        raise ExportError(f"{out}: is a directory")
+    if not out.parent.is_dir():
+        raise ExportError(f"{out.parent}: no such directory")
+    partial = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+    try:
+        yield partial
+        os.replace(partial, out)
+    finally:
+        partial.unlink(missing_ok=True)
