@@ -324,3 +324,71 @@ def test_every_malformed_reconstruction_is_one_line_and_exit_2(tmp_path, photos,
     assert "Traceback" not in done.output
     assert re.search(message, lines[0]), lines[0]
     assert not (tmp_path / "map").exists()
+
+
+# ------------------------------------------------- from the world: a scene's mapping path
+
+
+def test_a_world_mapping_path_as_opensfm_and_colmap_models_maps_like_its_poses_csv(tmp_path):
+    """home-11's mapping path rendered with its true poses, written as poses.csv, as an
+    OpenSfM reconstruction and as a COLMAP binary model: each imports to the same positions
+    (within 1 mm) and yaws (within 0.01 degree), and queries against the three maps get the
+    same answers."""
+    import csv
+    from dataclasses import replace
+
+    from ocnn_cli.models.poses import read_poses
+
+    from ocnn_cli.lab.world.datasets import mapping_samples
+    from ocnn_cli.lab.world.render import render_panoramas
+    from ocnn_cli.lab.world.scenes import load_scene
+    from ocnn_cli.localize import localize_files
+
+    scene = load_scene("home-11")
+    # The path's first 16 places, each camera turned by its own heading (the path's own
+    # yaws are all 0 in this scene), rendered so.
+    samples = [replace(s, yaw_deg=(s.yaw_deg + 37.25 * i) % 360.0)
+               for i, s in enumerate(mapping_samples(scene, spacing=0.5)[:16])]
+    height = 1.2
+    folder = tmp_path / "mapping"
+    folder.mkdir()
+    images = render_panoramas(scene, np.array([(s.x, s.y, s.yaw_deg) for s in samples]),
+                              (64, 128))
+    with (folder / "poses.csv").open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(["name", "x", "y", "z", "yaw_deg"])
+        for sample, image in zip(samples, images):
+            write_rgb(folder / sample.name, image)
+            writer.writerow([sample.name, sample.x, sample.y, height, sample.yaw_deg])
+    truth = read_poses(folder / "poses.csv")
+    views = {s.name: panorama_camera(s.x, s.y, height, s.yaw_deg) for s in samples}
+    models = {"opensfm": write_opensfm(tmp_path / "reconstruction.json", [views]),
+              "colmap": write_colmap(tmp_path / "sparse" / "0", views, binary=True).parent}
+    for path in models.values():
+        imported = read_reconstruction(path).poses
+        assert sorted(imported) == sorted(truth)
+        for name, pose in truth.items():
+            got = imported[name]
+            assert math.dist((got.x, got.y, got.z), (pose.x, pose.y, pose.z)) < 1e-3, name
+            assert _angle(got.yaw_deg, pose.yaw_deg) < 0.01, name
+
+    rng = np.random.default_rng(5)
+    points = scene.sample_free(rng, 4)
+    query_poses = np.c_[points, rng.uniform(0, 360, 4)]
+    queries = tmp_path / "queries"
+    queries.mkdir()
+    for i, image in enumerate(render_panoramas(scene, query_poses, (64, 128))):
+        write_rgb(queries / f"q{i}.png", image)
+    answers = {}
+    for kind, poses in [("csv", None), *models.items()]:
+        map_path = tmp_path / f"map-{kind}"
+        args = [] if poses is None else ["--poses", poses]
+        done = _build(folder, map_path, *args)
+        assert done.exit_code == 0, done.output
+        answers[kind] = [a.to_dict() for a in localize_files([queries], map_path, top_k=3)]
+    for kind in models:
+        for mine, theirs in zip(answers[kind], answers["csv"]):
+            assert [m["name"] for m in mine["top"]] == [m["name"] for m in theirs["top"]]
+            assert mine["feature_distance"] == theirs["feature_distance"]
+            assert mine["rotation_deg"] == theirs["rotation_deg"]
+            assert math.dist(mine["position"], theirs["position"]) < 1e-3
