@@ -32,7 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from conftest import write_video
+from conftest import camera_looking, panorama_camera, write_colmap, write_opensfm, write_video
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -84,6 +84,14 @@ COMMANDS: dict[str, list[Run]] = {
     "serve --map ocnn-map": [Run(serve=True)],
     "curl --data-binary @now.jpg -H Content-Type: image/jpeg "
     "http://127.0.0.1:8765/v1/query?top_k=3": [Run(curl=True)],
+    "map build site/images/ --poses site/reconstruction.json --map site-map": [Run()],
+    "query now.jpg --map site-map": [Run()],
+    "map build site/images/ --poses colmap-site/sparse_equirectangular/0 --level --scale "
+    "pano-00.jpg,pano-05.jpg,4.2 --map site-map-colmap": [Run()],
+    "map build site/images/ --poses colmap-site/sparse/0 --view-prefix pano_camera4/ --level "
+    "--scale pano-00.jpg,pano-05.jpg,4.2 --map site-map-views": [Run()],
+    "export hloc global-feats-ocnn.h5 --map site-map --queries now.jpg": [Run()],
+    "export pairs pairs-ocnn.txt --map site-map --queries now.jpg --top-k 5": [Run()],
     "world list": [Run()],
     "world preview home-11 plan.png": [Run()],
     "world generate data/train --split train": [
@@ -267,6 +275,51 @@ def _prepare_inputs(folder: Path) -> None:
         for i, pose in enumerate(walk):
             writer.writerow([f"{i / 5:.2f}", f"{pose[0]:.3f}", f"{pose[1]:.3f}", "0", "0"])
     write_video(folder / "now.mp4", images[:9:-1][:5], fps=5)
+    _prepare_reconstructions(folder)
+
+
+def _prepare_reconstructions(folder: Path) -> None:
+    """site/images/ (six panoramas 0.84 m apart on a line, pano-00 to pano-05 4.2 m, each
+    turned its own way) with the reconstructions the README's lines read: OpenSfM's
+    site/reconstruction.json, and COLMAP's colmap-site/sparse_equirectangular/0 and
+    colmap-site/sparse/0 (panorama_sfm.py's rig views) in a frame tilted, shifted and
+    scaled as COLMAP's arbitrary one is."""
+    from ocnn_cli.lab.world.scenes import load_scene
+    from ocnn_cli.sfm.geometry import rotation_from_axis_angle
+
+    scene = load_scene(SPLIT_SCENE)
+    rng = np.random.default_rng(11)
+    line = None
+    while line is None:
+        start, angle = scene.sample_free(rng, 1, room=0)[0], rng.uniform(0, 2 * np.pi)
+        points = start + np.outer(np.arange(6) * 0.84, [np.sin(angle), np.cos(angle)])
+        line = points if scene.is_free(points).all() else None
+    yaws = np.array([10.0, 75.0, 140.0, 205.0, 270.0, 335.0])
+    images = _render(folder, np.c_[line, yaws])
+    site = folder / "site" / "images"
+    site.mkdir(parents=True)
+    for i, image in enumerate(images):
+        assert cv2.imwrite(str(site / f"pano-{i:02d}.jpg"), image[..., ::-1])
+    names = [f"pano-{i:02d}.jpg" for i in range(6)]
+    cameras = {n: panorama_camera(x, y, 1.2, yaw) for n, (x, y), yaw in zip(names, line, yaws)}
+    write_opensfm(folder / "site" / "reconstruction.json", [cameras])
+    tilt = rotation_from_axis_angle(np.array([1.0, 0.3, 0.0]) * 1.2)
+    shift, scale = np.array([2.0, -1.0, 5.0]), 0.3
+
+    def arbitrary(views: dict) -> dict:  # world' = scale * tilt world + shift
+        out = {}
+        for name, (rotation, t) in views.items():
+            centre = scale * (tilt @ (-rotation.T @ t)) + shift
+            out[name] = (rotation @ tilt.T, -(rotation @ tilt.T) @ centre)
+        return out
+
+    write_colmap(folder / "colmap-site" / "sparse_equirectangular" / "0", arbitrary(cameras),
+                 binary=True)
+    views = {}
+    for name, (x, y), yaw in zip(names, line, yaws):
+        for view, turn in enumerate([0, 90, 180, 270]):  # views 4-7: level, yaw 0 ... 270
+            views[f"pano_camera{4 + view}/{name}"] = camera_looking(yaw + 180 + turn, x, y, 1.2)
+    write_colmap(folder / "colmap-site" / "sparse" / "0", arbitrary(views), camera="PINHOLE")
 
 
 @pytest.fixture(scope="module")
