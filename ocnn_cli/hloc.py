@@ -16,7 +16,7 @@ matching runs on ocnn's shortlist. Both files are written whole or not at all.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,10 +49,15 @@ def global_descriptors(z: np.ndarray, roll: bool) -> np.ndarray:
     return roll_key(z) if roll else z.reshape(len(z), -1)
 
 
+Progress = Callable[[int, int], None]
+
+
 def export_global_features(map_path: Path, out: Path, queries: list[Path] | None = None,
-                           force: bool = False) -> ExportReport:
+                           force: bool = False, progress: Progress | None = None
+                           ) -> ExportReport:
     """Every exemplar's global descriptor (and each query image's, embedded by the map's
-    model) into ``out`` in hloc's global-features layout; bad query images are skipped."""
+    model) into ``out`` in hloc's global-features layout; bad query images are skipped.
+    ``progress(done, total)`` follows the queries."""
     import h5py
 
     with Localizer.open(map_path) as localizer, MapStore.open(map_path) as store:
@@ -64,12 +69,16 @@ def export_global_features(map_path: Path, out: Path, queries: list[Path] | None
         by_id = dict(zip(ids.tolist(), global_descriptors(z, roll)))
         entries = {row["name"]: (by_id[row["id"]], (row["width"], row["height"])) for row in rows}
         report = ExportReport()
-        for path in expand_queries(list(queries or [])):
+        files = expand_queries(list(queries or []))
+        for done, path in enumerate(files, start=1):
             try:
                 entry = _describe(localizer, path, force)
             except PanoramaError as exc:
                 report.skipped.append((str(path), str(exc).removeprefix(f"{path}: ")))
                 continue
+            finally:
+                if progress is not None:
+                    progress(done, len(files))
             if path.name in entries:
                 raise ExportError(f"{path}: the map holds an exemplar named {path.name!r} too; "
                                   "hloc needs one name an image")
@@ -90,16 +99,21 @@ def export_global_features(map_path: Path, out: Path, queries: list[Path] | None
 
 
 def export_pairs(map_path: Path, queries: list[Path], out: Path, top_k: int,
-                 force: bool = False) -> ExportReport:
-    """hloc's pairs file: each query's ``top_k`` exemplars by ocnn's search, best first."""
+                 force: bool = False, progress: Progress | None = None) -> ExportReport:
+    """hloc's pairs file: each query's ``top_k`` exemplars by ocnn's search, best first.
+    ``progress(done, total)`` follows the queries."""
     lines, report = [], ExportReport()
+    files = expand_queries(queries)
     with Localizer.open(map_path) as localizer:
-        for path in expand_queries(queries):
+        for done, path in enumerate(files, start=1):
             try:
                 answer = localizer.query(path, top_k, name=path.name, force=force)
             except PanoramaError as exc:
                 report.skipped.append((str(path), str(exc).removeprefix(f"{path}: ")))
                 continue
+            finally:
+                if progress is not None:
+                    progress(done, len(files))
             lines.extend(f"{path.name} {match.name}" for match in answer.top)
             report.written += 1
     if not report.written:

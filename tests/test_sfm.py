@@ -392,3 +392,18 @@ def test_a_world_mapping_path_as_opensfm_and_colmap_models_maps_like_its_poses_c
             assert mine["feature_distance"] == theirs["feature_distance"]
             assert mine["rotation_deg"] == theirs["rotation_deg"]
             assert math.dist(mine["position"], theirs["position"]) < 1e-3
+
+
+def test_a_reconstruction_for_a_video_or_a_missing_model_file_is_one_line_and_exit_2(tmp_path):
+    from conftest import write_video
+
+    video = write_video(tmp_path / "walk.mp4", np.stack([photo_panorama(i) for i in range(3)]),
+                        fps=2)
+    path = write_opensfm(tmp_path / "reconstruction.json", [_panorama_views()])
+    for source, poses, message in [
+            (video, path, "poses a folder of panoramas"),
+            (tmp_path, tmp_path / "sparse" / "images.bin", "images.bin: cannot read")]:
+        done = _build(source, tmp_path / "map", "--poses", poses)
+        assert done.exit_code == 2, done.output
+        assert done.stderr.count("\n") == 1 and message in done.stderr, done.stderr
+        assert not (tmp_path / "map").exists()

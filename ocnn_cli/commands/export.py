@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from ocnn_cli.commands.common import stderr, stdout_console, user_errors
+from ocnn_cli.commands.common import progress_bar, stderr, stdout_console, user_errors
 
 app = typer.Typer(help="The map in other tools' formats: hloc's global descriptors and "
                   "retrieval pairs.", no_args_is_help=True)
@@ -36,8 +36,9 @@ def hloc(
     from ocnn_cli.hloc import export_global_features
     from ocnn_cli.localize import default_map_path
 
-    with user_errors():
-        report = export_global_features(map_path or default_map_path(), out, queries, force)
+    with user_errors(), progress_bar("describing queries", 0, quiet) as update:
+        report = export_global_features(map_path or default_map_path(), out, queries, force,
+                                        update)
     _finish(report, f"{out}: {report.written} global descriptors", quiet)
 
 
@@ -59,8 +60,9 @@ def pairs(
     from ocnn_cli.hloc import export_pairs
     from ocnn_cli.localize import default_map_path
 
-    with user_errors():
-        report = export_pairs(map_path or default_map_path(), queries, out, top_k, force)
+    with user_errors(), progress_bar("searching", 0, quiet) as update:
+        report = export_pairs(map_path or default_map_path(), queries, out, top_k, force,
+                              update)
     _finish(report, f"{out}: pairs for {report.written} queries", quiet)
 
 

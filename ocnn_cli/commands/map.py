@@ -84,20 +84,19 @@ def build(
         from ocnn_cli.mapping import build_map
         from ocnn_cli.sfm.poses import SfmOptions, is_reconstruction, read_reconstruction
 
-        options = SfmOptions(reconstruction, scale, level, view_prefix, view_heading)
+        options, sfm = SfmOptions(reconstruction, scale, level, view_prefix, view_heading), None
         if poses is not None and is_reconstruction(poses):
-            poses = read_reconstruction(poses, options)
-            for line in poses.notes:
-                stderr.print(f"note: {line}", markup=False)
-            for line in poses.warnings:
-                stderr.print(f"warning: {line}", markup=False)
+            sfm = read_reconstruction(poses, options)
         elif options != SfmOptions():
             fail("--reconstruction, --scale, --level, --view-prefix and --view-heading apply "
                  "to a reconstruction given with --poses")
         embedder = load_embedder(model or DEFAULT_MODEL)
         with progress_bar("embedding", 0, quiet) as update:
-            report = build_map(source, map_path, embedder, poses, index.value, rebuild, force,
-                               update, every)
+            report = build_map(source, map_path, embedder, sfm or poses, index.value, rebuild,
+                               force, update, every)
+    if sfm is not None:
+        for line in [f"note: {n}" for n in sfm.notes] + [f"warning: {w}" for w in sfm.warnings]:
+            stderr.print(line, markup=False)
     for path, reason in report.skipped:
         stderr.print(f"skipped: {path}: {reason}", markup=False)
     if not quiet:

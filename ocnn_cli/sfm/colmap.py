@@ -48,6 +48,8 @@ def read_colmap(path: str | Path, index: int | None = None) -> Model:
     folder, or a folder of numbered models: model ``index``, default the largest)."""
     path = Path(path)
     notes: list[str] = []
+    if path.name in ("images.txt", "images.bin") and not path.is_file():
+        raise ReconstructionError(f"{path}: cannot read (no such file)")
     if path.is_dir() and _model_files(path) is None:
         path, notes = _choose_model(path, index)
     elif index is not None:
