@@ -56,7 +56,7 @@ def build(
     ),
     view_prefix: str | None = typer.Option(
         None, "--view-prefix", help="COLMAP perspective views cut from the panoramas: use "
-        "the images named PREFIX + panorama name (panorama_sfm.py: pano_camera0/)."
+        "the images named PREFIX + panorama name (e.g. panorama_sfm.py's pano_camera4/)."
     ),
     view_heading: float | None = typer.Option(
         None, "--view-heading", help="For COLMAP perspective views: the heading of the "
