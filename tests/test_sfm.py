@@ -272,6 +272,15 @@ def _truncated_bin(tmp_path: Path) -> Path:
     return images
 
 
+def _huge_point_count(tmp_path: Path) -> Path:
+    images = write_colmap(tmp_path / "m", _panorama_views(), binary=True)
+    data = bytearray(images.read_bytes())
+    at = 8 + 4 + 7 * 8 + 4 + len(b"p0.png\x00")  # the first image's number of points
+    data[at:at + 8] = struct.pack("<Q", 2 ** 60)
+    images.write_bytes(bytes(data))
+    return images
+
+
 def _unknown_camera_model(tmp_path: Path) -> Path:
     images = write_colmap(tmp_path / "m", _panorama_views(), binary=True)
     cameras = images.with_name("cameras.bin")
@@ -308,6 +317,7 @@ MALFORMED = {
     "COLMAP NaN": (_images_txt_edit("", "nan"), "is not finite"),
     "COLMAP zero quaternion": (_zero_quaternion, "quaternion is zero"),
     "COLMAP truncated binary": (_truncated_bin, "truncated|ends inside"),
+    "COLMAP huge point count": (_huge_point_count, "ends inside image 1"),
     "COLMAP unknown camera model": (_unknown_camera_model, "unknown camera model id 99"),
     "COLMAP no cameras file": (_no_cameras_file, "no cameras.txt beside it"),
 }

@@ -11,6 +11,7 @@ A folder of numbered models (``sparse/0``, ``sparse/1``, ...) holds several reco
 
 from __future__ import annotations
 
+import os
 import struct
 from pathlib import Path
 from typing import BinaryIO
@@ -160,6 +161,7 @@ def _read_images(path: Path):
 
 def _read_images_bin(path: Path):
     with _open(path) as handle:
+        size = os.fstat(handle.fileno()).st_size
         for _ in range(_unpack(handle, path, "<Q")[0]):
             image_id, *values = _unpack(handle, path, "<I7d")
             camera_id = _unpack(handle, path, "<i")[0]
@@ -174,9 +176,10 @@ def _read_images_bin(path: Path):
                 raise ReconstructionError(f"{path}: image {image_id}: name is not UTF-8"
                                           ) from None
             where = f"image {image_id} ({text!r})"
-            n_points = _unpack(handle, path, "<Q")[0]
-            if len(handle.read(24 * n_points)) != 24 * n_points:
+            points_bytes = 24 * _unpack(handle, path, "<Q")[0]  # (x, y, point3D_id) each
+            if points_bytes > size - handle.tell():
                 raise ReconstructionError(f"{path}: ends inside {where}'s points")
+            handle.seek(points_bytes, 1)
             values = finite_vector(path, where, "QW QX QY QZ TX TY TZ", values, 7)
             yield where, text, values[:4], values[4:], camera_id
 
