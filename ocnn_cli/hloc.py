@@ -53,11 +53,13 @@ Progress = Callable[[int, int], None]
 
 
 def export_global_features(map_path: Path, out: Path, queries: list[Path] | None = None,
-                           force: bool = False, progress: Progress | None = None
-                           ) -> ExportReport:
+                           force: bool = False, progress: Progress | None = None,
+                           prefixes: tuple[str, str] = ("", "")) -> ExportReport:
     """Every exemplar's global descriptor (and each query image's, embedded by the map's
     model) into ``out`` in hloc's global-features layout; bad query images are skipped.
-    ``progress(done, total)`` follows the queries."""
+    ``prefixes`` (exemplars', queries') start the names, as hloc names images by their path
+    in its image folder (``db/``, ``query/``). ``progress(done, total)`` follows the queries."""
+    map_prefix, query_prefix = prefixes
     import h5py
 
     with Localizer.open(map_path) as localizer, MapStore.open(map_path) as store:
@@ -67,7 +69,9 @@ def export_global_features(map_path: Path, out: Path, queries: list[Path] | None
         roll = bool(meta["roll"])
         z = vectors.reshape(len(vectors), int(meta["w"]), int(meta["d"]))
         by_id = dict(zip(ids.tolist(), global_descriptors(z, roll)))
-        entries = {row["name"]: (by_id[row["id"]], (row["width"], row["height"])) for row in rows}
+        entries = {hloc_name(map_prefix + row["name"]): (by_id[row["id"]],
+                                                         (row["width"], row["height"]))
+                   for row in rows}
         report = ExportReport()
         files = expand_queries(list(queries or []))
         for done, path in enumerate(files, start=1):
@@ -79,10 +83,11 @@ def export_global_features(map_path: Path, out: Path, queries: list[Path] | None
             finally:
                 if progress is not None:
                     progress(done, len(files))
-            if path.name in entries:
-                raise ExportError(f"{path}: the map holds an exemplar named {path.name!r} too; "
-                                  "hloc needs one name an image")
-            entries[path.name] = entry
+            name = hloc_name(query_prefix + path.name)
+            if name in entries:
+                raise ExportError(f"{path}: {name!r} names an exemplar or another query too; "
+                                  "hloc needs one name an image (--map-prefix, --query-prefix)")
+            entries[name] = entry
     if not entries:
         raise ExportError(f"{map_path}: nothing to export (the map is empty)")
     kind = (f"ocnn roll key: |DFT| along the roll axis of {meta['model']}'s z "
@@ -99,10 +104,11 @@ def export_global_features(map_path: Path, out: Path, queries: list[Path] | None
 
 
 def export_pairs(map_path: Path, queries: list[Path], out: Path, top_k: int,
-                 force: bool = False, progress: Progress | None = None) -> ExportReport:
-    """hloc's pairs file: each query's ``top_k`` exemplars by ocnn's search, best first.
-    ``progress(done, total)`` follows the queries."""
-    lines, report = [], ExportReport()
+                 force: bool = False, progress: Progress | None = None,
+                 prefixes: tuple[str, str] = ("", "")) -> ExportReport:
+    """hloc's pairs file: each query's ``top_k`` exemplars by ocnn's search, best first;
+    names as in `export_global_features`. ``progress(done, total)`` follows the queries."""
+    (map_prefix, query_prefix), lines, report = prefixes, [], ExportReport()
     files = expand_queries(queries)
     with Localizer.open(map_path) as localizer:
         for done, path in enumerate(files, start=1):
@@ -114,13 +120,22 @@ def export_pairs(map_path: Path, queries: list[Path], out: Path, top_k: int,
             finally:
                 if progress is not None:
                     progress(done, len(files))
-            lines.extend(f"{path.name} {match.name}" for match in answer.top)
+            query = hloc_name(query_prefix + path.name)
+            lines.extend(f"{query} {hloc_name(map_prefix + match.name)}" for match in answer.top)
             report.written += 1
     if not report.written:
         raise ExportError(f"no query image could be read among {', '.join(map(str, queries))}")
     with _replacing(out) as partial:
         partial.write_text("\n".join(lines) + "\n", encoding="utf-8")
     return report
+
+
+def hloc_name(name: str) -> str:
+    """``name`` if hloc can key an image by it: a relative path (HDF5 groups) without
+    whitespace (the pairs format splits on it)."""
+    if not name or name.startswith("/") or "//" in name or any(c.isspace() for c in name):
+        raise ExportError(f"{name!r}: hloc names an image by a relative path without spaces")
+    return name
 
 
 def _describe(localizer: Localizer, path: Path, force: bool) -> tuple[np.ndarray, tuple]:

@@ -127,3 +127,21 @@ def test_export_pairs_first_pair_of_each_query_is_ocnn_querys_best(tmp_path, bui
         assert pairs[name][0] == answer["exemplar"]
         assert pairs[name] == [m["name"] for m in answer["top"]]
     assert pairs["turned.png"][0] == "p3.png"
+
+
+def test_prefixes_name_images_as_hloc_does_by_their_path_in_its_image_folder(tmp_path, built):
+    map_path, queries = built
+    out, pairs = tmp_path / "g.h5", tmp_path / "pairs.txt"
+    prefixes = ["--map-prefix", "db/", "--query-prefix", "query/"]
+    done = _ocnn("export", "hloc", out, "--map", map_path, "--queries", queries, *prefixes)
+    assert done.exit_code == 0, done.output
+    assert _list_h5_names(out) == sorted([f"db/p{i}.png" for i in range(8)]
+                                         + ["query/same6.png", "query/turned.png"])
+    done = _ocnn("export", "pairs", pairs, "--map", map_path, "--queries", queries, *prefixes)
+    assert done.exit_code == 0, done.output
+    before = pairs.read_text()
+    assert "query/turned.png db/p3.png" in before.splitlines()
+    done = _ocnn("export", "pairs", pairs, "--map", map_path, "--queries", queries,
+                 "--query-prefix", "my queries/")
+    assert done.exit_code == 2 and "without spaces" in done.stderr
+    assert pairs.read_text() == before  # left as it was

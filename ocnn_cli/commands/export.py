@@ -15,6 +15,9 @@ console = stdout_console()
 SKIPPED_EXIT = 3
 MapOption = typer.Option(None, "--map", help="Map directory (default: $OCNN_MAP or ./ocnn-map).")
 ForceOption = typer.Option(False, "--force", help="Accept query panoramas that are not 2:1.")
+MapPrefix = typer.Option("", "--map-prefix", help="Starts every exemplar's name (hloc names an "
+                         "image by its path in its image folder, e.g. db/).")
+QueryPrefix = typer.Option("", "--query-prefix", help="Starts every query's name (e.g. query/).")
 
 
 @app.command()
@@ -23,6 +26,8 @@ def hloc(
     map_path: Path | None = MapOption,
     queries: list[Path] = typer.Option(
         [], "--queries", help="Query panoramas or folders of them, described too."),
+    map_prefix: str = MapPrefix,
+    query_prefix: str = QueryPrefix,
     force: bool = ForceOption,
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
@@ -38,7 +43,7 @@ def hloc(
 
     with user_errors(), progress_bar("describing queries", 0, quiet) as update:
         report = export_global_features(map_path or default_map_path(), out, queries, force,
-                                        update)
+                                        update, (map_prefix, query_prefix))
     _finish(report, f"{out}: {report.written} global descriptors", quiet)
 
 
@@ -49,6 +54,8 @@ def pairs(
     queries: list[Path] = typer.Option(
         ..., "--queries", help="Query panoramas or folders of them."),
     top_k: int = typer.Option(10, "--top-k", min=1, help="Exemplars a query."),
+    map_prefix: str = MapPrefix,
+    query_prefix: str = QueryPrefix,
     force: bool = ForceOption,
     quiet: bool = typer.Option(False, "--quiet", "-q"),
 ) -> None:
@@ -62,7 +69,7 @@ def pairs(
 
     with user_errors(), progress_bar("searching", 0, quiet) as update:
         report = export_pairs(map_path or default_map_path(), queries, out, top_k, force,
-                              update)
+                              update, (map_prefix, query_prefix))
     _finish(report, f"{out}: pairs for {report.written} queries", quiet)
 
 
