@@ -59,9 +59,9 @@ def export_global_features(map_path: Path, out: Path, queries: list[Path] | None
     model) into ``out`` in hloc's global-features layout; bad query images are skipped.
     ``prefixes`` (exemplars', queries') start the names, as hloc names images by their path
     in its image folder (``db/``, ``query/``). ``progress(done, total)`` follows the queries."""
-    map_prefix, query_prefix = prefixes
     import h5py
 
+    map_prefix, query_prefix = prefixes
     with Localizer.open(map_path) as localizer, MapStore.open(map_path) as store:
         meta = store.meta
         rows = store.list()
@@ -75,19 +75,16 @@ def export_global_features(map_path: Path, out: Path, queries: list[Path] | None
         report = ExportReport()
         files = expand_queries(list(queries or []))
         for done, path in enumerate(files, start=1):
-            try:
-                entry = _describe(localizer, path, force)
-            except PanoramaError as exc:
-                report.skipped.append((str(path), str(exc).removeprefix(f"{path}: ")))
-                continue
-            finally:
-                if progress is not None:
-                    progress(done, len(files))
             name = hloc_name(query_prefix + path.name)
             if name in entries:
                 raise ExportError(f"{path}: {name!r} names an exemplar or another query too; "
                                   "hloc needs one name an image (--map-prefix, --query-prefix)")
-            entries[name] = entry
+            try:
+                entries[name] = _describe(localizer, path, force)
+            except PanoramaError as exc:
+                report.skipped.append((str(path), str(exc).removeprefix(f"{path}: ")))
+            if progress is not None:
+                progress(done, len(files))
     if not entries:
         raise ExportError(f"{map_path}: nothing to export (the map is empty)")
     kind = (f"ocnn roll key: |DFT| along the roll axis of {meta['model']}'s z "
@@ -112,17 +109,15 @@ def export_pairs(map_path: Path, queries: list[Path], out: Path, top_k: int,
     files = expand_queries(queries)
     with Localizer.open(map_path) as localizer:
         for done, path in enumerate(files, start=1):
+            query = hloc_name(query_prefix + path.name)
             try:
                 answer = localizer.query(path, top_k, name=path.name, force=force)
+                lines.extend(f"{query} {hloc_name(map_prefix + m.name)}" for m in answer.top)
+                report.written += 1
             except PanoramaError as exc:
                 report.skipped.append((str(path), str(exc).removeprefix(f"{path}: ")))
-                continue
-            finally:
-                if progress is not None:
-                    progress(done, len(files))
-            query = hloc_name(query_prefix + path.name)
-            lines.extend(f"{query} {hloc_name(map_prefix + match.name)}" for match in answer.top)
-            report.written += 1
+            if progress is not None:
+                progress(done, len(files))
     if not report.written:
         raise ExportError(f"no query image could be read among {', '.join(map(str, queries))}")
     with _replacing(out) as partial:
