@@ -6,18 +6,27 @@ from pathlib import Path
 
 import typer
 
-from ocnn_cli.commands.common import progress_bar, stderr, stdout_console, user_errors
+from ocnn_cli.commands.common import (
+    MapOption,
+    map_path_or_default,
+    progress_bar,
+    stderr,
+    stdout_console,
+    user_errors,
+)
+from ocnn_cli.defaults import DEFAULT_PAIRS_TOP_K
 
 app = typer.Typer(help="The map in other tools' formats: hloc's global descriptors and "
                   "retrieval pairs.", no_args_is_help=True)
 console = stdout_console()
 
 SKIPPED_EXIT = 3
-MapOption = typer.Option(None, "--map", help="Map directory (default: $OCNN_MAP or ./ocnn-map).")
 ForceOption = typer.Option(False, "--force", help="Accept query panoramas that are not 2:1.")
 MapPrefix = typer.Option("", "--map-prefix", help="Starts every exemplar's name (hloc names an "
-                         "image by its path in its image folder, e.g. db/).")
-QueryPrefix = typer.Option("", "--query-prefix", help="Starts every query's name (e.g. query/).")
+                         "image by its path in its image folder, e.g. db/).",
+                         show_default="none")
+QueryPrefix = typer.Option("", "--query-prefix", help="Starts every query's name (e.g. query/).",
+                           show_default="none")
 
 
 @app.command()
@@ -25,7 +34,8 @@ def hloc(
     out: Path = typer.Argument(..., help="The HDF5 file to write (hloc's global features)."),
     map_path: Path | None = MapOption,
     queries: list[Path] = typer.Option(
-        [], "--queries", help="Query panoramas or folders of them, described too."),
+        [], "--queries", help="Query panoramas or folders of them, described too.",
+        show_default="none: the exemplars only"),
     map_prefix: str = MapPrefix,
     query_prefix: str = QueryPrefix,
     force: bool = ForceOption,
@@ -39,10 +49,9 @@ def hloc(
     along the roll axis (models/roll_key.py). Exit status 3 when query images were skipped.
     """
     from ocnn_cli.hloc import export_global_features
-    from ocnn_cli.localize import default_map_path
 
     with user_errors(), progress_bar("describing queries", 0, quiet) as update:
-        report = export_global_features(map_path or default_map_path(), out, queries, force,
+        report = export_global_features(map_path_or_default(map_path), out, queries, force,
                                         update, (map_prefix, query_prefix))
     _finish(report, f"{out}: {report.written} global descriptors", quiet)
 
@@ -53,7 +62,7 @@ def pairs(
     map_path: Path | None = MapOption,
     queries: list[Path] = typer.Option(
         ..., "--queries", help="Query panoramas or folders of them."),
-    top_k: int = typer.Option(10, "--top-k", min=1, help="Exemplars a query."),
+    top_k: int = typer.Option(DEFAULT_PAIRS_TOP_K, "--top-k", min=1, help="Exemplars a query."),
     map_prefix: str = MapPrefix,
     query_prefix: str = QueryPrefix,
     force: bool = ForceOption,
@@ -65,10 +74,9 @@ def pairs(
     answers), for hloc's match_features. Exit status 3 when query images were skipped.
     """
     from ocnn_cli.hloc import export_pairs
-    from ocnn_cli.localize import default_map_path
 
     with user_errors(), progress_bar("searching", 0, quiet) as update:
-        report = export_pairs(map_path or default_map_path(), queries, out, top_k, force,
+        report = export_pairs(map_path_or_default(map_path), queries, out, top_k, force,
                               update, (map_prefix, query_prefix))
     _finish(report, f"{out}: pairs for {report.written} queries", quiet)
 

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ocnn_cli.defaults import DEFAULT_VIEW_HEADING
 from ocnn_cli.models.poses import Pose
 from ocnn_cli.sfm.colmap import is_colmap, read_colmap
 from ocnn_cli.sfm.geometry import Model, ReconstructionError, View, rotation_between
@@ -28,7 +29,6 @@ from ocnn_cli.sfm.opensfm import read_opensfm
 
 MAX_TILT_DEG = 10.0  # the cameras' mean up axis within this of z: the frame is level
 MIN_HORIZONTAL = math.sin(math.radians(5.0))  # a view looking within 5 deg of vertical: refused
-DEFAULT_VIEW_HEADING = 180.0
 
 
 @dataclass(frozen=True)
@@ -39,7 +39,7 @@ class SfmOptions:
     scale: str | None = None  # a factor, or "NAME_A,NAME_B,METRES"
     level: bool = False
     view_prefix: str | None = None  # perspective views named PREFIX + panorama name
-    view_heading: float | None = None  # default DEFAULT_VIEW_HEADING
+    view_heading: float = DEFAULT_VIEW_HEADING
 
 
 @dataclass
@@ -74,7 +74,7 @@ def read_reconstruction(path: str | Path, options: SfmOptions | None = None) -> 
     """The poses of the reconstruction at ``path``; ReconstructionError (one line) if it
     cannot be used."""
     path, options = Path(path), options or SfmOptions()
-    if options.view_heading is not None and not math.isfinite(options.view_heading):
+    if not math.isfinite(options.view_heading):
         raise ReconstructionError(f"--view-heading {options.view_heading}: not a finite angle")
     if path.suffix.lower() == ".json":
         model = read_opensfm(path, options.reconstruction)
@@ -156,7 +156,7 @@ def _levelling(model: Model, views: dict[str, View], level: bool) -> np.ndarray:
 
 
 def _pose(path: Path, name: str, view: View, level: np.ndarray, scale: float,
-          view_heading: float | None) -> Pose:
+          view_heading: float) -> Pose:
     centre = np.round(level @ view.centre * scale, 9)  # nanometres: no -0.0 or 0.999...9
     axis = level @ view.rotation[2]  # the camera's z in the (levelled) world
     horizontal = math.hypot(axis[0], axis[1])
@@ -164,11 +164,7 @@ def _pose(path: Path, name: str, view: View, level: np.ndarray, scale: float,
         raise ReconstructionError(f"{path}: {name!r}: the camera looks straight up or down, "
                                   "so it has no heading")
     heading = math.degrees(math.atan2(axis[0], axis[1]))
-    if view.spherical:
-        offset = 180.0
-    else:
-        offset = DEFAULT_VIEW_HEADING if view_heading is None else view_heading
-    yaw = (heading + offset) % 360.0
+    yaw = (heading + (180.0 if view.spherical else view_heading)) % 360.0
     return Pose(name=name, x=float(centre[0]) + 0.0, y=float(centre[1]) + 0.0,
                 z=float(centre[2]) + 0.0,
                 yaw_deg=0.0 if yaw >= 360.0 else yaw)
