@@ -89,11 +89,14 @@ def test_export_hloc_reads_back_as_hloc_reads_global_features(tmp_path, built):
     with h5py.File(out, "r") as fd:
         assert list(fd["p0.png"]["image_size"][()]) == [128, 64]  # (width, height) as hloc
         assert "rotation-invariant" in fd.attrs["ocnn_descriptor"]
-    # hloc's retrieval: the inner product, best first. The turned copy of p3 finds p3.
+    # The descriptor does not see the turn (90 degrees: whole columns for both models).
+    np.testing.assert_allclose(query[0], db[3], atol=2e-3)
+    np.testing.assert_allclose(query[1], db[6], atol=2e-3)
+    # hloc's retrieval: the inner product, best first (ties aside: an untrained network's
+    # descriptors can lie close together). The turned copy of p3 finds p3.
     scores = query @ db.T
-    assert exemplars[int(np.argmax(scores[0]))] == "p3.png"
-    assert exemplars[int(np.argmax(scores[1]))] == "p6.png"
-    assert scores[0].max() == pytest.approx(1.0, abs=0.05)
+    assert scores[0, 3] == pytest.approx(1.0, abs=5e-3) and scores[0, 3] >= scores[0].max() - 1e-4
+    assert scores[1, 6] >= scores[1].max() - 1e-4
 
 
 def test_export_hloc_refuses_names_that_collide_and_writes_nothing(tmp_path, built, pano_dir):
