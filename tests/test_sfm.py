@@ -417,3 +417,11 @@ def test_a_reconstruction_for_a_video_or_a_missing_model_file_is_one_line_and_ex
         assert done.exit_code == 2, done.output
         assert done.stderr.count("\n") == 1 and message in done.stderr, done.stderr
         assert not (tmp_path / "map").exists()
+
+
+def test_no_image_with_a_camera_builds_nothing_exit_2(tmp_path, photos):
+    others = {f"other-{name}": view for name, view in _panorama_views().items()}
+    path = write_opensfm(tmp_path / "reconstruction.json", [others])
+    done = _build(photos, tmp_path / "map", "--poses", path)
+    assert done.exit_code == 2 and "no image has a camera in" in done.stderr, done.output
+    assert done.stderr.count("\n") == 1 and not (tmp_path / "map").exists()
