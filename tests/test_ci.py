@@ -47,22 +47,12 @@ def _ci(project: Path) -> subprocess.CompletedProcess:
 
 PASSING = "def test_one():\n    assert 1 + 1 == 2\n"
 SLOW_ONLY = "import pytest\n\n\n@pytest.mark.slow\ndef test_slow():\n    pass\n"
-# Stands for the slim install's test, the step of its own after `make test`.
-INSTALL = "import pytest\n\n\n@pytest.mark.install\ndef test_install():\n    assert {}\n"
 
 
 def test_ci_passes_when_its_tests_pass(tmp_path: Path) -> None:
-    done = _ci(_project_with_tests(tmp_path, {"test_one.py": PASSING,
-                                              "test_slim_install.py": INSTALL.format(True)}))
+    done = _ci(_project_with_tests(tmp_path, {"test_one.py": PASSING}))
     assert done.returncode == 0, done.stdout + done.stderr
-    assert "1 passed, 1 deselected" in done.stdout  # make test leaves the install test out
-    assert done.stdout.count("1 passed") == 2  # then its own step runs it
-
-
-def test_ci_fails_when_the_slim_install_test_fails(tmp_path: Path) -> None:
-    done = _ci(_project_with_tests(tmp_path, {"test_one.py": PASSING,
-                                              "test_slim_install.py": INSTALL.format(False)}))
-    assert done.returncode != 0 and "1 failed" in done.stdout, done.stdout + done.stderr
+    assert "1 passed" in done.stdout
 
 
 @pytest.mark.parametrize("tests", [{}, {"test_slow.py": SLOW_ONLY}],

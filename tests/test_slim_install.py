@@ -1,8 +1,7 @@
 """The slim install (`pip install .`, no PyTorch) maps, queries and serves.
 
 It installs the package into a fresh virtual environment (about 1.5 minutes from the local
-package index), so it is marked ``install``: `make test` leaves it out and `.ci/run` runs it
-as its own step.
+package index) and is part of `make test`, which is all that `.ci/run` runs.
 """
 
 from __future__ import annotations
@@ -16,11 +15,9 @@ import time
 import urllib.request
 from pathlib import Path
 
-import pytest
 from conftest import photo_panorama, write_rgb
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.install
 
 
 def _run(args: list[str], **kwargs) -> subprocess.CompletedProcess:
