@@ -321,7 +321,9 @@ def rotation_from_roll_distances(distances: Tensor) -> Tensor:
     offset = torch.where(
         curvature > 0, 0.5 * (left - right) / curvature.clamp_min(1e-12), torch.zeros_like(left)
     ).clamp(-0.5, 0.5)
-    return (((best + offset) * (360.0 / w)) % 360.0).squeeze(-1)
+    degrees = ((best + offset) * (360.0 / w)) % 360.0
+    # a hair below 0 wraps to 360 - eps, which float32 rounds to 360.0 itself: that is 0
+    return torch.where(degrees >= 360.0, torch.zeros_like(degrees), degrees).squeeze(-1)
 
 
 @_accepts_arrays

@@ -118,13 +118,15 @@ def check_rule(data: dict | None) -> dict | None:
     return None if not data else OpenSetRule.from_json(data).to_json()
 
 
-def metres_limit(calibration: dict[str, list[float]] | None, max_metres: float) -> float:
-    """``max_metres`` if the calibration covers it; OpenSetError (naming its range) if not."""
+def metres_limit(calibration: dict[str, list[float]] | None, max_metres: float,
+                 parameter: str = "max_metres") -> float:
+    """``max_metres`` if the calibration covers it; OpenSetError (naming ``parameter``, the
+    caller's name for it, and the range) if not."""
     if not calibration:
-        raise OpenSetError("--max-metres: this model has no metres calibration")
+        raise OpenSetError(f"{parameter}: this model has no metres calibration")
     low, high = calibration["metres"][0], calibration["metres"][-1]
     if not low <= max_metres <= high or not math.isfinite(max_metres):
-        raise OpenSetError(f"--max-metres {max_metres:g}: outside the calibration's range "
+        raise OpenSetError(f"{parameter} {max_metres:g}: outside the calibration's range "
                            f"{low:.2f} to {high:.2f} m")
     return float(max_metres)
 

@@ -1,6 +1,6 @@
 """The one reader of `poses.csv` (the world's format, and a user's): rows, and validated poses.
 
-`read_pose_rows` gives the rows as strings (a training set needs its ``scene``, ``room`` and
+`read_pose_rows` (and `read_pose_lines`, with line numbers) gives the rows as strings (a training set needs its ``scene``, ``room`` and
 ``place`` columns too); `read_poses` validates the positions and yaws of exemplars. Both
 refuse a file they cannot use with a one-line `PosesError` naming it. Here, not under
 ocnn_cli/, so that training (models/) reads poses the same way as mapping and the bench.
@@ -8,13 +8,18 @@ ocnn_cli/, so that training (models/) reads poses the same way as mapping and th
 
 from __future__ import annotations
 
+import codecs
 import csv
+import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 REQUIRED = ("name", "x", "y")
 NUMERIC = ("x", "y", "z", "yaw_deg")
+DELIMITERS = (",", ";", "\t")  # the first that the header holds most of separates fields
+BOMS = ((codecs.BOM_UTF8, "utf-8"), (codecs.BOM_UTF16_LE, "utf-16-le"),
+        (codecs.BOM_UTF16_BE, "utf-16-be"))
 
 
 class PosesError(ValueError):
@@ -41,21 +46,62 @@ def poses_path(path: str | Path) -> Path:
 def read_pose_rows(path: str | Path, required: tuple[str, ...] = REQUIRED) -> list[dict[str, str]]:
     """The rows of a poses.csv (or of the one in a dataset folder), as strings, in file order;
     PosesError if it cannot be read or lacks a ``required`` column."""
+    return [row for _, row in read_pose_lines(path, required)]
+
+
+def read_pose_lines(path: str | Path, required: tuple[str, ...] = REQUIRED
+                    ) -> list[tuple[int, dict[str, str]]]:
+    """(line number, row) of every non-blank row, as a spreadsheet writes them: a UTF-8 or
+    UTF-16 byte-order mark, ``,``, ``;`` or tab between fields, spaces and any case in the
+    header (``Name, X, Y`` is ``name,x,y``), blank rows (``,,,``) left out."""
     path = poses_path(path)
     try:
-        handle = path.open(newline="", encoding="utf-8")
+        data = path.read_bytes()
     except OSError as exc:
         raise PosesError(f"{path}: cannot read ({exc.strerror or exc})") from None
-    with handle:
-        try:
-            reader = csv.DictReader(handle)
-            header = reader.fieldnames or []
-            missing = [c for c in required if c not in header]
-            if missing:
-                raise PosesError(f"{path}: missing column(s) {', '.join(missing)}")
-            return list(reader)
-        except (csv.Error, UnicodeDecodeError) as exc:
-            raise PosesError(f"{path}: not a readable CSV file ({exc})") from None
+    text = _decode(path, data)
+    first = text.partition("\n")[0]
+    delimiter = max(DELIMITERS, key=first.count)
+    try:
+        reader = csv.reader(io.StringIO(text, newline=""), delimiter=delimiter)
+        header = next(reader, [])
+        columns = [column.strip().lower() for column in header]
+        twice = sorted({c for c in columns if c and columns.count(c) > 1})
+        if twice:
+            raise PosesError(f"{path}: column(s) {', '.join(twice)} appear more than once")
+        missing = [c for c in required if c not in columns]
+        if missing:
+            found = ", ".join(repr(c) for c in header) or "nothing"
+            raise PosesError(f"{path}: missing column(s) {', '.join(missing)} "
+                             f"(the header has {found})")
+        rows = []
+        for values in reader:
+            line = reader.line_num
+            if not any(value.strip() for value in values):
+                continue
+            if any(value.strip() for value in values[len(columns):]):
+                raise PosesError(f"{path}:{line}: {len(values)} fields, but the header has "
+                                 f"{len(columns)}")
+            rows.append((line, dict(zip(columns, values))))
+        return rows
+    except csv.Error as exc:
+        raise PosesError(f"{path}: not a readable CSV file ({exc})") from None
+
+
+def _decode(path: Path, data: bytes) -> str:
+    for bom, encoding in BOMS:
+        if data.startswith(bom):
+            try:
+                return data[len(bom):].decode(encoding)
+            except UnicodeDecodeError:
+                raise PosesError(f"{path}: starts with a {encoding} byte-order mark but is not "
+                                 f"{encoding} text") from None
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise PosesError(f"{path}:{line}: byte 0x{data[exc.start]:02x} is not UTF-8 text; "
+                         "save the file as 'CSV UTF-8'") from None
 
 
 def read_poses(path: str | Path) -> dict[str, Pose]:
@@ -63,7 +109,7 @@ def read_poses(path: str | Path) -> dict[str, Pose]:
     ``scene`` and ``room`` are optional (empty means unknown)."""
     path = poses_path(path)
     poses: dict[str, Pose] = {}
-    for line, row in enumerate(read_pose_rows(path), start=2):
+    for line, row in read_pose_lines(path):
         pose = _parse_row(path, line, row)
         if pose.name in poses:
             raise PosesError(f"{path}:{line}: duplicate name {pose.name!r}")
@@ -80,8 +126,9 @@ def parse_number(path: Path, line: int, row: dict[str, str | None], column: str,
         if required:
             raise PosesError(f"{path}:{line}: missing {column}{what}")
         return None
+    decimal = text.replace(",", ".") if text.count(",") == 1 and "." not in text else text
     try:
-        value = float(text)
+        value = float(decimal)  # a decimal comma too, as spreadsheets in many locales write
     except ValueError:
         raise PosesError(f"{path}:{line}: {column}={text!r} is not a number") from None
     if not math.isfinite(value):

@@ -19,6 +19,7 @@ import numpy as np
 from ocnn_cli.db.store import MapStore
 from ocnn_cli.models.poses import Pose
 from ocnn_cli.panorama import PanoramaError, check_equirectangular, decode_image, image_header
+from ocnn_cli.spelling import PYTHON, Spelling
 
 if TYPE_CHECKING:  # descriptors imports torch
     from ocnn_cli.descriptors import Embedder
@@ -112,14 +113,16 @@ def add_sources(
     total: int,
     force: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    spelling: Spelling = PYTHON,
 ) -> BuildReport:
-    """Add every source not in the (writable) map yet; bad ones are skipped with a reason."""
+    """Add every source not in the (writable) map yet; bad ones are skipped with a reason
+    (naming parameters as ``spelling`` spells them)."""
     report = BuildReport(map_path=store.path, total=total)
     pending: list[tuple[dict, np.ndarray]] = []
     names_in_map = {row["name"] for row in store.list()}
     done = 0
     for done, source in enumerate(sources, start=1):
-        entry = _prepare(source, store, embedder, names_in_map, force, report)
+        entry = _prepare(source, store, embedder, names_in_map, force, report, spelling)
         if entry is not None:
             pending.append(entry)
             names_in_map.add(entry[0]["name"])
@@ -141,6 +144,7 @@ def _prepare(
     names_in_map: set[str],
     force: bool,
     report: BuildReport,
+    spelling: Spelling,
 ) -> tuple[dict, np.ndarray] | None:
     try:
         data = source.data if source.data is not None or source.read is None else source.read()
@@ -165,7 +169,7 @@ def _prepare(
             pixels = decode_image(data, source.source, at_least=embedder.input_size)
         if data is None:
             height, width = pixels.shape[:2]
-        check_equirectangular(pixels, source.source, force)
+        check_equirectangular(pixels, source.source, force, spelling)
     except (PanoramaError, ExemplarNameError) as exc:
         report.skipped.append((source.source, str(exc).removeprefix(f"{source.source}: ")))
         return None

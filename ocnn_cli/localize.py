@@ -99,7 +99,7 @@ class Answer:
             "metres": None if self.metres is None else round(self.metres, 3),
             "rotation_deg": None
             if self.best.rotation_deg is None
-            else round(self.best.rotation_deg, 2),
+            else round(self.best.rotation_deg, 2) % 360.0,  # 359.996 rounds to 0, not 360
             "time_s": None if self.time_s is None else round(self.time_s, 3),
             "in_map": self.in_map,
             "confidence": None if self.confidence is None else round(self.confidence, 4),

@@ -13,6 +13,8 @@ import cv2
 import numpy as np
 from PIL import Image
 
+from ocnn_cli.spelling import PYTHON, Spelling
+
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 MAX_PIXELS = 100_000_000  # refuse by header before decoding: ~300 MB of RGB
 MIN_SIDE = 8
@@ -115,14 +117,16 @@ def decode_image(
     return cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB)
 
 
-def check_equirectangular(image: np.ndarray, name: str, force: bool = False) -> None:
-    """Refuse an image that is not 2:1 (within 1%) unless ``force``."""
+def check_equirectangular(image: np.ndarray, name: str, force: bool = False,
+                          spelling: Spelling = PYTHON) -> None:
+    """Refuse an image that is not 2:1 (within 1%) unless ``force`` (named as ``spelling``
+    spells it)."""
     height, width = image.shape[:2]
     ratio = width / height
     if abs(ratio - 2.0) / 2.0 > ASPECT_TOLERANCE and not force:
         raise PanoramaError(
             f"{name}: {width}x{height} (ratio {ratio:.2f}) is not an equirectangular 2:1 "
-            "panorama; pass --force to resize it anyway"
+            f"panorama; pass {spelling.force} to resize it anyway"
         )
 
 

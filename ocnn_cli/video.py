@@ -16,8 +16,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ocnn_cli.models.poses import Pose, PosesError, parse_number, read_pose_rows
+from ocnn_cli.models.poses import Pose, PosesError, parse_number, read_pose_lines
 from ocnn_cli.panorama import ASPECT_TOLERANCE, MAX_PIXELS, PanoramaError
+from ocnn_cli.spelling import PYTHON, Spelling
 
 # FFmpeg's own log lines ("moov atom not found") would follow our one-line error: quiet them.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
@@ -46,8 +47,8 @@ def frame_name(path: str | Path, time_s: float) -> str:
     return f"{Path(path).name}@{time_s:.2f}"
 
 
-def read_frames(path: str | Path, every: float = DEFAULT_EVERY, force: bool = False
-                ) -> Iterator[Frame]:
+def read_frames(path: str | Path, every: float = DEFAULT_EVERY, force: bool = False,
+                spelling: Spelling = PYTHON) -> Iterator[Frame]:
     """The frames nearest t = 0, every, 2 every, ... (RGB), refused unless 2:1 (or ``force``).
 
     Raises `VideoError` before the first frame when the file is missing, cannot be decoded,
@@ -55,7 +56,8 @@ def read_frames(path: str | Path, every: float = DEFAULT_EVERY, force: bool = Fa
     """
     path = Path(path)
     if not every > 0:
-        raise VideoError(f"{path}: --every must be a positive number of seconds, not {every}")
+        raise VideoError(f"{path}: {spelling.every} must be a positive number of seconds, "
+                         f"not {every}")
     if not path.is_file():
         raise VideoError(f"{path}: no such video file")
     capture = cv2.VideoCapture(str(path))
@@ -71,7 +73,7 @@ def read_frames(path: str | Path, every: float = DEFAULT_EVERY, force: bool = Fa
             raise VideoError(f"{path}: {width}x{height} frames are too large")
         if abs(width / height - 2.0) / 2.0 > ASPECT_TOLERANCE and not force:
             raise VideoError(f"{path}: {width}x{height} frames (ratio {width / height:.2f}) are "
-                             "not equirectangular 2:1; pass --force to resize them anyway")
+                             f"not equirectangular 2:1; pass {spelling.force} to resize them anyway")
         yield from _sample(capture, path, fps, every)
     finally:
         capture.release()
@@ -100,8 +102,7 @@ class TimedPoses:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         times, poses = [], []
-        rows = read_pose_rows(self.path, required=("time_s", "x", "y"))
-        for line, row in enumerate(rows, start=2):
+        for line, row in read_pose_lines(self.path, required=("time_s", "x", "y")):
             time_s, x, y, yaw = (
                 parse_number(self.path, line, row, column, column != "yaw_deg")
                 for column in ("time_s", "x", "y", "yaw_deg")

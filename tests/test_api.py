@@ -153,3 +153,10 @@ def test_help_lists_every_command_without_importing_any():
         assert any(line.split()[1:2] == [name] and short in line for line in help_lines)
         command = load_command(name)  # the listed help is the command's own first paragraph
         assert " ".join(command.help.split("\n\n")[0].split()) == short, name
+
+
+def test_rotation_deg_rounds_within_0_to_360():
+    from ocnn_cli.localize import Answer, Match
+
+    best = Match(name="e", feature_distance=0.1, rotation_deg=359.996)
+    assert Answer(query="q", best=best, metres=None, top=[best]).to_dict()["rotation_deg"] == 0.0

@@ -214,6 +214,14 @@ def test_rotation_is_refined_below_one_bin_and_wraps():
     assert rotation_from_roll_distances(torch.ones(20)).item() == 0.0  # no curvature
 
 
+def test_rotation_a_hair_below_zero_is_zero_not_360():
+    distances = torch.ones(20)
+    distances[0] = 0.0
+    distances[1] = 1.0 + 2e-7  # the vertex a hair left of bin 0: -9e-7 degrees
+    rotation = rotation_from_roll_distances(distances).item()
+    assert 0.0 <= rotation < 360.0
+
+
 def test_ocnn_from_config_equals_build_model():
     """build_model's keyword arguments reach the config: the same network, weight for weight."""
     torch.manual_seed(0)
