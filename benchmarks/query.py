@@ -28,7 +28,7 @@ from ocnn_cli.lab.bench.evalset import ensure_test_split
 from ocnn_cli.lab.world.protocol import TestSplit
 from ocnn_cli.localize import search
 from ocnn_cli.mapping import build_map
-from ocnn_cli.panorama import list_images, load_panorama
+from ocnn_cli.panorama import folder_images, load_panorama
 
 # The protocol's dense maps (0.1 m), without the NFoV views and the rearranged condition that
 # latency does not need: about a minute to render, where the whole evaluation split takes 20+.
@@ -59,7 +59,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         map_path = Path(tmp) / "map"
         all_mapping = [d / "mapping" for d in sorted(data.iterdir()) if (d / "mapping").is_dir()]
-        count = sum(len(list_images(d)) for d in all_mapping)
+        count = sum(len(folder_images(d).files) for d in all_mapping)
         start = time.perf_counter()
         for i, folder in enumerate(all_mapping):
             build_map(folder, Path(tmp) / f"build{i}", embedder)

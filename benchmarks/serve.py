@@ -62,9 +62,9 @@ def world_exemplars(count: int, size: tuple[int, int]) -> Path:
 def query_jpegs(folder: Path, n: int) -> list[bytes]:
     """``n`` exemplars of the map, each upscaled to 1920x960 and re-encoded as JPEG (q 90),
     turned a quarter so that the query is not the stored image."""
-    from ocnn_cli.panorama import list_images, roll_yaw
+    from ocnn_cli.panorama import folder_images, roll_yaw
 
-    files = list_images(folder)
+    files = folder_images(folder).files
     jpegs = []
     for path in files[:: max(1, len(files) // n)][:n]:
         image = cv2.imread(str(path))

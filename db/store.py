@@ -89,6 +89,11 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def _can_write(path: Path) -> bool:
+    """Whether this process may write the map at ``path`` (its directory and map.db)."""
+    return os.access(path, os.W_OK) and os.access(path / DB_NAME, os.W_OK)
+
+
 def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
@@ -232,8 +237,8 @@ class MapStore:
 
     @staticmethod
     def _connect(path: Path, writable: bool) -> Database:
+        can_write = writable or _can_write(path)
         file = path / DB_NAME
-        can_write = writable or (os.access(path, os.W_OK) and os.access(file, os.W_OK))
         try:
             if can_write:  # lets SQLite roll back a journal left by a crashed writer
                 conn = sqlite3.connect(file, check_same_thread=False)
@@ -368,13 +373,15 @@ class MapStore:
         return int(self._index.ntotal)
 
     def info(self) -> dict[str, Any]:
-        """Meta plus the live state: path, exemplar count, index description, writability."""
+        """Meta plus the live state: path, exemplar count, index description, and whether this
+        process may change the map (its directory and database are writable; `writable` is
+        whether this store holds the writer lock)."""
         return {
             **self._meta,
             "path": str(self.path),
             "exemplars": len(self),
             "index": describe(self._index),
-            "writable": self.writable,
+            "writable": _can_write(self.path),
         }
 
     # ----------------------------------------------------------------------------- changes
@@ -557,8 +564,13 @@ class MapStore:
 
     def has_sha256(self, sha256: str) -> bool:
         """Whether an exemplar with this image sha256 is in the map."""
-        row = self._db.execute("select 1 from exemplars where sha256 = ? limit 1", [sha256])
-        return row.fetchone() is not None
+        return self.name_with_sha256(sha256) is not None
+
+    def name_with_sha256(self, sha256: str) -> str | None:
+        """The name of the exemplar with this image sha256, or None."""
+        row = self._db.execute("select name from exemplars where sha256 = ? limit 1",
+                               [sha256]).fetchone()
+        return None if row is None else row[0]
 
     def verify(self) -> list[str]:
         """Check the map on disk and in memory; return the problems found (empty if none)."""

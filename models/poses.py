@@ -1,7 +1,8 @@
 """The one reader of `poses.csv` (the world's format, and a user's): rows, and validated poses.
 
-`read_pose_rows` (and `read_pose_lines`, with line numbers) gives the rows as strings (a training set needs its ``scene``, ``room`` and
-``place`` columns too); `read_poses` validates the positions and yaws of exemplars. Both
+`read_pose_rows` (`read_pose_lines` with line numbers) gives the rows as strings (a training
+set needs its ``scene``, ``room`` and ``place`` columns too); `read_poses` validates the
+positions and yaws of exemplars. Both
 refuse a file they cannot use with a one-line `PosesError` naming it. Here, not under
 ocnn_cli/, so that training (models/) reads poses the same way as mapping and the bench.
 """

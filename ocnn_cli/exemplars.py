@@ -51,6 +51,7 @@ class Source:
     data: bytes | None = None
     read: Callable[[], bytes] | None = None
     image: np.ndarray | None = None
+    problem: str | None = None  # why it cannot be read at all (a broken link): skipped
 
 
 @dataclass
@@ -60,6 +61,9 @@ class BuildReport:
     already: list[str] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (source, reason)
     total: int = 0
+    unposed: list[str] = field(default_factory=list)  # added without a position
+    poses_file: Path | None = None  # where the positions came from (None: nowhere)
+    unused_poses: list[str] = field(default_factory=list)  # its rows that named no source
 
 
 def check_name(name: str) -> str:
@@ -146,6 +150,9 @@ def _prepare(
     report: BuildReport,
     spelling: Spelling,
 ) -> tuple[dict, np.ndarray] | None:
+    if source.problem is not None:
+        report.skipped.append((source.source, source.problem))
+        return None
     try:
         data = source.data if source.data is not None or source.read is None else source.read()
     except OSError as exc:
@@ -195,3 +202,4 @@ def _add_batch(store: MapStore, embedder: Embedder, pending, report: BuildReport
     vectors = embedder.embed([image for _, image in pending]).reshape(len(pending), -1)
     store.add(records, vectors)
     report.added.extend(r["name"] for r in records)
+    report.unposed.extend(r["name"] for r in records if r["x"] is None)

@@ -41,9 +41,10 @@ from ocnn_cli.panorama import (
     PanoramaError,
     check_equirectangular,
     decode_image,
-    list_images,
+    folder_images,
     read_image,
 )
+from ocnn_cli.spelling import CLI, PYTHON, Spelling
 from ocnn_cli.video import DEFAULT_EVERY, is_video, read_frames
 
 if TYPE_CHECKING:  # descriptors imports torch: loaded when a model is, not with this module
@@ -51,6 +52,7 @@ if TYPE_CHECKING:  # descriptors imports torch: loaded when a model is, not with
 
 DEFAULT_MAP = "ocnn-map"
 KEPT_IMAGES = "images"  # inside the map directory: panoramas added through the API
+NO_RULE = "the model has no 'not in the map' rule (judge by the metres with max_metres)"
 
 # A panorama: a JPEG/PNG file path, encoded JPEG/PNG bytes, or RGB uint8 pixels (H, W, 3).
 ImageInput = str | os.PathLike | bytes | np.ndarray
@@ -87,6 +89,8 @@ class Answer:
     # lies within 1 m of it (models/openset.py); None where the model has no rule.
     in_map: bool | None = None
     confidence: float | None = None
+    in_map_null_reason: str | None = None  # why in_map is None, when it is
+
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -103,6 +107,7 @@ class Answer:
             "time_s": None if self.time_s is None else round(self.time_s, 3),
             "in_map": self.in_map,
             "confidence": None if self.confidence is None else round(self.confidence, 4),
+            "in_map_null_reason": self.in_map_null_reason,
             "top": [asdict(m) for m in self.top],
         }
 
@@ -153,8 +158,13 @@ def answer(store: MapStore, embedder: Embedder, hits: list[Hit], name: str,
         [[r["x"], r["y"]] for r in ranked], np.float64)
     in_map, confidence = decide(embedder.openset, embedder.calibration,
                                 np.array([h.distance for h in hits]), positions, max_metres)
+    why = None
+    if in_map is None:
+        why = (NO_RULE if embedder.openset is None else
+               f"{sum(r.get('x') is None for r in ranked)} of the {len(ranked)} closest "
+               "exemplars have no position, which the model's rule needs")
     return Answer(query=name, best=best, metres=embedder.metres(best.feature_distance),
-                  top=matches, in_map=in_map, confidence=confidence)
+                  top=matches, in_map=in_map, confidence=confidence, in_map_null_reason=why)
 
 
 def search(store: MapStore, embedder: Embedder, z: np.ndarray, name: str, top_k: int) -> Answer:
@@ -173,8 +183,10 @@ class Localizer:
     embedding is not. The model loads on the first query or add (or `embedder`).
     """
 
-    def __init__(self, path: Path, store: MapStore, model: str | Embedder | None) -> None:
+    def __init__(self, path: Path, store: MapStore, model: str | Embedder | None,
+                 spelling: Spelling = PYTHON) -> None:
         self.path = path
+        self.spelling = spelling  # how error messages name parameters: the caller's face
         self._store = store
         self._generation = int(store.meta["index_generation"])
         self._db_key = self._stat_db()
@@ -194,12 +206,14 @@ class Localizer:
         *,
         create: bool = False,
         index_type: str = "flat",
+        spelling: Spelling = PYTHON,
     ) -> Localizer:
         """Open the map at ``map_dir``; ``model`` (a name, a checkpoint path or an `Embedder`)
         defaults to the one that built the map and must match it (`BuildError` otherwise).
 
         With ``create``, a missing map is created empty for ``model`` (default ocnn-clcr)
-        with a ``flat`` (exact) or ``ivf`` (approximate) index.
+        with a ``flat`` (exact) or ``ivf`` (approximate) index. ``spelling``: how errors name
+        parameters (``force=True`` in Python; the CLI and HTTP faces pass their own).
         """
         from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
 
@@ -209,7 +223,7 @@ class Localizer:
             MapStore.create(path, map_meta(embedder), dim=embedder.dim,
                             index_type=index_type, exist_ok=True).close()
             model = embedder
-        localizer = cls(path, MapStore.open(path), model)
+        localizer = cls(path, MapStore.open(path), model, spelling)
         if localizer._embedder is not None:
             check_model(localizer._store, localizer._embedder)
         return localizer
@@ -236,10 +250,7 @@ class Localizer:
 
         with self._model_lock:
             if self._embedder is None:
-                meta = self._store.meta
-                embedder = load_embedder(
-                    self._model or meta.get("model_source") or meta["model"]
-                )
+                embedder = load_embedder(self._model or _model_of(self._store.meta))
                 check_model(self._store, embedder)
                 self._embedder = embedder
             return self._embedder
@@ -250,8 +261,9 @@ class Localizer:
         self, image: ImageInput, top_k: int = 5, *, name: str | None = None, force: bool = False,
         max_metres: float | None = None,
     ) -> Answer:
-        """Where was this panorama taken? ``name`` labels the answer (default: the file name);
-        ``max_metres`` judges `in_map` by the metres estimate instead of the model's rule."""
+        """Where was this panorama taken? ``name`` labels the answer (default: the path as
+        given); ``max_metres`` judges `in_map` by the metres estimate instead of the model's
+        rule."""
         return self.query_many([image], top_k, names=None if name is None else [name],
                                force=force, max_metres=max_metres)[0]
 
@@ -264,12 +276,21 @@ class Localizer:
         force: bool = False,
         max_metres: float | None = None,
     ) -> list[Answer]:
-        """`query` for several panoramas in one forward pass; any bad image raises."""
-        embedder = self.embedder
-        if max_metres is not None:
-            metres_limit(embedder.calibration, max_metres)
+        """`query` for several panoramas in one forward pass (none: no answers); any bad
+        image raises."""
+        if isinstance(top_k, bool) or not isinstance(top_k, (int, np.integer)) or top_k < 1:
+            raise ValueError(f"{self.spelling.top_k} must be a whole number of at least 1, "
+                             f"not {top_k!r}")
+        images = list(images)
         labels = list(names) if names is not None else [_label(im, i) for i, im in
                                                         enumerate(images)]
+        if len(labels) != len(images):
+            raise ValueError(f"names: {len(labels)} for {len(images)} images")
+        embedder = self.embedder
+        if max_metres is not None:
+            metres_limit(embedder.calibration, max_metres, self.spelling.max_metres)
+        if not images:
+            return []
         pixels = [self._pixels(im, label, force) for im, label in zip(images, labels)]
         z = embedder.embed(pixels)
         rolls = np.stack([query_rolls(zi, embedder.roll) for zi in z])
@@ -283,9 +304,11 @@ class Localizer:
         self, path: str | os.PathLike, every: float = DEFAULT_EVERY, top_k: int = 5,
         force: bool = False, max_metres: float | None = None,
     ) -> Iterator[Answer]:
-        """One answer for each frame sampled every ``every`` seconds, with its ``time_s``."""
-        for frame in read_frames(path, every, force):
-            result = self.query(frame.image, top_k, name=frame.name, max_metres=max_metres)
+        """One answer for each frame sampled every ``every`` seconds, with its ``time_s``,
+        labelled ``PATH@TIME`` (the path as given)."""
+        for frame in read_frames(path, every, force, self.spelling):
+            result = self.query(frame.image, top_k, name=f"{path}@{frame.time_s:.2f}",
+                                max_metres=max_metres)
             result.time_s = frame.time_s
             yield result
 
@@ -314,7 +337,7 @@ class Localizer:
         embedder = self.embedder
         data = _encoded(image, name)
         pixels = decode_image(data, name, at_least=embedder.input_size)
-        check_equirectangular(pixels, name, force)
+        check_equirectangular(pixels, name, force, self.spelling)
         sha = sha256_of(data)
         with self._write_lock, MapStore.open(self.path, writable=True) as store:
             check_model(store, embedder)
@@ -326,6 +349,12 @@ class Localizer:
             add_sources(store, embedder, [Source(name=name, source=kept, pose=pose,
                                                  data=data, image=pixels)], 1, force)
         return True
+
+    def held_as(self, image: ImageInput) -> str | None:
+        """The name under which the map holds this very image (by sha256), or None."""
+        sha = sha256_of(_encoded(image, _label(image, 0)))
+        with self._lock:
+            return self._fresh_store().name_with_sha256(sha)
 
     def add_many(
         self,
@@ -339,7 +368,7 @@ class Localizer:
         embedder = self.embedder
         with self._write_lock, MapStore.open(self.path, writable=True) as store:
             check_model(store, embedder)
-            return add_sources(store, embedder, sources, total, force, progress)
+            return add_sources(store, embedder, sources, total, force, progress, self.spelling)
 
     def remove(self, names: str | Iterable[str]) -> int:
         """Remove exemplars by name (`UnknownExemplar` if one is not there; then none goes)."""
@@ -357,7 +386,8 @@ class Localizer:
             pixels = decode_image(image, label, at_least=at_least)
         else:
             pixels = read_image(image, at_least=at_least)
-        check_equirectangular(pixels, label, force)
+        where = str(image) if isinstance(image, (str, os.PathLike)) else label
+        check_equirectangular(pixels, where, force, self.spelling)
         return pixels
 
     def _keep(self, data: bytes, sha: str) -> str:
@@ -408,6 +438,19 @@ class Localizer:
         return store
 
 
+def map_model(map_dir: str | os.PathLike) -> str | None:
+    """The model (a shipped name or a checkpoint path) that built the map at ``map_dir``, or
+    None where there is no map yet: what a rerun of `map build` embeds with."""
+    if not (Path(map_dir) / DB_NAME).exists():
+        return None
+    with MapStore.open(map_dir) as store:
+        return _model_of(store.meta)
+
+
+def _model_of(meta: dict[str, Any]) -> str:
+    return meta.get("model_source") or meta["model"]
+
+
 def _holds_name(store: MapStore, name: str) -> bool:
     try:
         store.get([name])
@@ -422,7 +465,7 @@ def _is_model_name(model: str | os.PathLike | Embedder | None) -> bool:
 
 def _label(image: ImageInput, index: int) -> str:
     if isinstance(image, (str, os.PathLike)):
-        return Path(image).name
+        return str(image)
     return f"image-{index}"
 
 
@@ -449,11 +492,20 @@ def _checked_array(image: np.ndarray, name: str) -> np.ndarray:
     return image
 
 
-def expand_queries(paths: list[Path]) -> list[Path]:
-    """Files as given; a directory stands for the JPEG/PNG files directly in it."""
-    out: list[Path] = []
+def expand_queries(paths: list[Path]) -> list[Path | PanoramaError]:
+    """Files as given; a directory stands for the JPEG/PNG files directly in it (its
+    unusable entries as their errors). Raises, before any query, for a path that is not there
+    and a folder without images."""
+    out: list[Path | PanoramaError] = []
     for path in paths:
-        out.extend(list_images(path) if path.is_dir() else [path])
+        if path.is_dir():
+            found = folder_images(path)
+            out.extend(found.files)
+            out.extend(PanoramaError(f"{entry}: {why}") for entry, why in found.unusable)
+        elif not path.exists() and not path.is_symlink():
+            raise PanoramaError(f"{path}: no such file or folder")
+        else:
+            out.append(path)
     return out
 
 
@@ -465,13 +517,18 @@ def localize_files(
     every: float = DEFAULT_EVERY,
     max_metres: float | None = None,
 ) -> Iterator[Answer | PanoramaError]:
-    """Answer each query image (and each sampled frame of a video) in turn; a bad image or
-    video yields its error and the rest go on. ``max_metres``: judge `in_map` by the metres
+    """`ocnn query`: answer each query image (and each sampled frame of a video) in turn,
+    labelled by its path as given (``DIR/NAME`` for a folder's image); a bad image or video
+    yields its error and the rest go on. ``max_metres``: judge `in_map` by the metres
     estimate (within the model's calibration; OpenSetError otherwise), not the model's rule."""
-    with Localizer.open(map_path) as localizer:
+    queries = expand_queries(paths)
+    with Localizer.open(map_path, spelling=CLI) as localizer:
         if max_metres is not None:
-            metres_limit(localizer.embedder.calibration, max_metres)
-        for path in expand_queries(paths):
+            metres_limit(localizer.embedder.calibration, max_metres, CLI.max_metres)
+        for path in queries:
+            if isinstance(path, PanoramaError):
+                yield path
+                continue
             try:
                 if is_video(path):
                     yield from localizer.query_video(path, every, top_k, force, max_metres)

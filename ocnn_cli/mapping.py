@@ -10,19 +10,32 @@ import itertools
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ocnn_cli.exemplars import BuildError, BuildReport, Source
 from ocnn_cli.localize import Localizer
 from ocnn_cli.models.poses import read_poses
-from ocnn_cli.panorama import list_images
+from ocnn_cli.panorama import folder_images
+from ocnn_cli.spelling import CLI
 from ocnn_cli.video import DEFAULT_EVERY, TimedPoses, is_video, read_frames
 
 if TYPE_CHECKING:
     from ocnn_cli.descriptors import Embedder
 
-__all__ = ["BuildError", "BuildReport", "build_map", "map_sources"]
+__all__ = ["BuildError", "BuildReport", "MapSources", "build_map", "map_sources"]
+
+
+@dataclass
+class MapSources:
+    """What a folder or a video gives `map build`: its sources, how many (0: unknown), the
+    poses file read (None: none) and that file's names that no image of the folder has."""
+
+    items: Iterator[Source]
+    total: int
+    poses_file: Path | None = None
+    unused_poses: list[str] = field(default_factory=list)
 
 
 def map_sources(
@@ -30,14 +43,14 @@ def map_sources(
     poses_path: Path | None = None,
     every: float = DEFAULT_EVERY,
     force: bool = False,
-) -> tuple[Iterator[Source], int]:
+) -> MapSources:
     """The panoramas of a folder (with its poses.csv) or of a video (frames every ``every``
-    seconds, posed from a ``time_s,x,y`` CSV), and how many there are (0: unknown)."""
+    seconds, posed from a ``time_s,x,y`` CSV)."""
     source = Path(source)
     if is_video(source):
         poses = TimedPoses(poses_path) if poses_path else None
         video = str(source.resolve())
-        decoded = read_frames(source, every, force)
+        decoded = read_frames(source, every, force, CLI)
         first = next(decoded)  # a video that cannot be used fails here, before any change
 
         def frames() -> Iterator[Source]:
@@ -46,20 +59,20 @@ def map_sources(
                 yield Source(name=frame.name, source=f"{video}@{frame.time_s:.2f}",
                              pose=pose, image=frame.image)
 
-        return frames(), 0
+        return MapSources(frames(), 0, poses_path)
     if not source.is_dir():
         raise BuildError(f"{source}: not a directory or a video file")
-    files = list_images(source)
-    if not files:
-        raise BuildError(f"{source}: no JPEG or PNG images")
+    found = folder_images(source)
     if poses_path is None and (source / "poses.csv").exists():
         poses_path = source / "poses.csv"
     poses = read_poses(poses_path) if poses_path else {}
-    return (
-        (Source(name=p.name, source=str(p.resolve()), pose=poses.get(p.name), read=p.read_bytes)
-         for p in files),
-        len(files),
-    )
+    named = {p.name for p in found.files} | {p.name for p, _ in found.unusable}
+    items = [Source(name=p.name, source=str(p.resolve()), pose=poses.get(p.name),
+                    read=p.read_bytes) for p in found.files]
+    items += [Source(name=p.name, source=str(p.absolute()), problem=why)
+              for p, why in found.unusable]
+    return MapSources(iter(items), len(items), poses_path,
+                      [name for name in poses if name not in named])
 
 
 def build_map(
@@ -76,7 +89,8 @@ def build_map(
     """Embed every panorama of ``source`` (a folder or a video) into the map at ``map_path``
     (created if missing) with ``embedder``; see the module docstring."""
     source, map_path = Path(source), Path(map_path)
-    sources, total = map_sources(source, poses_path, every, force)
+    found = map_sources(source, poses_path, every, force)
+    sources, total = found.items, found.total
     if rebuild and map_path.exists():
         staging = Path(tempfile.mkdtemp(prefix=f".{map_path.name}.rebuild-", dir=map_path.parent))
         try:
@@ -90,10 +104,13 @@ def build_map(
         staging.rename(map_path)
         shutil.rmtree(old, ignore_errors=True)
         report.map_path = map_path
-        return report
-    return _add(map_path, embedder, index_type, sources, total, force, progress)
+    else:
+        report = _add(map_path, embedder, index_type, sources, total, force, progress)
+    report.poses_file, report.unused_poses = found.poses_file, found.unused_poses
+    return report
 
 
 def _add(map_path, embedder, index_type, sources, total, force, progress) -> BuildReport:
-    with Localizer.open(map_path, embedder, create=True, index_type=index_type) as localizer:
+    with Localizer.open(map_path, embedder, create=True, index_type=index_type,
+                        spelling=CLI) as localizer:
         return localizer.add_many(sources, total, force, progress)

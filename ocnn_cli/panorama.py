@@ -7,6 +7,7 @@ row ``r`` at elevation ``90 - (r + 0.5) * 180 / H``.
 from __future__ import annotations
 
 import io
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -16,6 +17,7 @@ from PIL import Image
 from ocnn_cli.spelling import PYTHON, Spelling
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm")  # what OpenCV reads as video
 MAX_PIXELS = 100_000_000  # refuse by header before decoding: ~300 MB of RGB
 MIN_SIDE = 8
 ASPECT_TOLERANCE = 0.01
@@ -188,9 +190,37 @@ def nfov_views(
     return np.stack(views)
 
 
-def list_images(directory: str | Path) -> list[Path]:
-    """JPEG and PNG files directly in ``directory``, sorted by name."""
+@dataclass
+class FolderImages:
+    """A folder's panoramas: the JPEG/PNG files directly in it, sorted by name, and the
+    entries named like images that are not regular files (a broken symbolic link, a FIFO),
+    with the reason, which are never opened (reading a FIFO would wait forever)."""
+
+    files: list[Path]
+    unusable: list[tuple[Path, str]]
+
+
+def folder_images(directory: str | Path) -> FolderImages:
+    """The panoramas of ``directory`` (see `FolderImages`); PanoramaError if it has none."""
     directory = Path(directory)
-    return sorted(
-        p for p in directory.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
-    )
+    files, unusable, videos = [], [], []
+    for entry in sorted(directory.iterdir()):
+        suffix = entry.suffix.lower()
+        if suffix in VIDEO_SUFFIXES:
+            videos.append(entry.name)
+        if suffix not in IMAGE_SUFFIXES or entry.is_dir():
+            continue
+        if entry.is_file():
+            files.append(entry)
+        elif entry.is_symlink() and not entry.exists():
+            unusable.append((entry, "broken symbolic link"))
+        else:
+            unusable.append((entry, "not a regular file"))
+    if not files:
+        found = [f"{len(unusable)} unusable ({unusable[0][1]}, ...)"] if unusable else []
+        if videos:
+            found.append(f"video(s) {', '.join(videos[:3])}: give a video as a file, not "
+                         "in a folder")
+        raise PanoramaError(f"{directory}: no JPEG or PNG images"
+                            + (f" ({'; '.join(found)})" if found else ""))
+    return FolderImages(files, unusable)

@@ -17,13 +17,12 @@ import cv2
 import numpy as np
 
 from ocnn_cli.models.poses import Pose, PosesError, parse_number, read_pose_lines
-from ocnn_cli.panorama import ASPECT_TOLERANCE, MAX_PIXELS, PanoramaError
+from ocnn_cli.panorama import ASPECT_TOLERANCE, MAX_PIXELS, VIDEO_SUFFIXES, PanoramaError
 from ocnn_cli.spelling import PYTHON, Spelling
 
 # FFmpeg's own log lines ("moov atom not found") would follow our one-line error: quiet them.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
-VIDEO_SUFFIXES = (".mp4", ".m4v", ".mov", ".mkv", ".avi", ".webm")
 DEFAULT_EVERY = 0.5
 
 
@@ -73,7 +72,8 @@ def read_frames(path: str | Path, every: float = DEFAULT_EVERY, force: bool = Fa
             raise VideoError(f"{path}: {width}x{height} frames are too large")
         if abs(width / height - 2.0) / 2.0 > ASPECT_TOLERANCE and not force:
             raise VideoError(f"{path}: {width}x{height} frames (ratio {width / height:.2f}) are "
-                             f"not equirectangular 2:1; pass {spelling.force} to resize them anyway")
+                             f"not equirectangular 2:1; pass {spelling.force} to resize them "
+                             "anyway")
         yield from _sample(capture, path, fps, every)
     finally:
         capture.release()

@@ -68,7 +68,7 @@ def test_query_and_query_many_equal_the_cli(built, pano_dir):
         one = localizer.query(pano_dir / "p2.png", top_k=3)
         data = (pano_dir / "p6.png").read_bytes()
         pixels = cv2.imread(str(pano_dir / "p6.png"))[..., ::-1].copy()
-        many = localizer.query_many([data, pixels], top_k=3, names=["p6.png", "p6.png"])
+        many = localizer.query_many([data, pixels], top_k=3, names=[str(pano_dir / "p6.png")] * 2)
         info = localizer.info()
     assert one.to_dict() == cli[0]
     assert many[0].to_dict() == cli[1]
@@ -116,10 +116,9 @@ def test_sees_another_process_changes_without_reopening(built_pixels, pano_dir, 
     with Localizer.open(built) as localizer:
         assert localizer.query(more / "late.png", top_k=1).best.name != "late.png"
         assert runner.invoke(app, ["map", "build", str(more), "--map", str(built),
-                                   "-q"]).exit_code == 2  # the default model is not the map's
+                                   "-q"]).exit_code == 0  # the rerun takes the map's model
         model = MapStore.open(built).meta["model_source"]
-        assert runner.invoke(app, ["map", "build", str(more), "--map", str(built), "--model",
-                                   model, "-q"]).exit_code == 0
+        assert model == "pixels"
         assert localizer.query(more / "late.png", top_k=1).best.name == "late.png"
         assert runner.invoke(app, ["map", "remove", "late.png", "--map",
                                    str(built)]).exit_code == 0

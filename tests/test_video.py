@@ -58,7 +58,7 @@ def test_map_from_video_then_query_video_finds_exemplars_in_order(tmp_path, walk
     assert result.exit_code == 0, result.output
     answers = [json.loads(line) for line in result.stdout.splitlines()]
     assert [a["time_s"] for a in answers] == pytest.approx([0.4 * k for k in range(len(answers))])
-    assert all(a["query"] == f"now.mp4@{a['time_s']:.2f}" for a in answers)
+    assert all(a["query"] == f"{query}@{a['time_s']:.2f}" for a in answers)  # the path given
     times = [float(a["exemplar"].split("@")[1]) for a in answers]
     rising = np.mean(np.diff(times) > 0)
     assert len(answers) >= 10 and rising >= 0.9, times

@@ -23,6 +23,9 @@ def stdout_console() -> Console:
     return Console(highlight=False, width=None if probe.is_terminal else 160)
 
 
+SKIPPED_EXIT = 3  # a command that went on past files it could not use, each listed
+
+
 def fail(message: str, code: int = 2) -> None:
     """Print ``error: message`` on one line of stderr and exit with ``code``."""
     stderr.print(f"error: {message}", markup=False)

@@ -5,16 +5,25 @@ from __future__ import annotations
 import json
 from enum import Enum
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
-from ocnn_cli.commands.common import progress_bar, stderr, stdout_console, user_errors
+from ocnn_cli.commands.common import (
+    SKIPPED_EXIT,
+    progress_bar,
+    stderr,
+    stdout_console,
+    user_errors,
+)
+
+if TYPE_CHECKING:
+    from ocnn_cli.exemplars import BuildReport
 
 app = typer.Typer(help="The exemplar map: build, info, list, remove, verify.", no_args_is_help=True)
 console = stdout_console()
 
 MapOption = typer.Option(None, "--map", help="Map directory [default: $OCNN_MAP or ./ocnn-map].")
-SKIPPED_EXIT = 3
 
 
 class IndexKind(str, Enum):
@@ -35,7 +44,8 @@ def build(
     ),
     map_path: Path | None = MapOption,
     model: str | None = typer.Option(
-        None, help="Shipped model name or checkpoint path [default: ocnn-clcr]."
+        None, help="Shipped model name or checkpoint path [default: the map's own model; "
+        "ocnn-clcr for a new map]."
     ),
     poses: Path | None = typer.Option(
         None, help="poses.csv [default: DIR/poses.csv if present]; for a video a CSV "
@@ -49,24 +59,31 @@ def build(
     ),
     rebuild: bool = typer.Option(False, "--rebuild", help="Start the map over."),
     force: bool = typer.Option(False, "--force", help="Accept panoramas that are not 2:1."),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    quiet: bool = typer.Option(
+        False, "--quiet", "-q", help="No progress bar and no summary; warnings and skipped "
+        "files are still listed on stderr."
+    ),
 ) -> None:
     """Embed every panorama in SOURCE into the map; a rerun adds only new images.
 
     A video gives one exemplar every --every seconds, named VIDEO@TIME (walk.mp4@12.40).
+    Images without a position (no row in the poses file) are added and listed as a warning.
     Exit status 3 when some files were skipped (each is listed with its reason).
     """
     map_path = _map_path(map_path)
     with user_errors():
         from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+        from ocnn_cli.localize import map_model
         from ocnn_cli.mapping import build_map
 
-        embedder = load_embedder(model or DEFAULT_MODEL)
+        embedder = load_embedder(model or map_model(map_path) or DEFAULT_MODEL)
         with progress_bar("embedding", 0, quiet) as update:
             report = build_map(source, map_path, embedder, poses, index.value, rebuild, force,
                                update, every)
     for path, reason in report.skipped:
         stderr.print(f"skipped: {path}: {reason}", markup=False)
+    for warning in position_warnings(report):
+        stderr.print(f"warning: {warning}", markup=False)
     if not quiet:
         console.print(
             f"{map_path}: added {len(report.added)}, already there {len(report.already)}, "
@@ -74,6 +91,27 @@ def build(
         )
     if report.skipped:
         raise typer.Exit(SKIPPED_EXIT)
+
+
+def position_warnings(report: BuildReport) -> list[str]:
+    """What a build says about positions it could not give: exemplars added without one, and
+    rows of the poses file that named no image (counts and the first few names)."""
+    warnings = []
+    if report.unposed:
+        why = (f"no row in {report.poses_file}" if report.poses_file is not None
+               else "no poses.csv in the folder and no --poses")
+        warnings.append(f"{len(report.unposed)} of {len(report.added)} added exemplar(s) have "
+                        f"no position ({why}); their answers give no position and in_map is "
+                        f"null: {_first(report.unposed)}")
+    if report.unused_poses:
+        warnings.append(f"{len(report.unused_poses)} row(s) of {report.poses_file} name no "
+                        f"image in the folder: {_first(report.unused_poses)}")
+    return warnings
+
+
+def _first(names: list[str], shown: int = 3) -> str:
+    more = f", ... ({len(names) - shown} more)" if len(names) > shown else ""
+    return ", ".join(names[:shown]) + more
 
 
 @app.command()
@@ -128,7 +166,9 @@ def remove(names: list[str], map_path: Path | None = MapOption) -> None:
 
 @app.command()
 def verify(map_path: Path | None = MapOption) -> None:
-    """Check the index and the database against each other; exit 1 on any problem."""
+    """Check the index and the database against each other.
+
+    Exit status 1 when the map has a problem (each is listed), 2 when it cannot be opened."""
     from ocnn_cli.db.store import MapStore
 
     path = _map_path(map_path)

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from ocnn_cli.commands.common import stderr, stdout_console, user_errors
+from ocnn_cli.commands.common import SKIPPED_EXIT, stderr, stdout_console, user_errors
 
 if TYPE_CHECKING:
     from rich.table import Table
@@ -41,24 +41,27 @@ def query(
 ) -> None:
     """The closest exemplar, feature distance, metres and relative rotation of each image.
 
-    Also whether its place is in the map at all (`in_map`, with the model's confidence)."""
+    Also whether its place is in the map at all (`in_map`, with the model's confidence).
+    Answers are labelled by the path as given (DIR/NAME for a folder's image; VIDEO@TIME).
+    Exit status 3 when some files were skipped (each is listed with its reason), 2 when the
+    command cannot run (no such file, a folder without images, no map)."""
     from ocnn_cli.localize import default_map_path, localize_files
     from ocnn_cli.panorama import PanoramaError
 
-    failed = 0
+    skipped = 0
     with user_errors():
         results = localize_files(images, map_path or default_map_path(), top_k, force, every,
                                  max_metres)
         for result in results:
             if isinstance(result, PanoramaError):
-                failed += 1
-                stderr.print(f"error: {result}", markup=False)
+                skipped += 1
+                stderr.print(f"skipped: {result}", markup=False)
             elif as_json:
                 typer.echo(json.dumps(result.to_dict()))
             else:
                 console.print(_table(result))
-    if failed:
-        raise typer.Exit(2)
+    if skipped:
+        raise typer.Exit(SKIPPED_EXIT)
 
 
 def _fmt(value: float | None, digits: int = 2, unit: str = "") -> str:
@@ -74,11 +77,16 @@ def _table(answer: Answer) -> Table:
         f"feature distance {best.feature_distance:.3f}, ~{_fmt(answer.metres)} m, "
         f"turn {_fmt(best.rotation_deg, 1, ' deg')})"
     )
+    chance = ("" if answer.confidence is None else
+              f" ({answer.confidence:.2f}: the estimated chance that the best match is within "
+              "1 m of this place)")
     if answer.in_map is False:
-        title = (f"{answer.query}: not in the map (confidence {_fmt(answer.confidence)}); "
-                 "the closest exemplars, not to be trusted:")
+        title = (f"{answer.query}: not in the map{chance}; the closest exemplars, not to be "
+                 "trusted:")
     elif answer.in_map:
-        title += f"\nin the map (confidence {_fmt(answer.confidence)})"
+        title += f"\nin the map{chance}"
+    else:
+        title += f"\nin the map: unknown ({answer.in_map_null_reason})"
     table = Table("rank", "exemplar", "room", "x", "y", "feature dist", "rotation", title=title,
                   title_justify="left")
     for rank, match in enumerate(answer.top, start=1):
