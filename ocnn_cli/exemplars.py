@@ -73,10 +73,15 @@ def check_name(name: str) -> str:
         raise ExemplarNameError("exemplar name is empty")
     if len(name) > MAX_NAME:
         raise ExemplarNameError(f"exemplar name is longer than {MAX_NAME} characters")
-    if "/" in name or "\\" in name or name in (".", "..") or not name.isprintable():
-        raise ExemplarNameError(
-            f"exemplar name {name!r} must not contain '/', '\\' or control characters"
-        )
+    if "\ufffd" in name or any("\ud800" <= c <= "\udfff" for c in name):
+        raise ExemplarNameError(  # U+FFFD: what a decoder puts for bytes that are not UTF-8
+            f"exemplar name {name!r} is not valid UTF-8 text")
+    if name in (".", ".."):
+        raise ExemplarNameError(f"exemplar name {name!r} is reserved (it names a folder)")
+    if "/" in name or "\\" in name:
+        raise ExemplarNameError(f"exemplar name {name!r} must not contain '/' or '\\'")
+    if not name.isprintable():
+        raise ExemplarNameError(f"exemplar name {name!r} must not contain control characters")
     return name
 
 

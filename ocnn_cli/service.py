@@ -12,6 +12,8 @@ from __future__ import annotations
 import hmac
 import json
 import os
+import sys
+import time
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,6 +35,7 @@ from ocnn_cli.localize import Localizer
 from ocnn_cli.models.openset import OpenSetError
 from ocnn_cli.models.poses import Pose
 from ocnn_cli.panorama import PanoramaError
+from ocnn_cli.spelling import HTTP
 
 DEFAULT_MAX_BODY = 32 * 1024 * 1024
 RETRY_AFTER_S = 2  # a map build adds a batch in about that time
@@ -40,6 +43,7 @@ ENV_MAP = "OCNN_SERVE_MAP"
 ENV_TOKEN_FILE = "OCNN_SERVE_TOKEN_FILE"
 ENV_MAX_BODY = "OCNN_SERVE_MAX_BODY"
 ENV_THREADS = "OCNN_SERVE_THREADS"
+ENV_LOG = "OCNN_SERVE_LOG"
 IMAGE_BODY = {
     "requestBody": {
         "required": True,
@@ -87,6 +91,7 @@ class BatchModel(BaseModel):
 class AddedModel(BaseModel):
     name: str
     added: bool  # false: the map already held this image (by sha256)
+    held_as: str | None = None  # when not added: the name the map holds this image under
 
 
 class RemovedModel(BaseModel):
@@ -120,7 +125,7 @@ ERROR_STATUS: tuple[tuple[type[Exception], int], ...] = (
     (MapEmpty, 409),
     (BuildError, 503),
     (MapError, 503),
-    (OpenSetError, 400),
+    (OpenSetError, 422),  # max_metres outside the model's calibration: a bad parameter
 )
 
 
@@ -185,12 +190,46 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
+class RequestLog:
+    """ASGI middleware: one line on stderr a request, when it is answered:
+    ``127.0.0.1:50412 "POST /v1/query?top_k=3" 200 41.2 ms``."""
+
+    def __init__(self, app: Callable[..., Awaitable[None]]) -> None:
+        self.app = app
+
+    async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start, status = time.perf_counter(), 500  # 500 unless a response starts
+
+        async def noted(message: dict) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, noted)
+        finally:
+            client = scope.get("client")
+            who = f"{client[0]}:{client[1]}" if client else "-"
+            query = scope.get("query_string", b"").decode("latin-1")
+            path = scope.get("raw_path") or scope.get("path", "").encode()  # as sent
+            target = path.decode("latin-1") + (f"?{query}" if query else "")
+            elapsed = (time.perf_counter() - start) * 1000
+            print(f'{who} "{scope.get("method", "")} {target}" {status} {elapsed:.1f} ms',
+                  file=sys.stderr, flush=True)
+
+
 def _bearer(token: str) -> Callable[[Request], Awaitable[None]]:
-    expected = f"Bearer {token}".encode()
+    expected = token.encode()
 
     async def require_token(request: Request) -> None:
-        given = request.headers.get("authorization", "").encode()
-        if not hmac.compare_digest(given, expected):
+        scheme, _, given = request.headers.get("authorization", "").strip().partition(" ")
+        # the scheme is case-insensitive (RFC 7235, 2.1); the token is compared in constant time
+        if not hmac.compare_digest(given.strip().encode() if scheme.lower() == "bearer"
+                                   else b"", expected):
             raise HTTPException(401, "missing or wrong bearer token (Authorization: Bearer ...)",
                                 headers={"WWW-Authenticate": "Bearer"})
 
@@ -212,14 +251,18 @@ async def _image_body(request: Request) -> bytes:
 
 
 def create_app(
-    localizer: Localizer, token: str | None = None, max_body: int = DEFAULT_MAX_BODY
+    localizer: Localizer, token: str | None = None, max_body: int = DEFAULT_MAX_BODY,
+    log_requests: bool = False,
 ) -> FastAPI:
-    """The service over ``localizer``; with ``token`` every request needs it as a Bearer."""
+    """The service over ``localizer``; with ``token`` every request needs it as a Bearer;
+    ``log_requests``: one line on stderr a request (`RequestLog`)."""
     auth = [Depends(_bearer(token))] if token else []
     app = FastAPI(title="ocnn", version=__version__, docs_url=None, redoc_url=None,
                   openapi_url=None, dependencies=auth,
                   description="Place recognition for 360-degree cameras (O-CNN).")
     app.add_middleware(BodyLimit, limit=max_body)
+    if log_requests:
+        app.add_middleware(RequestLog)  # outermost: it logs the 413s too
     for kind, _ in ERROR_STATUS:
         app.add_exception_handler(kind, _library_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
@@ -277,8 +320,10 @@ def create_app(
                                              scene=scene)
         data = await _image_body(request)
         added = await run_in_threadpool(localizer.add, data, name, pose, force=force)
-        body = {"name": name, "added": added}
-        return body if added else JSONResponse(body, 200)
+        if added:
+            return {"name": name, "added": True}
+        held_as = await run_in_threadpool(localizer.held_as, data)
+        return JSONResponse({"name": name, "added": False, "held_as": held_as}, 200)
 
     @app.delete("/v1/exemplars/{name}", response_model=RemovedModel, responses=errors)
     async def remove_exemplar(name: str) -> dict[str, Any]:
@@ -320,17 +365,19 @@ class ServeSettings:
     token_file: Path | None = None
     max_body: int = DEFAULT_MAX_BODY
     threads: int = 1  # torch threads per worker (`ocnn --threads`)
+    log_requests: bool = False  # one line a request on stderr (`ocnn serve` without --quiet)
 
     def to_env(self) -> dict[str, str]:
         return {ENV_MAP: str(self.map_path), ENV_TOKEN_FILE: str(self.token_file or ""),
-                ENV_MAX_BODY: str(self.max_body), ENV_THREADS: str(self.threads)}
+                ENV_MAX_BODY: str(self.max_body), ENV_THREADS: str(self.threads),
+                ENV_LOG: "1" if self.log_requests else ""}
 
     @classmethod
     def from_env(cls) -> ServeSettings:
         token_file = os.environ.get(ENV_TOKEN_FILE) or None
         return cls(Path(os.environ[ENV_MAP]), Path(token_file) if token_file else None,
                    int(os.environ.get(ENV_MAX_BODY, DEFAULT_MAX_BODY)),
-                   int(os.environ.get(ENV_THREADS, 1)))
+                   int(os.environ.get(ENV_THREADS, 1)), bool(os.environ.get(ENV_LOG)))
 
 
 def read_token(path: Path) -> str:
@@ -350,8 +397,8 @@ def app_from_env() -> FastAPI:
 
     settings = ServeSettings.from_env()
     torch.set_num_threads(settings.threads)  # a spawned worker does not run the CLI's root
-    localizer = Localizer.open(settings.map_path)
+    localizer = Localizer.open(settings.map_path, spelling=HTTP)
     embedder = localizer.embedder
     embedder.embed([np.zeros((*embedder.input_size, 3), np.uint8)])  # first query at speed
     token = read_token(settings.token_file) if settings.token_file else None
-    return create_app(localizer, token, settings.max_body)
+    return create_app(localizer, token, settings.max_body, settings.log_requests)

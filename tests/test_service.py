@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -43,12 +44,14 @@ def _ocnn(*args: str, **kwargs) -> subprocess.CompletedProcess:
 
 
 @contextmanager
-def running_server(map_path: Path, *extra: str):
-    """`ocnn serve` on 127.0.0.1 and a free port; yields (base URL, process); stops it."""
+def running_server(map_path: Path, *extra: str, log: bool = False):
+    """`ocnn serve` on 127.0.0.1 and a free port; yields (base URL, process); stops it.
+    Quiet unless ``log``: nothing reads the pipe of its request log before it stops."""
     port = _free_port()
     process = subprocess.Popen(
         [sys.executable, "-m", "ocnn_cli", "serve", "--map", str(map_path), "--port", str(port),
-         *extra], env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+         *extra, *([] if log else ["--quiet"])], env=_env(), stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT, text=True)
     url = f"http://127.0.0.1:{port}"
     try:
         deadline = time.monotonic() + 120
@@ -114,7 +117,7 @@ def test_query_equals_cli_json(served):
     cli = _ocnn("query", str(panos / "p3.png"), "--map", str(map_path), "--json", "--top-k", "3")
     assert cli.returncode == 0, cli.stderr
     expected = json.loads(cli.stdout)
-    response = _post_image(url, panos / "p3.png", top_k=3, name="p3.png")
+    response = _post_image(url, panos / "p3.png", top_k=3, name=str(panos / "p3.png"))
     assert response.status_code == 200, response.text
     assert response.json() == expected
     assert len(expected["top"]) == 3 and expected["top"][0]["name"] == expected["exemplar"]
@@ -128,7 +131,8 @@ def test_max_metres_decides_as_the_cli_does(served):
         assert cli.returncode == 0, cli.stderr
         expected = json.loads(cli.stdout)
         assert expected["in_map"] is (expected["metres"] <= float(limit))
-        response = _post_image(url, panos / "p5.png", name="p5.png", max_metres=limit)
+        response = _post_image(url, panos / "p5.png", name=str(panos / "p5.png"),
+                               max_metres=limit)
         assert response.status_code == 200, response.text
         assert response.json() == expected
     outside = _post_image(url, panos / "p5.png", max_metres=9)  # the calibration ends at 3 m
@@ -162,7 +166,8 @@ def test_add_then_query_finds_it_and_delete_removes_it(served):
             "kitchen door"]
     assert kept[0].startswith("images/") and (map_path / kept[0]).read_bytes() == png.tobytes()
     again = _add(url, png.tobytes(), name="another name")  # the same image: already held
-    assert again.status_code == 200 and again.json() == {"name": "another name", "added": False}
+    assert again.status_code == 200  # and it says under which name the map holds it
+    assert again.json() == {"name": "another name", "added": False, "held_as": "kitchen door"}
     taken = _add(url, cv2.imencode(".png", new[:, ::-1, ::-1])[1].tobytes(), name="kitchen door")
     assert taken.status_code == 409 and "already in the map" in taken.json()["error"]
     gone = httpx.delete(f"{url}/v1/exemplars/kitchen door", timeout=60)
@@ -188,15 +193,20 @@ def test_bad_inputs_get_their_status_and_a_json_error(served):
     cases = [
         (_post_image(url, b"hello, not an image"), 422, "not a JPEG or PNG"),
         (_post_image(url, jpeg[: len(jpeg) // 2]), 422, "truncated"),
-        (_post_image(url, wide), 422, "2:1"),
+        (_post_image(url, wide), 422, "pass force=true to resize"),
         (_post_image(url, _huge_png(panos)), 422, "too large"),
         (httpx.post(f"{url}/v1/query", content=good, headers={"Content-Type": "text/plain"}),
          415, "Content-Type"),
         (_post_image(url, b"\xff\xd8" + os.urandom(2 * 1024 * 1024)), 413, "over the limit"),
         (_post_image(url, good, top_k="many"), 422, "top_k"),
-        (_add(url, good, name="../../outside.png"), 400, "must not contain"),
+        (_add(url, good, name="../../outside.png"), 400, "must not contain '/'"),
+        (_add(url, good, name=".."), 400, "is reserved"),
+        (_add(url, good, name="."), 400, "is reserved"),
+        (httpx.post(f"{url}/v1/exemplars?name=caf%E9", content=good,
+                    headers={"Content-Type": "image/png"}), 400, "not valid UTF-8"),
+        (_post_image(url, good, max_metres=5), 422, "max_metres 5: outside the calibration"),
         (_add(url, good, name="p0 copy", x=1), 422, "both x and y"),
-        (_add(url, wide, name="wide"), 422, "2:1"),
+        (_add(url, wide, name="wide"), 422, "pass force=true to resize"),
         (httpx.delete(f"{url}/v1/exemplars/nothing-here"), 404, "not in the map"),
         (httpx.get(f"{url}/v1/nowhere"), 404, "Not Found"),
     ]
@@ -307,3 +317,77 @@ def test_token_and_address_rules(tmp_path, pano_dir):
                 assert response.status_code == 401 and "bearer" in response.json()["error"]
         good = {"Authorization": "Bearer s3cret-token"}
         assert httpx.get(f"{url}/v1/map", headers=good).json()["exemplars"] == 8
+        for scheme in ("bearer", "BEARER"):  # the scheme is case-insensitive (RFC 7235)
+            headers = {"Authorization": f"{scheme} s3cret-token"}
+            assert httpx.get(f"{url}/v1/map", headers=headers).status_code == 200
+
+
+def _start(map_path: Path, *extra: str) -> tuple[subprocess.Popen, str]:
+    """`ocnn serve --port 0 ...`, and the URL its first line says it listens on."""
+    process = subprocess.Popen(
+        [sys.executable, "-m", "ocnn_cli", "serve", "--map", str(map_path), "--port", "0",
+         *extra], env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    timer = threading.Timer(120, process.kill)  # a server that never speaks fails the test
+    timer.start()
+    first = process.stdout.readline()
+    timer.cancel()
+    found = re.search(r"on (http://\S+:(\d+)) ", first)
+    assert found and found.group(2) != "0", first
+    return process, found.group(1)
+
+
+def _stop(process: subprocess.Popen) -> str:
+    process.send_signal(signal.SIGTERM)
+    try:
+        return process.communicate(timeout=20)[0]
+    except subprocess.TimeoutExpired:
+        process.kill()
+        return process.communicate()[0]
+
+
+def _wait_healthy(url: str) -> None:
+    for _ in range(600):
+        try:
+            if httpx.get(f"{url}/healthz", timeout=2).status_code == 200:
+                return
+        except httpx.TransportError:
+            time.sleep(0.2)
+    raise AssertionError(f"{url} did not answer")
+
+
+def test_serve_prints_the_port_bound_logs_requests_and_refuses_a_port_in_use(tmp_path, pano_dir):
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    process, url = _start(map_path)
+    try:
+        _wait_healthy(url)
+        assert httpx.get(f"{url}/v1/map").status_code == 200
+        assert httpx.post(f"{url}/v1/query", content=b"x").status_code == 415
+        port = url.rsplit(":", 1)[1]
+        taken = _ocnn("serve", "--map", str(map_path), "--port", port)
+        assert taken.returncode == 2, taken.stderr
+        assert taken.stderr.strip().splitlines() == [
+            f"error: cannot listen on http://127.0.0.1:{port}: Address already in use"]
+    finally:
+        output = _stop(process)
+    assert len(re.findall(r'"GET /v1/map" 200 [\d.]+ ms', output)) == 1, output
+    assert len(re.findall(r'"POST /v1/query" 415 [\d.]+ ms', output)) == 1, output
+
+
+def test_serve_on_ipv6_loopback_prints_a_bracketed_url_and_quiet_logs_nothing(tmp_path,
+                                                                              pano_dir):
+    try:
+        with socket.socket(socket.AF_INET6) as probe:
+            probe.bind(("::1", 0))
+    except OSError:
+        pytest.skip("no IPv6 loopback here")
+    map_path = tmp_path / "map"
+    build_map(pano_dir, map_path, load_embedder("pixels"))
+    process, url = _start(map_path, "--host", "::1", "--quiet")
+    try:
+        assert url.startswith("http://[::1]:")
+        _wait_healthy(url)
+        assert httpx.get(f"{url}/v1/map").status_code == 200
+    finally:
+        output = _stop(process)
+    assert "/v1/map" not in output and "/healthz" not in output, output

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import ipaddress
 import os
+import socket
 from pathlib import Path
 
 import typer
@@ -34,12 +35,18 @@ def serve(
     ),
     max_body_mb: float = typer.Option(32.0, "--max-body-mb", min=0.001,
                                       help="Largest request body (413 above it)."),
+    quiet: bool = typer.Option(False, "--quiet", "-q",
+                               help="No request log (one line on stderr a request)."),
 ) -> None:
-    """Serve queries and map changes over HTTP (API: /docs, docs/API.md)."""
+    """Serve queries and map changes over HTTP (API: /docs, docs/API.md).
+
+    Prints the address it listens on (the port bound, with --port 0), then one line a
+    request unless --quiet."""
     from ocnn_cli.localize import Localizer, default_map_path
     from ocnn_cli.service import ServeSettings, read_token
 
     map_path = map_path or default_map_path()
+    host = host.strip("[]")
     if not is_loopback(host) and token_file is None:
         fail(f"--host {host} is not a loopback address: refusing to serve the map to the "
              "network without --token-file")
@@ -53,11 +60,41 @@ def serve(
     import torch  # loaded by the root callback, which set its threads
 
     settings = ServeSettings(map_path.resolve(), token_file.resolve() if token_file else None,
-                             int(max_body_mb * 1024 * 1024), torch.get_num_threads())
+                             int(max_body_mb * 1024 * 1024), torch.get_num_threads(),
+                             log_requests=not quiet)
     os.environ.update(settings.to_env())
-    stderr.print(f"serving {map_path} ({count} exemplars) on http://{host}:{port} "
+    listener = listen(host, port)
+    bound = listener.getsockname()[1]
+    stderr.print(f"serving {map_path} ({count} exemplars) on {url(host, bound)} "
                  f"with {workers} worker(s); API at /docs", markup=False)
     import uvicorn
 
-    uvicorn.run("ocnn_cli.service:app_from_env", factory=True, host=host, port=port,
+    # uvicorn serves the socket bound here (its --fd), so the port printed is the one bound
+    uvicorn.run("ocnn_cli.service:app_from_env", factory=True, fd=listener.fileno(),
                 workers=workers, log_level="warning", access_log=False)
+
+
+def listen(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to ``host``:``port`` (0: any free port) and listening; a one-line
+    error and exit 2 when it cannot be (the port is in use, the address is not this
+    machine's)."""
+    try:
+        family, kind, proto, _, address = socket.getaddrinfo(
+            host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)[0]
+        listener = socket.socket(family, kind, proto)
+    except (OSError, UnicodeError) as exc:
+        fail(f"--host {host}: cannot listen there ({getattr(exc, 'strerror', None) or exc})")
+    try:
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind(address)
+        listener.listen(2048)
+    except OSError as exc:
+        listener.close()
+        fail(f"cannot listen on {url(host, port)}: {exc.strerror or exc}")
+    listener.set_inheritable(True)  # uvicorn's worker processes serve it too
+    return listener
+
+
+def url(host: str, port: int) -> str:
+    """``http://host:port``, an IPv6 address in brackets (RFC 3986)."""
+    return f"http://[{host}]:{port}" if ":" in host else f"http://{host}:{port}"
