@@ -136,8 +136,8 @@ def test_max_metres_decides_as_the_cli_does(served):
         assert response.status_code == 200, response.text
         assert response.json() == expected
     outside = _post_image(url, panos / "p5.png", max_metres=9)  # the calibration ends at 3 m
-    assert outside.status_code == 400
-    assert "calibration" in outside.json()["error"]
+    assert outside.status_code == 422  # a bad parameter (docs/API.md), named as sent
+    assert "max_metres 9: outside the calibration" in outside.json()["error"]
 
 
 def test_batch_answers_each_image(served):
@@ -204,7 +204,6 @@ def test_bad_inputs_get_their_status_and_a_json_error(served):
         (_add(url, good, name="."), 400, "is reserved"),
         (httpx.post(f"{url}/v1/exemplars?name=caf%E9", content=good,
                     headers={"Content-Type": "image/png"}), 400, "not valid UTF-8"),
-        (_post_image(url, good, max_metres=5), 422, "max_metres 5: outside the calibration"),
         (_add(url, good, name="p0 copy", x=1), 422, "both x and y"),
         (_add(url, wide, name="wide"), 422, "pass force=true to resize"),
         (httpx.delete(f"{url}/v1/exemplars/nothing-here"), 404, "not in the map"),
