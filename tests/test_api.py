@@ -159,3 +159,23 @@ def test_rotation_deg_rounds_within_0_to_360():
 
     best = Match(name="e", feature_distance=0.1, rotation_deg=359.996)
     assert Answer(query="q", best=best, metres=None, top=[best]).to_dict()["rotation_deg"] == 0.0
+
+
+def test_api_errors_name_api_parameters_and_an_empty_batch_is_no_answers(built, pano_dir):
+    from ocnn_cli import Localizer
+
+    wide = np.zeros((64, 200, 3), np.uint8)
+    with Localizer.open(built) as localizer:
+        for bad in (0, -1, 2.5, True):
+            with pytest.raises(ValueError, match=rf"^top_k must be a whole number .* {bad!r}$"):
+                localizer.query(pano_dir / "p1.png", top_k=bad)
+        assert localizer.query_many([]) == []
+        with pytest.raises(ValueError, match="^max_metres 9: outside the calibration"):
+            localizer.query(pano_dir / "p1.png", max_metres=9)
+        with pytest.raises(PanoramaError, match="pass force=True to resize"):
+            localizer.query(wide)
+        with pytest.raises(PanoramaError, match="pass force=True to resize"):
+            localizer.add(wide, "wide")
+    cli = runner.invoke(app, ["query", str(pano_dir / "p1.png"), "--map", str(built),
+                              "--max-metres", "9"])
+    assert cli.exit_code == 2 and "error: --max-metres 9: outside" in cli.stderr
