@@ -144,3 +144,24 @@ def test_help_texts():
     verify = _help("map", "verify")
     assert "1 when the map has a problem" in verify and "2 when it cannot be opened" in verify
     assert "No progress bar and no summary" in _help("map", "build")
+
+
+def _every_command() -> list[tuple[list[str], object]]:
+    from ocnn_cli.cli import COMMANDS, load_command
+
+    found = []
+    for name in COMMANDS:
+        command = load_command(name)
+        found.append(([name], command))
+        found += [([name, sub], cmd) for sub, cmd in getattr(command, "commands", {}).items()]
+    assert len(found) > len(COMMANDS)  # the groups' commands too
+    return found
+
+
+def test_every_option_has_help_and_no_help_line_is_cut_off():
+    for path, command in _every_command():
+        for param in command.params:
+            if param.param_type_name == "option" and param.name != "help":
+                assert (param.help or "").strip(), (path, param.opts)
+        text = runner.invoke(app, [*path, "--help"], env={"COLUMNS": "100"}).stdout
+        assert "…" not in text, (path, [line for line in text.splitlines() if "…" in line])

@@ -43,7 +43,8 @@ def bench(
         None, min=1, help="all: processes the methods' recall, precision-recall and navigation "
                           "runs are spread over, one thread each (default: one a CPU core).",
     ),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    quiet: bool = typer.Option(False, "--quiet", "-q",
+                               help="No progress and no stage lines (--json implies it)."),
 ) -> None:
     """Run methods on the evaluation scenes and print the paper's tables."""
     from ocnn_cli.lab.bench.run import BenchError, BenchSettings, run

@@ -19,9 +19,9 @@ console = stdout_console()
 def demo(
     out: Path = typer.Option(Path("demo-out"), help="Where the data, map and figure go."),
     scene: str = typer.Option(DEMO_SCENE, help="An evaluation scene (ocnn world list)."),
-    queries: int = typer.Option(DEMO_QUERIES, min=1),
-    model: str = typer.Option(DEFAULT_MODEL),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    queries: int = typer.Option(DEMO_QUERIES, min=1, help="Localization queries to answer."),
+    model: str = typer.Option(DEFAULT_MODEL, help="Shipped model name or checkpoint path."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Render a scene, map it, localize queries, print recall and draw the answers."""
     from rich.progress import Progress

@@ -115,7 +115,8 @@ def _first(names: list[str], shown: int = 3) -> str:
 
 
 @app.command()
-def info(map_path: Path | None = MapOption, as_json: bool = typer.Option(False, "--json")) -> None:
+def info(map_path: Path | None = MapOption,
+         as_json: bool = typer.Option(False, "--json", help="One JSON object.")) -> None:
     """What the map holds and which model built it."""
     from ocnn_cli.localize import Localizer
 
@@ -133,7 +134,8 @@ def info(map_path: Path | None = MapOption, as_json: bool = typer.Option(False, 
 
 
 @app.command("list")
-def list_(map_path: Path | None = MapOption, as_json: bool = typer.Option(False, "--json")) -> None:
+def list_(map_path: Path | None = MapOption,
+          as_json: bool = typer.Option(False, "--json", help="One JSON object a row.")) -> None:
     """Every exemplar: name, scene, room, position, yaw."""
     from ocnn_cli.localize import Localizer
 

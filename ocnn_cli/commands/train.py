@@ -68,7 +68,7 @@ def train(
         help=f"Continuous loss: same-room pairs closer than this (m) are positives {_FROM_RECIPE}.",
     ),
     seed: int | None = typer.Option(None, help=f"Random seed {_FROM_RECIPE}."),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar and no summary."),
 ) -> None:
     """Train an O-CNN recipe (or change its settings: a custom run), calibrate feature
     distance to metres, save a checkpoint (resumable). `ocnn train netvlad --help` and

@@ -19,8 +19,8 @@ def disloc_vocabulary(
     nfov_size: int = typer.Option(128, help="Side of the four NFoV views, pixels."),
     kmeans_sample: int = typer.Option(100_000, help="Descriptors k-means sees."),
     iterations: int = typer.Option(12, help="k-means iterations."),
-    seed: int = typer.Option(0),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    seed: int = typer.Option(0, help="Seed of the rendered views and the clustering."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar and no summary."),
 ) -> None:
     """Render NFoV views of the training scenes, learn the vocabulary and Hamming embedding,
     save them (the shipped file was built with the defaults, on one thread: `ocnn --threads

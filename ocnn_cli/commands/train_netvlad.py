@@ -28,8 +28,8 @@ def netvlad(
     ),
     lr: float = typer.Option(DEFAULTS.lr, help="AdamW learning rate (constant)."),
     clusters: int = typer.Option(DEFAULTS.clusters, help="NetVLAD clusters K."),
-    seed: int = typer.Option(DEFAULTS.seed),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    seed: int = typer.Option(DEFAULTS.seed, help="Seed of the initial weights and batches."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar and no summary."),
 ) -> None:
     """Train NetVLAD (triplet ranking loss, positional hard-negative mining); resumable."""
     config = NetVLADTrainConfig(

@@ -22,7 +22,7 @@ def open_set(
     target_precision: float = typer.Option(
         0.995, help="Precision the rule keeps on the training simulation (0.5 to 1)."
     ),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar and no summary."),
 ) -> None:
     """Fit the rule that says "not in the map" on training scenes (each room left out of its
     map in turn) and store it in the model card beside the metres calibration; the weights

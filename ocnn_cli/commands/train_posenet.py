@@ -28,8 +28,8 @@ def posenet(
     batch: int = typer.Option(DEFAULT.batch, help="Views a step."),
     lr: float = typer.Option(DEFAULT.lr, help="Peak learning rate (warm-up, then cosine decay)."),
     nfov_size: int = typer.Option(DEFAULT.nfov_size, help="Side of the square 90-degree views."),
-    seed: int = typer.Option(DEFAULT.seed),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    seed: int = typer.Option(DEFAULT.seed, help="Seed of the initial weights and batches."),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar and no summary."),
 ) -> None:
     """Train PoseNet (pose regression from NFoV views) on a map and save a checkpoint."""
     config = PoseNetConfig(

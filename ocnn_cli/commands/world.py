@@ -122,9 +122,10 @@ def generate(
                                     help="test: also render the queries after some movable "
                                          "furniture is moved, removed or added "
                                          "(<scene>/localization-rearranged/)."),
-    appearance_change: bool = typer.Option(True, "--appearance-change/--no-appearance-change",
-                                           help="Vary light, tint, height, noise (training "
-                                                "samples and queries)."),
+    same_look: bool = typer.Option(False, "--no-appearance-change",
+                                   help="Render every image in the canonical look (by default "
+                                        "training samples and queries vary light, tint, "
+                                        "height and noise)."),
     nfov_size: int = typer.Option(None, "--nfov-size",
                                   help="Also render each image's four NFoV views at this size "
                                        "into nfov/ (0: none) [default: test 256, train 0]."),
@@ -173,12 +174,12 @@ def generate(
     with progress_bar(f"rendering {split}", 1, quiet) as update:
         if split == "train":
             paths = [datasets.generate_training_set(
-                out_dir, chosen, shape, seed, places, nfov, appearance_change, update,
+                out_dir, chosen, shape, seed, places, nfov, not same_look, update,
                 tuple(near_radius))]
         else:
             test_split = TestSplit(
                 spacing=spacing, lane_spacing=lane_spacing, queries_per_room=queries_per_room,
-                queries_per_scene=queries, seed=seed, appearance_change=appearance_change,
+                queries_per_scene=queries, seed=seed, appearance_change=not same_look,
                 nfov_size=nfov, rearranged=rearranged, size=shape)
             paths = datasets.generate_test_set(out_dir, test_split, chosen, update,
                                                workers or default_workers())
