@@ -7,7 +7,14 @@ from pathlib import Path
 
 import typer
 
-from ocnn_cli.commands.common import fail, progress_bar, stderr, stdout_console, user_errors
+from ocnn_cli.commands.common import (
+    fail,
+    progress_bar,
+    sigterm_stops,
+    stderr,
+    stdout_console,
+    user_errors,
+)
 from ocnn_cli.lab.bench.run import DEFAULT_EPISODES, DEFAULT_METHODS, ConditionChoice, Metric
 
 console = stdout_console()
@@ -56,7 +63,7 @@ def bench(
         if not quiet:
             stderr.print(f"{text} ...", markup=False)
 
-    with user_errors(), progress_bar("bench", 0, quiet) as update:
+    with user_errors(), sigterm_stops(), progress_bar("bench", 0, quiet) as update:
         settings = BenchSettings(data=data, episodes=episodes, quick=quick, progress=update,
                                  on_stage=stage, workers=workers,
                                  condition=None if condition is None else condition.value)

@@ -6,6 +6,7 @@ must not pay for torch, FAISS or OpenCV. The library's error types load when a c
 
 from __future__ import annotations
 
+import signal
 import sys
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -51,6 +52,26 @@ def user_error_types() -> tuple[type[Exception], ...]:
     return (*loaded, FileNotFoundError)
 
 
+class Stopped(KeyboardInterrupt):
+    """SIGTERM, raised where this process is (`sigterm_stops`), so that it stops as it does
+    on Ctrl-C: through every ``finally``, its worker processes terminated."""
+
+
+@contextmanager
+def sigterm_stops() -> Iterator[None]:
+    """Within the block SIGTERM raises `Stopped` (`user_errors` makes it exit status 143)
+    instead of killing the process where it stands."""
+
+    def stop(signum: int, frame: object) -> None:
+        raise Stopped
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 @contextmanager
 def user_errors() -> Iterator[None]:
     """Turn the library's user-facing errors into one line and a non-zero exit."""
@@ -58,6 +79,8 @@ def user_errors() -> Iterator[None]:
         yield
     except user_error_types() as exc:
         fail(" ".join(str(exc).split()) or type(exc).__name__)
+    except Stopped:
+        fail("stopped (SIGTERM)", 143)
     except KeyboardInterrupt:
         fail("interrupted", 130)
 

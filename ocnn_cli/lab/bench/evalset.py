@@ -33,9 +33,10 @@ def ensure_test_split(
     data: Path | None,
     split: TestSplit = EVAL_SPLIT,
     progress: Callable[[int, int], None] | None = None,
+    on_stage: Callable[[str], None] | None = None,
 ) -> Path:
     """``data`` as given, or ``split`` rendered into place atomically if missing (in one
-    render process a core)."""
+    render process a core; ``on_stage`` is told first, since it takes minutes)."""
     if data is not None:
         if not Path(data).is_dir():
             raise FileNotFoundError(f"{data}: no such evaluation folder")
@@ -45,7 +46,14 @@ def ensure_test_split(
         return target
     staging = target.with_name(target.name + ".partial")
     shutil.rmtree(staging, ignore_errors=True)
-    generate_test_set(staging, split, progress=progress, workers=default_workers())
+    if on_stage is not None:
+        on_stage(f"rendering the evaluation split once into {target} "
+                 f"({default_workers()} process(es))")
+    try:
+        generate_test_set(staging, split, progress=progress, workers=default_workers())
+    except BaseException:  # Ctrl-C, SIGTERM: no half-rendered folder left behind
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
     (staging / COMPLETE).touch()
     shutil.rmtree(target, ignore_errors=True)
     staging.rename(target)

@@ -72,7 +72,8 @@ def _methods(names: list[str], **options) -> list:
 def _split(settings: BenchSettings) -> Path:
     from ocnn_cli.lab.bench.evalset import ensure_test_split
 
-    return ensure_test_split(settings.data, progress=settings.progress)
+    return ensure_test_split(settings.data, progress=settings.progress,
+                             on_stage=settings.on_stage)
 
 
 CONDITIONS = ("as-mapped", "rearranged", "both")  # `ocnn bench --condition`
@@ -207,7 +208,8 @@ def _all(names: list[str] | None, settings: BenchSettings) -> BenchReport:
     suite = QUICK if settings.quick else FULL
     if settings.episodes is not None:
         suite = dataclasses.replace(suite, episodes=settings.episodes)
-    data = ensure_test_split(settings.data, suite.split, progress=settings.progress)
+    data = ensure_test_split(settings.data, suite.split, progress=settings.progress,
+                             on_stage=settings.on_stage)
     result = run_suite(suite, data, names, on_stage=settings.on_stage,
                        progress=settings.progress,
                        conditions=_suite_conditions(data, settings.condition),

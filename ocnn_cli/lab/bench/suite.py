@@ -18,10 +18,9 @@ those of its own queries, taken while the other processes work on their own core
 from __future__ import annotations
 
 import json
-import multiprocessing
 import platform
+import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -33,6 +32,7 @@ from ocnn_cli.lab.bench.methods import make_method
 from ocnn_cli.lab.bench.navigation import NavigationResult, run_navigation
 from ocnn_cli.lab.bench.recall import Condition, MethodResult, evaluate_conditions
 from ocnn_cli.lab.bench.speed import SpeedResult, speed_of, with_ratios
+from ocnn_cli.lab.world.processes import in_processes
 from ocnn_cli.lab.world.protocol import TestSplit
 
 if TYPE_CHECKING:
@@ -158,22 +158,35 @@ Job = tuple[str, Callable, tuple]  # (stage, function, arguments before ``progre
 
 def _run_jobs(jobs: list[Job], workers: int, on_stage: Callable[[str], None] | None,
               progress: Callable[[int, int], None] | None) -> list:
-    """Each job's result, in order: one after another with progress, or over ``workers``
-    processes (spawned: no forked OpenMP or torch state; no progress across processes)."""
+    """Each job's result, in order: one after another with each job's own progress, or over
+    ``workers`` processes (`in_processes`: stopped at once by Ctrl-C or SIGTERM), a stage
+    line and a step of ``progress`` (jobs done of all) as each job ends."""
     if workers <= 1:
         results = []
-        for stage, function, args in jobs:
+        for number, (stage, function, args) in enumerate(jobs, start=1):
             if on_stage:
-                on_stage(stage)
+                on_stage(f"[{number}/{len(jobs)}] {stage}")
             results.append(function(*args, progress=progress))
         return results
     if on_stage:
         on_stage(f"{len(jobs)} jobs in {workers} processes: "
                  + "; ".join(stage for stage, _, _ in jobs))
-    context = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=context) as pool:
-        futures = [pool.submit(function, *args) for _, function, args in jobs]
-        return [f.result() for f in futures]
+    if progress:
+        progress(0, len(jobs))
+    start, results = time.monotonic(), [None] * len(jobs)
+    work = [(function, *args) for _, function, args in jobs]
+    for done, (index, result) in enumerate(in_processes(_call, work, workers), start=1):
+        results[index] = result
+        if on_stage:
+            on_stage(f"[{done}/{len(jobs)}] done after {time.monotonic() - start:.0f} s: "
+                     f"{jobs[index][0]}")
+        if progress:
+            progress(done, len(jobs))
+    return results
+
+
+def _call(function: Callable, *args):
+    return function(*args)
 
 
 def run_suite(

@@ -24,10 +24,8 @@ exact. Everything is seeded; the same arguments give the same bytes.
 from __future__ import annotations
 
 import csv
-import multiprocessing
 import zlib
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,6 +33,7 @@ import cv2
 import numpy as np
 import torch
 
+from ocnn_cli.lab.world.processes import in_processes
 from ocnn_cli.lab.world.protocol import (
     NFOV_DIR,
     NFOV_QUALITY,
@@ -256,14 +255,11 @@ def write_dataset(out_dir: Path, samples: Sequence[Sample], size: tuple[int, int
     jobs = [(out_dir, tuple(samples[i:i + BATCH]), size, nfov_size, rearranged_seed)
             for i in range(0, len(samples), BATCH)]
     if workers > 1 and len(jobs) > 1:
-        context = multiprocessing.get_context("spawn")  # no forked OpenMP or torch state
-        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context,
-                                 initializer=_one_thread) as pool:
-            counts = pool.map(_render_batch, jobs)
-            for count in counts:
-                done += count
-                if progress:
-                    progress(done, total)
+        for _, count in in_processes(_render_batch, [(job,) for job in jobs],
+                                     min(workers, len(jobs)), _one_thread):
+            done += count
+            if progress:
+                progress(done, total)
     else:
         for job in jobs:
             done += _render_batch(job)
