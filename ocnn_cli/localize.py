@@ -91,7 +91,6 @@ class Answer:
     confidence: float | None = None
     in_map_null_reason: str | None = None  # why in_map is None, when it is
 
-
     def to_dict(self) -> dict[str, Any]:
         return {
             "query": self.query,
