@@ -39,7 +39,8 @@ def bench(
     ),
     quick: bool = typer.Option(
         False, "--quick",
-        help="all: a small split of its own and 1 episode a scene (a 5-minute smoke run).",
+        help="all: a small split of its own and 1 episode a scene (a smoke run: about 50 "
+             "minutes on 2 busy cores, the README says how measured).",
     ),
     condition: ConditionChoice | None = typer.Option(
         None, help="Recall metrics: score the queries as mapped, rearranged (furniture moved "
