@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ocnn_cli.defaults import DEFAULT_EVERY
 from ocnn_cli.models.poses import Pose, PosesError, parse_number, read_pose_lines
 from ocnn_cli.panorama import ASPECT_TOLERANCE, MAX_PIXELS, VIDEO_SUFFIXES, PanoramaError
 from ocnn_cli.spelling import PYTHON, Spelling
@@ -23,7 +24,6 @@ from ocnn_cli.spelling import PYTHON, Spelling
 # FFmpeg's own log lines ("moov atom not found") would follow our one-line error: quiet them.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
-DEFAULT_EVERY = 0.5
 
 
 class VideoError(PanoramaError):

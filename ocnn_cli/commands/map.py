@@ -11,11 +11,14 @@ import typer
 
 from ocnn_cli.commands.common import (
     SKIPPED_EXIT,
+    MapOption,
+    map_path_or_default,
     progress_bar,
     stderr,
     stdout_console,
     user_errors,
 )
+from ocnn_cli.defaults import DEFAULT_EVERY, DEFAULT_MODEL
 
 if TYPE_CHECKING:
     from ocnn_cli.exemplars import BuildReport
@@ -23,18 +26,11 @@ if TYPE_CHECKING:
 app = typer.Typer(help="The exemplar map: build, info, list, remove, verify.", no_args_is_help=True)
 console = stdout_console()
 
-MapOption = typer.Option(None, "--map", help="Map directory [default: $OCNN_MAP or ./ocnn-map].")
 
 
 class IndexKind(str, Enum):
     flat = "flat"
     ivf = "ivf"
-
-
-def _map_path(map_path: Path | None) -> Path:
-    from ocnn_cli.localize import default_map_path
-
-    return map_path or default_map_path()
 
 
 @app.command()
@@ -44,15 +40,15 @@ def build(
     ),
     map_path: Path | None = MapOption,
     model: str | None = typer.Option(
-        None, help="Shipped model name or checkpoint path [default: the map's own model; "
-        "ocnn-clcr for a new map]."
+        None, help="Shipped model name or checkpoint path.",
+        show_default=f"the map's own model; {DEFAULT_MODEL} for a new map"
     ),
     poses: Path | None = typer.Option(
-        None, help="poses.csv [default: DIR/poses.csv if present]; for a video a CSV "
-        "time_s,x,y[,yaw_deg,room]."
+        None, help="poses.csv; for a video a CSV time_s,x,y\\[,yaw_deg,room].",
+        show_default="SOURCE/poses.csv if present",
     ),
     every: float = typer.Option(
-        0.5, "--every", min=0.001, help="Seconds between the frames taken from a video."
+        DEFAULT_EVERY, "--every", min=0.001, help="Seconds between the frames taken from a video."
     ),
     index: IndexKind = typer.Option(
         IndexKind.flat, help="flat (exact) or ivf (approximate, for 100k+)."
@@ -70,9 +66,9 @@ def build(
     Images without a position (no row in the poses file) are added and listed as a warning.
     Exit status 3 when some files were skipped (each is listed with its reason).
     """
-    map_path = _map_path(map_path)
+    map_path = map_path_or_default(map_path)
     with user_errors():
-        from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
+        from ocnn_cli.descriptors import load_embedder
         from ocnn_cli.localize import map_model
         from ocnn_cli.mapping import build_map
 
@@ -120,7 +116,7 @@ def info(map_path: Path | None = MapOption,
     """What the map holds and which model built it."""
     from ocnn_cli.localize import Localizer
 
-    with user_errors(), Localizer.open(_map_path(map_path)) as localizer:
+    with user_errors(), Localizer.open(map_path_or_default(map_path)) as localizer:
         details = localizer.info()
     if as_json:
         typer.echo(json.dumps(details, default=str))
@@ -139,7 +135,7 @@ def list_(map_path: Path | None = MapOption,
     """Every exemplar: name, scene, room, position, yaw."""
     from ocnn_cli.localize import Localizer
 
-    with user_errors(), Localizer.open(_map_path(map_path)) as localizer:
+    with user_errors(), Localizer.open(map_path_or_default(map_path)) as localizer:
         rows = localizer.list()
     if as_json:
         for row in rows:
@@ -161,7 +157,7 @@ def remove(names: list[str], map_path: Path | None = MapOption) -> None:
     """Remove exemplars by name."""
     from ocnn_cli.localize import Localizer
 
-    with user_errors(), Localizer.open(_map_path(map_path)) as localizer:
+    with user_errors(), Localizer.open(map_path_or_default(map_path)) as localizer:
         removed = localizer.remove(names)
     console.print(f"removed {removed} exemplar(s)")
 
@@ -173,7 +169,7 @@ def verify(map_path: Path | None = MapOption) -> None:
     Exit status 1 when the map has a problem (each is listed), 2 when it cannot be opened."""
     from ocnn_cli.db.store import MapStore
 
-    path = _map_path(map_path)
+    path = map_path_or_default(map_path)
     with user_errors(), MapStore.open(path) as store:
         problems = store.verify()
     for problem in problems:

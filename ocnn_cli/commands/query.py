@@ -8,7 +8,15 @@ from typing import TYPE_CHECKING
 
 import typer
 
-from ocnn_cli.commands.common import SKIPPED_EXIT, stderr, stdout_console, user_errors
+from ocnn_cli.commands.common import (
+    SKIPPED_EXIT,
+    MapOption,
+    map_path_or_default,
+    stderr,
+    stdout_console,
+    user_errors,
+)
+from ocnn_cli.defaults import DEFAULT_EVERY, DEFAULT_TOP_K
 
 if TYPE_CHECKING:
     from rich.table import Table
@@ -22,12 +30,10 @@ def query(
     images: list[Path] = typer.Argument(
         ..., help="Panoramas, folders of them, or equirectangular videos."
     ),
-    map_path: Path | None = typer.Option(
-        None, "--map", help="Map directory [default: $OCNN_MAP or ./ocnn-map]."
-    ),
-    top_k: int = typer.Option(5, "--top-k", min=1, help="How many exemplars to list."),
+    map_path: Path | None = MapOption,
+    top_k: int = typer.Option(DEFAULT_TOP_K, "--top-k", min=1, help="How many exemplars to list."),
     every: float = typer.Option(
-        0.5, "--every", min=0.001, help="Seconds between the frames sampled from a video."
+        DEFAULT_EVERY, "--every", min=0.001, help="Seconds between the frames sampled from a video."
     ),
     as_json: bool = typer.Option(
         False, "--json", help="One JSON object a query or video frame (NDJSON)."
@@ -36,7 +42,7 @@ def query(
     max_metres: float | None = typer.Option(
         None, "--max-metres",
         help="Judge 'in the map' by the metres estimate being at most this, instead of the "
-        "model's rule (within its calibration's range).",
+        "model's rule (within its calibration's range).", show_default="none: the model's rule",
     ),
 ) -> None:
     """The closest exemplar, feature distance, metres and relative rotation of each image.
@@ -45,12 +51,12 @@ def query(
     Answers are labelled by the path as given (DIR/NAME for a folder's image; VIDEO@TIME).
     Exit status 3 when some files were skipped (each is listed with its reason), 2 when the
     command cannot run (no such file, a folder without images, no map)."""
-    from ocnn_cli.localize import default_map_path, localize_files
+    from ocnn_cli.localize import localize_files
     from ocnn_cli.panorama import PanoramaError
 
     skipped = 0
     with user_errors():
-        results = localize_files(images, map_path or default_map_path(), top_k, force, every,
+        results = localize_files(images, map_path_or_default(map_path), top_k, force, every,
                                  max_metres)
         for result in results:
             if isinstance(result, PanoramaError):
