@@ -61,6 +61,7 @@ class BuildReport:
     already: list[str] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (source, reason)
     total: int = 0
+    kept: list[str] = field(default_factory=list)  # added through the API, kept by a rebuild
     unposed: list[str] = field(default_factory=list)  # added without a position
     poses_file: Path | None = None  # where the positions came from (None: nowhere)
     unused_poses: list[str] = field(default_factory=list)  # its rows that named no source

@@ -1,7 +1,12 @@
 """`map build`: a map from a folder of panoramas or a 360 video, through the Localizer.
 
-A rerun adds only what the map does not hold (by sha256). ``rebuild`` builds a fresh map
-beside the old one and swaps it in only when done, so a failed rebuild leaves the old map.
+A rerun adds only what the map does not hold (by sha256). ``rebuild`` builds a fresh map in
+a folder inside the map directory, under the old map's writer lock, embeds again the
+exemplars added through the API (from their kept images; it refuses, changing nothing,
+where one cannot be), and swaps the new map's files in (`replace_map`) only when done: the
+directory itself is never renamed (it may be a mount point), a failed or interrupted
+rebuild (SIGTERM included) leaves the old map and no folder behind, and a reader sees the
+old map or the new one.
 """
 
 from __future__ import annotations
@@ -14,11 +19,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from ocnn_cli.db.errors import MapError
+from ocnn_cli.db.lock import WriterLock
+from ocnn_cli.db.store import DB_NAME, replace_map
 from ocnn_cli.defaults import DEFAULT_EVERY
 from ocnn_cli.exemplars import BuildError, BuildReport, Source
-from ocnn_cli.localize import Localizer
-from ocnn_cli.models.poses import read_poses
+from ocnn_cli.localize import KEPT_IMAGES, Localizer
+from ocnn_cli.models.poses import Pose, read_poses
 from ocnn_cli.panorama import folder_images
+from ocnn_cli.signals import sigterm_raises
 from ocnn_cli.spelling import CLI
 from ocnn_cli.video import TimedPoses, is_video, read_frames
 
@@ -37,6 +46,8 @@ class MapSources:
     total: int
     poses_file: Path | None = None
     unused_poses: list[str] = field(default_factory=list)
+
+STAGING_PREFIX = ".rebuild-"  # the new map's folder inside the map directory, while built
 
 
 def map_sources(
@@ -92,23 +103,77 @@ def build_map(
     source, map_path = Path(source), Path(map_path)
     found = map_sources(source, poses_path, every, force)
     sources, total = found.items, found.total
-    if rebuild and map_path.exists():
-        staging = Path(tempfile.mkdtemp(prefix=f".{map_path.name}.rebuild-", dir=map_path.parent))
-        try:
-            report = _add(staging, embedder, index_type, sources, total, force, progress)
-        except BaseException:
-            shutil.rmtree(staging, ignore_errors=True)
-            raise
-        old = map_path.with_name(f".{map_path.name}.old")
-        shutil.rmtree(old, ignore_errors=True)
-        map_path.rename(old)
-        staging.rename(map_path)
-        shutil.rmtree(old, ignore_errors=True)
-        report.map_path = map_path
+    if rebuild and (map_path / DB_NAME).exists():
+        with sigterm_raises():
+            report = _rebuild(map_path, embedder, index_type, sources, total, force, progress)
     else:
         report = _add(map_path, embedder, index_type, sources, total, force, progress)
     report.poses_file, report.unused_poses = found.poses_file, found.unused_poses
     return report
+
+
+def _rebuild(map_path, embedder, index_type, sources, total, force, progress) -> BuildReport:
+    """The map built anew in a folder inside it, then swapped in (module docstring)."""
+    lock = WriterLock(map_path)  # no change to the old map meanwhile: it would be lost
+    try:
+        for stale in map_path.glob(f"{STAGING_PREFIX}*"):  # left by a killed rebuild
+            shutil.rmtree(stale, ignore_errors=True)
+        kept = _kept_sources(map_path)
+        try:
+            staging = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=map_path))
+        except OSError as exc:
+            raise BuildError(f"{map_path}: cannot rebuild the map here ({exc.strerror})") from None
+        try:
+            report = _add(staging, embedder, index_type, sources, total, force, progress)
+            if kept:  # accepted once, so not refused as not 2:1 now
+                again = _add(staging, embedder, index_type, kept, len(kept), True, None)
+                _refuse_losses(map_path, kept, again.skipped)
+                report.kept = again.added + again.already
+            replace_map(staging, map_path)
+        except OSError as exc:
+            raise BuildError(f"{map_path}: cannot rebuild the map here "
+                             f"({exc.strerror or exc}); the map is as it was") from None
+        finally:
+            shutil.rmtree(staging, ignore_errors=True)
+    finally:
+        lock.release()
+    report.map_path = map_path
+    return report
+
+
+def _kept_sources(map_path: Path) -> list[Source]:
+    """The exemplars added through the API, to be embedded again from their kept images."""
+    try:
+        localizer = Localizer.open(map_path)
+    except MapError as exc:
+        folder = map_path / KEPT_IMAGES
+        if folder.is_dir() and any(folder.iterdir()):
+            raise BuildError(f"{exc}; so the exemplars added through the API cannot be kept: "
+                             f"move {folder} away to rebuild without them") from None
+        return []
+    with localizer:
+        rows = localizer.list()
+        return [Source(name=row["name"], source=row["source"], pose=_pose(row),
+                       read=image.read_bytes)
+                for row in rows if (image := localizer.kept_image(row)) is not None]
+
+
+def _pose(row: dict) -> Pose | None:
+    if row.get("x") is None:
+        return None
+    return Pose(name=row["name"], x=row["x"], y=row["y"], z=row.get("z"),
+                yaw_deg=row.get("yaw_deg"), scene=row.get("scene"), room=row.get("room"))
+
+
+def _refuse_losses(map_path: Path, kept: list[Source], skipped: list[tuple[str, str]]) -> None:
+    """A rebuild that cannot keep an exemplar added through the API does not happen."""
+    if skipped:
+        names = {source.source: source.name for source in kept}
+        first = "; ".join(f"{names[source]!r}: {reason}" for source, reason in skipped[:3])
+        raise BuildError(
+            f"{map_path}: the rebuild would lose {len(skipped)} exemplar(s) added through the "
+            f"API ({first}); remove them first (ocnn map remove NAME) or keep their images; "
+            "the map is as it was")
 
 
 def _add(map_path, embedder, index_type, sources, total, force, progress) -> BuildReport:

@@ -19,11 +19,12 @@ ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = """
 import time
 import typer
-from ocnn_cli.commands.common import sigterm_stops, user_errors
+from ocnn_cli.commands.common import user_errors
 from ocnn_cli.lab.bench.suite import _run_jobs
+from ocnn_cli.signals import sigterm_raises
 
 def main() -> None:
-    with user_errors(), sigterm_stops():
+    with user_errors(), sigterm_raises():
         _run_jobs([("sleep", time.sleep, (60,))] * 4, 2, None, None)
 
 typer.run(main)
@@ -46,7 +47,7 @@ def _alive(pid: int) -> bool:
 
 @pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs Linux /proc")
 @pytest.mark.parametrize("stop, status, line", [
-    ("sigterm", 143, "error: stopped (SIGTERM)"),
+    ("sigterm", 143, None),
     ("ctrl-c", 130, "error: interrupted"),
 ])
 def test_jobs_in_processes_stop_at_once_and_leave_nothing(stop, status, line):
@@ -75,5 +76,6 @@ def test_jobs_in_processes_stop_at_once_and_leave_nothing(stop, status, line):
             process.wait()
     assert time.monotonic() - stopped < 20  # not after the minute-long jobs
     assert process.returncode == status, err
-    assert err.strip().splitlines() == [line]  # no traceback, no "leaked semaphore" warning
+    # no traceback, no "leaked semaphore" warning
+    assert err.strip().splitlines() == ([line] if line else [])
     assert not any(_alive(w) for w in workers)

@@ -10,12 +10,12 @@ import typer
 from ocnn_cli.commands.common import (
     fail,
     progress_bar,
-    sigterm_stops,
     stderr,
     stdout_console,
     user_errors,
 )
 from ocnn_cli.lab.bench.run import DEFAULT_EPISODES, DEFAULT_METHODS, ConditionChoice, Metric
+from ocnn_cli.signals import sigterm_raises
 
 console = stdout_console()
 
@@ -67,7 +67,7 @@ def bench(
         if not quiet:
             stderr.print(f"{text} ...", markup=False)
 
-    with user_errors(), sigterm_stops(), progress_bar("bench", 0, quiet) as update:
+    with user_errors(), sigterm_raises(), progress_bar("bench", 0, quiet) as update:
         settings = BenchSettings(data=data, episodes=episodes, quick=quick, progress=update,
                                  on_stage=stage, workers=workers,
                                  condition=None if condition is None else condition.value)

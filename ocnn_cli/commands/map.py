@@ -81,9 +81,10 @@ def build(
     for warning in position_warnings(report):
         stderr.print(f"warning: {warning}", markup=False)
     if not quiet:
+        kept = f"; kept {len(report.kept)} added through the API" if report.kept else ""
         console.print(
             f"{map_path}: added {len(report.added)}, already there {len(report.already)}, "
-            f"skipped {len(report.skipped)} of {report.total} files"
+            f"skipped {len(report.skipped)} of {report.total} files{kept}"
         )
     if report.skipped:
         raise typer.Exit(SKIPPED_EXIT)
@@ -167,11 +168,11 @@ def verify(map_path: Path | None = MapOption) -> None:
     """Check the index and the database against each other.
 
     Exit status 1 when the map has a problem (each is listed), 2 when it cannot be opened."""
-    from ocnn_cli.db.store import MapStore
+    from ocnn_cli.localize import Localizer
 
     path = map_path_or_default(map_path)
-    with user_errors(), MapStore.open(path) as store:
-        problems = store.verify()
+    with user_errors(), Localizer.open(path) as localizer:
+        problems = localizer.verify()
     for problem in problems:
         stderr.print(f"problem: {problem}", markup=False)
     if problems:
