@@ -60,10 +60,10 @@ def test_rotation_is_refined_below_one_bin_and_wraps():
 
 
 def test_rotation_a_hair_below_zero_is_zero_not_360():
-    distances = np.ones(20, np.float32)
+    distances = np.ones(20)
     distances[0] = 0.0
-    distances[1] = 1.0 + 2e-7  # the vertex a hair left of bin 0: -9e-7 degrees
-    assert 0.0 <= float(rotation_from_roll_distances(distances)) < 360.0
+    distances[1] = 1.0 + 1e-15  # the vertex a hair left of bin 0: -4.5e-15 degrees, whose
+    assert 0.0 <= float(rotation_from_roll_distances(distances)) < 360.0  # % 360 is 360.0
 
 
 def test_the_losses_torch_distances_equal_the_query_paths():
