@@ -14,7 +14,7 @@ def export(
     checkpoints: list[str] = typer.Argument(
         ..., help="Checkpoint names or paths (O-CNN or NetVLAD; `ocnn train` exports its own)."
     ),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No line for each exported graph."),
 ) -> None:
     """Export checkpoints' networks to ONNX beside their weights, for the query path; the
     weights are not touched."""
