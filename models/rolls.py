@@ -58,7 +58,9 @@ def rotation_from_roll_distances(distances: np.ndarray) -> np.ndarray:
     offset = np.where(
         curvature > 0, 0.5 * (left - right) / np.maximum(curvature, 1e-12), 0.0
     ).clip(-0.5, 0.5)
-    return (((best + offset) * (360.0 / w)) % 360.0)[..., 0]
+    degrees = ((best + offset) * (360.0 / w)) % 360.0
+    # a hair below 0 wraps to 360 - eps, which float32 rounds to 360.0 itself: that is 0
+    return np.where(degrees >= 360.0, 0.0, degrees).astype(degrees.dtype)[..., 0]
 
 
 def relative_rotation_deg(zq: np.ndarray, ze: np.ndarray) -> np.ndarray:

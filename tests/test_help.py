@@ -73,3 +73,16 @@ def test_help_shows_each_options_default_and_its_whole_text(words, command):
         if not exempt and "[default: " not in row:
             problems.append(f"{name}: no default shown: {row}")
     assert not problems, f"ocnn {' '.join(words)} --help:\n" + "\n".join(problems)
+
+
+@pytest.mark.parametrize("words, command", COMMAND_LINES,
+                         ids=[" ".join(words) for words, _ in COMMAND_LINES])
+def test_every_option_says_what_it_does_and_no_line_is_cut_off(words, command):
+    """Before: `map build -q`, `train --quiet` and others had no help text, and
+    `world generate`'s two-name --appearance-change/--no-appearance-change squeezed the help
+    column until a path in it was cut off with '…' at 100 columns."""
+    silent = [param.opts for param in command.params if param.param_type_name == "option"
+              and param.name != "help" and not (param.help or "").strip()]
+    assert not silent, (words, silent)
+    text = CliRunner().invoke(app, [*words, "--help"], env={"COLUMNS": "100"}).stdout
+    assert "…" not in text, (words, [line for line in text.splitlines() if "…" in line])

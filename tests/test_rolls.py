@@ -59,6 +59,13 @@ def test_rotation_is_refined_below_one_bin_and_wraps():
     assert rotation_from_roll_distances(np.ones(20)) == 0.0  # no curvature
 
 
+def test_rotation_a_hair_below_zero_is_zero_not_360():
+    distances = np.ones(20)
+    distances[0] = 0.0
+    distances[1] = 1.0 + 1e-15  # the vertex a hair left of bin 0: -4.5e-15 degrees, whose
+    assert 0.0 <= float(rotation_from_roll_distances(distances)) < 360.0  # % 360 is 360.0
+
+
 def test_the_losses_torch_distances_equal_the_query_paths():
     """Training's torch rolls and distances (with gradients) are the query path's numbers."""
     rng = np.random.default_rng(2)

@@ -7,8 +7,15 @@ from pathlib import Path
 
 import typer
 
-from ocnn_cli.commands.common import fail, progress_bar, stderr, stdout_console, user_errors
+from ocnn_cli.commands.common import (
+    fail,
+    progress_bar,
+    stderr,
+    stdout_console,
+    user_errors,
+)
 from ocnn_cli.lab.bench.run import DEFAULT_EPISODES, DEFAULT_METHODS, ConditionChoice, Metric
+from ocnn_cli.signals import sigterm_raises
 
 console = stdout_console()
 
@@ -34,7 +41,8 @@ def bench(
     ),
     quick: bool = typer.Option(
         False, "--quick",
-        help="all: a small split of its own and 1 episode a scene (a 5-minute smoke run).",
+        help="all: a small split of its own and 1 episode a scene (a smoke run: about 50 "
+             "minutes on 2 busy cores, the README says how measured).",
     ),
     condition: ConditionChoice | None = typer.Option(
         None, help="Recall metrics: score the queries as mapped, rearranged (furniture moved "
@@ -46,7 +54,8 @@ def bench(
                           "runs are spread over, one thread each.",
         show_default="one a CPU core",
     ),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    quiet: bool = typer.Option(False, "--quiet", "-q",
+                               help="No progress and no stage lines (--json implies it)."),
 ) -> None:
     """Run methods on the evaluation scenes and print the paper's tables."""
     from ocnn_cli.lab.bench.run import BenchError, BenchSettings, run
@@ -58,7 +67,7 @@ def bench(
         if not quiet:
             stderr.print(f"{text} ...", markup=False)
 
-    with user_errors(), progress_bar("bench", 0, quiet) as update:
+    with user_errors(), sigterm_raises(), progress_bar("bench", 0, quiet) as update:
         settings = BenchSettings(data=data, episodes=episodes, quick=quick, progress=update,
                                  on_stage=stage, workers=workers,
                                  condition=None if condition is None else condition.value)

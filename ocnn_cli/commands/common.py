@@ -26,6 +26,8 @@ def stdout_console() -> Console:
     return Console(highlight=False, width=None if probe.is_terminal else 160)
 
 
+SKIPPED_EXIT = 3  # a command that went on past files it could not use, each listed
+
 # `--map DIR`, declared once for every command that opens a map; None: `map_path_or_default`.
 MapOption = typer.Option(None, "--map", help="Map directory.", show_default=DEFAULT_MAP_HELP)
 

@@ -39,7 +39,7 @@ def hloc(
     map_prefix: str = MapPrefix,
     query_prefix: str = QueryPrefix,
     force: bool = ForceOption,
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar and no summary."),
 ) -> None:
     """Each exemplar's global descriptor in hloc's global-features layout.
 
@@ -66,7 +66,7 @@ def pairs(
     map_prefix: str = MapPrefix,
     query_prefix: str = QueryPrefix,
     force: bool = ForceOption,
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar and no summary."),
 ) -> None:
     """Retrieval pairs in hloc's format from ocnn's own search over all rolls.
 

@@ -5,10 +5,12 @@ from __future__ import annotations
 import json
 from enum import Enum
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
 from ocnn_cli.commands.common import (
+    SKIPPED_EXIT,
     MapOption,
     fail,
     map_path_or_default,
@@ -19,10 +21,12 @@ from ocnn_cli.commands.common import (
 )
 from ocnn_cli.defaults import DEFAULT_EVERY, DEFAULT_MODEL, DEFAULT_VIEW_HEADING
 
+if TYPE_CHECKING:
+    from ocnn_cli.exemplars import BuildReport
+
 app = typer.Typer(help="The exemplar map: build, info, list, remove, verify.", no_args_is_help=True)
 console = stdout_console()
 
-SKIPPED_EXIT = 3
 
 
 class IndexKind(str, Enum):
@@ -36,7 +40,10 @@ def build(
         ..., help="Folder of equirectangular JPEG/PNG panoramas, or a 360 video."
     ),
     map_path: Path | None = MapOption,
-    model: str = typer.Option(DEFAULT_MODEL, help="Shipped model name or checkpoint path."),
+    model: str | None = typer.Option(
+        None, help="Shipped model name or checkpoint path.",
+        show_default=f"the map's own model; {DEFAULT_MODEL} for a new map"
+    ),
     poses: Path | None = typer.Option(
         None, help="poses.csv; for a video a CSV time_s,x,y\\[,yaw_deg,room]; or a "
         "reconstruction: OpenSfM's reconstruction.json, or a COLMAP model (images.txt, "
@@ -74,16 +81,21 @@ def build(
     ),
     rebuild: bool = typer.Option(False, "--rebuild", help="Start the map over."),
     force: bool = typer.Option(False, "--force", help="Accept panoramas that are not 2:1."),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    quiet: bool = typer.Option(
+        False, "--quiet", "-q", help="No progress bar and no summary; warnings and skipped "
+        "files are still listed on stderr."
+    ),
 ) -> None:
     """Embed every panorama in SOURCE into the map; a rerun adds only new images.
 
     A video gives one exemplar every --every seconds, named VIDEO@TIME (walk.mp4@12.40).
+    Images without a position (no row in the poses file) are added and listed as a warning.
     Exit status 3 when some files were skipped (each is listed with its reason).
     """
     map_path = map_path_or_default(map_path)
     with user_errors():
         from ocnn_cli.descriptors import load_embedder
+        from ocnn_cli.localize import map_model
         from ocnn_cli.mapping import build_map
         from ocnn_cli.sfm.poses import SfmOptions, is_reconstruction, read_reconstruction
 
@@ -93,7 +105,7 @@ def build(
         elif options != SfmOptions():
             fail("--reconstruction, --scale, --level, --view-prefix and --view-heading apply "
                  "to a reconstruction given with --poses")
-        embedder = load_embedder(model)
+        embedder = load_embedder(model or map_model(map_path) or DEFAULT_MODEL)
         with progress_bar("embedding", 0, quiet) as update:
             report = build_map(source, map_path, embedder, sfm or poses, index.value, rebuild,
                                force, update, every)
@@ -102,6 +114,8 @@ def build(
             stderr.print(line, markup=False)
     for path, reason in report.skipped:
         stderr.print(f"skipped: {path}: {reason}", markup=False)
+    for warning in position_warnings(report):
+        stderr.print(f"warning: {warning}", markup=False)
     if not quiet:
         kept = f"; kept {len(report.kept)} added through the API" if report.kept else ""
         console.print(
@@ -112,8 +126,30 @@ def build(
         raise typer.Exit(SKIPPED_EXIT)
 
 
+def position_warnings(report: BuildReport) -> list[str]:
+    """What a build says about positions it could not give: exemplars added without one, and
+    rows of the poses file that named no image (counts and the first few names)."""
+    warnings = []
+    if report.unposed:
+        why = (f"no row in {report.poses_file}" if report.poses_file is not None
+               else "no poses.csv in the folder and no --poses")
+        warnings.append(f"{len(report.unposed)} of {len(report.added)} added exemplar(s) have "
+                        f"no position ({why}); their answers give no position and in_map is "
+                        f"null: {_first(report.unposed)}")
+    if report.unused_poses:
+        warnings.append(f"{len(report.unused_poses)} row(s) of {report.poses_file} name no "
+                        f"image in the folder: {_first(report.unused_poses)}")
+    return warnings
+
+
+def _first(names: list[str], shown: int = 3) -> str:
+    more = f", ... ({len(names) - shown} more)" if len(names) > shown else ""
+    return ", ".join(names[:shown]) + more
+
+
 @app.command()
-def info(map_path: Path | None = MapOption, as_json: bool = typer.Option(False, "--json")) -> None:
+def info(map_path: Path | None = MapOption,
+         as_json: bool = typer.Option(False, "--json", help="One JSON object.")) -> None:
     """What the map holds and which model built it."""
     from ocnn_cli.localize import Localizer
 
@@ -131,7 +167,8 @@ def info(map_path: Path | None = MapOption, as_json: bool = typer.Option(False, 
 
 
 @app.command("list")
-def list_(map_path: Path | None = MapOption, as_json: bool = typer.Option(False, "--json")) -> None:
+def list_(map_path: Path | None = MapOption,
+          as_json: bool = typer.Option(False, "--json", help="One JSON object a row.")) -> None:
     """Every exemplar: name, scene, room, position, yaw."""
     from ocnn_cli.localize import Localizer
 
@@ -164,7 +201,9 @@ def remove(names: list[str], map_path: Path | None = MapOption) -> None:
 
 @app.command()
 def verify(map_path: Path | None = MapOption) -> None:
-    """Check the index and the database against each other; exit 1 on any problem."""
+    """Check the index and the database against each other.
+
+    Exit status 1 when the map has a problem (each is listed), 2 when it cannot be opened."""
     from ocnn_cli.localize import Localizer
 
     path = map_path_or_default(map_path)
