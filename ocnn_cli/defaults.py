@@ -20,6 +20,10 @@ DEFAULT_HOST = "127.0.0.1"  # `ocnn serve` binds to loopback
 DEFAULT_PORT = 8765
 DEFAULT_MAX_BODY_MB = 32.0  # the largest request body the service reads, in MiB
 DEFAULT_MAX_BODY = int(DEFAULT_MAX_BODY_MB * 1024 * 1024)  # the same in bytes
+# A COLMAP perspective view cut from a panorama: the panorama's column 0 lies this many degrees
+# clockwise from the view's optical axis (180: the view looks at the centre column).
+DEFAULT_VIEW_HEADING = 180.0
+DEFAULT_PAIRS_TOP_K = 10  # `ocnn export pairs`: exemplars a query (hloc's pairs files)
 DEFAULT_MAX_TRACKS = 64  # tracks the service keeps open at once (each a few hundred numbers)
 DEFAULT_TRACK_IDLE_S = 300.0  # a track without a frame this long is closed
 

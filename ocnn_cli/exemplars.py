@@ -19,6 +19,7 @@ import numpy as np
 from ocnn_cli.db.store import MapStore
 from ocnn_cli.models.poses import Pose
 from ocnn_cli.panorama import PanoramaError, check_equirectangular, decode_image, image_header
+from ocnn_cli.spelling import PYTHON, Spelling
 
 if TYPE_CHECKING:  # descriptors loads a runtime
     from ocnn_cli.descriptors import Embedder
@@ -50,6 +51,7 @@ class Source:
     data: bytes | None = None
     read: Callable[[], bytes] | None = None
     image: np.ndarray | None = None
+    problem: str | None = None  # why it cannot be read at all (a broken link): skipped
 
 
 @dataclass
@@ -60,6 +62,9 @@ class BuildReport:
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (source, reason)
     total: int = 0
     kept: list[str] = field(default_factory=list)  # added through the API, kept by a rebuild
+    unposed: list[str] = field(default_factory=list)  # added without a position
+    poses_file: Path | None = None  # where the positions came from (None: nowhere)
+    unused_poses: list[str] = field(default_factory=list)  # its rows that named no source
 
 
 def check_name(name: str) -> str:
@@ -69,10 +74,15 @@ def check_name(name: str) -> str:
         raise ExemplarNameError("exemplar name is empty")
     if len(name) > MAX_NAME:
         raise ExemplarNameError(f"exemplar name is longer than {MAX_NAME} characters")
-    if "/" in name or "\\" in name or name in (".", "..") or not name.isprintable():
-        raise ExemplarNameError(
-            f"exemplar name {name!r} must not contain '/', '\\' or control characters"
-        )
+    if "\ufffd" in name or any("\ud800" <= c <= "\udfff" for c in name):
+        raise ExemplarNameError(  # U+FFFD: what a decoder puts for bytes that are not UTF-8
+            f"exemplar name {name!r} is not valid UTF-8 text")
+    if name in (".", ".."):
+        raise ExemplarNameError(f"exemplar name {name!r} is reserved (it names a folder)")
+    if "/" in name or "\\" in name:
+        raise ExemplarNameError(f"exemplar name {name!r} must not contain '/' or '\\'")
+    if not name.isprintable():
+        raise ExemplarNameError(f"exemplar name {name!r} must not contain control characters")
     return name
 
 
@@ -113,14 +123,16 @@ def add_sources(
     total: int,
     force: bool = False,
     progress: Callable[[int, int], None] | None = None,
+    spelling: Spelling = PYTHON,
 ) -> BuildReport:
-    """Add every source not in the (writable) map yet; bad ones are skipped with a reason."""
+    """Add every source not in the (writable) map yet; bad ones are skipped with a reason
+    (naming parameters as ``spelling`` spells them)."""
     report = BuildReport(map_path=store.path, total=total)
     pending: list[tuple[dict, np.ndarray]] = []
     names_in_map = {row["name"] for row in store.list()}
     done = 0
     for done, source in enumerate(sources, start=1):
-        entry = _prepare(source, store, embedder, names_in_map, force, report)
+        entry = _prepare(source, store, embedder, names_in_map, force, report, spelling)
         if entry is not None:
             pending.append(entry)
             names_in_map.add(entry[0]["name"])
@@ -142,7 +154,11 @@ def _prepare(
     names_in_map: set[str],
     force: bool,
     report: BuildReport,
+    spelling: Spelling,
 ) -> tuple[dict, np.ndarray] | None:
+    if source.problem is not None:
+        report.skipped.append((source.source, source.problem))
+        return None
     try:
         data = source.data if source.data is not None or source.read is None else source.read()
     except OSError as exc:
@@ -166,7 +182,7 @@ def _prepare(
             pixels = decode_image(data, source.source, at_least=embedder.input_size)
         if data is None:
             height, width = pixels.shape[:2]
-        check_equirectangular(pixels, source.source, force)
+        check_equirectangular(pixels, source.source, force, spelling)
     except (PanoramaError, ExemplarNameError) as exc:
         report.skipped.append((source.source, str(exc).removeprefix(f"{source.source}: ")))
         return None
@@ -192,3 +208,4 @@ def _add_batch(store: MapStore, embedder: Embedder, pending, report: BuildReport
     vectors = embedder.embed([image for _, image in pending]).reshape(len(pending), -1)
     store.add(records, vectors)
     report.added.extend(r["name"] for r in records)
+    report.unposed.extend(r["name"] for r in records if r["x"] is None)

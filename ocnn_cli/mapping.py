@@ -13,11 +13,9 @@ from __future__ import annotations
 
 import itertools
 import shutil
-import signal
 import tempfile
-import threading
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -28,30 +26,52 @@ from ocnn_cli.defaults import DEFAULT_EVERY
 from ocnn_cli.exemplars import BuildError, BuildReport, Source
 from ocnn_cli.localize import KEPT_IMAGES, Localizer
 from ocnn_cli.models.poses import Pose, read_poses
-from ocnn_cli.panorama import list_images
+from ocnn_cli.panorama import folder_images
+from ocnn_cli.sfm.poses import SfmPoses
+from ocnn_cli.signals import sigterm_raises
+from ocnn_cli.spelling import CLI
 from ocnn_cli.video import TimedPoses, is_video, read_frames
 
 if TYPE_CHECKING:
     from ocnn_cli.descriptors import Embedder
 
-__all__ = ["BuildError", "BuildReport", "build_map", "map_sources"]
+__all__ = ["BuildError", "BuildReport", "MapSources", "build_map", "map_sources"]
+
+
+@dataclass
+class MapSources:
+    """What a folder or a video gives `map build`: its sources, how many (0: unknown), the
+    poses file read (None: none) and that file's names that no image of the folder has."""
+
+    items: Iterator[Source]
+    total: int
+    poses_file: Path | None = None
+    unused_poses: list[str] = field(default_factory=list)
+    # (file or name, reason) left out by a reconstruction: images without a camera, and
+    # cameras without an image.
+    left_out: list[tuple[str, str]] = field(default_factory=list)
 
 STAGING_PREFIX = ".rebuild-"  # the new map's folder inside the map directory, while built
 
 
 def map_sources(
     source: Path,
-    poses_path: Path | None = None,
+    poses_path: Path | SfmPoses | None = None,
     every: float = DEFAULT_EVERY,
     force: bool = False,
-) -> tuple[Iterator[Source], int]:
-    """The panoramas of a folder (with its poses.csv) or of a video (frames every ``every``
-    seconds, posed from a ``time_s,x,y`` CSV), and how many there are (0: unknown)."""
+) -> MapSources:
+    """The panoramas of a folder (with its poses.csv, or a reconstruction's poses) or of a
+    video (frames every ``every`` seconds, posed from a ``time_s,x,y`` CSV); with a
+    reconstruction, the images without a camera and the cameras without an image are left
+    out and named."""
     source = Path(source)
+    if isinstance(poses_path, SfmPoses) and not source.is_dir():
+        raise BuildError(f"{poses_path.path}: a reconstruction poses a folder of panoramas, "
+                         f"not {source}")
     if is_video(source):
         poses = TimedPoses(poses_path) if poses_path else None
         video = str(source.resolve())
-        decoded = read_frames(source, every, force)
+        decoded = read_frames(source, every, force, CLI)
         first = next(decoded)  # a video that cannot be used fails here, before any change
 
         def frames() -> Iterator[Source]:
@@ -60,27 +80,34 @@ def map_sources(
                 yield Source(name=frame.name, source=f"{video}@{frame.time_s:.2f}",
                              pose=pose, image=frame.image)
 
-        return frames(), 0
+        return MapSources(frames(), 0, poses_path)
     if not source.is_dir():
         raise BuildError(f"{source}: not a directory or a video file")
-    files = list_images(source)
-    if not files:
-        raise BuildError(f"{source}: no JPEG or PNG images")
+    found = folder_images(source)
+    unusable = [Source(name=p.name, source=str(p.absolute()), problem=why)
+                for p, why in found.unusable]
+    if isinstance(poses_path, SfmPoses):
+        posed, left_out = poses_path.match(found.files)
+        if not posed:
+            raise BuildError(f"{source}: no image has a camera in {poses_path.path}")
+        items = [Source(name=p.name, source=str(p.resolve()), pose=pose, read=p.read_bytes)
+                 for p, pose in posed] + unusable
+        return MapSources(iter(items), len(items), poses_path.path, left_out=left_out)
     if poses_path is None and (source / "poses.csv").exists():
         poses_path = source / "poses.csv"
     poses = read_poses(poses_path) if poses_path else {}
-    return (
-        (Source(name=p.name, source=str(p.resolve()), pose=poses.get(p.name), read=p.read_bytes)
-         for p in files),
-        len(files),
-    )
+    named = {p.name for p in found.files} | {p.name for p, _ in found.unusable}
+    items = [Source(name=p.name, source=str(p.resolve()), pose=poses.get(p.name),
+                    read=p.read_bytes) for p in found.files] + unusable
+    return MapSources(iter(items), len(items), poses_path,
+                      [name for name in poses if name not in named])
 
 
 def build_map(
     source: Path,
     map_path: Path,
     embedder: Embedder,
-    poses_path: Path | None = None,
+    poses_path: Path | SfmPoses | None = None,
     index_type: str = "flat",
     rebuild: bool = False,
     force: bool = False,
@@ -88,13 +115,20 @@ def build_map(
     every: float = DEFAULT_EVERY,
 ) -> BuildReport:
     """Embed every panorama of ``source`` (a folder or a video) into the map at ``map_path``
-    (created if missing) with ``embedder``; see the module docstring."""
+    (created if missing) with ``embedder``; ``poses_path`` is a poses CSV or the poses of a
+    reconstruction (`ocnn_cli.sfm.poses.read_reconstruction`); see the module docstring."""
     source, map_path = Path(source), Path(map_path)
-    sources, total = map_sources(source, poses_path, every, force)
+    found = map_sources(source, poses_path, every, force)
+    sources, total = found.items, found.total
     if rebuild and (map_path / DB_NAME).exists():
-        with _terminate_raises():
-            return _rebuild(map_path, embedder, index_type, sources, total, force, progress)
-    return _add(map_path, embedder, index_type, sources, total, force, progress)
+        with sigterm_raises():
+            report = _rebuild(map_path, embedder, index_type, sources, total, force, progress)
+    else:
+        report = _add(map_path, embedder, index_type, sources, total, force, progress)
+    report.skipped[:0] = found.left_out
+    report.total += len(found.left_out)
+    report.poses_file, report.unused_poses = found.poses_file, found.unused_poses
+    return report
 
 
 def _rebuild(map_path, embedder, index_type, sources, total, force, progress) -> BuildReport:
@@ -161,28 +195,7 @@ def _refuse_losses(map_path: Path, kept: list[Source], skipped: list[tuple[str, 
             "the map is as it was")
 
 
-@contextmanager
-def _terminate_raises() -> Iterator[None]:
-    """SIGTERM raises SystemExit (exit status 143) in the block, once, so that its cleanups
-    run; a second SIGTERM during them is ignored. Only in the main thread (Python's rule)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    fired = False
-
-    def stop(signum: int, frame: object) -> None:
-        nonlocal fired
-        if not fired:
-            fired = True
-            raise SystemExit(128 + signum)
-
-    previous = signal.signal(signal.SIGTERM, stop)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
 def _add(map_path, embedder, index_type, sources, total, force, progress) -> BuildReport:
-    with Localizer.open(map_path, embedder, create=True, index_type=index_type) as localizer:
+    with Localizer.open(map_path, embedder, create=True, index_type=index_type,
+                        spelling=CLI) as localizer:
         return localizer.add_many(sources, total, force, progress)

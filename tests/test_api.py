@@ -70,7 +70,7 @@ def test_query_and_query_many_equal_the_cli(built, pano_dir):
         one = localizer.query(pano_dir / "p2.png", top_k=3)
         data = (pano_dir / "p6.png").read_bytes()
         pixels = cv2.imread(str(pano_dir / "p6.png"))[..., ::-1].copy()
-        many = localizer.query_many([data, pixels], top_k=3, names=["p6.png", "p6.png"])
+        many = localizer.query_many([data, pixels], top_k=3, names=[str(pano_dir / "p6.png")] * 2)
         info = localizer.info()
     assert one.to_dict() == cli[0]
     assert many[0].to_dict() == cli[1]
@@ -119,10 +119,9 @@ def test_sees_another_process_changes_without_reopening(built_pixels, pano_dir, 
     with Localizer.open(built) as localizer:
         assert localizer.query(more / "late.png", top_k=1).best.name != "late.png"
         assert runner.invoke(app, ["map", "build", str(more), "--map", str(built),
-                                   "-q"]).exit_code == 2  # the default model is not the map's
+                                   "-q"]).exit_code == 0  # the rerun takes the map's model
         model = MapStore.open(built).meta["model_source"]
-        assert runner.invoke(app, ["map", "build", str(more), "--map", str(built), "--model",
-                                   model, "-q"]).exit_code == 0
+        assert model == "pixels"
         assert localizer.query(more / "late.png", top_k=1).best.name == "late.png"
         assert runner.invoke(app, ["map", "remove", "late.png", "--map",
                                    str(built)]).exit_code == 0
@@ -202,3 +201,30 @@ def test_help_lists_every_command_without_importing_any():
         assert any(line.split()[1:2] == [name] and short in line for line in help_lines)
         command = load_command(name)  # the listed help is the command's own first paragraph
         assert " ".join(command.help.split("\n\n")[0].split()) == short, name
+
+
+def test_rotation_deg_rounds_within_0_to_360():
+    from ocnn_cli.localize import Answer, Match
+
+    best = Match(name="e", feature_distance=0.1, rotation_deg=359.996)
+    assert Answer(query="q", best=best, metres=None, top=[best]).to_dict()["rotation_deg"] == 0.0
+
+
+def test_api_errors_name_api_parameters_and_an_empty_batch_is_no_answers(built, pano_dir):
+    from ocnn_cli import Localizer
+
+    wide = np.zeros((64, 200, 3), np.uint8)
+    with Localizer.open(built) as localizer:
+        for bad in (0, -1, 2.5, True):
+            with pytest.raises(ValueError, match=rf"^top_k must be a whole number .* {bad!r}$"):
+                localizer.query(pano_dir / "p1.png", top_k=bad)
+        assert localizer.query_many([]) == []
+        with pytest.raises(ValueError, match="^max_metres 9: outside the calibration"):
+            localizer.query(pano_dir / "p1.png", max_metres=9)
+        with pytest.raises(PanoramaError, match="pass force=True to resize"):
+            localizer.query(wide)
+        with pytest.raises(PanoramaError, match="pass force=True to resize"):
+            localizer.add(wide, "wide")
+    cli = runner.invoke(app, ["query", str(pano_dir / "p1.png"), "--map", str(built),
+                              "--max-metres", "9"])
+    assert cli.exit_code == 2 and "error: --max-metres 9: outside" in cli.stderr

@@ -9,6 +9,7 @@ from typing import TYPE_CHECKING
 import typer
 
 from ocnn_cli.commands.common import (
+    SKIPPED_EXIT,
     MapOption,
     fail,
     map_path_or_default,
@@ -57,7 +58,10 @@ def query(
 ) -> None:
     """The closest exemplar, feature distance, metres and relative rotation of each image.
 
-    Also whether its place is in the map at all (`in_map`, with the model's confidence)."""
+    Also whether its place is in the map at all (`in_map`, with the model's confidence).
+    Answers are labelled by the path as given (DIR/NAME for a folder's image; VIDEO@TIME).
+    Exit status 3 when some files were skipped (each is listed with its reason), 2 when the
+    command cannot run (no such file, a folder without images, no map)."""
     from ocnn_cli.localize import localize_files
     from ocnn_cli.panorama import PanoramaError
     from ocnn_cli.tracking import track_files
@@ -66,7 +70,7 @@ def query(
         fail("--odometry needs --sequence (odometry moves a track)")
     if sequence and max_metres is not None:
         fail("--max-metres cannot be used with --sequence (the filter judges in_map)")
-    failed = 0
+    skipped = 0
     with user_errors():
         if sequence:
             results = track_files(images, map_path_or_default(map_path), top_k, force, every,
@@ -76,14 +80,14 @@ def query(
                                      every, max_metres)
         for result in results:
             if isinstance(result, PanoramaError):
-                failed += 1
-                stderr.print(f"error: {result}", markup=False)
+                skipped += 1
+                stderr.print(f"skipped: {result}", markup=False)
             elif as_json:
                 typer.echo(json.dumps(result.to_dict()))
             else:
                 console.print(_table(result))
-    if failed:
-        raise typer.Exit(2)
+    if skipped:
+        raise typer.Exit(SKIPPED_EXIT)
 
 
 def _fmt(value: float | None, digits: int = 2, unit: str = "") -> str:
@@ -110,11 +114,16 @@ def _table(answer: Answer) -> Table:
         f"feature distance {best.feature_distance:.3f}, ~{_fmt(answer.metres)} m, "
         f"turn {_fmt(best.rotation_deg, 1, ' deg')})"
     )
+    chance = ("" if answer.confidence is None else
+              f" ({answer.confidence:.2f}: the estimated chance that the best match is within "
+              "1 m of this place)")
     if answer.in_map is False:
-        title = (f"{answer.query}: not in the map (confidence {_fmt(answer.confidence)}); "
-                 "the closest exemplars, not to be trusted:")
+        title = (f"{answer.query}: not in the map{chance}; the closest exemplars, not to be "
+                 "trusted:")
     elif answer.in_map:
-        title += f"\nin the map (confidence {_fmt(answer.confidence)})"
+        title += f"\nin the map{chance}"
+    else:
+        title += f"\nin the map: unknown ({answer.in_map_null_reason})"
     if answer.filtered is not None:
         title += f"\n{_filtered(answer.filtered)}"
     table = Table("rank", "exemplar", "room", "x", "y", "feature dist", "rotation", title=title,

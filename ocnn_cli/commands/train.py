@@ -90,7 +90,7 @@ def train(
         show_default=_from_recipe("positive_radius"),
     ),
     seed: int | None = typer.Option(None, help="Random seed.", show_default=_from_recipe("seed")),
-    quiet: bool = typer.Option(False, "--quiet", "-q"),
+    quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar and no summary."),
 ) -> None:
     """Train an O-CNN recipe (or change its settings: a custom run), calibrate feature
     distance to metres, save a checkpoint (resumable). `ocnn train netvlad --help` and
