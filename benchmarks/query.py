@@ -2,8 +2,10 @@
 
     .venv/bin/python benchmarks/query.py [--model ocnn-clcr] [--queries 200] [--search]
 
-Warm per-query latency is split into decode (read + validate the file), preprocess (resize,
-to tensor), network (one forward pass) and search (FAISS over the w rolls + the answer), on
+Warm per-query latency is measured through `Localizer.query` (what the CLI, the service and
+the API run, with its lock and freshness check) and split into its stages: decode (read +
+validate the file, at reduced size), prepare (resize, to tensor), network (one forward pass),
+search (FAISS over the w rolls, the rows read) and answer (rotation, "not in the map"), on
 a dense split's home-11 (`LATENCY_SPLIT`, rendered into ./ocnn-data/ if missing). ``--search``
 then runs benchmarks/search.py for search latency and recall@1 at 10k-1M synthetic descriptors.
 All times are medians on this machine, measured in one run.
@@ -20,15 +22,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from ocnn_cli.db.store import MapStore
 from ocnn_cli.models.poses import read_poses
 
 from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
 from ocnn_cli.lab.bench.evalset import ensure_test_split
 from ocnn_cli.lab.world.protocol import TestSplit
-from ocnn_cli.localize import search
+from ocnn_cli.localize import Localizer
 from ocnn_cli.mapping import build_map
-from ocnn_cli.panorama import list_images, load_panorama
+from ocnn_cli.panorama import list_images
+from ocnn_cli.timing import STAGES
 
 # The protocol's dense maps (0.1 m), without the NFoV views and the rearranged condition that
 # latency does not need: about a minute to render, where the whole evaluation split takes 20+.
@@ -69,25 +71,20 @@ def main() -> None:
 
         build_map(mapping_dir, map_path, embedder)
         names = list(read_poses(queries_dir / "poses.csv"))[: args.queries]
-        stages: dict[str, list[float]] = {"decode": [], "preprocess": [], "network": [],
-                                          "search": [], "total": []}
-        with MapStore.open(map_path) as store:
+        stages: dict[str, list[float]] = {key: [] for key in (*STAGES, "total")}
+        with Localizer.open(map_path, embedder) as localizer:
             for warm, name in enumerate(["warm-up"] * 5 + names):
                 path = queries_dir / (names[0] if name == "warm-up" else name)
-                t0 = time.perf_counter()
-                image = load_panorama(path)
-                t1 = time.perf_counter()
-                batch = embedder.prepare([image])
-                t2 = time.perf_counter()
-                z = embedder.forward(batch)[0]
-                t3 = time.perf_counter()
-                search(store, embedder, z, path.name, top_k=5)
-                t4 = time.perf_counter()
+                timings: dict[str, float] = {}
+                start = time.perf_counter()
+                localizer.query(path, top_k=5, timings=timings)
+                timings["total"] = time.perf_counter() - start
                 if warm >= 5:
-                    for key, value in zip(stages, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t4 - t0)):
-                        stages[key].append(value)
-            print(f"warm per-query latency over {len(names)} queries, map of {len(store)} "
-                  f"exemplars ({store.info()['index']}):")
+                    for key, values in stages.items():
+                        values.append(timings[key])
+            info = localizer.info()
+        print(f"warm per-query latency over {len(names)} queries (Localizer.query), map of "
+              f"{info['exemplars']} exemplars ({info['index']}):")
         for key, values in stages.items():
             print(f"  {key:<10} {_ms(values)}")
 

@@ -209,16 +209,21 @@ def read_index(path: Path, sha256: str, size: int) -> faiss.Index:
 
 
 def _roll_search(
-    index: faiss.Index, rows: np.ndarray, k: int, nprobe: int | None
+    index: faiss.Index, rows: np.ndarray, k: int, nprobe: int | None,
+    selector: faiss.IDSelector | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """One FAISS search of all roll rows (B * R, dim), k neighbours each, nprobe lists a roll.
+    """One FAISS search of all roll rows (B * R, dim), k neighbours each, nprobe lists a roll,
+    among the ids ``selector`` keeps (all without one).
 
     FAISS computes flat L2 distances with BLAS only for large query batches (its threshold is
     128000 rows in 1.16) and otherwise streams the whole database once per row: for the 20
     rolls of one query that is 6x slower, in the exact index and in the IVF coarse quantizer
     alike. The threshold is lowered for the duration of the call.
     """
-    params = faiss.SearchParametersIVF(nprobe=nprobe) if is_ivf(index) else None
+    if is_ivf(index):
+        params = faiss.SearchParametersIVF(nprobe=nprobe, sel=selector)
+    else:
+        params = None if selector is None else faiss.SearchParameters(sel=selector)
     threshold = faiss.cvar.distance_compute_blas_threshold
     faiss.cvar.distance_compute_blas_threshold = _BLAS_ROWS
     try:
@@ -228,31 +233,41 @@ def _roll_search(
 
 
 def search_rolls(
-    index: faiss.Index, queries: np.ndarray, k: int, nprobe: int | None
+    index: faiss.Index, queries: np.ndarray, k: int, nprobe: int | None,
+    exclude: np.ndarray | None = None,
 ) -> list[list[Hit]]:
-    """Top-k exemplars under min-over-rolls distance for each query of `queries` (B, R, dim).
+    """Top-k exemplars under min-over-rolls distance for each query of `queries` (B, R, dim),
+    the ids in `exclude` left out (as if they were not in the index).
 
     All R rolls of a query go to FAISS in one batch, each asking for k neighbours. For an
     exact index that is already exact: if e is in the true top-k with best roll r, fewer than
     k exemplars are closer than e to roll r (each would beat e's minimum), so roll r's top-k
-    contains e. The union of candidates is then re-scored exactly against every roll from the
-    stored vectors, which gives the distances, the best roll and the per-roll vector. For IVF,
+    contains e. The union of candidates is then re-scored against every roll from the stored
+    vectors (in float64), which gives the distances, the best roll and the per-roll vector. For IVF,
     each roll scans `nprobe` lists.
     """
     b, r, dim = queries.shape
     kk = min(k, index.ntotal)
+    selector = None
+    if exclude is not None and len(exclude):
+        excluded = faiss.IDSelectorBatch(np.ascontiguousarray(exclude, dtype=np.int64))
+        selector = faiss.IDSelectorNot(excluded)  # holds a pointer: `excluded` stays alive
     results: list[list[Hit]] = []
     for start in range(0, b, _CHUNK):
         chunk = queries[start : start + _CHUNK]
-        _, labels = _roll_search(index, chunk.reshape(-1, dim), kk, nprobe)
+        _, labels = _roll_search(index, chunk.reshape(-1, dim), kk, nprobe, selector)
         labels = labels.reshape(len(chunk), r * kk)
         known = np.unique(labels[labels >= 0])
-        stored = index.reconstruct_batch(known)
+        stored = index.reconstruct_batch(known).astype(np.float64)
+        stored_sq = np.einsum("nd,nd->n", stored, stored)
         for query, row in zip(chunk, labels, strict=True):
             candidates = np.unique(row[row >= 0])
-            vectors = stored[np.searchsorted(known, candidates)]
-            diff = vectors[:, None, :] - query[None, :, :]
-            per_roll = np.sqrt(np.einsum("crd,crd->cr", diff, diff))
+            at = np.searchsorted(known, candidates)
+            q = query.astype(np.float64)
+            # float64 Gram: exact matches come out ~1e-8, and one matrix product a query
+            squared = stored_sq[at, None] + np.einsum("rd,rd->r", q, q)[None] - 2 * (
+                stored[at] @ q.T)
+            per_roll = np.sqrt(np.maximum(squared, 0.0))
             best = per_roll.min(axis=1)
             order = np.lexsort((candidates, best))[:k]
             results.append(

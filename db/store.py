@@ -507,7 +507,8 @@ class MapStore:
 
     # ----------------------------------------------------------------------------- queries
 
-    def search(self, query_rolls: np.ndarray, k: int = 1) -> list[Hit]:
+    def search(self, query_rolls: np.ndarray, k: int = 1,
+               exclude: Iterable[int] = ()) -> list[Hit]:
         """Top-k exemplars for one query given as its R rolls (R, dim), best first.
 
         Distance to an exemplar is the minimum over rolls of the L2 distance; `Hit.best_roll`
@@ -519,10 +520,12 @@ class MapStore:
                 f"{self.path}: search takes one query as (R, {self.dim}) rolls, got {q.shape}; "
                 "use search_batch for (B, R, dim)"
             )
-        return self.search_batch(q[None], k)[0]
+        return self.search_batch(q[None], k, exclude)[0]
 
-    def search_batch(self, queries: np.ndarray, k: int = 1) -> list[list[Hit]]:
-        """`search` for B queries at once: `queries` is (B, R, dim); one list of hits each."""
+    def search_batch(self, queries: np.ndarray, k: int = 1,
+                     exclude: Iterable[int] = ()) -> list[list[Hit]]:
+        """`search` for B queries at once: `queries` is (B, R, dim); one list of hits each.
+        Exemplars whose ids are in `exclude` are left out (fewer than k hits if few remain)."""
         if len(self) == 0:
             raise MapEmpty(f"{self.path}: the map is empty; add exemplars before searching")
         q = np.asarray(queries)
@@ -534,7 +537,7 @@ class MapStore:
         if not np.isfinite(q).all():
             raise MapError(f"{self.path}: queries contain NaN or infinity")
         nprobe = self._meta.get("nprobe") if is_ivf(self._index) else None
-        return search_rolls(self._index, q, int(k), nprobe)
+        return search_rolls(self._index, q, int(k), nprobe, np.fromiter(exclude, np.int64))
 
     def get(self, keys: Iterable[int] | Iterable[str]) -> list[dict[str, Any]]:
         """Rows for the given ids or names, in the same order (`MapError` if one is missing)."""

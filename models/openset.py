@@ -186,16 +186,6 @@ def fit_rule(features: dict[str, np.ndarray], correct: np.ndarray, in_map: np.nd
     return rule
 
 
-def ranked(distances: np.ndarray, positions: np.ndarray,
-           k: int = TOP_K) -> tuple[np.ndarray, np.ndarray]:
-    """(Q, M) distances (inf = not in the map) -> the K best, ascending, and their positions."""
-    k = min(k, distances.shape[1])
-    top = np.argpartition(distances, k - 1, axis=1)[:, :k]
-    order = np.take_along_axis(distances, top, axis=1).argsort(axis=1, kind="stable")
-    top = np.take_along_axis(top, order, axis=1)
-    return np.take_along_axis(distances, top, axis=1), positions[top]
-
-
 def decide(
     rule: OpenSetRule | None,
     calibration: dict[str, list[float]] | None,

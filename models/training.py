@@ -13,9 +13,9 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
+from ocnn_cli.models.images import load_panorama, resize
 from ocnn_cli.models.losses import continuous_lifted_loss, lifted_structured_loss
 from ocnn_cli.models.ocnn import CONFIGS, OCNN, ModelConfig, OCNNCard, check_shape, roll_distances
 from ocnn_cli.models.poses import PosesError, read_pose_rows
@@ -63,12 +63,7 @@ def load_training_set(directory: Path, size: tuple[int, int]) -> TrainingSet:
     height, width = size
     images = np.empty((len(rows), height, width, 3), np.uint8)
     for i, row in enumerate(rows):
-        image = cv2.imread(str(directory / row["name"]), cv2.IMREAD_COLOR)
-        if image is None:
-            raise ValueError(f"{directory / row['name']}: cannot read image")
-        if image.shape[:2] != (height, width):
-            image = cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA)
-        images[i] = image[..., ::-1]
+        images[i] = resize(load_panorama(directory / row["name"], at_least=size), size)
         room_ids.setdefault((row["scene"], row["room"]), len(room_ids))
         place_ids.setdefault((row["scene"], row["place"]), len(place_ids))
     return TrainingSet(

@@ -9,23 +9,26 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import torch
 
+from ocnn_cli.models.images import resize
 from ocnn_cli.models.netvlad import NetVLADCard, NetVLADModel
 from ocnn_cli.models.ocnn import OCNN, OCNNCard
 from ocnn_cli.models.openset import OpenSetRule
 from ocnn_cli.models.zoo import CheckpointError, load_model
-from ocnn_cli.panorama import resize
+from ocnn_cli.timing import stage
 
 DEFAULT_MODEL = "ocnn-clcr"
 
 
 @dataclass
 class Embedder:
-    """Base: ``embed`` maps uint8 panoramas to L2-normalised (N, w, d) float32 descriptors."""
+    """Base: ``embed`` maps uint8 panoramas to L2-normalised (N, w, d) float32 descriptors,
+    ``batch_size`` at a time: ``prepare`` (resize, to the network's input), then ``forward``."""
 
     name: str
     sha256: str
@@ -37,13 +40,28 @@ class Embedder:
     openset: OpenSetRule | None = None  # the card's "not in the map" rule, if it has one
     meta: dict = field(default_factory=dict)
     source: str = ""  # what `load_embedder` was given: a name, or a resolved path
+    batch_size: int = 32
 
     @property
     def dim(self) -> int:
         return self.w * self.d
 
-    def embed(self, images: list[np.ndarray] | np.ndarray) -> np.ndarray:
+    def prepare(self, images: list[np.ndarray] | np.ndarray) -> Any:
         raise NotImplementedError
+
+    def forward(self, batch: Any) -> np.ndarray:
+        raise NotImplementedError
+
+    def embed(self, images: list[np.ndarray] | np.ndarray,
+              timings: dict[str, float] | None = None) -> np.ndarray:
+        """(N, w, d) descriptors; ``timings`` (ocnn_cli/timing.py) gets prepare and network."""
+        out = []
+        for i in range(0, len(images), self.batch_size):
+            with stage(timings, "prepare"):
+                batch = self.prepare(images[i : i + self.batch_size])
+            with stage(timings, "network"):
+                out.append(self.forward(batch))
+        return np.concatenate(out) if out else np.zeros((0, self.w, self.d), np.float32)
 
     def metres(self, feature_distance: float) -> float | None:
         """Estimated metres for a feature distance, from the checkpoint's calibration."""
@@ -59,7 +77,6 @@ class ModelEmbedder(Embedder):
     """An O-CNN checkpoint: resize to its input size, then one batched forward pass."""
 
     model: OCNN | None = None
-    batch_size: int = 32
 
     def prepare(self, images: list[np.ndarray] | np.ndarray) -> torch.Tensor:
         batch = np.stack([resize(image, self.input_size) for image in images])
@@ -69,22 +86,18 @@ class ModelEmbedder(Embedder):
     def forward(self, batch: torch.Tensor) -> np.ndarray:
         return self.model(batch).numpy().astype(np.float32)
 
-    def embed(self, images: list[np.ndarray] | np.ndarray) -> np.ndarray:
-        out = [
-            self.forward(self.prepare(images[i : i + self.batch_size]))
-            for i in range(0, len(images), self.batch_size)
-        ]
-        return np.concatenate(out) if out else np.zeros((0, self.w, self.d), np.float32)
-
 
 @dataclass
 class PixelEmbedder(Embedder):
     """The ``pixels`` floor: grey thumbnails, zero-mean and unit-norm, one column a bin."""
 
-    def embed(self, images: list[np.ndarray] | np.ndarray) -> np.ndarray:
-        out = np.empty((len(images), self.w, self.d), np.float32)
-        for i, image in enumerate(images):
-            grey = cv2.cvtColor(resize(image, self.input_size), cv2.COLOR_RGB2GRAY)
+    def prepare(self, images: list[np.ndarray] | np.ndarray) -> list[np.ndarray]:
+        return [cv2.cvtColor(resize(image, self.input_size), cv2.COLOR_RGB2GRAY)
+                for image in images]
+
+    def forward(self, batch: list[np.ndarray]) -> np.ndarray:
+        out = np.empty((len(batch), self.w, self.d), np.float32)
+        for i, grey in enumerate(batch):
             z = grey.astype(np.float32).T  # (columns, rows): a roll of the image rolls z
             z -= z.mean()
             out[i] = z / max(float(np.linalg.norm(z)), 1e-8)

@@ -9,16 +9,22 @@ batches before the kill; a rerun skips what is there and adds the rest.
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Container, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from ocnn_cli.db.errors import NameTaken
 from ocnn_cli.db.store import MapStore
+from ocnn_cli.models.images import (
+    PanoramaError,
+    check_equirectangular,
+    decode_image,
+    image_header,
+)
 from ocnn_cli.models.poses import Pose
-from ocnn_cli.panorama import PanoramaError, check_equirectangular, decode_image, image_header
 
 if TYPE_CHECKING:  # descriptors imports torch
     from ocnn_cli.descriptors import Embedder
@@ -119,56 +125,56 @@ def add_sources(
     names_in_map = {row["name"] for row in store.list()}
     done = 0
     for done, source in enumerate(sources, start=1):
-        entry = _prepare(source, store, embedder, names_in_map, force, report)
+        try:
+            entry = prepare(source, store, embedder, names_in_map, force)
+        except (PanoramaError, ExemplarNameError, NameTaken) as exc:
+            report.skipped.append((source.source, str(exc).removeprefix(f"{source.source}: ")))
+            entry = None
+        else:
+            if entry is None:
+                report.already.append(source.name)
         if entry is not None:
             pending.append(entry)
             names_in_map.add(entry[0]["name"])
         if len(pending) == BATCH:
-            _add_batch(store, embedder, pending, report)
+            add_batch(store, embedder, pending, report)
             pending = []
         if progress is not None:
             progress(done, max(total, done))
     if pending:
-        _add_batch(store, embedder, pending, report)
+        add_batch(store, embedder, pending, report)
     report.total = max(total, done)
     return report
 
 
-def _prepare(
+def prepare(
     source: Source,
     store: MapStore,
     embedder: Embedder,
-    names_in_map: set[str],
-    force: bool,
-    report: BuildReport,
+    names_in_map: Container[str],
+    force: bool = False,
 ) -> tuple[dict, np.ndarray] | None:
+    """The map row and the pixels of one source, or None if the map holds its image (by
+    sha256). `PanoramaError` for an image that cannot be read or used, `ExemplarNameError`
+    for a bad name, `NameTaken` for a name of ``names_in_map`` (another image's)."""
     try:
         data = source.data if source.data is not None or source.read is None else source.read()
     except OSError as exc:
-        report.skipped.append((source.source, f"cannot read ({exc.strerror or exc})"))
-        return None
+        raise PanoramaError(f"{source.source}: cannot read ({exc.strerror or exc})") from None
     pixels = source.image
     sha = sha256_of(data if data is not None else pixels)
     if store.has_sha256(sha):
-        report.already.append(source.name)
         return None
     if source.name in names_in_map:
-        report.skipped.append(
-            (source.source, "a different image of this name is already in the map")
-        )
-        return None
-    try:
-        check_name(source.name)
-        if data is not None:
-            _, width, height = image_header(data, source.source)
-        if pixels is None:
-            pixels = decode_image(data, source.source, at_least=embedder.input_size)
-        if data is None:
-            height, width = pixels.shape[:2]
-        check_equirectangular(pixels, source.source, force)
-    except (PanoramaError, ExemplarNameError) as exc:
-        report.skipped.append((source.source, str(exc).removeprefix(f"{source.source}: ")))
-        return None
+        raise NameTaken(f"{source.source}: a different image of this name is already in the map")
+    check_name(source.name)
+    if data is not None:
+        _, width, height = image_header(data, source.source)
+    if pixels is None:
+        pixels = decode_image(data, source.source, at_least=embedder.input_size)
+    if data is None:
+        height, width = pixels.shape[:2]
+    check_equirectangular(pixels, source.source, force)
     pose = source.pose
     record = {
         "name": source.name,
@@ -186,8 +192,11 @@ def _prepare(
     return record, pixels
 
 
-def _add_batch(store: MapStore, embedder: Embedder, pending, report: BuildReport) -> None:
+def add_batch(store: MapStore, embedder: Embedder, pending: list[tuple[dict, np.ndarray]],
+              report: BuildReport | None = None) -> None:
+    """Embed prepared sources (`prepare`) and add them to the map in one atomic change."""
     records = [record for record, _ in pending]
     vectors = embedder.embed([image for _, image in pending]).reshape(len(pending), -1)
     store.add(records, vectors)
-    report.added.extend(r["name"] for r in records)
+    if report is not None:
+        report.added.extend(r["name"] for r in records)

@@ -1,7 +1,8 @@
 """The Localizer: the one path for queries and changes to a map (CLI, HTTP service, bench).
 
-A query descriptor is searched as its w rolls in one batch (docs/CONVENTIONS.md); the best
-roll, refined below one bin from the exact per-roll distances, is the relative rotation.
+A query is decoded, embedded, and its descriptor ranked against the map (ocnn_cli/ranking.py:
+its w rolls in one batch); the best roll, refined below one bin from the exact per-roll
+distances, is the relative rotation.
 
 The Localizer keeps the model and a read-only snapshot of the map (index and rows) in
 memory. Before each query it compares the generation that map.db last committed (one
@@ -17,33 +18,37 @@ import os
 import sqlite3
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ocnn_cli.db.errors import MapError, NameTaken, UnknownExemplar
-from ocnn_cli.db.store import DB_NAME, Hit, MapStore
+from ocnn_cli.db.errors import MapError, UnknownExemplar
+from ocnn_cli.db.store import DB_NAME, MapStore
 from ocnn_cli.exemplars import (
     BuildReport,
     Source,
+    add_batch,
     add_sources,
     check_model,
     check_name,
     map_meta,
+    prepare,
     sha256_of,
 )
-from ocnn_cli.models.openset import TOP_K, decide, metres_limit
-from ocnn_cli.models.poses import Pose
-from ocnn_cli.panorama import (
+from ocnn_cli.models.images import (
     PanoramaError,
     check_equirectangular,
     decode_image,
-    list_images,
-    read_image,
+    load_panorama,
 )
+from ocnn_cli.models.openset import decide, metres_limit
+from ocnn_cli.models.poses import Pose
+from ocnn_cli.panorama import list_images
+from ocnn_cli.ranking import Ranked, rank, search_depth
+from ocnn_cli.timing import stage
 from ocnn_cli.video import DEFAULT_EVERY, is_video, read_frames
 
 if TYPE_CHECKING:  # descriptors imports torch: loaded when a model is, not with this module
@@ -61,8 +66,14 @@ def default_map_path() -> Path:
     return Path(os.environ.get("OCNN_MAP") or DEFAULT_MAP)
 
 
+def _rounded(value: float | None, digits: int) -> float | None:
+    return None if value is None else round(value, digits)
+
+
 @dataclass
 class Match:
+    """One ranked exemplar of an answer."""
+
     name: str
     feature_distance: float
     rotation_deg: float | None
@@ -72,11 +83,24 @@ class Match:
     y: float | None = None
     yaw_deg: float | None = None
 
+    def to_dict(self) -> dict[str, Any]:
+        """Its JSON (docs/API.md): the best match's fields at the answer's top level, and
+        each entry of ``top``, named and rounded alike."""
+        return {
+            "exemplar": self.name,
+            "scene": self.scene,
+            "room": self.room,
+            "position": None if self.x is None else [self.x, self.y],
+            "yaw_deg": self.yaw_deg,
+            "feature_distance": round(self.feature_distance, 6),
+            "rotation_deg": _rounded(self.rotation_deg, 2),
+        }
+
 
 @dataclass
 class Answer:
     """Where a query was taken: its best match first in ``top``. `to_dict` is the JSON schema
-    of `ocnn query --json` and `POST /v1/query` (docs/API.md)."""
+    of `ocnn query --json` and `POST /v1/query` (docs/API.md; the service's `AnswerModel`)."""
 
     query: str
     best: Match
@@ -91,47 +115,23 @@ class Answer:
     def to_dict(self) -> dict[str, Any]:
         return {
             "query": self.query,
-            "exemplar": self.best.name,
-            "scene": self.best.scene,
-            "room": self.best.room,
-            "position": None if self.best.x is None else [self.best.x, self.best.y],
-            "feature_distance": round(self.best.feature_distance, 6),
-            "metres": None if self.metres is None else round(self.metres, 3),
-            "rotation_deg": None
-            if self.best.rotation_deg is None
-            else round(self.best.rotation_deg, 2),
-            "time_s": None if self.time_s is None else round(self.time_s, 3),
+            **self.best.to_dict(),
+            "metres": _rounded(self.metres, 3),
+            "time_s": _rounded(self.time_s, 3),
             "in_map": self.in_map,
-            "confidence": None if self.confidence is None else round(self.confidence, 4),
-            "top": [asdict(m) for m in self.top],
+            "confidence": _rounded(self.confidence, 4),
+            "top": [m.to_dict() for m in self.top],
         }
 
 
-def query_rolls(z: np.ndarray, roll: bool) -> np.ndarray:
-    """The (w, w*d) rolls z_0 .. z_{w-1} of one descriptor (CONVENTIONS.md), or just z_0."""
-    import torch
-
-    from ocnn_cli.models.ocnn import roll_branches
-
-    rolls = roll_branches(torch.from_numpy(z[None]))[0].numpy()
-    return rolls if roll else rolls[:1]
-
-
-def search_depth(embedder: Embedder, top_k: int) -> int:
-    """How many hits to search for: ``top_k``, or the more that the model's rule reads."""
-    return max(top_k, TOP_K) if embedder.openset is not None else top_k
-
-
-def answer(store: MapStore, embedder: Embedder, hits: list[Hit], name: str,
-           top_k: int | None = None, max_metres: float | None = None) -> Answer:
-    """The answer to one query from its search hits, best first: the first ``top_k`` listed,
-    all of them read by the "not in the map" rule, or ``max_metres`` deciding instead."""
+def answer(embedder: Embedder, ranked: Ranked, name: str, top_k: int | None = None,
+           max_metres: float | None = None) -> Answer:
+    """The answer to one query from its ranked rows, best first: the first ``top_k`` listed,
+    the "not in the map" rule reading its inputs, or ``max_metres`` deciding instead."""
     from ocnn_cli.models.ocnn import rotation_from_roll_distances
 
-    rows = {row["id"]: row for row in store.get([h.id for h in hits])}
     matches = []
-    for hit in hits[:top_k]:
-        row = rows[hit.id]
+    for hit, row in zip(ranked.hits[:top_k], ranked.rows):
         rotation = None
         if embedder.roll:
             rotation = float(rotation_from_roll_distances(hit.roll_distances))
@@ -148,19 +148,10 @@ def answer(store: MapStore, embedder: Embedder, hits: list[Hit], name: str,
             )
         )
     best = matches[0]
-    ranked = [rows[h.id] for h in hits]
-    positions = None if any(r.get("x") is None for r in ranked) else np.array(
-        [[r["x"], r["y"]] for r in ranked], np.float64)
     in_map, confidence = decide(embedder.openset, embedder.calibration,
-                                np.array([h.distance for h in hits]), positions, max_metres)
+                                *ranked.decision_inputs(), max_metres)
     return Answer(query=name, best=best, metres=embedder.metres(best.feature_distance),
                   top=matches, in_map=in_map, confidence=confidence)
-
-
-def search(store: MapStore, embedder: Embedder, z: np.ndarray, name: str, top_k: int) -> Answer:
-    """Answer one query descriptor ``z`` (w, d) against ``store``."""
-    hits = store.search(query_rolls(z, embedder.roll), k=search_depth(embedder, top_k))
-    return answer(store, embedder, hits, name, top_k)
 
 
 class Localizer:
@@ -248,12 +239,13 @@ class Localizer:
 
     def query(
         self, image: ImageInput, top_k: int = 5, *, name: str | None = None, force: bool = False,
-        max_metres: float | None = None,
+        max_metres: float | None = None, timings: dict[str, float] | None = None,
     ) -> Answer:
         """Where was this panorama taken? ``name`` labels the answer (default: the file name);
-        ``max_metres`` judges `in_map` by the metres estimate instead of the model's rule."""
+        ``max_metres`` judges `in_map` by the metres estimate instead of the model's rule;
+        ``timings`` gets the seconds of each stage (`ocnn_cli.timing.STAGES`)."""
         return self.query_many([image], top_k, names=None if name is None else [name],
-                               force=force, max_metres=max_metres)[0]
+                               force=force, max_metres=max_metres, timings=timings)[0]
 
     def query_many(
         self,
@@ -263,21 +255,50 @@ class Localizer:
         names: Sequence[str] | None = None,
         force: bool = False,
         max_metres: float | None = None,
+        timings: dict[str, float] | None = None,
     ) -> list[Answer]:
         """`query` for several panoramas in one forward pass; any bad image raises."""
+        answers = self.query_each(images, top_k, names=names, force=force,
+                                  max_metres=max_metres, timings=timings)
+        for result in answers:
+            if isinstance(result, PanoramaError):
+                raise result
+        return answers
+
+    def query_each(
+        self,
+        images: Sequence[ImageInput],
+        top_k: int = 5,
+        *,
+        names: Sequence[str] | None = None,
+        force: bool = False,
+        max_metres: float | None = None,
+        timings: dict[str, float] | None = None,
+    ) -> list[Answer | PanoramaError]:
+        """`query_many`, where a bad image gives its `PanoramaError` in its place and the
+        others are answered (in one forward pass)."""
         embedder = self.embedder
         if max_metres is not None:
             metres_limit(embedder.calibration, max_metres)
         labels = list(names) if names is not None else [_label(im, i) for i, im in
                                                         enumerate(images)]
-        pixels = [self._pixels(im, label, force) for im, label in zip(images, labels)]
-        z = embedder.embed(pixels)
-        rolls = np.stack([query_rolls(zi, embedder.roll) for zi in z])
-        with self._lock:
-            store = self._fresh_store()
-            hits = store.search_batch(rolls, k=search_depth(embedder, top_k))
-            return [answer(store, embedder, h, label, top_k, max_metres)
-                    for h, label in zip(hits, labels)]
+        results: list[Answer | PanoramaError] = []
+        with stage(timings, "decode"):
+            for im, label in zip(images, labels):
+                try:
+                    results.append(self._pixels(im, label, force))
+                except PanoramaError as exc:
+                    results.append(exc)
+        good = [i for i, r in enumerate(results) if not isinstance(r, PanoramaError)]
+        if not good:
+            return results
+        z = embedder.embed([results[i] for i in good], timings)
+        with stage(timings, "search"), self._lock:
+            rankings = rank(self._fresh_store(), embedder, z, search_depth(embedder, top_k))
+        with stage(timings, "answer"):
+            for i, ranked in zip(good, rankings):
+                results[i] = answer(embedder, ranked, labels[i], top_k, max_metres)
+        return results
 
     def query_video(
         self, path: str | os.PathLike, every: float = DEFAULT_EVERY, top_k: int = 5,
@@ -313,18 +334,18 @@ class Localizer:
         check_name(name)
         embedder = self.embedder
         data = _encoded(image, name)
-        pixels = decode_image(data, name, at_least=embedder.input_size)
-        check_equirectangular(pixels, name, force)
-        sha = sha256_of(data)
+        suffix = "png" if data.startswith(b"\x89PNG") else "jpg"
+        kept = f"{KEPT_IMAGES}/{sha256_of(data)}.{suffix}"
         with self._write_lock, MapStore.open(self.path, writable=True) as store:
             check_model(store, embedder)
-            if store.has_sha256(sha):
+            taken = {name} if _holds_name(store, name) else set()
+            entry = prepare(Source(name=name, source=name, pose=pose, data=data), store,
+                            embedder, taken, force)
+            if entry is None:
                 return False
-            if _holds_name(store, name):
-                raise NameTaken(f"{self.path}: {name!r} is already in the map (another image)")
-            kept = self._keep(data, sha)
-            add_sources(store, embedder, [Source(name=name, source=kept, pose=pose,
-                                                 data=data, image=pixels)], 1, force)
+            self._keep(data, kept)
+            entry[0]["source"] = kept  # the row names the kept copy; errors named the input
+            add_batch(store, embedder, [entry])
         return True
 
     def add_many(
@@ -351,21 +372,18 @@ class Localizer:
 
     def _pixels(self, image: ImageInput, label: str, force: bool) -> np.ndarray:
         at_least = self.embedder.input_size
-        if isinstance(image, np.ndarray):
-            pixels = _checked_array(image, label)
-        elif isinstance(image, bytes):
+        if isinstance(image, (str, os.PathLike)):
+            return load_panorama(image, force, at_least)
+        if isinstance(image, bytes):
             pixels = decode_image(image, label, at_least=at_least)
         else:
-            pixels = read_image(image, at_least=at_least)
+            pixels = _checked_array(image, label)
         check_equirectangular(pixels, label, force)
         return pixels
 
-    def _keep(self, data: bytes, sha: str) -> str:
-        """Write the image into the map directory (atomically); its path relative to it."""
-        folder = self.path / KEPT_IMAGES
-        folder.mkdir(exist_ok=True)
-        suffix = "png" if data.startswith(b"\x89PNG") else "jpg"
-        relative = f"{KEPT_IMAGES}/{sha}.{suffix}"
+    def _keep(self, data: bytes, relative: str) -> None:
+        """Write the image into the map directory at ``relative`` (atomically)."""
+        (self.path / KEPT_IMAGES).mkdir(exist_ok=True)
         target = self.path / relative
         if not target.exists():
             partial = target.with_name(f".{target.name}.{os.getpid()}.tmp")
@@ -374,7 +392,6 @@ class Localizer:
                 handle.flush()
                 os.fsync(handle.fileno())
             os.replace(partial, target)
-        return relative
 
     def _stat_db(self) -> tuple[int, int] | None:
         try:

@@ -22,7 +22,7 @@ from fastapi import Depends, FastAPI, File, HTTPException, Query, Request, Uploa
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, Field
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -30,9 +30,9 @@ from ocnn_cli import __version__
 from ocnn_cli.db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
 from ocnn_cli.exemplars import BuildError, ExemplarNameError
 from ocnn_cli.localize import Localizer
+from ocnn_cli.models.images import PanoramaError
 from ocnn_cli.models.openset import OpenSetError
 from ocnn_cli.models.poses import Pose
-from ocnn_cli.panorama import PanoramaError
 
 DEFAULT_MAX_BODY = 32 * 1024 * 1024
 RETRY_AFTER_S = 2  # a map build adds a batch in about that time
@@ -49,39 +49,48 @@ IMAGE_BODY = {
 
 
 # ---------------------------------------------------------------------- response schemas
-# `extra="allow"`: fields the Answer gains later (e.g. open-set ones) pass through unchanged.
+# The answer's JSON is `Answer.to_dict()` (ocnn_cli/localize.py): the best match's fields
+# (`Match.to_dict()`) at the top level, and the same for each entry of `top`. These models
+# declare that schema for OpenAPI; tests/test_service.py checks their fields against
+# to_dict()'s keys, so a field the Answer gains must be declared here too.
 
 
 class MatchModel(BaseModel):
-    model_config = ConfigDict(extra="allow")
-    name: str
-    feature_distance: float
-    rotation_deg: float | None
-    scene: str | None
-    room: str | None
-    x: float | None
-    y: float | None
-    yaw_deg: float | None
+    """One ranked exemplar: `Match.to_dict()`."""
 
-
-class AnswerModel(BaseModel):
-    """One query's answer: `Answer.to_dict()`, as printed by `ocnn query --json`."""
-
-    model_config = ConfigDict(extra="allow")
-    query: str
     exemplar: str
     scene: str | None
     room: str | None
-    position: list[float] | None
-    feature_distance: float
-    metres: float | None
-    rotation_deg: float | None
-    time_s: float | None
+    position: list[float] | None = Field(description="[x, y] in metres; null without poses")
+    yaw_deg: float | None
+    feature_distance: float = Field(description="min over the query's rolls, 0 to 2")
+    rotation_deg: float | None = Field(
+        description="yaw_exemplar - yaw_query in [0, 360); null without roll branching")
+
+
+class AnswerModel(MatchModel):
+    """One query's answer: `Answer.to_dict()`, as printed by `ocnn query --json`; its best
+    match's fields (`MatchModel`) at the top level."""
+
+    query: str
+    metres: float | None = Field(description="estimated from feature_distance (calibration)")
+    time_s: float | None = Field(description="a video frame's time")
+    in_map: bool | None = Field(
+        description="whether the query's place is in the map (the model's rule, or max_metres)")
+    confidence: float | None = Field(
+        description="estimated probability that `exemplar` lies within 1 m of the true place")
     top: list[MatchModel]
 
 
+class QueryErrorModel(BaseModel):
+    """A batch entry whose image could not be used."""
+
+    query: str
+    error: str
+
+
 class BatchModel(BaseModel):
-    answers: list[AnswerModel]
+    answers: list[AnswerModel | QueryErrorModel]
 
 
 class AddedModel(BaseModel):
@@ -250,12 +259,16 @@ def create_app(
         max_metres: float | None = Query(
             None, gt=0, description="Judge `in_map` by the metres estimate instead of the rule."),
     ) -> JSONResponse:
-        """Several panoramas in one forward pass; each answer is labelled by its file name."""
+        """Several panoramas in one forward pass; each answer is labelled by its file name.
+        An image that cannot be used gets ``{"query", "error"}`` in its place."""
         datas = [await image.read() for image in images]
         names = [image.filename or f"image-{i}" for i, image in enumerate(images)]
-        results = await run_in_threadpool(localizer.query_many, datas, top_k, names=names,
+        results = await run_in_threadpool(localizer.query_each, datas, top_k, names=names,
                                           force=force, max_metres=max_metres)
-        return JSONResponse({"answers": [r.to_dict() for r in results]})
+        return JSONResponse({"answers": [
+            {"query": name, "error": " ".join(str(r).split())}
+            if isinstance(r, PanoramaError) else r.to_dict()
+            for name, r in zip(names, results)]})
 
     @app.post("/v1/exemplars", response_model=AddedModel, status_code=201, responses=errors,
               openapi_extra=IMAGE_BODY)

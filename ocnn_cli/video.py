@@ -16,8 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ocnn_cli.models.images import ASPECT_TOLERANCE, MAX_PIXELS, PanoramaError
 from ocnn_cli.models.poses import Pose, PosesError, parse_number, read_pose_rows
-from ocnn_cli.panorama import ASPECT_TOLERANCE, MAX_PIXELS, PanoramaError
 
 # FFmpeg's own log lines ("moov atom not found") would follow our one-line error: quiet them.
 os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")

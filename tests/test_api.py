@@ -13,12 +13,12 @@ import pytest
 from conftest import photo_panorama, write_rgb
 from ocnn_cli.db.errors import MapLocked, NameTaken, UnknownExemplar
 from ocnn_cli.db.store import MapStore
+from ocnn_cli.models.images import PanoramaError
 from ocnn_cli.models.poses import Pose
 from typer.testing import CliRunner
 
 from ocnn_cli.cli import app
 from ocnn_cli.exemplars import ExemplarNameError
-from ocnn_cli.panorama import PanoramaError
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()

@@ -264,7 +264,7 @@ def test_build_killed_halfway_then_verify_and_rerun(tmp_path, pano_dir):
         f"""
         import ocnn_cli.exemplars as m
         from ocnn_cli.descriptors import load_embedder
-        real = m._add_batch
+        real = m.add_batch
         calls = []
         def slow(*a):
             real(*a)
@@ -272,7 +272,7 @@ def test_build_killed_halfway_then_verify_and_rerun(tmp_path, pano_dir):
             if len(calls) == 2:
                 print("two batches", flush=True)
                 import time; time.sleep(60)
-        m._add_batch = slow
+        m.add_batch = slow
         from ocnn_cli.mapping import build_map
         build_map({str(pano_dir)!r}, {str(map_path)!r}, load_embedder("pixels"))
         """

@@ -16,7 +16,6 @@ from ocnn_cli.models.openset import (
     fit_logistic,
     match_features,
     metres_limit,
-    ranked,
     threshold_for_precision,
 )
 from typer.testing import CliRunner
@@ -126,14 +125,6 @@ def test_features_of_hand_made_matches():
     # None of them far: the last distance stands in.
     near = match_features(distances, np.zeros((1, 4, 2)))
     assert near["margin"][0] == pytest.approx(0.30) and "metres" not in near
-
-
-def test_ranked_keeps_the_best_in_order_and_skips_masked():
-    d = np.array([[0.5, np.inf, 0.1, 0.3]])
-    xy = np.arange(8.0).reshape(4, 2)
-    top_d, top_xy = ranked(d, xy, k=2)
-    np.testing.assert_allclose(top_d, [[0.1, 0.3]])
-    np.testing.assert_allclose(top_xy, [[xy[2], xy[3]]])
 
 
 def test_logistic_regression_recovers_known_weights():
@@ -294,12 +285,9 @@ def two_scenes(tmp_path_factory) -> Path:
     return folder
 
 
-def test_precision_recall_bench_masks_as_a_map_without_the_room_would(two_scenes, tmp_path):
-    from ocnn_cli.descriptors import load_embedder
+def test_precision_recall_bench_reports_every_trial(two_scenes, tmp_path):
     from ocnn_cli.lab.bench.precision_recall import load_scenes, make_trials
     from ocnn_cli.lab.bench.run import BenchSettings, run
-    from ocnn_cli.localize import localize_files
-    from ocnn_cli.mapping import build_map
 
     report = run("precision-recall", ["pixels", "posenet"], BenchSettings(data=two_scenes))
     payload = report.payload
@@ -315,18 +303,53 @@ def test_precision_recall_bench_masks_as_a_map_without_the_room_would(two_scenes
     written = report.write(tmp_path / "out")
     assert (tmp_path / "out" / "precision_recall.png").stat().st_size > 5000
     assert json.loads(written[0].read_text())["methods"][0]["name"] == "pixels"
-    # The masked matrix answers as a real map built without the left-out room does.
-    from ocnn_cli.lab.bench.methods import make_method
-    from ocnn_cli.lab.bench.precision_recall import embedding_scores
 
-    scores = embedding_scores(make_method("pixels"), scenes, trials[:1])
-    room = trials[0].room
-    _copy_without_room(scenes[0].mapping_dir, tmp_path / "reduced", room)
-    build_map(tmp_path / "reduced", tmp_path / "map", load_embedder("pixels"))
+
+def test_precision_recall_bench_answers_as_a_map_without_the_room_would(two_scenes, tmp_path):
+    """The shipped default, one trial: the bench's map with the left-out room excluded by id
+    ranks, scores and decides as a map built without the room's images, asked through the
+    Localizer: every ranked exemplar and distance, the rule's features and its confidence."""
+    from ocnn_cli.db.store import MapStore
+    from ocnn_cli.models.images import load_panorama
+    from ocnn_cli.models.openset import TOP_K
+
+    from ocnn_cli.lab.bench.methods import make_method
+    from ocnn_cli.lab.bench.precision_recall import embedding_scores, load_scenes, make_trials
+    from ocnn_cli.localize import Localizer
+    from ocnn_cli.mapping import build_map
+    from ocnn_cli.ranking import rank
+
+    scenes = load_scenes(two_scenes)
+    trial = make_trials(scenes)[0]
+    method = make_method("ocnn-clcr")
+    embedder = method.embedder
+    scores = embedding_scores(method, scenes, [trial])
     asked = [scenes[s].queries_dir / scenes[s].query_names[q]
-             for s, q in zip(trials[0].asked_scene, trials[0].asked_query)]
-    best = [a.best.feature_distance for a in localize_files(asked, tmp_path / "map")]
-    np.testing.assert_allclose(-scores.score, best, atol=1e-4)
+             for s, q in zip(trial.asked_scene, trial.asked_query)]
+    _copy_without_room(scenes[0].mapping_dir, tmp_path / "reduced", trial.room)
+    build_map(tmp_path / "reduced", tmp_path / "reduced-map", embedder)
+    with Localizer.open(tmp_path / "reduced-map", embedder) as localizer:
+        answers = localizer.query_many(asked, top_k=TOP_K)
+    assert all(len(a.top) == min(TOP_K, int(trial.keep.sum())) for a in answers)
+    np.testing.assert_allclose(-scores.score, [a.best.feature_distance for a in answers],
+                               atol=1e-6)
+    np.testing.assert_allclose(scores.confidence, [a.confidence for a in answers], atol=1e-6)
+    assert scores.accepted.tolist() == [a.in_map for a in answers]
+    features = match_features(
+        np.array([[m.feature_distance for m in a.top] for a in answers]),
+        np.array([[[m.x, m.y] for m in a.top] for a in answers]), embedder.calibration)
+    for name, values in scores.features.items():
+        np.testing.assert_allclose(values, features[name], atol=1e-6, err_msg=name)
+    # The whole ranked list, exemplar by exemplar, through the bench's exclusion by id.
+    build_map(scenes[0].mapping_dir, tmp_path / "full-map", embedder)
+    z = embedder.embed([load_panorama(p, at_least=embedder.input_size) for p in asked])
+    with MapStore.open(tmp_path / "full-map") as store:
+        left_out = [r["id"] for r in store.list() if r["room"] == trial.room]
+        ranked = rank(store, embedder, z, TOP_K, exclude=left_out)
+    for found, answer in zip(ranked, answers):
+        assert [r["name"] for r in found.rows] == [m.name for m in answer.top]
+        np.testing.assert_allclose(found.distances, [m.feature_distance for m in answer.top],
+                                   atol=1e-6)
 
 
 def test_rule_is_never_fitted_on_evaluation_scenes(two_scenes):

@@ -1,15 +1,14 @@
 import cv2
 import numpy as np
 import pytest
-
-from ocnn_cli.panorama import (
+from ocnn_cli.models.images import (
     PanoramaError,
     check_equirectangular,
     load_panorama,
-    nfov_views,
     read_image,
-    roll_yaw,
 )
+
+from ocnn_cli.panorama import nfov_views, roll_yaw
 
 
 @pytest.fixture

@@ -117,7 +117,10 @@ def test_query_equals_cli_json(served):
     response = _post_image(url, panos / "p3.png", top_k=3, name="p3.png")
     assert response.status_code == 200, response.text
     assert response.json() == expected
-    assert len(expected["top"]) == 3 and expected["top"][0]["name"] == expected["exemplar"]
+    assert len(expected["top"]) == 3
+    best = expected["top"][0]  # the best match, named and rounded as at the top level
+    assert best == {key: expected[key] for key in best}
+    assert all(m["feature_distance"] == round(m["feature_distance"], 6) for m in expected["top"])
 
 
 def test_max_metres_decides_as_the_cli_does(served):
@@ -149,6 +152,29 @@ def test_batch_answers_each_image(served):
         assert alone.json() == answer
 
 
+def test_batch_answers_the_good_files_beside_a_bad_one(served):
+    url, _, panos = served
+    files = [("images", ("p1.png", (panos / "p1.png").read_bytes(), "image/png")),
+             ("images", ("notes.png", b"not an image at all", "image/png")),
+             ("images", ("p6.png", (panos / "p6.png").read_bytes(), "image/png"))]
+    response = httpx.post(f"{url}/v1/query/batch", params={"top_k": 1}, files=files, timeout=60)
+    assert response.status_code == 200, response.text
+    first, bad, last = response.json()["answers"]
+    assert bad == {"query": "notes.png", "error": "notes.png: not a JPEG or PNG image"}
+    for answer in (first, last):
+        alone = _post_image(url, panos / answer["query"], top_k=1, name=answer["query"])
+        assert alone.json() == answer
+
+
+def test_openapi_answer_schema_has_every_field_of_the_answer(served):
+    url, _, panos = served
+    schemas = httpx.get(f"{url}/openapi.json").json()["components"]["schemas"]
+    answer = _post_image(url, panos / "p2.png", top_k=2).json()
+    for model, body in (("AnswerModel", answer), ("MatchModel", answer["top"][0])):
+        assert set(schemas[model]["properties"]) == set(body), model
+        assert set(schemas[model]["required"]) == set(body), model
+
+
 def test_add_then_query_finds_it_and_delete_removes_it(served):
     url, map_path, _ = served
     new = photo_panorama(13, (80, 160))[::-1].copy()  # upside down: unlike any exemplar
@@ -156,8 +182,8 @@ def test_add_then_query_finds_it_and_delete_removes_it(served):
     response = _add(url, png.tobytes(), name="kitchen door", x=4.5, y=2.0, room="kitchen")
     assert response.status_code == 201, response.text
     top = _post_image(url, png.tobytes(), top_k=9).json()["top"]  # the untrained net may tie
-    found = [m for m in top if m["name"] == "kitchen door"]
-    assert found and found[0]["feature_distance"] < 1e-4 and found[0]["x"] == 4.5
+    found = [m for m in top if m["exemplar"] == "kitchen door"]
+    assert found and found[0]["feature_distance"] < 1e-4 and found[0]["position"] == [4.5, 2.0]
     kept = [row["source"] for row in MapStore.open(map_path).list() if row["name"] ==
             "kitchen door"]
     assert kept[0].startswith("images/") and (map_path / kept[0]).read_bytes() == png.tobytes()
@@ -168,7 +194,7 @@ def test_add_then_query_finds_it_and_delete_removes_it(served):
     gone = httpx.delete(f"{url}/v1/exemplars/kitchen door", timeout=60)
     assert gone.status_code == 200 and gone.json()["removed"] == 1
     top = _post_image(url, png.tobytes(), top_k=9).json()["top"]
-    assert "kitchen door" not in [m["name"] for m in top] and len(top) == 8
+    assert "kitchen door" not in [m["exemplar"] for m in top] and len(top) == 8
     assert httpx.get(f"{url}/v1/map").json()["exemplars"] == 8
 
 

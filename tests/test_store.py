@@ -82,7 +82,7 @@ def test_round_trip(tmp_path: Path) -> None:
         assert not store.writable and len(store) == 40 and store.verify() == []
         assert [r["name"] for r in store.list()][-3:] == ["e39", "f0", "f1"]
         hit = store.search(rolls(z[1]))[0]
-        assert store.get([hit.id])[0]["name"] == "f1" and hit.distance == 0.0
+        assert store.get([hit.id])[0]["name"] == "f1" and hit.distance < 1e-6  # float64 Gram
         info = store.info()
         assert info["exemplars"] == 40 and info["index"] == "IDMap2,Flat"
         with pytest.raises(MapError, match="read-only"):
@@ -96,9 +96,9 @@ def test_own_rolls_give_distance_zero_and_the_rotation(tmp_path: Path) -> None:
             # the camera turned `shift` bins right: its descriptor is z rolled left by shift
             query = np.roll(z[i], -shift, axis=0)
             hit = store.search(rolls(query), k=3)[0]
-            assert hit.id == i and hit.distance == 0.0
+            assert hit.id == i and hit.distance < 1e-6
             assert hit.best_roll == (-shift) % W
-            assert hit.roll_distances.shape == (W,) and hit.roll_distances[hit.best_roll] == 0
+            assert hit.roll_distances.shape == (W,) and hit.roll_distances[hit.best_roll] < 1e-6
 
 
 def test_min_over_rolls_matches_brute_force(tmp_path: Path) -> None:
@@ -365,4 +365,20 @@ def test_ivf_keeps_exact_index_when_data_has_no_clusters(
         assert info["index"] == "IDMap2,Flat" and info["nprobe"] is None
         assert info["trained_n"] == 2_000
         hit = store.search(rolls(z[5]))[0]
-        assert hit.id == 5 and hit.distance == 0.0
+        assert hit.id == 5 and hit.distance < 1e-6
+
+
+def test_excluded_ids_rank_as_a_map_without_them(tmp_path):
+    z = make_map(tmp_path / "m", 60)
+    query = np.roll(descriptors(1, seed=5)[0] + 0.5 * z[7], -3, axis=0)
+    exact = brute_force(z, query).min(axis=1)
+    nearest = np.argsort(exact)[:10]
+    with MapStore.open(tmp_path / "m") as store:
+        hits = store.search(rolls(query), k=8, exclude=nearest[:4])
+        again = store.search(rolls(query), k=8)  # nothing left out: the four come back
+    rest = [i for i in np.argsort(exact) if i not in set(nearest[:4])][:8]
+    assert [h.id for h in hits] == rest
+    np.testing.assert_allclose([h.distance for h in hits], exact[rest], atol=1e-6)
+    assert [h.id for h in again][:4] == list(nearest[:4])
+    with MapStore.open(tmp_path / "m") as store:  # all but two left out: two hits
+        assert len(store.search(rolls(query), k=8, exclude=np.argsort(exact)[2:])) == 2

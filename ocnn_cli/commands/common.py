@@ -35,7 +35,7 @@ USER_ERRORS = (  # (module, class): the library's errors that are the user's to 
     ("ocnn_cli.models.openset", "OpenSetError"),
     ("ocnn_cli.exemplars", "BuildError"),
     ("ocnn_cli.exemplars", "ExemplarNameError"),
-    ("ocnn_cli.panorama", "PanoramaError"),
+    ("ocnn_cli.models.images", "PanoramaError"),
     ("ocnn_cli.models.poses", "PosesError"),
 )
 

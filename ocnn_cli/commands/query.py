@@ -43,7 +43,7 @@ def query(
 
     Also whether its place is in the map at all (`in_map`, with the model's confidence)."""
     from ocnn_cli.localize import default_map_path, localize_files
-    from ocnn_cli.panorama import PanoramaError
+    from ocnn_cli.models.images import PanoramaError
 
     failed = 0
     with user_errors():

@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 
 from ocnn_cli.lab.world.protocol import NFOV_DIR, nfov_paths
-from ocnn_cli.panorama import load_panorama, nfov_views, read_image, resize
+from ocnn_cli.models.images import load_panorama, read_image, resize
+from ocnn_cli.panorama import nfov_views
 
 
 def rendered_views(folder: Path) -> bool:

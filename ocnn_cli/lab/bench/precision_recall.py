@@ -8,9 +8,11 @@ in the map either). A query is a true positive when it is accepted and its answe
 recall is over the queries whose true place is in the map.
 
 Each method is swept over its own score. O-CNN, NetVLAD and pixels: the best feature
-distance, from one distance matrix a scene with the left-out room's columns masked (exact
-for nearest-neighbour search). DisLoc: the summed score of the place its four views vote for,
-its index rebuilt for every reduced map (its weights depend on the map). Where a model card
+distance, each scene's map built as `ocnn map build` builds it and searched by the product's
+ranking (`ocnn_cli/ranking.py`, the Localizer's), the left-out room's exemplars excluded by
+id (exact: the search ranks as a map built without them). DisLoc: the summed score of the
+place its four views vote for, its index rebuilt for every reduced map (its weights depend on
+the map). Where a model card
 has a "not in the map" rule (models/openset.py), its decisions are the shipped operating
 point and its confidence is swept as a second curve. PoseNet is left out: it regresses poses
 with a network trained on one map, so every reduced map would need its own training, and it
@@ -19,19 +21,24 @@ has no score to sweep.
 
 from __future__ import annotations
 
+import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ocnn_cli.db.store import MapStore
+from ocnn_cli.descriptors import Embedder
+from ocnn_cli.exemplars import BATCH
 from ocnn_cli.lab.bench.intervals import RESAMPLES, resample_counts
 from ocnn_cli.lab.bench.methods import EmbeddingMethod, Method
 from ocnn_cli.lab.bench.recall import scene_dirs
-from ocnn_cli.models.ocnn import feature_distance
-from ocnn_cli.models.openset import NEAR_M, match_features, ranked
+from ocnn_cli.mapping import build_map
+from ocnn_cli.models.images import load_panorama
+from ocnn_cli.models.openset import NEAR_M, TOP_K, match_features
 from ocnn_cli.models.poses import read_poses
-from ocnn_cli.panorama import load_panorama
+from ocnn_cli.ranking import rank
 
 PER_OTHER_SCENE = 200  # queries of each other evaluation scene asked of every reduced map
 PRECISIONS = (0.99, 1.0)  # recall is reported at these precisions
@@ -142,46 +149,74 @@ def _global_ids(scenes: list[Scene], trial: Trial) -> np.ndarray:
 
 def embedding_scores(method: EmbeddingMethod, scenes: list[Scene], trials: list[Trial],
                      progress: Callable[[int, int], None] | None = None) -> OpenSetScores:
-    """Nearest-neighbour methods: one distance matrix a scene, the left-out room masked."""
+    """Nearest-neighbour methods: a real map a scene (`build_map`), each query embedded once
+    and ranked by the product's `rank`, the left-out room's rows excluded by id."""
     embedder = method.embedder
     total = sum(len(s.query_names) + len(s.map_names) for s in scenes)
     done = 0
 
-    def embed(folder: Path, names: list[str]) -> np.ndarray:
+    def advance(n: int) -> None:
         nonlocal done
+        done += n
+        if progress:
+            progress(done, total)
+
+    def embed(folder: Path, names: list[str]) -> np.ndarray:
         out = []
-        for start in range(0, len(names), 32):
-            batch = [load_panorama(folder / n) for n in names[start:start + 32]]
+        for start in range(0, len(names), BATCH):
+            batch = [load_panorama(folder / n, at_least=embedder.input_size)
+                     for n in names[start:start + BATCH]]
             out.append(embedder.embed(batch))
-            done += len(batch)
-            if progress:
-                progress(done, total)
+            advance(len(batch))
         return np.concatenate(out)
 
     queries = np.concatenate([embed(s.queries_dir, s.query_names) for s in scenes])
-    exemplars = [embed(s.mapping_dir, s.map_names) for s in scenes]
     offsets = np.cumsum([0, *(len(s.query_names) for s in scenes)])
-    distances: dict[int, np.ndarray] = {}
     rows: list[dict[str, np.ndarray]] = []
-    for t, trial in enumerate(trials):
-        scene = scenes[trial.scene]
-        if trial.scene not in distances:
-            distances[trial.scene] = feature_distance(queries, exemplars[trial.scene],
-                                                      roll=embedder.roll)
-        asked = offsets[trial.asked_scene] + trial.asked_query
-        top_d, top_xy = ranked(distances[trial.scene][asked][:, trial.keep],
-                               scene.map_xy[trial.keep])
-        knows, truth = _truth(scenes, trial)
-        row = {"score": -top_d[:, 0], "in_map": knows,
-               "correct": knows & (np.linalg.norm(top_xy[:, 0] - truth, axis=1) <= NEAR_M),
-               "query": asked, "scene": trial.asked_scene, "trial": np.full(len(asked), t),
-               "own": trial.asked_scene == trial.scene}
-        features = match_features(top_d, top_xy, embedder.calibration)
-        if embedder.openset is not None:
-            row["confidence"] = embedder.openset.confidence(features)
-            row["accepted"] = embedder.openset.in_map(row["confidence"])
-        rows.append({**row, **{f"feature:{k}": v for k, v in features.items()}})
+    with tempfile.TemporaryDirectory(prefix="ocnn-pr-") as tmp:
+        stores = []
+        for i, scene in enumerate(scenes):
+            start = done
+            build_map(scene.mapping_dir, Path(tmp) / str(i), embedder,
+                      progress=lambda n, _, start=start: advance(start + n - done))
+            stores.append(MapStore.open(Path(tmp) / str(i)))
+        try:
+            room_ids = [_ids_by_room(store) for store in stores]
+            for t, trial in enumerate(trials):
+                asked = offsets[trial.asked_scene] + trial.asked_query
+                found = rank(stores[trial.scene], embedder, queries[asked], TOP_K,
+                             exclude=room_ids[trial.scene][trial.room])
+                top_d = np.stack([r.distances for r in found])
+                top_xy = np.stack([r.positions for r in found])
+                rows.append(_embedding_row(embedder, scenes, trial, t, asked, top_d, top_xy))
+        finally:
+            for store in stores:
+                store.close()
     return _pooled(method.name, "-feature distance", rows)
+
+
+def _ids_by_room(store: MapStore) -> dict[str, list[int]]:
+    """The map's exemplar ids, by room."""
+    out: dict[str, list[int]] = {}
+    for row in store.list():
+        out.setdefault(str(row["room"]), []).append(row["id"])
+    return out
+
+
+def _embedding_row(embedder: Embedder, scenes: list[Scene], trial: Trial, t: int,
+                   asked: np.ndarray, top_d: np.ndarray, top_xy: np.ndarray
+                   ) -> dict[str, np.ndarray]:
+    """One trial's rows from its queries' ranked distances and positions (Q, K), (Q, K, 2)."""
+    knows, truth = _truth(scenes, trial)
+    row = {"score": -top_d[:, 0], "in_map": knows,
+           "correct": knows & (np.linalg.norm(top_xy[:, 0] - truth, axis=1) <= NEAR_M),
+           "query": asked, "scene": trial.asked_scene, "trial": np.full(len(asked), t),
+           "own": trial.asked_scene == trial.scene}
+    features = match_features(top_d, top_xy, embedder.calibration)
+    if embedder.openset is not None:
+        row["confidence"] = embedder.openset.confidence(features)
+        row["accepted"] = embedder.openset.in_map(row["confidence"])
+    return {**row, **{f"feature:{k}": v for k, v in features.items()}}
 
 
 def disloc_scores(method: Method, scenes: list[Scene], trials: list[Trial],
