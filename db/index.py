@@ -264,10 +264,11 @@ def search_rolls(
             candidates = np.unique(row[row >= 0])
             at = np.searchsorted(known, candidates)
             q = query.astype(np.float64)
-            # float64 Gram: exact matches come out ~1e-8, and one matrix product a query
+            # One matrix product a query, in float64 (an exact match comes out ~1e-8), then
+            # float32 like the stored vectors: distances that agree to that precision tie.
             squared = stored_sq[at, None] + np.einsum("rd,rd->r", q, q)[None] - 2 * (
                 stored[at] @ q.T)
-            per_roll = np.sqrt(np.maximum(squared, 0.0))
+            per_roll = np.sqrt(np.maximum(squared, 0.0)).astype(np.float32)
             best = per_roll.min(axis=1)
             order = np.lexsort((candidates, best))[:k]
             results.append(

@@ -10,18 +10,20 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
-__all__ = ["Answer", "Localizer", "Match", "Pose", "__version__"]
+__all__ = ["Answer", "Localizer", "Match", "PanoramaError", "Pose", "__version__"]
 
 # The public names and the module each is defined in.
 _PUBLIC = {
     "Answer": "ocnn_cli.localize",
     "Localizer": "ocnn_cli.localize",
     "Match": "ocnn_cli.localize",
+    "PanoramaError": "ocnn_cli.models.images",
     "Pose": "ocnn_cli.models.poses",
 }
 
 if TYPE_CHECKING:
     from ocnn_cli.localize import Answer, Localizer, Match
+    from ocnn_cli.models.images import PanoramaError
     from ocnn_cli.models.poses import Pose
 
 
