@@ -77,6 +77,22 @@ def test_query_and_query_many_equal_the_cli(built, pano_dir):
         app, ["map", "info", "--map", str(built), "--json"]).stdout)
 
 
+def test_query_each_answers_beside_a_bad_image_and_times_every_stage(built, pano_dir):
+    from ocnn_cli import Localizer, PanoramaError
+    from ocnn_cli.timing import STAGES
+
+    images = [pano_dir / "p2.png", b"not an image", pano_dir / "p6.png"]
+    with Localizer.open(built) as localizer:
+        timings: dict[str, float] = {}
+        good, bad, other = localizer.query_each(images, top_k=2, timings=timings)
+        assert isinstance(bad, PanoramaError) and "image-1: not a JPEG or PNG" in str(bad)
+        assert good.to_dict() == localizer.query(images[0], top_k=2).to_dict()
+        assert other.to_dict() == localizer.query(images[2], top_k=2).to_dict()
+        assert set(timings) == set(STAGES) and min(timings.values()) > 0
+        with pytest.raises(PanoramaError, match="image-1"):
+            localizer.query_many(images)
+
+
 def test_add_remove_and_their_errors(built_pixels, pano_dir):
     built = built_pixels
     from ocnn_cli import Localizer

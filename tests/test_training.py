@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -70,6 +71,20 @@ def test_loader_labels_rooms_and_places(train_dir):
     assert data.images.shape[1:] == (80, 160, 3)
     assert len(set(data.rooms)) >= 4 and len(set(data.places)) >= 8
     assert data.fingerprint
+
+
+def test_loader_reads_through_the_validated_reader(train_dir, tmp_path):
+    """A truncated image is refused by name (not half-decoded); others read as a query's."""
+    from ocnn_cli.models.images import PanoramaError, load_panorama, resize
+
+    folder = tmp_path / "train"
+    shutil.copytree(train_dir, folder)
+    data = load_training_set(folder, (40, 80))
+    first = sorted(folder.glob("*.png"))[0]
+    np.testing.assert_array_equal(data.images[0], resize(load_panorama(first), (40, 80)))
+    first.write_bytes(first.read_bytes()[:-200])
+    with pytest.raises(PanoramaError, match=f"{first.name}: truncated PNG"):
+        load_training_set(folder, (40, 80))
 
 
 def test_resumed_training_equals_an_uninterrupted_run(train_dir, tmp_path):
