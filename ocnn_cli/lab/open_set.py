@@ -2,10 +2,11 @@
 
 The training scenes are rendered as the evaluation scenes are (`ocnn world generate DIR
 --split train-maps`: a mapping path and localization queries a scene), and asked as the
-benchmark asks the evaluation scenes (`ocnn_cli/lab/bench/precision_recall.py`): each room left
-out of its scene's map in turn, with queries of the other scenes too. The rule fitted on
-those answers goes into the JSON card (O-CNN or NetVLAD); the weights and their sha256 stay
-as they are.
+benchmark asks the evaluation scenes (`ocnn_cli/lab/bench/precision_recall.py`): each room
+left out of its scene's map in turn, with queries of the other scenes too, ranked as the
+Localizer ranks (`ocnn_cli/ranking.py`), so the rule reads what it reads when shipped. The
+rule fitted on those answers goes into the JSON card (O-CNN or NetVLAD); the weights and
+their sha256 stay as they are.
 """
 
 from __future__ import annotations
