@@ -26,7 +26,7 @@ from ocnn_cli.models.images import (
 )
 from ocnn_cli.models.poses import Pose
 
-if TYPE_CHECKING:  # descriptors imports torch
+if TYPE_CHECKING:  # descriptors loads a runtime
     from ocnn_cli.descriptors import Embedder
 
 BATCH = 32

@@ -51,12 +51,13 @@ from ocnn_cli.models.images import (
 )
 from ocnn_cli.models.openset import decide, metres_limit
 from ocnn_cli.models.poses import Pose
+from ocnn_cli.models.rolls import rotation_from_roll_distances
 from ocnn_cli.panorama import list_images
 from ocnn_cli.ranking import Ranked, rank, search_depth
 from ocnn_cli.timing import stage
 from ocnn_cli.video import is_video, read_frames
 
-if TYPE_CHECKING:  # descriptors imports torch: loaded when a model is, not with this module
+if TYPE_CHECKING:  # descriptors loads a runtime: imported when a model is, not with this module
     from ocnn_cli.descriptors import Embedder
 
 KEPT_IMAGES = "images"  # inside the map directory: panoramas added through the API
@@ -132,8 +133,6 @@ def answer(embedder: Embedder, ranked: Ranked, name: str, top_k: int | None = No
            max_metres: float | None = None) -> Answer:
     """The answer to one query from its ranked rows, best first: the first ``top_k`` listed,
     the "not in the map" rule reading its inputs, or ``max_metres`` deciding instead."""
-    from ocnn_cli.models.ocnn import rotation_from_roll_distances
-
     matches = []
     for hit, row in zip(ranked.hits[:top_k], ranked.rows):
         rotation = None

@@ -18,8 +18,9 @@ import numpy as np
 
 from ocnn_cli.db.store import Hit, MapStore
 from ocnn_cli.models.openset import TOP_K
+from ocnn_cli.models.rolls import roll_branches
 
-if TYPE_CHECKING:  # descriptors imports torch: loaded when a model is, not with this module
+if TYPE_CHECKING:  # descriptors loads a runtime: imported when a model is, not with this module
     from ocnn_cli.descriptors import Embedder
 
 
@@ -52,11 +53,7 @@ class Ranked:
 def query_rolls(z: np.ndarray, roll: bool) -> np.ndarray:
     """(B, w, d) descriptors -> (B, w, w*d): the rolls z_0 .. z_{w-1} of each
     (CONVENTIONS.md), or (B, 1, w*d): just z_0."""
-    import torch
-
-    from ocnn_cli.models.ocnn import roll_branches
-
-    rolls = roll_branches(torch.from_numpy(np.ascontiguousarray(z))).numpy()
+    rolls = roll_branches(z)
     return rolls if roll else rolls[:, :1]
 
 
