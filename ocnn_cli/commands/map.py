@@ -10,13 +10,14 @@ import typer
 
 from ocnn_cli.commands.common import (
     MapOption,
+    fail,
     map_path_or_default,
     progress_bar,
     stderr,
     stdout_console,
     user_errors,
 )
-from ocnn_cli.defaults import DEFAULT_EVERY, DEFAULT_MODEL
+from ocnn_cli.defaults import DEFAULT_EVERY, DEFAULT_MODEL, DEFAULT_VIEW_HEADING
 
 app = typer.Typer(help="The exemplar map: build, info, list, remove, verify.", no_args_is_help=True)
 console = stdout_console()
@@ -37,8 +38,33 @@ def build(
     map_path: Path | None = MapOption,
     model: str = typer.Option(DEFAULT_MODEL, help="Shipped model name or checkpoint path."),
     poses: Path | None = typer.Option(
-        None, help="poses.csv; for a video a CSV time_s,x,y\\[,yaw_deg,room].",
+        None, help="poses.csv; for a video a CSV time_s,x,y\\[,yaw_deg,room]; or a "
+        "reconstruction: OpenSfM's reconstruction.json, or a COLMAP model (images.txt, "
+        "images.bin or its folder).",
         show_default="SOURCE/poses.csv if present",
+    ),
+    reconstruction: int | None = typer.Option(
+        None, "--reconstruction", min=0, help="Which reconstruction of reconstruction.json "
+        "(0, 1, ...), or which numbered COLMAP model of a folder.", show_default="the largest"
+    ),
+    scale: str | None = typer.Option(
+        None, "--scale", help="Metres per reconstruction unit: a factor, or NAME_A,NAME_B,"
+        "METRES (the known distance between two images' cameras).",
+        show_default="1, with a warning unless OpenSfM's GPS gave metres"
+    ),
+    level: bool = typer.Option(
+        False, "--level", help="Take the cameras' mean up axis as up (a reconstruction that "
+        "is not gravity-aligned, cameras carried upright)."
+    ),
+    view_prefix: str | None = typer.Option(
+        None, "--view-prefix", help="COLMAP perspective views cut from the panoramas: use "
+        "the images named PREFIX + panorama name (e.g. panorama_sfm.py's pano_camera4/).",
+        show_default="none: each image is a panorama"
+    ),
+    view_heading: float = typer.Option(
+        DEFAULT_VIEW_HEADING, "--view-heading", help="For COLMAP perspective views: the "
+        "heading of the panorama's column 0, degrees clockwise from the view's optical axis "
+        "(180: the view looks at the panorama's centre column)."
     ),
     every: float = typer.Option(
         DEFAULT_EVERY, "--every", min=0.001, help="Seconds between the frames taken from a video."
@@ -59,11 +85,21 @@ def build(
     with user_errors():
         from ocnn_cli.descriptors import load_embedder
         from ocnn_cli.mapping import build_map
+        from ocnn_cli.sfm.poses import SfmOptions, is_reconstruction, read_reconstruction
 
+        options, sfm = SfmOptions(reconstruction, scale, level, view_prefix, view_heading), None
+        if poses is not None and is_reconstruction(poses):
+            sfm = read_reconstruction(poses, options)
+        elif options != SfmOptions():
+            fail("--reconstruction, --scale, --level, --view-prefix and --view-heading apply "
+                 "to a reconstruction given with --poses")
         embedder = load_embedder(model)
         with progress_bar("embedding", 0, quiet) as update:
-            report = build_map(source, map_path, embedder, poses, index.value, rebuild, force,
-                               update, every)
+            report = build_map(source, map_path, embedder, sfm or poses, index.value, rebuild,
+                               force, update, every)
+    if sfm is not None:
+        for line in [f"note: {n}" for n in sfm.notes] + [f"warning: {w}" for w in sfm.warnings]:
+            stderr.print(line, markup=False)
     for path, reason in report.skipped:
         stderr.print(f"skipped: {path}: {reason}", markup=False)
     if not quiet:
