@@ -25,8 +25,8 @@ import numpy as np
 
 from ocnn_cli.db.store import MapStore
 from ocnn_cli.localize import Localizer, expand_queries
+from ocnn_cli.models.images import PanoramaError, image_header, load_panorama
 from ocnn_cli.models.roll_key import roll_key
-from ocnn_cli.panorama import PanoramaError, check_equirectangular, image_header, read_image
 
 DESCRIPTOR = "global_descriptor"
 IMAGE_SIZE = "image_size"
@@ -135,8 +135,7 @@ def hloc_name(name: str) -> str:
 
 def _describe(localizer: Localizer, path: Path, force: bool) -> tuple[np.ndarray, tuple]:
     embedder = localizer.embedder
-    pixels = read_image(path, at_least=embedder.input_size)
-    check_equirectangular(pixels, str(path), force)
+    pixels = load_panorama(path, force, embedder.input_size)
     _, width, height = image_header(path.read_bytes(), str(path))
     return global_descriptors(embedder.embed([pixels]), embedder.roll)[0], (width, height)
 
