@@ -128,7 +128,7 @@ def test_export_pairs_first_pair_of_each_query_is_ocnn_querys_best(tmp_path, bui
     for answer in map(json.loads, answered.stdout.splitlines()):
         name = Path(answer["query"]).name
         assert pairs[name][0] == answer["exemplar"]
-        assert pairs[name] == [m["name"] for m in answer["top"]]
+        assert pairs[name] == [m["exemplar"] for m in answer["top"]]
     assert pairs["turned.png"][0] == "p3.png"
 
 

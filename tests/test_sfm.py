@@ -398,7 +398,7 @@ def test_a_world_mapping_path_as_opensfm_and_colmap_models_maps_like_its_poses_c
         answers[kind] = [a.to_dict() for a in localize_files([queries], map_path, top_k=3)]
     for kind in models:
         for mine, theirs in zip(answers[kind], answers["csv"]):
-            assert [m["name"] for m in mine["top"]] == [m["name"] for m in theirs["top"]]
+            assert [m["exemplar"] for m in mine["top"]] == [m["exemplar"] for m in theirs["top"]]
             assert mine["feature_distance"] == theirs["feature_distance"]
             assert mine["rotation_deg"] == theirs["rotation_deg"]
             assert math.dist(mine["position"], theirs["position"]) < 1e-3
