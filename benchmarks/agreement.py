@@ -19,6 +19,7 @@ import os
 import time
 
 import numpy as np
+from ocnn_cli.models.images import load_panorama
 from ocnn_cli.models.poses import read_poses
 from ocnn_cli.models.rolls import feature_distance, relative_rotation_deg
 from query import LATENCY_SPLIT
@@ -26,7 +27,6 @@ from query import LATENCY_SPLIT
 from ocnn_cli.cli import DEFAULT_THREADS, limit_threads
 from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
 from ocnn_cli.lab.bench.evalset import ensure_test_split
-from ocnn_cli.panorama import load_panorama
 
 
 def embed_folder(embedders: dict, folder) -> dict[str, np.ndarray]:

@@ -23,8 +23,7 @@ import numpy as np
 def work(threads: int, queries: int, start: multiprocessing.Event, out) -> None:
     os.environ["OPENCV_FOR_THREADS_NUM"] = str(threads)
     import cv2
-
-    from ocnn_cli.panorama import decode_image, resize
+    from ocnn_cli.models.images import decode_image, resize
 
     rng = np.random.default_rng(0)
     image = cv2.resize(rng.integers(0, 255, (120, 240, 3), np.uint8), (1920, 960))

@@ -10,7 +10,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 __version__ = "0.1.0"
-__all__ = ["Answer", "Localizer", "Match", "Odometry", "Pose", "__version__"]
+__all__ = ["Answer", "Localizer", "Match", "Odometry", "PanoramaError", "Pose", "__version__"]
 
 # The public names and the module each is defined in.
 _PUBLIC = {
@@ -18,11 +18,13 @@ _PUBLIC = {
     "Localizer": "ocnn_cli.localize",
     "Match": "ocnn_cli.localize",
     "Odometry": "ocnn_cli.models.tracking",
+    "PanoramaError": "ocnn_cli.models.images",
     "Pose": "ocnn_cli.models.poses",
 }
 
 if TYPE_CHECKING:
     from ocnn_cli.localize import Answer, Localizer, Match
+    from ocnn_cli.models.images import PanoramaError
     from ocnn_cli.models.poses import Pose
     from ocnn_cli.models.tracking import Odometry
 

@@ -10,22 +10,25 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
 from ocnn_cli.defaults import DEFAULT_MODEL
+from ocnn_cli.models.images import resize
 from ocnn_cli.models.netvlad_card import NetVLADCard
 from ocnn_cli.models.ocnn_card import VARIANTS, OCNNCard
 from ocnn_cli.models.openset import OpenSetRule
 from ocnn_cli.models.runtime import OnnxNetwork, TorchNetwork, load_network
 from ocnn_cli.models.zoo import CheckpointError, load_card, resolve
-from ocnn_cli.panorama import resize
+from ocnn_cli.timing import stage
 
 
 @dataclass
 class Embedder:
-    """Base: ``embed`` maps uint8 panoramas to L2-normalised (N, w, d) float32 descriptors."""
+    """Base: ``embed`` maps uint8 panoramas to L2-normalised (N, w, d) float32 descriptors,
+    ``batch_size`` at a time: ``prepare`` (resize, to the network's input), then ``forward``."""
 
     name: str
     sha256: str
@@ -37,13 +40,28 @@ class Embedder:
     openset: OpenSetRule | None = None  # the card's "not in the map" rule, if it has one
     meta: dict = field(default_factory=dict)
     source: str = ""  # what `load_embedder` was given: a name, or a resolved path
+    batch_size: int = 32  # panoramas resized at a time (the memory a batch holds)
 
     @property
     def dim(self) -> int:
         return self.w * self.d
 
-    def embed(self, images: list[np.ndarray] | np.ndarray) -> np.ndarray:
+    def prepare(self, images: list[np.ndarray] | np.ndarray) -> Any:
         raise NotImplementedError
+
+    def forward(self, batch: Any) -> np.ndarray:
+        raise NotImplementedError
+
+    def embed(self, images: list[np.ndarray] | np.ndarray,
+              timings: dict[str, float] | None = None) -> np.ndarray:
+        """(N, w, d) descriptors; ``timings`` (ocnn_cli/timing.py) gets prepare and network."""
+        out = []
+        for i in range(0, len(images), self.batch_size):
+            with stage(timings, "prepare"):
+                batch = self.prepare(images[i : i + self.batch_size])
+            with stage(timings, "network"):
+                out.append(self.forward(batch))
+        return np.concatenate(out) if out else np.zeros((0, self.w, self.d), np.float32)
 
     def metres(self, feature_distance: float) -> float | None:
         """Estimated metres for a feature distance, from the checkpoint's calibration."""
@@ -59,31 +77,27 @@ class ModelEmbedder(Embedder):
     """A checkpoint (O-CNN or NetVLAD): resize to its input size, then its network."""
 
     network: OnnxNetwork | TorchNetwork | None = None
-    batch_size: int = 32  # panoramas resized at a time (the memory a batch holds)
 
     def prepare(self, images: list[np.ndarray] | np.ndarray) -> np.ndarray:
         """uint8 (B, H, W, 3) panoramas -> the network's (B, 3, H', W') float32 in [0, 1]."""
         batch = np.stack([resize(image, self.input_size) for image in images])
         return batch.transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0)
 
-    def embed(self, images: list[np.ndarray] | np.ndarray) -> np.ndarray:
-        out = [
-            self.network(self.prepare(images[i : i + self.batch_size]))
-            for i in range(0, len(images), self.batch_size)
-        ]
-        if not out:
-            return np.zeros((0, self.w, self.d), np.float32)
-        return np.concatenate(out).reshape(-1, self.w, self.d)  # NetVLAD's (B, K * D): w = 1
+    def forward(self, batch: np.ndarray) -> np.ndarray:
+        return self.network(batch).reshape(-1, self.w, self.d)  # NetVLAD's (B, K * D): w = 1
 
 
 @dataclass
 class PixelEmbedder(Embedder):
     """The ``pixels`` floor: grey thumbnails, zero-mean and unit-norm, one column a bin."""
 
-    def embed(self, images: list[np.ndarray] | np.ndarray) -> np.ndarray:
-        out = np.empty((len(images), self.w, self.d), np.float32)
-        for i, image in enumerate(images):
-            grey = cv2.cvtColor(resize(image, self.input_size), cv2.COLOR_RGB2GRAY)
+    def prepare(self, images: list[np.ndarray] | np.ndarray) -> list[np.ndarray]:
+        return [cv2.cvtColor(resize(image, self.input_size), cv2.COLOR_RGB2GRAY)
+                for image in images]
+
+    def forward(self, batch: list[np.ndarray]) -> np.ndarray:
+        out = np.empty((len(batch), self.w, self.d), np.float32)
+        for i, grey in enumerate(batch):
             z = grey.astype(np.float32).T  # (columns, rows): a roll of the image rolls z
             z -= z.mean()
             out[i] = z / max(float(np.linalg.norm(z)), 1e-8)

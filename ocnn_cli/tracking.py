@@ -212,8 +212,8 @@ def track_files(paths: list[Path], map_path: Path, top_k: int = 5, force: bool =
     """`ocnn query --sequence`: each video is one track; a bad video yields its error and
     the rest go on. Images (which carry no time) are refused up front."""
     from ocnn_cli.localize import Localizer
+    from ocnn_cli.models.images import PanoramaError
     from ocnn_cli.odometry import OdometryLog
-    from ocnn_cli.panorama import PanoramaError
     from ocnn_cli.video import is_video
 
     stills = [p for p in paths if not is_video(p)]

@@ -17,8 +17,9 @@ import cv2
 import numpy as np
 
 from ocnn_cli.defaults import DEFAULT_EVERY
+from ocnn_cli.models.images import ASPECT_TOLERANCE, MAX_PIXELS, PanoramaError
 from ocnn_cli.models.poses import Pose, PosesError, parse_number, read_pose_lines
-from ocnn_cli.panorama import ASPECT_TOLERANCE, MAX_PIXELS, VIDEO_SUFFIXES, PanoramaError
+from ocnn_cli.panorama import VIDEO_SUFFIXES
 from ocnn_cli.spelling import PYTHON, Spelling
 
 # FFmpeg's own log lines ("moov atom not found") would follow our one-line error: quiet them.

@@ -14,13 +14,13 @@ import pytest
 from conftest import photo_panorama, write_rgb
 from ocnn_cli.db.errors import MapError, MapLocked, NameTaken, UnknownExemplar
 from ocnn_cli.db.store import MapStore
+from ocnn_cli.models.images import PanoramaError
 from ocnn_cli.models.poses import Pose, PosesError
 from typer.testing import CliRunner
 
 from ocnn_cli.cli import app
 from ocnn_cli.descriptors import load_embedder
 from ocnn_cli.exemplars import BuildError, ExemplarNameError
-from ocnn_cli.panorama import PanoramaError
 
 ROOT = Path(__file__).resolve().parents[1]
 runner = CliRunner()
@@ -77,6 +77,22 @@ def test_query_and_query_many_equal_the_cli(built, pano_dir):
     assert many[1].to_dict() == many[0].to_dict()  # decoded pixels answer as their bytes do
     assert info["exemplars"] == 8 and info == json.loads(runner.invoke(
         app, ["map", "info", "--map", str(built), "--json"]).stdout)
+
+
+def test_query_each_answers_beside_a_bad_image_and_times_every_stage(built, pano_dir):
+    from ocnn_cli import Localizer, PanoramaError
+    from ocnn_cli.timing import STAGES
+
+    images = [pano_dir / "p2.png", b"not an image", pano_dir / "p6.png"]
+    with Localizer.open(built) as localizer:
+        timings: dict[str, float] = {}
+        good, bad, other = localizer.query_each(images, top_k=2, timings=timings)
+        assert isinstance(bad, PanoramaError) and "image-1: not a JPEG or PNG" in str(bad)
+        assert good.to_dict() == localizer.query(images[0], top_k=2).to_dict()
+        assert other.to_dict() == localizer.query(images[2], top_k=2).to_dict()
+        assert set(timings) == set(STAGES) and min(timings.values()) > 0
+        with pytest.raises(PanoramaError, match="image-1"):
+            localizer.query_many(images)
 
 
 def test_add_remove_and_their_errors(built_pixels, pano_dir):

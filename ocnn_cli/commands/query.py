@@ -63,7 +63,7 @@ def query(
     Exit status 3 when some files were skipped (each is listed with its reason), 2 when the
     command cannot run (no such file, a folder without images, no map)."""
     from ocnn_cli.localize import localize_files
-    from ocnn_cli.panorama import PanoramaError
+    from ocnn_cli.models.images import PanoramaError
     from ocnn_cli.tracking import track_files
 
     if odometry is not None and not sequence:
