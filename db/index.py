@@ -232,6 +232,11 @@ def _roll_search(
         faiss.cvar.distance_compute_blas_threshold = threshold
 
 
+# Neighbours each roll asks FAISS for at least, re-scored exactly: a float32 near-tie with the
+# true nearest exemplar (an untrained model's descriptors lie within its rounding) stays in.
+ROLL_CANDIDATES = 8
+
+
 def search_rolls(
     index: faiss.Index, queries: np.ndarray, k: int, nprobe: int | None,
     exclude: np.ndarray | None = None,
@@ -244,10 +249,11 @@ def search_rolls(
     k exemplars are closer than e to roll r (each would beat e's minimum), so roll r's top-k
     contains e. The union of candidates is then re-scored against every roll from the stored
     vectors (in float64), which gives the distances, the best roll and the per-roll vector. For IVF,
-    each roll scans `nprobe` lists.
+    each roll scans `nprobe` lists. FAISS ranks in float32, whose rounding can swap exemplars
+    nearly tied with the true one, so each roll asks for at least `ROLL_CANDIDATES`.
     """
     b, r, dim = queries.shape
-    kk = min(k, index.ntotal)
+    kk = min(max(k, ROLL_CANDIDATES), index.ntotal)
     selector = None
     if exclude is not None and len(exclude):
         excluded = faiss.IDSelectorBatch(np.ascontiguousarray(exclude, dtype=np.int64))
