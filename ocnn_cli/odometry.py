@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ocnn_cli.models.poses import PosesError, parse_number, read_pose_rows
+from ocnn_cli.models.poses import PosesError, parse_number, read_pose_lines
 from ocnn_cli.models.tracking import Odometry
 
 COLUMNS = ("time_s", "dx", "dy", "dyaw_deg")
@@ -25,14 +25,14 @@ class OdometryLog:
         self.path = Path(path)
         if not self.path.is_file():
             raise PosesError(f"{self.path}: no such odometry file")
-        rows = read_pose_rows(self.path, required=COLUMNS)
+        rows = read_pose_lines(self.path, required=COLUMNS)
         values = [[parse_number(self.path, line, row, column, True) for column in COLUMNS]
-                  for line, row in enumerate(rows, start=2)]
+                  for line, row in rows]
         if not values:
             raise PosesError(f"{self.path}: no odometry rows")
         table = np.asarray(values, np.float64)
         if (np.diff(table[:, 0]) <= 0).any():
-            line = int(np.flatnonzero(np.diff(table[:, 0]) <= 0)[0]) + 3
+            line = rows[int(np.flatnonzero(np.diff(table[:, 0]) <= 0)[0]) + 1][0]
             raise PosesError(f"{self.path}:{line}: time_s must increase from row to row")
         self.times = table[:, 0]
         self.increments = [Odometry(*map(float, row[1:])) for row in table]

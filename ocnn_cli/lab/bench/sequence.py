@@ -306,17 +306,6 @@ def recovery(pool: Pool, scored: Scored) -> np.ndarray:
 # ---------------------------------------------------------------------------- the run
 
 
-@dataclass
-class MethodRun:
-    """One method's frames on every scene of a split, per condition, and its filter's
-    settings (chosen on validation)."""
-
-    name: str
-    frames: dict[str, list[Frames]]
-    settings: FilterSettings | None = None
-    validation: list[dict] = field(default_factory=list)
-
-
 def render_split(scenes: list[str], walks: int, settings: SequenceSettings,
                  ) -> list[SceneWalks]:
     rng = np.random.default_rng(settings.seed)
