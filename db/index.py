@@ -25,12 +25,12 @@ from __future__ import annotations
 import hashlib
 import math
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
 import faiss
 import numpy as np
+from ocnn_cli.db.hits import Hit, rescore
 
 IVF_MIN_TRAIN = 10_000
 RETRAIN_FACTOR = 4
@@ -40,21 +40,6 @@ TUNE_SAMPLE = 200
 _CHUNK = 64  # queries per FAISS call in a batch search
 _BLAS_ROWS = 16  # from this many query rows on, FAISS should use BLAS (see _roll_search)
 _HASH_BLOCK = 1 << 24
-
-
-@dataclass(frozen=True)
-class Hit:
-    """One search result: an exemplar and how well the query's rolls match it.
-
-    `distance` is min over rolls of ||q_r - e||_2, reached at roll `best_roll`;
-    `roll_distances[r]` is ||q_r - e||_2 for every roll r (exact: computed from the stored
-    vector), so a caller can interpolate the rotation below one bin.
-    """
-
-    id: int
-    distance: float
-    best_roll: int
-    roll_distances: np.ndarray
 
 
 def new_flat(dim: int) -> faiss.Index:
@@ -269,23 +254,5 @@ def search_rolls(
         for query, row in zip(chunk, labels, strict=True):
             candidates = np.unique(row[row >= 0])
             at = np.searchsorted(known, candidates)
-            q = query.astype(np.float64)
-            # One matrix product a query, in float64 (an exact match comes out ~1e-8), then
-            # float32 like the stored vectors: distances that agree to that precision tie.
-            squared = stored_sq[at, None] + np.einsum("rd,rd->r", q, q)[None] - 2 * (
-                stored[at] @ q.T)
-            per_roll = np.sqrt(np.maximum(squared, 0.0)).astype(np.float32)
-            best = per_roll.min(axis=1)
-            order = np.lexsort((candidates, best))[:k]
-            results.append(
-                [
-                    Hit(
-                        id=int(candidates[j]),
-                        distance=float(best[j]),
-                        best_roll=int(per_roll[j].argmin()),
-                        roll_distances=per_roll[j].copy(),
-                    )
-                    for j in order
-                ]
-            )
+            results.append(rescore(query, candidates, stored[at], k, stored_sq[at]))
     return results
