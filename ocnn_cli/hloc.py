@@ -4,7 +4,7 @@ hloc (cvg/Hierarchical-Localization) keeps global descriptors in an HDF5 file wi
 per image name (its path relative to the image folder) holding ``global_descriptor`` (1-D)
 and ``image_size`` (width, height): `hloc/extract_features.py`; `pairs_from_retrieval.py`
 reads ``fd[name]["global_descriptor"]`` and ranks by the inner product. O-CNN's z depends on
-the heading, so the file holds its rotation-invariant key (`models/roll_key.py`: |DFT| of z
+the heading, so the file holds its rotation-invariant key (`db/roll_key.py`: |DFT| of z
 along the roll axis, unit-norm like z, so the inner product ranks like the key's distance, a
 lower bound of ocnn's min-over-rolls distance); a model without roll branching writes z.
 
@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ocnn_cli.db.roll_key import roll_key
 from ocnn_cli.db.store import MapStore
 from ocnn_cli.localize import Localizer, expand_queries
 from ocnn_cli.models.images import PanoramaError, image_header, load_panorama
-from ocnn_cli.models.roll_key import roll_key
 
 DESCRIPTOR = "global_descriptor"
 IMAGE_SIZE = "image_size"

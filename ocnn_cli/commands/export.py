@@ -46,7 +46,7 @@ def hloc(
     One group an image name with `global_descriptor` and `image_size`, as
     hloc/extract_features.py writes them, for hloc/pairs_from_retrieval.py. O-CNN's
     descriptor depends on the heading, so the file holds its rotation-invariant form: |DFT|
-    along the roll axis (models/roll_key.py). Exit status 3 when query images were skipped.
+    along the roll axis (db/roll_key.py). Exit status 3 when query images were skipped.
     """
     from ocnn_cli.hloc import export_global_features
 
