@@ -222,6 +222,31 @@ def _roll_search(
 ROLL_CANDIDATES = 8
 
 
+def excluding(exclude: np.ndarray | None) -> faiss.IDSelector | None:
+    """A FAISS selector that keeps every id but those in ``exclude`` (None: keep all)."""
+    if exclude is None or not len(exclude):
+        return None
+    excluded = faiss.IDSelectorBatch(np.ascontiguousarray(exclude, dtype=np.int64))
+    selector = faiss.IDSelectorNot(excluded)
+    selector.excluded = excluded  # IDSelectorNot holds a pointer: keep its target alive
+    return selector
+
+
+def rescore_candidates(index: faiss.Index, queries: np.ndarray, labels: np.ndarray,
+                       k: int) -> list[list[Hit]]:
+    """The top k of each query's candidates, re-scored exactly against its rolls (`rescore`):
+    ``queries`` (B, R, dim), ``labels`` (B, C) candidate ids from `index`, -1 for none."""
+    known = np.unique(labels[labels >= 0])
+    stored = index.reconstruct_batch(known).astype(np.float64)
+    stored_sq = np.einsum("nd,nd->n", stored, stored)
+    results = []
+    for query, row in zip(queries, labels, strict=True):
+        candidates = np.unique(row[row >= 0])
+        at = np.searchsorted(known, candidates)
+        results.append(rescore(query, candidates, stored[at], k, stored_sq[at]))
+    return results
+
+
 def search_rolls(
     index: faiss.Index, queries: np.ndarray, k: int, nprobe: int | None,
     exclude: np.ndarray | None = None,
@@ -239,20 +264,10 @@ def search_rolls(
     """
     b, r, dim = queries.shape
     kk = min(max(k, ROLL_CANDIDATES), index.ntotal)
-    selector = None
-    if exclude is not None and len(exclude):
-        excluded = faiss.IDSelectorBatch(np.ascontiguousarray(exclude, dtype=np.int64))
-        selector = faiss.IDSelectorNot(excluded)  # holds a pointer: `excluded` stays alive
+    selector = excluding(exclude)
     results: list[list[Hit]] = []
     for start in range(0, b, _CHUNK):
         chunk = queries[start : start + _CHUNK]
         _, labels = _roll_search(index, chunk.reshape(-1, dim), kk, nprobe, selector)
-        labels = labels.reshape(len(chunk), r * kk)
-        known = np.unique(labels[labels >= 0])
-        stored = index.reconstruct_batch(known).astype(np.float64)
-        stored_sq = np.einsum("nd,nd->n", stored, stored)
-        for query, row in zip(chunk, labels, strict=True):
-            candidates = np.unique(row[row >= 0])
-            at = np.searchsorted(known, candidates)
-            results.append(rescore(query, candidates, stored[at], k, stored_sq[at]))
+        results += rescore_candidates(index, chunk, labels.reshape(len(chunk), r * kk), k)
     return results

@@ -24,3 +24,14 @@ def roll_key(z: np.ndarray) -> np.ndarray:
         weights[-1] = 1.0
     magnitudes = np.abs(np.fft.rfft(z, axis=-2)) * np.sqrt(weights / w)[:, None]
     return magnitudes.reshape(*z.shape[:-2], -1).astype(np.float32)
+
+
+# Exemplars a key search shortlists for k exact answers (re-scored at all rolls, db/hits.py):
+# chosen on the validation split (benchmarks/key_shortlist.py).
+SHORTLIST_FACTOR = 4
+SHORTLIST_MIN = 128
+
+
+def shortlist_depth(k: int) -> int:
+    """How many exemplars to shortlist by key distance for the k best by feature distance."""
+    return max(SHORTLIST_MIN, SHORTLIST_FACTOR * k)

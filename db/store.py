@@ -55,6 +55,7 @@ from ocnn_cli.db.index import (
     tune_nprobe,
     write_index,
 )
+from ocnn_cli.db.key_index import KeyIndex, are_rolls, search_keys
 from ocnn_cli.db.lock import WriterLock
 from ocnn_cli.db.schema import (
     FORMAT_VERSION,
@@ -177,6 +178,7 @@ class MapStore:
         self._index = index
         self._meta = meta
         self._lock = lock
+        self._keys: KeyIndex | None = None  # built by the first search through the key
 
     # ----------------------------------------------------------------- opening and closing
 
@@ -477,6 +479,8 @@ class MapStore:
             index = self._index
             index.add_with_ids(x, ids)
         self._commit(index, lambda: self._db.table("exemplars").insert_all(rows), updates)
+        if self._keys is not None:
+            self._keys.add(ids, x)
         return ids.tolist()
 
     def remove(self, names: Iterable[str]) -> int:
@@ -499,6 +503,8 @@ class MapStore:
                 table.delete_where(f"id in ({', '.join('?' * len(part))})", part)
 
         self._commit(self._index, delete, {})
+        if self._keys is not None:
+            self._keys.remove(ids)
         return len(ids)
 
     def _commit(
@@ -523,6 +529,7 @@ class MapStore:
             if self._committed_generation() != generation:
                 pending.unlink(missing_ok=True)
             self._index, self._meta = self._load(self.path, self._db, writable=True)
+            self._keys = None
             if isinstance(e, (OSError, sqlite3.Error)):
                 raise MapError(f"{self.path}: change not saved ({e})") from e
             raise
@@ -594,8 +601,14 @@ class MapStore:
         q = np.ascontiguousarray(q, dtype=np.float32)
         if not np.isfinite(q).all():
             raise MapError(f"{self.path}: queries contain NaN or infinity")
+        exclude = np.fromiter(exclude, np.int64)
+        w = int(self._meta.get("w", 1))
+        if not is_ivf(self._index) and are_rolls(q, w):
+            if self._keys is None:
+                self._keys = KeyIndex.of(*all_vectors(self._index), w)
+            return search_keys(self._keys, self._index, q, int(k), exclude)
         nprobe = self._meta.get("nprobe") if is_ivf(self._index) else None
-        return search_rolls(self._index, q, int(k), nprobe, np.fromiter(exclude, np.int64))
+        return search_rolls(self._index, q, int(k), nprobe, exclude)
 
     def get(self, keys: Iterable[int] | Iterable[str]) -> list[dict[str, Any]]:
         """Rows for the given ids or names, in the same order (`MapError` if one is missing)."""

@@ -1,0 +1,134 @@
+"""How deep the roll-key shortlist must be for a store's answers to equal the exhaustive search.
+
+    .venv/bin/python benchmarks/key_shortlist.py --data ocnn-data/VALIDATION_SPLIT [--m 64 128]
+
+For every scene of a split (its dense mapping path as the map, the queries of both
+conditions), the model embeds the map and the queries (ONNX Runtime; cached in ``--cache``);
+each query is then searched exhaustively (``db.hits.rescore`` over every exemplar at all
+rolls) and through the key (``db.roll_key``): the exemplars ranked by key distance, the first
+M re-scored at all rolls. Reported, over all queries:
+
+- the depth each query needs: 1 + the largest key rank of its exhaustive top k (k = 1, 5 and
+  the rule's 32, and 64): with a shortlist that deep its k answers are exactly the exhaustive
+  ones (percentiles and the largest);
+- for each M of ``--m``: the share of queries whose best exemplar, whose top 32 rows (ids and
+  distances), and whose open-set outputs (``in_map`` and ``confidence``) equal the
+  exhaustive search's.
+
+Settings are chosen on the validation split, then measured once on the evaluation split.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+from ocnn_cli.db.hits import rescore
+from ocnn_cli.db.roll_key import roll_key
+from ocnn_cli.models.images import load_panorama
+from ocnn_cli.models.openset import TOP_K, decide
+from ocnn_cli.models.poses import read_poses
+from ocnn_cli.models.rolls import roll_branches
+
+from ocnn_cli.cli import DEFAULT_THREADS, limit_threads
+from ocnn_cli.descriptors import DEFAULT_MODEL, Embedder, load_embedder
+from ocnn_cli.lab.world.protocol import REARRANGED
+
+CONDITIONS = ("localization", REARRANGED)
+DEPTHS = (1, 5, TOP_K, 64)
+
+
+def embedded(embedder: Embedder, folder: Path, cache: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(N, w, d) descriptors and (N, 2) positions of the panoramas in ``folder``, cached."""
+    if cache.exists():
+        with np.load(cache) as saved:
+            return saved["z"], saved["xy"]
+    poses = read_poses(folder / "poses.csv")
+    z = np.concatenate([embedder.embed([load_panorama(folder / n) for n in names])
+                        for names in np.array_split(list(poses), max(1, len(poses) // 256))])
+    xy = np.array([[poses[n].x, poses[n].y] for n in poses], np.float64)
+    cache.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(cache, z=z, xy=xy)
+    return z, xy
+
+
+def key_distances(query_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """(Q, N) float32 key distances, as a flat FAISS index computes them."""
+    squared = ((query_keys * query_keys).sum(1)[:, None] + (keys * keys).sum(1)[None]
+               - 2 * query_keys @ keys.T)
+    return np.sqrt(np.maximum(squared, 0))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, required=True, help="a rendered split's folder")
+    parser.add_argument("--model", default=DEFAULT_MODEL)
+    parser.add_argument("--m", type=int, nargs="+", default=[32, 48, 64, 96, 128, 192, 256])
+    parser.add_argument("--cache", type=Path, default=Path(".cache/key_shortlist"))
+    args = parser.parse_args()
+    limit_threads(DEFAULT_THREADS)
+    embedder = load_embedder(args.model)
+    depth: dict[int, list[int]] = {k: [] for k in DEPTHS}
+    same = {m: np.zeros(4, np.int64) for m in args.m}  # best, top 32, in_map, confidence
+    certified: list[int] = []  # depth at which the key's bound proves the top 32 exact
+    total = 0
+    start = time.perf_counter()
+    for scene in sorted(d for d in args.data.iterdir() if (d / "mapping").is_dir()):
+        cache = args.cache / args.data.name / args.model / scene.name
+        z_map, xy_map = embedded(embedder, scene / "mapping", cache / "mapping.npz")
+        vectors = z_map.reshape(len(z_map), -1)
+        ids = np.arange(len(vectors), dtype=np.int64)
+        keys = roll_key(z_map)
+        for condition in CONDITIONS:
+            if not (scene / condition).is_dir():
+                continue
+            z_q, _ = embedded(embedder, scene / condition, cache / f"{condition}.npz")
+            distances = key_distances(roll_key(z_q), keys)
+            order = np.argsort(distances, axis=1, kind="stable")
+            for rolls, ranked, bound in zip(roll_branches(z_q), order, distances, strict=True):
+                exact = rescore(rolls, ids, vectors, max(DEPTHS))
+                certified.append(int((bound <= exact[TOP_K - 1].distance).sum()))
+                rank = np.empty(len(ids), np.int64)
+                rank[ranked] = np.arange(len(ids))
+                for k in DEPTHS:
+                    depth[k].append(1 + int(rank[[h.id for h in exact[:k]]].max()))
+                want = _outputs(embedder, exact[:TOP_K], xy_map)
+                for m in args.m:
+                    got = _outputs(embedder, rescore(rolls, ranked[:m], vectors[ranked[:m]],
+                                                     TOP_K), xy_map)
+                    same[m] += [got[i] == want[i] for i in range(4)]
+                total += 1
+            print(f"{scene.name} {condition}: {len(z_q)} queries, {len(ids)} exemplars, "
+                  f"needed depth for {TOP_K} rows: median {np.median(depth[TOP_K][-len(z_q):]):.0f}"
+                  f", max {max(depth[TOP_K][-len(z_q):])}", flush=True)
+    print(f"\n{args.model} on {args.data.name}: {total} queries, "
+          f"{time.perf_counter() - start:.0f} s, load average {os.getloadavg()[0]:.1f}")
+    print("shortlist depth a query needs for its exhaustive top k (1 + largest key rank):")
+    for k, needed in depth.items():
+        p = np.percentile(needed, [50, 90, 99, 99.9])
+        print(f"  k={k:3d}: median {p[0]:.0f}, p90 {p[1]:.0f}, p99 {p[2]:.0f}, "
+              f"p99.9 {p[3]:.0f}, max {max(needed)}")
+    p = np.percentile(certified, [50, 90, 99, 99.9])
+    print(f"  depth at which the bound proves the top {TOP_K} (no unlisted key distance below the "
+          f"{TOP_K}th): median {p[0]:.0f}, p90 {p[1]:.0f}, p99 {p[2]:.0f}, p99.9 {p[3]:.0f}, "
+          f"max {max(certified)}")
+    print(f"equal to the exhaustive search, at shortlist depth M (of {total} queries):")
+    print("      M   best   top32  in_map  confidence")
+    for m, counts in same.items():
+        shares = " ".join(f"{100 * c / total:7.3f}" for c in counts)
+        print(f"  {m:5d} {shares}")
+
+
+def _outputs(embedder: Embedder, hits: list, xy: np.ndarray) -> tuple:
+    """What a query answers: best id, the top rows (ids, distances), in_map, confidence."""
+    ids = [h.id for h in hits]
+    distances = np.array([h.distance for h in hits])
+    in_map, confidence = decide(embedder.openset, embedder.calibration, distances, xy[ids])
+    return ids[0], (tuple(ids), tuple(distances)), in_map, confidence
+
+
+if __name__ == "__main__":
+    main()
