@@ -24,9 +24,9 @@ from ocnn_cli.models.poses import read_poses
 from ocnn_cli.models.rolls import feature_distance, relative_rotation_deg
 from query import LATENCY_SPLIT
 
-from ocnn_cli.cli import DEFAULT_THREADS, limit_threads
 from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
 from ocnn_cli.lab.bench.evalset import ensure_test_split
+from ocnn_cli.threads import DEFAULT_THREADS, limit_threads
 
 
 def embed_folder(embedders: dict, folder) -> dict[str, np.ndarray]:

@@ -33,9 +33,9 @@ from ocnn_cli.models.openset import TOP_K, decide
 from ocnn_cli.models.poses import read_poses
 from ocnn_cli.models.rolls import roll_branches
 
-from ocnn_cli.cli import DEFAULT_THREADS, limit_threads
 from ocnn_cli.descriptors import DEFAULT_MODEL, Embedder, load_embedder
 from ocnn_cli.lab.world.protocol import REARRANGED
+from ocnn_cli.threads import DEFAULT_THREADS, limit_threads
 
 CONDITIONS = ("localization", REARRANGED)
 DEPTHS = (1, 5, TOP_K, 64)

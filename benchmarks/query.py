@@ -25,7 +25,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from ocnn_cli.cli import DEFAULT_THREADS, limit_threads
+from ocnn_cli.threads import DEFAULT_THREADS, limit_threads
 
 limit_threads(DEFAULT_THREADS)  # as `ocnn` does, before FAISS's OpenMP loads and reads it
 

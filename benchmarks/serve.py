@@ -222,7 +222,7 @@ def measure(backend: str, map_path: Path, image: Path, jpegs: list[bytes],
 
 
 def main() -> None:
-    from ocnn_cli.cli import DEFAULT_THREADS, limit_threads
+    from ocnn_cli.threads import DEFAULT_THREADS, limit_threads
 
     limit_threads(DEFAULT_THREADS)  # as `ocnn` does, for the in-process figures
     from ocnn_cli.models.runtime import BACKENDS

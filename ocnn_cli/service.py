@@ -44,6 +44,7 @@ from ocnn_cli.models.openset import OpenSetError
 from ocnn_cli.models.poses import Pose, PosesError
 from ocnn_cli.models.tracking import Odometry, TrackError
 from ocnn_cli.spelling import HTTP
+from ocnn_cli.threads import limit_threads
 from ocnn_cli.track_store import TooManyTracks, TrackStore, UnknownTrack
 from ocnn_cli.tracking import Tracking
 
@@ -514,8 +515,9 @@ def read_token(path: Path) -> str:
 def app_from_env() -> FastAPI:
     """uvicorn's app factory: the map opened, the model loaded and warmed, per worker."""
     settings = ServeSettings.from_env()
-    # A spawned worker does not run the CLI's root: its threads come from the settings.
-    os.environ["OMP_NUM_THREADS"] = str(settings.threads)
+    # A spawned worker does not run the CLI's root: its thread pools (the runtime's, FAISS's
+    # OpenMP, OpenCV's; loaded with this module) come from the settings.
+    limit_threads(settings.threads)
     localizer = Localizer.open(settings.map_path, spelling=HTTP)
     embedder = localizer.embedder
     embedder.embed([np.zeros((*embedder.input_size, 3), np.uint8)])  # first query at speed
