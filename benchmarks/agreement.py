@@ -1,14 +1,18 @@
 """The runtime's answers against torch's, on the dense evaluation maps.
 
-    .venv/bin/python benchmarks/agreement.py [--model ocnn-clcr] [--queries-per-room 40]
+    .venv/bin/python benchmarks/agreement.py [--data SPLIT_FOLDER] [--model ocnn-clcr]
+        [--queries-per-room 40]
 
-(from the repository root: the split renders into ./ocnn-data/, as for query.py)
-
-For every scene of the evaluation split (maps with an exemplar every 0.1 m, the protocol's
-localization queries; `benchmarks/query.py`'s `LATENCY_SPLIT` unless --queries-per-room
-changes it), each backend embeds the map and the queries; reported: the share of queries
-whose best exemplar is the same, the largest descriptor difference, and the largest
-difference in the best feature distance and the rotation.
+(from the repository root.) ``--data`` names a rendered split (the whole evaluation split:
+``ocnn-data/test-128x256-seed0-s0.1-l4-r500-d3-nfov256-rearranged``); without it,
+`benchmarks/query.py`'s `LATENCY_SPLIT` (or --queries-per-room) is rendered into
+./ocnn-data/ if missing. For every scene (a map with an exemplar every 0.1 m) and query
+condition (as mapped, rearranged: whichever the split has), each backend embeds the map
+and the queries (cached as benchmarks/key_shortlist.py caches them); reported: the share of
+queries whose best exemplar is the same, the largest descriptor difference, the largest
+difference in the best feature distance and the rotation, and each backend's
+recall-tolerance (the bench's metric: the best exemplar within e of the true closest place,
+e = 0 .. 1 m) with the largest difference between the two in points.
 """
 
 from __future__ import annotations
@@ -17,71 +21,90 @@ import argparse
 import dataclasses
 import os
 import time
+from pathlib import Path
 
 import numpy as np
-from ocnn_cli.models.images import load_panorama
-from ocnn_cli.models.poses import read_poses
+from key_shortlist import CONDITIONS, embedded
 from ocnn_cli.models.rolls import feature_distance, relative_rotation_deg
 from query import LATENCY_SPLIT
 
 from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
 from ocnn_cli.lab.bench.evalset import ensure_test_split
+from ocnn_cli.lab.bench.metrics import TOLERANCES, ground_truth_places, recall_tolerance
 from ocnn_cli.threads import DEFAULT_THREADS, limit_threads
 
-
-def embed_folder(embedders: dict, folder) -> dict[str, np.ndarray]:
-    names = list(read_poses(folder / "poses.csv"))
-    images = [load_panorama(folder / name) for name in names]
-    return {backend: e.embed(images) for backend, e in embedders.items()}
+BACKENDS = ("onnx", "torch")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, help="a rendered split's folder")
     parser.add_argument("--model", default=DEFAULT_MODEL)
     parser.add_argument("--queries-per-room", type=int, default=LATENCY_SPLIT.queries_per_room)
+    parser.add_argument("--cache", type=Path, default=Path(".cache/key_shortlist"))
     args = parser.parse_args()
     limit_threads(DEFAULT_THREADS)
-    split = dataclasses.replace(LATENCY_SPLIT, queries_per_room=args.queries_per_room)
-    data = ensure_test_split(None, split)
-    embedders = {b: load_embedder(args.model, backend=b) for b in ("onnx", "torch")}
+    if args.data is None:
+        split = dataclasses.replace(LATENCY_SPLIT, queries_per_room=args.queries_per_room)
+        data = ensure_test_split(None, split)
+    else:
+        data = ensure_test_split(args.data)
+    embedders = {b: load_embedder(args.model, backend=b) for b in BACKENDS}
     roll = embedders["onnx"].roll
     same = total = 0
     gaps = {"descriptor": 0.0, "best feature distance": 0.0, "rotation (deg)": 0.0}
+    # condition -> backend -> queries correct at each tolerance; condition -> queries
+    correct: dict[str, dict[str, np.ndarray]] = {}
+    counts: dict[str, int] = {}
     start = time.perf_counter()
     for scene in sorted(d for d in data.iterdir() if (d / "mapping").is_dir()):
-        exemplars = embed_folder(embedders, scene / "mapping")
-        queries = embed_folder(embedders, scene / "localization")
-        best = {}
-        for backend in embedders:
-            distances = feature_distance(queries[backend], exemplars[backend], roll=roll)
-            best[backend] = distances.argmin(axis=1)
-            rows = np.arange(len(distances))
-            best_d = distances[rows, best[backend]]
-            if backend == "onnx":
-                onnx_d = best_d
-            else:
-                gaps["best feature distance"] = max(gaps["best feature distance"],
-                                                    float(np.abs(onnx_d - best_d).max()))
-        for group in (exemplars, queries):
-            gaps["descriptor"] = max(gaps["descriptor"],
-                                     float(np.abs(group["onnx"] - group["torch"]).max()))
-        agree = best["onnx"] == best["torch"]
-        if roll:
-            picked = exemplars["torch"][best["torch"][agree]]
-            turns = [np.diagonal(relative_rotation_deg(queries[b][agree], picked))
-                     for b in embedders]
-            diff = np.abs(turns[0] - turns[1])
-            diff = np.minimum(diff, 360 - diff)
-            gaps["rotation (deg)"] = max(gaps["rotation (deg)"], float(diff.max(initial=0)))
-        same += int(agree.sum())
-        total += len(agree)
-        print(f"{scene.name}: {int(agree.sum())}/{len(agree)} queries with the same best "
-              f"exemplar ({len(exemplars['onnx'])} exemplars)", flush=True)
-    print(f"\n{args.model}: same best exemplar for {same}/{total} queries "
-          f"({100 * same / total:.2f}%); in {time.perf_counter() - start:.0f} s, load average "
+        cache = args.cache / data.name / args.model / scene.name
+        exemplars = embedded(embedders, scene / "mapping", cache)
+        for condition in (c for c in CONDITIONS if (scene / c).is_dir()):
+            queries = embedded(embedders, scene / condition, cache)
+            truth = ground_truth_places(queries["onnx"][1], exemplars["onnx"][1])
+            best, best_d = {}, {}
+            for backend in BACKENDS:
+                distances = feature_distance(queries[backend][0], exemplars[backend][0],
+                                             roll=roll)
+                best[backend] = distances.argmin(axis=1)
+                best_d[backend] = distances[np.arange(len(distances)), best[backend]]
+                xy = exemplars[backend][1]
+                here = correct.setdefault(condition, {})
+                here[backend] = here.get(backend, 0) + recall_tolerance(
+                    xy[best[backend]], xy[truth]) * len(truth)
+            counts[condition] = counts.get(condition, 0) + len(truth)
+            gaps["best feature distance"] = max(gaps["best feature distance"], float(
+                np.abs(best_d["onnx"] - best_d["torch"]).max()))
+            for group in (exemplars, queries):
+                gaps["descriptor"] = max(gaps["descriptor"], float(
+                    np.abs(group["onnx"][0] - group["torch"][0]).max()))
+            agree = best["onnx"] == best["torch"]
+            if roll:
+                picked = exemplars["torch"][0][best["torch"][agree]]
+                turns = [np.diagonal(relative_rotation_deg(queries[b][0][agree], picked))
+                         for b in BACKENDS]
+                diff = np.abs(turns[0] - turns[1])
+                diff = np.minimum(diff, 360 - diff)
+                gaps["rotation (deg)"] = max(gaps["rotation (deg)"], float(diff.max(initial=0)))
+            same += int(agree.sum())
+            total += len(agree)
+            print(f"{scene.name} {condition}: {int(agree.sum())}/{len(agree)} queries with the "
+                  f"same best exemplar ({len(exemplars['onnx'][0])} exemplars)", flush=True)
+    print(f"\n{args.model} on {data.name}: same best exemplar for {same}/{total} queries "
+          f"({100 * same / total:.3f}%); in {time.perf_counter() - start:.0f} s, load average "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs")
     for name, gap in gaps.items():
         print(f"  largest {name} difference: {gap:.2e}")
+    print("\nrecall-tolerance (%), e = " + " ".join(f"{e:g}" for e in TOLERANCES) + " m; mean")
+    for condition, by_backend in correct.items():
+        shares = {b: 100 * by_backend[b] / counts[condition] for b in BACKENDS}
+        for backend, share in shares.items():
+            print(f"  {condition:24s} {backend:5s} " + " ".join(f"{v:5.1f}" for v in share)
+                  + f"; {share.mean():.2f}")
+        moved = np.abs(shares["onnx"] - shares["torch"])
+        print(f"  {condition:24s} moved by at most {moved.max():.3f} points (the mean by "
+              f"{abs(shares['onnx'].mean() - shares['torch'].mean()):.3f})")
 
 
 if __name__ == "__main__":

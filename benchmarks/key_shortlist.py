@@ -3,7 +3,8 @@
     .venv/bin/python benchmarks/key_shortlist.py --data ocnn-data/VALIDATION_SPLIT [--m 64 128]
 
 For every scene of a split (its dense mapping path as the map, the queries of both
-conditions), the model embeds the map and the queries (ONNX Runtime; cached in ``--cache``);
+conditions), the model embeds the map and the queries (ONNX Runtime; cached in ``--cache``,
+as benchmarks/agreement.py caches them);
 each query is then searched exhaustively (``db.hits.rescore`` over every exemplar at all
 rolls) and through the key (``db.roll_key``): the exemplars ranked by key distance, the first
 M re-scored at all rolls. Reported, over all queries:
@@ -11,9 +12,9 @@ M re-scored at all rolls. Reported, over all queries:
 - the depth each query needs: 1 + the largest key rank of its exhaustive top k (k = 1, 5 and
   the rule's 32, and 64): with a shortlist that deep its k answers are exactly the exhaustive
   ones (percentiles and the largest);
-- for each M of ``--m``: the share of queries whose best exemplar, whose top 32 rows (ids and
-  distances), and whose open-set outputs (``in_map`` and ``confidence``) equal the
-  exhaustive search's.
+- for each M of ``--m``: the share of queries whose best exemplar, whose answer's rows (the
+  default top 5: ids and distances), whose 32 rows that the open-set rule reads, and whose
+  rule outputs (``in_map`` and ``confidence``) equal the exhaustive search's.
 
 Settings are chosen on the validation split, then measured once on the evaluation split.
 """
@@ -33,26 +34,44 @@ from ocnn_cli.models.openset import TOP_K, decide
 from ocnn_cli.models.poses import read_poses
 from ocnn_cli.models.rolls import roll_branches
 
+from ocnn_cli.commands.common import progress_bar
+from ocnn_cli.defaults import DEFAULT_TOP_K
 from ocnn_cli.descriptors import DEFAULT_MODEL, Embedder, load_embedder
 from ocnn_cli.lab.world.protocol import REARRANGED
 from ocnn_cli.threads import DEFAULT_THREADS, limit_threads
 
 CONDITIONS = ("localization", REARRANGED)
+OUTPUTS = ("best", f"top {DEFAULT_TOP_K}", f"top {TOP_K}", "in_map", "confidence")
 DEPTHS = (1, 5, TOP_K, 64)
 
 
-def embedded(embedder: Embedder, folder: Path, cache: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(N, w, d) descriptors and (N, 2) positions of the panoramas in ``folder``, cached."""
-    if cache.exists():
-        with np.load(cache) as saved:
-            return saved["z"], saved["xy"]
-    poses = read_poses(folder / "poses.csv")
-    z = np.concatenate([embedder.embed([load_panorama(folder / n) for n in names])
-                        for names in np.array_split(list(poses), max(1, len(poses) // 256))])
-    xy = np.array([[poses[n].x, poses[n].y] for n in poses], np.float64)
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(cache, z=z, xy=xy)
-    return z, xy
+def embedded(embedders: dict[str, Embedder], folder: Path,
+             cache: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per backend, (N, w, d) descriptors and (N, 2) positions of the panoramas in ``folder``,
+    cached in ``cache/<backend>/<folder>.npz``; each panorama is read once for all backends."""
+    files = {b: cache / b / f"{folder.name}.npz" for b in embedders}
+    out = {}
+    for backend, file in files.items():
+        if file.exists():
+            with np.load(file) as saved:
+                out[backend] = saved["z"], saved["xy"]
+    missing = [b for b in embedders if b not in out]
+    if missing:
+        poses = read_poses(folder / "poses.csv")
+        xy = np.array([[p.x, p.y] for p in poses.values()], np.float64)
+        z: dict[str, list[np.ndarray]] = {b: [] for b in missing}
+        names = list(poses)
+        with progress_bar(f"{folder.parent.name}/{folder.name}", len(names)) as update:
+            for start in range(0, len(names), 256):
+                images = [load_panorama(folder / n) for n in names[start : start + 256]]
+                for backend in missing:
+                    z[backend].append(embedders[backend].embed(images))
+                update(start + len(images), len(names))
+        for backend in missing:
+            out[backend] = np.concatenate(z[backend]), xy
+            files[backend].parent.mkdir(parents=True, exist_ok=True)
+            np.savez(files[backend], z=out[backend][0], xy=xy)
+    return out
 
 
 def key_distances(query_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
@@ -70,27 +89,25 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=Path(".cache/key_shortlist"))
     args = parser.parse_args()
     limit_threads(DEFAULT_THREADS)
-    embedder = load_embedder(args.model)
+    embedder = load_embedder(args.model, backend="onnx")
     depth: dict[int, list[int]] = {k: [] for k in DEPTHS}
-    same = {m: np.zeros(4, np.int64) for m in args.m}  # best, top 32, in_map, confidence
-    certified: list[int] = []  # depth at which the key's bound proves the top 32 exact
+    same = {m: np.zeros(len(OUTPUTS), np.int64) for m in args.m}
     total = 0
     start = time.perf_counter()
     for scene in sorted(d for d in args.data.iterdir() if (d / "mapping").is_dir()):
         cache = args.cache / args.data.name / args.model / scene.name
-        z_map, xy_map = embedded(embedder, scene / "mapping", cache / "mapping.npz")
+        z_map, xy_map = embedded({"onnx": embedder}, scene / "mapping", cache)["onnx"]
         vectors = z_map.reshape(len(z_map), -1)
         ids = np.arange(len(vectors), dtype=np.int64)
         keys = roll_key(z_map)
         for condition in CONDITIONS:
             if not (scene / condition).is_dir():
                 continue
-            z_q, _ = embedded(embedder, scene / condition, cache / f"{condition}.npz")
+            z_q, _ = embedded({"onnx": embedder}, scene / condition, cache)["onnx"]
             distances = key_distances(roll_key(z_q), keys)
             order = np.argsort(distances, axis=1, kind="stable")
-            for rolls, ranked, bound in zip(roll_branches(z_q), order, distances, strict=True):
+            for rolls, ranked in zip(roll_branches(z_q), order, strict=True):
                 exact = rescore(rolls, ids, vectors, max(DEPTHS))
-                certified.append(int((bound <= exact[TOP_K - 1].distance).sum()))
                 rank = np.empty(len(ids), np.int64)
                 rank[ranked] = np.arange(len(ids))
                 for k in DEPTHS:
@@ -99,7 +116,7 @@ def main() -> None:
                 for m in args.m:
                     got = _outputs(embedder, rescore(rolls, ranked[:m], vectors[ranked[:m]],
                                                      TOP_K), xy_map)
-                    same[m] += [got[i] == want[i] for i in range(4)]
+                    same[m] += [g == w for g, w in zip(got, want, strict=True)]
                 total += 1
             print(f"{scene.name} {condition}: {len(z_q)} queries, {len(ids)} exemplars, "
                   f"needed depth for {TOP_K} rows: median {np.median(depth[TOP_K][-len(z_q):]):.0f}"
@@ -111,23 +128,20 @@ def main() -> None:
         p = np.percentile(needed, [50, 90, 99, 99.9])
         print(f"  k={k:3d}: median {p[0]:.0f}, p90 {p[1]:.0f}, p99 {p[2]:.0f}, "
               f"p99.9 {p[3]:.0f}, max {max(needed)}")
-    p = np.percentile(certified, [50, 90, 99, 99.9])
-    print(f"  depth at which the bound proves the top {TOP_K} (no unlisted key distance below the "
-          f"{TOP_K}th): median {p[0]:.0f}, p90 {p[1]:.0f}, p99 {p[2]:.0f}, p99.9 {p[3]:.0f}, "
-          f"max {max(certified)}")
     print(f"equal to the exhaustive search, at shortlist depth M (of {total} queries):")
-    print("      M   best   top32  in_map  confidence")
+    print("      M " + " ".join(f"{name:>10}" for name in OUTPUTS))
     for m, counts in same.items():
-        shares = " ".join(f"{100 * c / total:7.3f}" for c in counts)
+        shares = " ".join(f"{100 * c / total:10.3f}" for c in counts)
         print(f"  {m:5d} {shares}")
 
 
 def _outputs(embedder: Embedder, hits: list, xy: np.ndarray) -> tuple:
-    """What a query answers: best id, the top rows (ids, distances), in_map, confidence."""
+    """What a query answers (`OUTPUTS`)."""
     ids = [h.id for h in hits]
     distances = np.array([h.distance for h in hits])
     in_map, confidence = decide(embedder.openset, embedder.calibration, distances, xy[ids])
-    return ids[0], (tuple(ids), tuple(distances)), in_map, confidence
+    rows = list(zip(ids, distances.tolist(), strict=True))
+    return ids[0], rows[:DEFAULT_TOP_K], rows, in_map, confidence
 
 
 if __name__ == "__main__":

@@ -1,4 +1,4 @@
-"""Search latency and recall@1 of the map store, exact (flat) vs IVF, on synthetic descriptors.
+"""Search latency and recall@1 of the map store, flat (the roll key) vs IVF, synthetic data.
 
 Data, `--data`:
 - `path` (default, the realistic one): one room per 50 exemplars, taken along a path through
@@ -12,10 +12,13 @@ Data, `--data`:
 - `uniform`: independent random unit vectors; queries are noisy copies (worst case for IVF).
 Every descriptor is rolled to its heading and L2-normalised as a whole (CONVENTIONS.md).
 
-Latency is one `MapStore.search` call (all w rolls of one query, k=1, one FAISS thread by
-default: on a shared machine extra OpenMP threads only add waiting): median and 90th
-percentile over the queries; recall@1 is the share of queries whose IVF top-1 is the exact
-top-1 (the flat index's answer, exact by construction). Example:
+Latency is one `MapStore.search` call (all w rolls of one query, ``--k`` answers: 32 by
+default, as the `Localizer` asks for the open-set rule; one FAISS thread by default: on a
+shared machine extra OpenMP threads only add waiting): median and 90th percentile over the
+queries. A flat map searches the roll key's shortlist (db/key_index.py), an IVF map FAISS
+over every roll with nprobe lists (db/index.py). Recall@1 is the share of queries whose top-1
+is the exhaustive one (FAISS over every roll of an exact index, `search_rolls`: exact by
+construction). Example:
 
     .venv/bin/python benchmarks/search.py --sizes 10000 100000 1000000
 """
@@ -30,7 +33,9 @@ from pathlib import Path
 
 import faiss
 import numpy as np
+from ocnn_cli.db.index import new_flat, search_rolls
 from ocnn_cli.db.store import MapStore
+from ocnn_cli.models.openset import TOP_K
 
 PLACES = 50  # exemplars a room
 RHO = 0.9  # correlation of neighbouring places' appearance along a path
@@ -104,17 +109,17 @@ def query_rolls(q: np.ndarray) -> np.ndarray:
 
 
 def latency_ms(
-    store: MapStore, rolls: np.ndarray, repeats: int, threads: int
+    store: MapStore, rolls: np.ndarray, repeats: int, threads: int, k: int
 ) -> tuple[float, float]:
     """Median and 90th percentile of single-query search time in milliseconds."""
     default = faiss.omp_get_max_threads()
     faiss.omp_set_num_threads(threads or default)
     try:
-        store.search(rolls[0])
+        store.search(rolls[0], k)
         times = []
         for i in range(min(repeats, len(rolls))):
             start = time.perf_counter()
-            store.search(rolls[i])
+            store.search(rolls[i], k)
             times.append((time.perf_counter() - start) * 1e3)
     finally:
         faiss.omp_set_num_threads(default)
@@ -128,15 +133,20 @@ def bench(n: int, args: argparse.Namespace, root: Path) -> dict:
     names = [{"name": f"e{i}"} for i in range(n)]
     meta = {"w": args.w, "d": args.d, "benchmark": args.data}
     row: dict = {"n": n, "dim": exemplars.shape[1], "data": args.data}
+    everything = new_flat(exemplars.shape[1])
+    everything.add_with_ids(exemplars, np.arange(n, dtype=np.int64))
+    exact = [hits[0].id for hits in search_rolls(everything, rolls, 1, None)]
+    del everything
 
     with MapStore.create(root / f"flat{n}", meta, exemplars.shape[1]) as flat:
         start = time.perf_counter()
         flat.add(names, exemplars)
         row["flat_build_s"] = round(time.perf_counter() - start, 1)
-        exact = [hits[0].id for hits in flat.search_batch(rolls)]
+        found = [hits[0].id for hits in flat.search_batch(rolls, args.k)]
         row["flat_ms_median"], row["flat_ms_p90"] = latency_ms(
-            flat, rolls, args.flat_repeats, args.threads
+            flat, rolls, args.flat_repeats, args.threads, args.k
         )
+    row["flat_recall_at_1"] = round(float(np.mean(np.array(found) == np.array(exact))), 4)
 
     with MapStore.create(root / f"ivf{n}", meta, exemplars.shape[1], index_type="ivf") as ivf:
         start = time.perf_counter()
@@ -144,8 +154,9 @@ def bench(n: int, args: argparse.Namespace, root: Path) -> dict:
         row["ivf_build_s"] = round(time.perf_counter() - start, 1)
         info = ivf.info()
         row["index"], row["nprobe"] = info["index"], info.get("nprobe")
-        found = [hits[0].id for hits in ivf.search_batch(rolls)]
-        row["ivf_ms_median"], row["ivf_ms_p90"] = latency_ms(ivf, rolls, args.queries, args.threads)
+        found = [hits[0].id for hits in ivf.search_batch(rolls, args.k)]
+        row["ivf_ms_median"], row["ivf_ms_p90"] = latency_ms(ivf, rolls, args.queries,
+                                                             args.threads, args.k)
     row["ivf_recall_at_1"] = round(float(np.mean(np.array(found) == np.array(exact))), 4)
     return row
 
@@ -156,6 +167,7 @@ def main() -> None:
     parser.add_argument("--w", type=int, default=20)
     parser.add_argument("--d", type=int, default=32)
     parser.add_argument("--queries", type=int, default=300)
+    parser.add_argument("--k", type=int, default=TOP_K, help="answers a search")
     parser.add_argument("--flat-repeats", type=int, default=30)
     parser.add_argument("--data", choices=["path", "rooms", "uniform"], default="path")
     parser.add_argument("--json", type=Path, help="also write the rows to this file")

@@ -101,23 +101,26 @@ def test_own_rolls_give_distance_zero_and_the_rotation(tmp_path: Path) -> None:
             assert hit.roll_distances.shape == (W,) and hit.roll_distances[hit.best_roll] < 1e-6
 
 
-def test_min_over_rolls_matches_brute_force(tmp_path: Path) -> None:
-    z = make_map(tmp_path / "map", 300)
+def test_roll_search_matches_brute_force() -> None:
+    """FAISS over every roll (IVF maps, and queries whose rows are not one descriptor's
+    rolls) is exact on an exact index, even for descriptors without structure."""
+    z = descriptors(300)
+    index = db_index.new_flat(DIM)
+    index.add_with_ids(z.reshape(300, DIM), np.arange(300, dtype=np.int64))
     rng = np.random.default_rng(1)
     queries = descriptors(8, seed=2) * 0.3 + np.roll(z[rng.choice(300, 8)], 7, axis=1)
-    with MapStore.open(tmp_path / "map") as store:
-        batch = store.search_batch(np.stack([rolls(q) for q in queries]), k=10)
-        for query, hits in zip(queries, batch, strict=True):
-            exact = brute_force(z, query)
-            best = exact.min(axis=1)
-            order = np.argsort(best, kind="stable")[:10]
-            assert [h.id for h in hits] == order.tolist()
-            for hit in hits:
-                assert hit.distance == pytest.approx(best[hit.id], abs=1e-5)
-                assert hit.best_roll == exact[hit.id].argmin()
-                np.testing.assert_allclose(hit.roll_distances, exact[hit.id], atol=1e-5)
-            single = store.search(rolls(query), k=10)
-            assert [h.id for h in single] == [h.id for h in hits]
+    batch = db_index.search_rolls(index, np.stack([rolls(q) for q in queries]), 10, None)
+    for query, hits in zip(queries, batch, strict=True):
+        exact = brute_force(z, query)
+        best = exact.min(axis=1)
+        order = np.argsort(best, kind="stable")[:10]
+        assert [h.id for h in hits] == order.tolist()
+        for hit in hits:
+            assert hit.distance == pytest.approx(best[hit.id], abs=1e-5)
+            assert hit.best_roll == exact[hit.id].argmin()
+            np.testing.assert_allclose(hit.roll_distances, exact[hit.id], atol=1e-5)
+        single = db_index.search_rolls(index, rolls(query)[None], 10, None)[0]
+        assert [h.id for h in single] == [h.id for h in hits]
 
 
 def test_duplicate_names_leave_the_map_unchanged(tmp_path: Path) -> None:

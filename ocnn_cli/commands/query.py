@@ -64,7 +64,6 @@ def query(
     command cannot run (no such file, a folder without images, no map)."""
     from ocnn_cli.localize import localize_files
     from ocnn_cli.models.images import PanoramaError
-    from ocnn_cli.tracking import track_files
 
     if odometry is not None and not sequence:
         fail("--odometry needs --sequence (odometry moves a track)")
@@ -73,6 +72,8 @@ def query(
     skipped = 0
     with user_errors():
         if sequence:
+            from ocnn_cli.tracking import track_files  # the stream filter: only for --sequence
+
             results = track_files(images, map_path_or_default(map_path), top_k, force, every,
                                   odometry)
         else:

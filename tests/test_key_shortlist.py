@@ -1,0 +1,110 @@
+"""The store's roll-key shortlist (db/key_index.py): its answers equal an exhaustive search's."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import small_split
+from ocnn_cli.db import key_index
+from ocnn_cli.db.hits import rescore
+from ocnn_cli.db.roll_key import roll_key, shortlist_depth
+from ocnn_cli.db.store import MapStore
+from ocnn_cli.models.images import load_panorama
+from ocnn_cli.models.openset import TOP_K, decide
+from ocnn_cli.models.poses import read_poses
+from ocnn_cli.models.rolls import roll_branches
+
+from ocnn_cli.descriptors import load_embedder
+
+W, D = 20, 8
+META = {"model": "test", "model_sha256": "0" * 64, "variant": "CLCR", "w": W, "d": D}
+
+
+def unit(z: np.ndarray) -> np.ndarray:
+    return (z / np.linalg.norm(z, axis=(-2, -1), keepdims=True)).astype(np.float32)
+
+
+def look_alike(z: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``z`` (w, d) with the phases of its DFT along the roll axis scrambled: the same roll key,
+    another descriptor (far from z at every roll)."""
+    spectrum = np.fft.rfft(z.astype(np.float64), axis=0)
+    phases = np.exp(2j * np.pi * rng.random(spectrum.shape))
+    phases[0] = phases[-1] = rng.choice([-1.0, 1.0], size=spectrum.shape[1])  # stay real
+    return np.fft.irfft(spectrum * phases, n=len(z), axis=0).astype(np.float32)
+
+
+def exhaustive(store: MapStore, rolls: np.ndarray, k: int) -> list[int]:
+    ids, vectors = store.vectors()
+    return [h.id for h in rescore(rolls, ids, vectors, k)]
+
+
+def test_look_alike_keys_ahead_of_the_nearest_exemplar_stay_in_the_shortlist(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ten exemplars share the query's key exactly but are far at every roll; the nearest
+    exemplar ranks 11th by key. A shortlist of one answers a look-alike; the store's depth
+    answers the nearest exemplar, as the exhaustive search does (in a map larger than that
+    depth, the others random: their keys say nothing, so only the best is compared)."""
+    rng = np.random.default_rng(0)
+    query = unit(rng.normal(size=(W, D)))
+    nearest = unit(np.roll(query, 3, axis=0) + 0.03 * rng.normal(size=(W, D)))
+    decoys = [unit(look_alike(query, rng)) for _ in range(10)]
+    others = list(unit(rng.normal(size=(2 * shortlist_depth(TOP_K), W, D))))
+    z = np.stack([*decoys, nearest, *others])
+    np.testing.assert_allclose(roll_key(z[:10]), roll_key(query)[None].repeat(10, 0), atol=1e-5)
+    with MapStore.create(tmp_path / "map", META, W * D) as store:
+        store.add([{"name": f"e{i}"} for i in range(len(z))], z.reshape(len(z), -1))
+        rolls = roll_branches(query[None])[0]
+        assert exhaustive(store, rolls, TOP_K)[0] == 10
+        assert store.search(rolls, TOP_K)[0].id == 10
+        monkeypatch.setattr(key_index, "shortlist_depth", lambda k: 1)
+        assert store.search(rolls, TOP_K)[0].id in range(10)  # a look-alike: too shallow
+
+
+def test_queries_that_are_not_rolls_are_searched_at_every_row(tmp_path: Path) -> None:
+    """Rows that are not one descriptor's rolls have no key: every row is searched."""
+    rng = np.random.default_rng(1)
+    z = unit(rng.normal(size=(300, W, D)))
+    rows = unit(rng.normal(size=(W, W, D))).reshape(W, -1)
+    assert not key_index.are_rolls(rows[None], W)
+    assert key_index.are_rolls(roll_branches(z[:2]), W)
+    with MapStore.create(tmp_path / "map", META, W * D) as store:
+        store.add([{"name": f"e{i}"} for i in range(len(z))], z.reshape(len(z), -1))
+        assert [h.id for h in store.search(rows, 10)] == exhaustive(store, rows, 10)
+
+
+@pytest.fixture(scope="module")
+def dense_home(tmp_path_factory) -> Path:
+    """home-11 mapped every 0.1 m (64x128), 8 queries a room in both conditions."""
+    return small_split(tmp_path_factory, "dense", spacing=0.1, queries_per_room=8,
+                       rearranged=True) / "home-11"
+
+
+def test_answers_on_real_descriptors_equal_the_exhaustive_search(
+    dense_home: Path, tmp_path: Path
+) -> None:
+    """The shipped model on a dense map larger than the shortlist: every query's best exemplar,
+    top rows and open-set outputs are the exhaustive search's."""
+    embedder = load_embedder("ocnn-clcr")
+    poses = read_poses(dense_home / "mapping" / "poses.csv")
+    z = embedder.embed([load_panorama(dense_home / "mapping" / n) for n in poses])
+    assert len(z) > 2 * shortlist_depth(TOP_K)
+    queries = [load_panorama(folder / n) for folder in
+               (dense_home / "localization", dense_home / "localization-rearranged")
+               for n in read_poses(folder / "poses.csv")]
+    xy = np.array([[p.x, p.y] for p in poses.values()])
+    meta = {**META, "w": embedder.w, "d": embedder.d}
+    with MapStore.create(tmp_path / "map", meta, embedder.dim) as store:
+        store.add([{"name": n} for n in poses], z.reshape(len(z), -1))
+        rolls = roll_branches(embedder.embed(queries))
+        found = store.search_batch(rolls, TOP_K)
+        for query, hits in zip(rolls, found, strict=True):
+            ids, vectors = store.vectors()
+            truth = rescore(query, ids, vectors, TOP_K)
+            assert [(h.id, h.distance) for h in hits] == [(h.id, h.distance) for h in truth]
+            assert decide(embedder.openset, embedder.calibration,
+                          np.array([h.distance for h in hits]), xy[[h.id for h in hits]]) == \
+                decide(embedder.openset, embedder.calibration,
+                       np.array([h.distance for h in truth]), xy[[h.id for h in truth]])
