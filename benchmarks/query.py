@@ -1,14 +1,15 @@
 """Query latency by stage, and `map build` throughput, with the shipped default model.
 
     .venv/bin/python benchmarks/query.py [--model ocnn-clcr] [--queries 200] [--search]
-        [--backends onnx torch]
+        [--backends onnx torch] [--data SPLIT_FOLDER]
 
 Warm per-query latency is measured through `Localizer.query` (what the CLI, the service and
 the API run, with its lock and freshness check) and split into its stages: decode (read +
 validate the file, at reduced size), prepare (resize, to an array), network (one forward
-pass), search (FAISS over the w rolls, the rows read) and answer (rotation, "not in the
-map"), on a dense split's home-11 (`LATENCY_SPLIT`, rendered into ./ocnn-data/ if missing);
-each backend (models/runtime.py: ONNX Runtime, torch) in turn, on the same maps and queries.
+pass), search (the roll key's shortlist re-scored at all rolls, the rows read) and answer
+(rotation, "not in the map"), on a dense split's home-11 (``--data``, else `LATENCY_SPLIT`,
+rendered into ./ocnn-data/ if missing); each backend (models/runtime.py: ONNX Runtime,
+torch) in turn, on the same maps and queries.
 ``--search`` then runs benchmarks/search.py for search latency and recall@1 at 10k-1M
 synthetic descriptors.
 All times are medians on this machine, measured in one run.
@@ -59,9 +60,11 @@ def main() -> None:
     parser.add_argument("--scene", default="home-11")
     parser.add_argument("--search", action="store_true", help="also run benchmarks/search.py")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
+    parser.add_argument("--data", type=Path, help="a rendered split's folder (every scene's "
+                        "mapping path is built; --scene's is queried)", default=None)
     args = parser.parse_args()
 
-    data = ensure_test_split(None, LATENCY_SPLIT)
+    data = ensure_test_split(args.data, LATENCY_SPLIT)
     for backend in args.backends:
         measure(load_embedder(args.model, backend=backend), data, args.scene, args.queries)
     print(f"\nload average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs at the end")

@@ -1,7 +1,7 @@
 """`ocnn serve` under a real HTTP client, beside the in-process `Localizer.query`, in one run.
 
     .venv/bin/python benchmarks/serve.py [--model ocnn-clcr] [--exemplars 1000] [--queries 200]
-        [--workers 1] [--backends onnx torch]
+        [--workers 1 2] [--backends onnx torch]
 
 A map of world exemplars (the mapping paths of the world's scenes, rendered once at the
 evaluation split's 128x256 into ./ocnn-data/serve-bench-<N>-128x256/), queried with 1920x960
@@ -9,14 +9,15 @@ JPEG panoramas (exemplars turned a quarter and upscaled, as a 360 camera's frame
 Reports:
 
 - in-process `Localizer.query(jpeg_bytes)` p50/p99 (decode, embed, search, answer);
-- one `ocnn serve` process on 127.0.0.1 (a free port), one httpx client: p50/p99 latency;
-- throughput with 1, 2 and 4 concurrent clients (each its own connection);
-- the server's CPU a query at each of those (all its processes, from /proc);
+- for each ``--workers`` count, one `ocnn serve` process on 127.0.0.1 (a free port), one
+  httpx client: p50/p99 latency; throughput with 1, 2 and 4 concurrent clients (each its
+  own connection); the server's CPU a query at each of those (all its processes, /proc);
 - the cold time of one `ocnn query img.jpg` process (start to answer) and of `ocnn --help`.
 
 Each backend (models/runtime.py: ONNX Runtime, torch) in turn, on the same map and JPEGs.
 """
 
+# ruff: noqa: E402  (the thread count is set before the libraries that read it load)
 from __future__ import annotations
 
 import argparse
@@ -31,6 +32,12 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+
+from ocnn_cli.threads import DEFAULT_THREADS, limit_threads
+
+# As `ocnn` does, for the in-process figures: numpy's OpenBLAS reads its thread count when it
+# loads (imported after this, it would run 2 threads on 2 cores, and wait by spinning).
+limit_threads(DEFAULT_THREADS)
 
 import cv2
 import httpx
@@ -122,7 +129,8 @@ def start_server(map_path: Path, workers: int) -> tuple[subprocess.Popen, str]:
         port = s.getsockname()[1]
     process = subprocess.Popen(
         [sys.executable, "-m", "ocnn_cli", "serve", "--map", str(map_path), "--port", str(port),
-         "--workers", str(workers)], env=_env())
+         "--workers", str(workers)], env=_env(),
+        stderr=subprocess.DEVNULL)  # its request log (written, not shown)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline:
@@ -191,40 +199,42 @@ def measure(backend: str, map_path: Path, image: Path, jpegs: list[bytes],
     os.environ["OCNN_BACKEND"] = backend  # in process, and the servers' and cold runs' env
     local_times, local_cpu = in_process(map_path, jpegs, args.queries)
     local = _ms(local_times)
-    process, url = start_server(map_path, args.workers)
-    try:
-        before = cpu_seconds(process.pid)
-        http = _ms(one_client(url, jpegs, args.queries))
-        server_cpu = (cpu_seconds(process.pid) - before) / (args.queries + 3)  # + warm-ups
-        rates, cpus = {}, {}
-        for n in (1, 2, 4):
-            per_client = max(25, args.queries // 2)
+    rows = [("Localizer.query in process, p50 / p99", f"{local[0]:.1f} / {local[1]:.1f} ms"),
+            ("CPU a query in process", f"{local_cpu * 1000:.1f} ms")]
+    for workers in args.workers:
+        process, url = start_server(map_path, workers)
+        try:
             before = cpu_seconds(process.pid)
-            rates[n] = throughput(url, jpegs, n, per_client)
-            cpus[n] = (cpu_seconds(process.pid) - before) / (n * (per_client + 1))
-    finally:
-        process.send_signal(signal.SIGTERM)
-        process.wait(30)
+            http = _ms(one_client(url, jpegs, args.queries))
+            server_cpu = (cpu_seconds(process.pid) - before) / (args.queries + 3)  # + warm-ups
+            rates, cpus = {}, {}
+            for n in (1, 2, 4):
+                per_client = max(25, args.queries // 2)
+                before = cpu_seconds(process.pid)
+                rates[n] = throughput(url, jpegs, n, per_client)
+                cpus[n] = (cpu_seconds(process.pid) - before) / (n * (per_client + 1))
+        finally:
+            process.send_signal(signal.SIGTERM)
+            process.wait(30)
+        served = f"--workers {workers}"
+        rows += [
+            (f"{served}: HTTP, 1 client, p50 / p99", f"{http[0]:.1f} / {http[1]:.1f} ms"),
+            (f"{served}: HTTP overhead at p50", f"{http[0] - local[0]:+.1f} ms"),
+            (f"{served}: server CPU a query (1 client)", f"{server_cpu * 1000:.1f} ms"),
+            *((f"{served}: throughput, {n} client{'s' * (n > 1)} (server CPU a query)",
+               f"{rate:.1f} queries/s ({cpus[n] * 1000:.1f} ms)") for n, rate in rates.items()),
+        ]
     ocnn = [sys.executable, "-m", "ocnn_cli"]
     cold_query = cold([*ocnn, "query", str(image), "--map", str(map_path), "--json"])
     cold_help = cold([*ocnn, "--help"])
     return [
-        ("Localizer.query in process, p50 / p99", f"{local[0]:.1f} / {local[1]:.1f} ms"),
-        ("HTTP, 1 client, p50 / p99", f"{http[0]:.1f} / {http[1]:.1f} ms"),
-        ("HTTP overhead at p50", f"{http[0] - local[0]:+.1f} ms"),
-        ("CPU a query: in process / in the server (1 client)",
-         f"{local_cpu * 1000:.1f} / {server_cpu * 1000:.1f} ms"),
-        *((f"throughput, {n} client{'s' * (n > 1)} (server CPU a query)",
-           f"{rate:.1f} queries/s ({cpus[n] * 1000:.1f} ms)") for n, rate in rates.items()),
+        *rows,
         ("cold `ocnn query img.jpg` (process start to answer)", f"{cold_query:.2f} s"),
         ("cold `ocnn --help`", f"{cold_help:.2f} s"),
     ]
 
 
 def main() -> None:
-    from ocnn_cli.threads import DEFAULT_THREADS, limit_threads
-
-    limit_threads(DEFAULT_THREADS)  # as `ocnn` does, for the in-process figures
     from ocnn_cli.models.runtime import BACKENDS
 
     from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
@@ -235,7 +245,8 @@ def main() -> None:
     parser.add_argument("--model", default=DEFAULT_MODEL)
     parser.add_argument("--exemplars", type=int, default=1000)
     parser.add_argument("--queries", type=int, default=200, help="per latency measurement")
-    parser.add_argument("--workers", type=int, default=1, help="ocnn serve --workers")
+    parser.add_argument("--workers", type=int, nargs="+", default=[1],
+                        help="ocnn serve --workers: each in turn")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
     args = parser.parse_args()
 
@@ -256,7 +267,7 @@ def main() -> None:
     load = os.getloadavg()[0]
     print(f"\nload average {load:.1f} on {os.cpu_count()} CPUs at the end (wall times grow "
           "with it; CPU times do not)")
-    print(f"\n| measure (ocnn serve --workers {args.workers}) | "
+    print("\n| measure | "
           + " | ".join(f"--backend {b}" for b in results) + " |")
     print("|---|" + "---|" * len(results))
     for k, (name, _) in enumerate(next(iter(results.values()))):

@@ -590,7 +590,14 @@ class MapStore:
     def search_batch(self, queries: np.ndarray, k: int = 1,
                      exclude: Iterable[int] = ()) -> list[list[Hit]]:
         """`search` for B queries at once: `queries` is (B, R, dim); one list of hits each.
-        Exemplars whose ids are in `exclude` are left out (fewer than k hits if few remain)."""
+        Exemplars whose ids are in `exclude` are left out (fewer than k hits if few remain).
+
+        On an exact index, queries given as one descriptor's w rolls (what a roll-branched
+        model's are) are shortlisted by their roll key and re-scored at all rolls
+        (db/key_index.py); an IVF index, and rows that are not rolls, search FAISS at every
+        row (db/index.py `search_rolls`). The keys are computed from the stored vectors at
+        the first such search and follow this store's adds and removals.
+        """
         if len(self) == 0:
             raise MapEmpty(f"{self.path}: the map is empty; add exemplars before searching")
         q = np.asarray(queries)
