@@ -232,16 +232,23 @@ def excluding(exclude: np.ndarray | None) -> faiss.IDSelector | None:
     return selector
 
 
+def _distinct(ids: np.ndarray) -> np.ndarray:
+    """The sorted distinct values of ``ids`` (`np.unique` without its import of numpy.ma, a
+    cold query's 10-20 ms)."""
+    ids = np.sort(ids)
+    return ids[np.concatenate(([True], ids[1:] != ids[:-1]))] if len(ids) else ids
+
+
 def rescore_candidates(index: faiss.Index, queries: np.ndarray, labels: np.ndarray,
                        k: int) -> list[list[Hit]]:
     """The top k of each query's candidates, re-scored exactly against its rolls (`rescore`):
     ``queries`` (B, R, dim), ``labels`` (B, C) candidate ids from `index`, -1 for none."""
-    known = np.unique(labels[labels >= 0])
+    known = _distinct(labels[labels >= 0])
     stored = index.reconstruct_batch(known).astype(np.float64)
     stored_sq = np.einsum("nd,nd->n", stored, stored)
     results = []
     for query, row in zip(queries, labels, strict=True):
-        candidates = np.unique(row[row >= 0])
+        candidates = _distinct(row[row >= 0])
         at = np.searchsorted(known, candidates)
         results.append(rescore(query, candidates, stored[at], k, stored_sq[at]))
     return results
