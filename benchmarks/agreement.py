@@ -36,6 +36,16 @@ from ocnn_cli.threads import DEFAULT_THREADS, limit_threads
 BACKENDS = ("onnx", "torch")
 
 
+def nearest(zq: np.ndarray, ze: np.ndarray, roll: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Each query's best exemplar and its feature distance, 256 queries at a time."""
+    best, distance = [], []
+    for start in range(0, len(zq), 256):
+        d = feature_distance(zq[start : start + 256], ze, roll=roll)
+        best.append(d.argmin(axis=1))
+        distance.append(d[np.arange(len(d)), best[-1]])
+    return np.concatenate(best), np.concatenate(distance)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, help="a rendered split's folder")
@@ -65,10 +75,8 @@ def main() -> None:
             truth = ground_truth_places(queries["onnx"][1], exemplars["onnx"][1])
             best, best_d = {}, {}
             for backend in BACKENDS:
-                distances = feature_distance(queries[backend][0], exemplars[backend][0],
-                                             roll=roll)
-                best[backend] = distances.argmin(axis=1)
-                best_d[backend] = distances[np.arange(len(distances)), best[backend]]
+                best[backend], best_d[backend] = nearest(queries[backend][0],
+                                                         exemplars[backend][0], roll)
                 xy = exemplars[backend][1]
                 here = correct.setdefault(condition, {})
                 here[backend] = here.get(backend, 0) + recall_tolerance(
