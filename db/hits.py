@@ -31,8 +31,14 @@ def rescore(query: np.ndarray, ids: np.ndarray, vectors: np.ndarray, k: int,
 
     One matrix product in float64 (an exact match comes out ~1e-8), then float32 like the
     stored vectors: distances that agree to that precision tie. ``squared_norms`` are the
-    vectors' squared norms when the caller already has them.
+    vectors' squared norms when the caller already has them. Many candidates are first
+    narrowed in float32 (`_contenders`) to those that can be among the k.
     """
+    ids = np.asarray(ids)
+    if len(ids) > _NARROW_FROM * k:
+        keep = _contenders(query, vectors, k)
+        ids, vectors = ids[keep], np.asarray(vectors)[keep]
+        squared_norms = None if squared_norms is None else np.asarray(squared_norms)[keep]
     stored = np.asarray(vectors, np.float64)
     if squared_norms is None:
         squared_norms = np.einsum("nd,nd->n", stored, stored)
@@ -43,3 +49,22 @@ def rescore(query: np.ndarray, ids: np.ndarray, vectors: np.ndarray, k: int,
     order = np.lexsort((ids, best))[:k]
     return [Hit(id=int(ids[j]), distance=float(best[j]), best_roll=int(per_roll[j].argmin()),
                 roll_distances=per_roll[j].copy()) for j in order]
+
+
+_NARROW_FROM = 2  # candidates a wanted answer, from which a float32 pass narrows them first
+
+
+def _contenders(query: np.ndarray, vectors: np.ndarray, k: int) -> np.ndarray:
+    """(M,) bool: the candidates that can be among the k best, from float32 distances.
+
+    A float32 squared distance |e|^2 + |q|^2 - 2 e.q is within ``slack`` = 2 dim eps
+    (|q|^2 + |e|^2) of the exact one (each of the three terms within dim eps of its
+    magnitude), so every one of the exact k best lies within 2 slack of the float32 k-th:
+    kept, and the float64 ranking of those kept is the ranking of all.
+    """
+    e = np.asarray(vectors, np.float32)
+    q = np.asarray(query, np.float32)
+    e_sq, q_sq = np.einsum("nd,nd->n", e, e), np.einsum("rd,rd->r", q, q)
+    best = (e_sq[:, None] + q_sq[None] - 2 * (e @ q.T)).min(axis=1)
+    slack = 2 * e.shape[1] * float(np.finfo(np.float32).eps) * (q_sq.max() + e_sq.max())
+    return best <= np.partition(best, k - 1)[k - 1] + 2 * slack

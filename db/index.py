@@ -244,13 +244,13 @@ def rescore_candidates(index: faiss.Index, queries: np.ndarray, labels: np.ndarr
     """The top k of each query's candidates, re-scored exactly against its rolls (`rescore`):
     ``queries`` (B, R, dim), ``labels`` (B, C) candidate ids from `index`, -1 for none."""
     known = _distinct(labels[labels >= 0])
-    stored = index.reconstruct_batch(known).astype(np.float64)
-    stored_sq = np.einsum("nd,nd->n", stored, stored)
+    stored = index.reconstruct_batch(known)
     results = []
     for query, row in zip(queries, labels, strict=True):
         candidates = _distinct(row[row >= 0])
-        at = np.searchsorted(known, candidates)
-        results.append(rescore(query, candidates, stored[at], k, stored_sq[at]))
+        mine = stored if len(candidates) == len(known) else stored[np.searchsorted(known,
+                                                                                candidates)]
+        results.append(rescore(query, candidates, mine, k))
     return results
 
 

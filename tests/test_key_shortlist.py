@@ -61,6 +61,9 @@ def test_look_alike_keys_ahead_of_the_nearest_exemplar_stay_in_the_shortlist(
         assert store.search(rolls, TOP_K)[0].id == 10
         monkeypatch.setattr(key_index, "shortlist_depth", lambda k: 1)
         assert store.search(rolls, TOP_K)[0].id in range(10)  # a look-alike: too shallow
+        # Left-out exemplars are left out of the key search itself (FAISS's selector):
+        # without the look-alikes, the nearest exemplar is the key's first.
+        assert [h.id for h in store.search(rolls, TOP_K, exclude=range(10))] == [10]
 
 
 def test_queries_that_are_not_rolls_are_searched_at_every_row(tmp_path: Path) -> None:
@@ -108,3 +111,20 @@ def test_answers_on_real_descriptors_equal_the_exhaustive_search(
                           np.array([h.distance for h in hits]), xy[[h.id for h in hits]]) == \
                 decide(embedder.openset, embedder.calibration,
                        np.array([h.distance for h in truth]), xy[[h.id for h in truth]])
+
+
+def test_rescoring_narrowed_in_float32_ranks_as_float64_does() -> None:
+    """Candidates tied to within float32's rounding (and exact copies): narrowing them in
+    float32 first keeps every one of the k best, in float64's order."""
+    rng = np.random.default_rng(2)
+    base = unit(rng.normal(size=(W, D)))
+    near = base[None] + 1e-4 * rng.normal(size=(300, W, D))
+    near[::7] = base  # exact copies: ties broken by id
+    vectors = np.concatenate([near, unit(rng.normal(size=(300, W, D)))]).reshape(600, -1)
+    ids = rng.permutation(600)
+    rolls = roll_branches(np.roll(base, 4, axis=0)[None])[0]
+    for k in (1, 5, 32):
+        everything = rescore(rolls, ids, vectors, len(ids))[:k]  # too few to narrow
+        narrowed = rescore(rolls, ids, vectors, k)
+        assert [(h.id, h.distance, h.best_roll) for h in narrowed] == \
+            [(h.id, h.distance, h.best_roll) for h in everything]
