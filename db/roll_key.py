@@ -26,10 +26,14 @@ def roll_key(z: np.ndarray) -> np.ndarray:
     return magnitudes.reshape(*z.shape[:-2], -1).astype(np.float32)
 
 
-# Exemplars a key search shortlists for k exact answers (re-scored at all rolls, db/hits.py):
-# chosen on the validation split (benchmarks/key_shortlist.py).
-SHORTLIST_FACTOR = 4
-SHORTLIST_MIN = 128
+# Exemplars a key search shortlists for k exact answers (re-scored at all rolls, db/hits.py),
+# chosen on the validation split (home-01 and office-01 mapped every 0.1 m, 298 and 347
+# exemplars; 8,000 queries of both conditions; ocnn-clcr; benchmarks/key_shortlist.py): the
+# best exemplar equalled the exhaustive search's for 99.875% of queries at 128 and for all
+# at 192; at 256, k = 32 (the rows the open-set rule reads), the best, the top 5, in_map and
+# the confidence did for all (the whole top 32 for 93.4%).
+SHORTLIST_FACTOR = 8
+SHORTLIST_MIN = 192
 
 
 def shortlist_depth(k: int) -> int:

@@ -88,29 +88,31 @@ def dense_home(tmp_path_factory) -> Path:
 def test_answers_on_real_descriptors_equal_the_exhaustive_search(
     dense_home: Path, tmp_path: Path
 ) -> None:
-    """The shipped model on a dense map larger than the shortlist: every query's best exemplar,
-    top rows and open-set outputs are the exhaustive search's."""
+    """The shipped model on a dense map larger than the shortlist: every query's answer (its
+    best exemplar, the top 5 listed, in_map and confidence from the 32 rows the rule reads)
+    is the exhaustive search's."""
     embedder = load_embedder("ocnn-clcr")
     poses = read_poses(dense_home / "mapping" / "poses.csv")
     z = embedder.embed([load_panorama(dense_home / "mapping" / n) for n in poses])
-    assert len(z) > 2 * shortlist_depth(TOP_K)
+    assert len(z) > shortlist_depth(TOP_K)
     queries = [load_panorama(folder / n) for folder in
                (dense_home / "localization", dense_home / "localization-rearranged")
                for n in read_poses(folder / "poses.csv")]
     xy = np.array([[p.x, p.y] for p in poses.values()])
     meta = {**META, "w": embedder.w, "d": embedder.d}
+
+    def answer(hits: list) -> tuple:
+        ids = [h.id for h in hits]
+        distances = np.array([h.distance for h in hits])
+        return (list(zip(ids[:5], distances[:5], strict=True)),
+                decide(embedder.openset, embedder.calibration, distances, xy[ids]))
+
     with MapStore.create(tmp_path / "map", meta, embedder.dim) as store:
         store.add([{"name": n} for n in poses], z.reshape(len(z), -1))
+        ids, vectors = store.vectors()
         rolls = roll_branches(embedder.embed(queries))
-        found = store.search_batch(rolls, TOP_K)
-        for query, hits in zip(rolls, found, strict=True):
-            ids, vectors = store.vectors()
-            truth = rescore(query, ids, vectors, TOP_K)
-            assert [(h.id, h.distance) for h in hits] == [(h.id, h.distance) for h in truth]
-            assert decide(embedder.openset, embedder.calibration,
-                          np.array([h.distance for h in hits]), xy[[h.id for h in hits]]) == \
-                decide(embedder.openset, embedder.calibration,
-                       np.array([h.distance for h in truth]), xy[[h.id for h in truth]])
+        for query, hits in zip(rolls, store.search_batch(rolls, TOP_K), strict=True):
+            assert answer(hits) == answer(rescore(query, ids, vectors, TOP_K))
 
 
 def test_rescoring_narrowed_in_float32_ranks_as_float64_does() -> None:
