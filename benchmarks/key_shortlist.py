@@ -14,7 +14,9 @@ M re-scored at all rolls. Reported, over all queries:
   ones (percentiles and the largest);
 - for each M of ``--m``: the share of queries whose best exemplar, whose answer's rows (the
   default top 5: ids and distances), whose 32 rows that the open-set rule reads, and whose
-  rule outputs (``in_map`` and ``confidence``) equal the exhaustive search's.
+  rule outputs (``in_map`` and ``confidence``) equal the exhaustive search's;
+- the same for a `MapStore` of the map (what the `Localizer` runs: its `shortlist_depth`),
+  and the CPU a query its search took against FAISS over every roll of the same exact index.
 
 Settings are chosen on the validation split, then measured once on the evaluation split.
 """
@@ -23,12 +25,16 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
+import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from ocnn_cli.db.hits import rescore
-from ocnn_cli.db.roll_key import roll_key
+from ocnn_cli.db.hits import Hit, rescore
+from ocnn_cli.db.index import new_flat, search_rolls
+from ocnn_cli.db.roll_key import roll_key, shortlist_depth
+from ocnn_cli.db.store import MapStore
 from ocnn_cli.models.images import load_panorama
 from ocnn_cli.models.openset import TOP_K, decide
 from ocnn_cli.models.poses import read_poses
@@ -92,8 +98,11 @@ def main() -> None:
     embedder = load_embedder(args.model, backend="onnx")
     depth: dict[int, list[int]] = {k: [] for k in DEPTHS}
     same = {m: np.zeros(len(OUTPUTS), np.int64) for m in args.m}
+    same_store = np.zeros(len(OUTPUTS), np.int64)
+    timing = {"key": 0.0, "rolls": 0.0}
     total = 0
     start = time.perf_counter()
+    tmp = tempfile.mkdtemp(prefix="ocnn-key-shortlist-")
     for scene in sorted(d for d in args.data.iterdir() if (d / "mapping").is_dir()):
         cache = args.cache / args.data.name / args.model / scene.name
         z_map, xy_map = embedded({"onnx": embedder}, scene / "mapping", cache)["onnx"]
@@ -106,13 +115,19 @@ def main() -> None:
             z_q, _ = embedded({"onnx": embedder}, scene / condition, cache)["onnx"]
             distances = key_distances(roll_key(z_q), keys)
             order = np.argsort(distances, axis=1, kind="stable")
-            for rolls, ranked in zip(roll_branches(z_q), order, strict=True):
+            queries = roll_branches(z_q)
+            stored, cpu = store_answers(z_map, queries, Path(tmp))
+            for name in ("key", "rolls"):
+                timing[name] += cpu[name]
+            for rolls, ranked, hits in zip(queries, order, stored, strict=True):
                 exact = rescore(rolls, ids, vectors, max(DEPTHS))
                 rank = np.empty(len(ids), np.int64)
                 rank[ranked] = np.arange(len(ids))
                 for k in DEPTHS:
                     depth[k].append(1 + int(rank[[h.id for h in exact[:k]]].max()))
                 want = _outputs(embedder, exact[:TOP_K], xy_map)
+                same_store += [g == w for g, w in zip(_outputs(embedder, hits, xy_map), want,
+                                                      strict=True)]
                 for m in args.m:
                     got = _outputs(embedder, rescore(rolls, ranked[:m], vectors[ranked[:m]],
                                                      TOP_K), xy_map)
@@ -133,6 +148,33 @@ def main() -> None:
     for m, counts in same.items():
         shares = " ".join(f"{100 * c / total:10.3f}" for c in counts)
         print(f"  {m:5d} {shares}")
+    shares = " ".join(f"{100 * c / total:10.3f}" for c in same_store)
+    print(f"  store {shares}   (MapStore.search_batch: depth {shortlist_depth(TOP_K)})")
+    print(f"search CPU a query (one at a time, k = {TOP_K}): the store's key shortlist "
+          f"{1000 * timing['key'] / total:.2f} ms, FAISS over every roll "
+          f"{1000 * timing['rolls'] / total:.2f} ms")
+    shutil.rmtree(tmp)
+
+
+def store_answers(z_map: np.ndarray, queries: np.ndarray,
+                  tmp: Path) -> tuple[list[list[Hit]], dict[str, float]]:
+    """A map store of ``z_map`` searched for each query (rolls) one at a time, as the
+    `Localizer` searches (the key shortlist), and the CPU seconds that took against FAISS
+    over every roll of the same exact index (`search_rolls`)."""
+    n, w, d = z_map.shape
+    vectors = z_map.reshape(n, -1)
+    with MapStore.create(tmp / f"map-{time.monotonic_ns()}", {"w": w, "d": d}, w * d) as store:
+        store.add([{"name": str(i)} for i in range(n)], vectors)
+        store.search(queries[0], TOP_K)  # computes the keys
+        start = time.process_time()
+        hits = [store.search(rolls, TOP_K) for rolls in queries]
+        key = time.process_time() - start
+    index = new_flat(w * d)
+    index.add_with_ids(vectors, np.arange(n, dtype=np.int64))
+    start = time.process_time()
+    for rolls in queries:
+        search_rolls(index, rolls[None], TOP_K, None)
+    return hits, {"key": key, "rolls": time.process_time() - start}
 
 
 def _outputs(embedder: Embedder, hits: list, xy: np.ndarray) -> tuple:
