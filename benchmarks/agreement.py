@@ -52,6 +52,7 @@ def main() -> None:
     parser.add_argument("--model", default=DEFAULT_MODEL)
     parser.add_argument("--queries-per-room", type=int, default=LATENCY_SPLIT.queries_per_room)
     parser.add_argument("--cache", type=Path, default=Path(".cache/key_shortlist"))
+    parser.add_argument("--scenes", nargs="+", help="only these scenes of the split (all)")
     args = parser.parse_args()
     limit_threads(DEFAULT_THREADS)
     if args.data is None:
@@ -67,7 +68,8 @@ def main() -> None:
     correct: dict[str, dict[str, np.ndarray]] = {}
     counts: dict[str, int] = {}
     start = time.perf_counter()
-    for scene in sorted(d for d in data.iterdir() if (d / "mapping").is_dir()):
+    for scene in sorted(d for d in data.iterdir() if (d / "mapping").is_dir()
+                        and (args.scenes is None or d.name in args.scenes)):
         cache = args.cache / data.name / args.model / scene.name
         exemplars = embedded(embedders, scene / "mapping", cache)
         for condition in (c for c in CONDITIONS if (scene / c).is_dir()):
