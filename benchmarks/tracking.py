@@ -6,15 +6,17 @@ A map of home-11 (its mapping path, an exemplar every 0.1 m, through the product
 `build_map`) and one robot walk of ``--frames`` frames (lab/world/walks.py, with noisy
 odometry) are rendered at the model's input size. Each frame goes through
 `Tracking.frame` (the query: decode, embed, search, answer) and `Tracking.step` (the filter);
-the service's extra cost a frame, the state's round trip through bytes, is timed too. Then
-the same again with ``--load`` more busy processes beside it. Medians on this machine, in
-one run.
+the service's extra cost a frame, the state's round trip through bytes, is timed too, and
+the two together (what a service's frame adds to its query). Then the same again with
+``--load`` more busy processes beside it. Medians on this machine, in one run, with the
+load average at the end of each pass.
 """
 
 from __future__ import annotations
 
 import argparse
 import multiprocessing
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -57,7 +59,9 @@ def _pass(tracking: Tracking, frames: np.ndarray, odometry: np.ndarray) -> dict[
 
 def _report(label: str, times: dict[str, list]) -> None:
     query = np.median(times["query"][5:])  # the first frames warm caches
-    print(label)
+    times["filter + round trip"] = list(np.add(times["filter"], times["state round trip"]))
+    load = ", ".join(f"{v:.1f}" for v in os.getloadavg())
+    print(f"{label} (load average {load})")
     for name, samples in times.items():
         a = np.asarray(samples[5:]) * 1000
         p10, p90 = np.percentile(a, [10, 90])

@@ -17,19 +17,23 @@ exemplars near the last frame's likely states) and one "off the map" state. Each
   at which it gives even odds. Exemplars that are candidates but not in the frame's shortlist
   are given the shortlist's last distance (a lower bound of their own).
 
-Everything is log-space numpy over a few hundred states: well under a millisecond a frame.
+Beliefs are kept as logs; the forward and backward passes are matrix products of scaled
+probabilities over a few hundred states (about half a millisecond a frame, benchmarks/tracking.py).
 Fixed-lag smoothing (`smooth`) runs the backward pass over the last few stored steps.
 """
 
 from __future__ import annotations
 
-import io
+import json
 import math
 import numbers
+import struct
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from ocnn_cli.models.openset import NEAR_M, OpenSetRule
+
+_MAGIC = b"ocnn-track-1\n"  # a stored TrackState's first bytes (`TrackState.to_bytes`)
 
 
 class TrackError(ValueError):
@@ -157,25 +161,42 @@ def log_turn(prev_heading: np.ndarray, heading: np.ndarray, odometry: Odometry |
     if odometry is None:
         return np.zeros((len(prev_heading), len(heading)))
     error = wrap_deg(heading[None] - prev_heading[:, None] - odometry.dyaw_deg)
-    return np.nan_to_num(-0.5 * (error / settings.yaw_sigma_deg) ** 2, nan=0.0)
+    out = -0.5 * (error / settings.yaw_sigma_deg) ** 2
+    out[np.isnan(out)] = 0.0
+    return out
 
 
-def _logsumexp(a: np.ndarray, axis: int | None = None) -> np.ndarray:
-    top = np.max(a, axis=axis, keepdims=True)
-    top = np.where(np.isfinite(top), top, 0.0)
-    out = np.log(np.sum(np.exp(a - top), axis=axis, keepdims=True)) + top
-    return out.squeeze() if axis is None else np.squeeze(out, axis=axis)
+def _log(p: float | np.ndarray) -> float | np.ndarray:
+    with np.errstate(divide="ignore"):
+        return np.log(p) if isinstance(p, np.ndarray) else (math.log(p) if p > 0 else -math.inf)
 
 
 @dataclass
 class Transition:
-    """Log transition probabilities between two frames' states: in map to in map (P, C),
-    in map to off (scalar), off to each candidate (C,), off to off."""
+    """Transition probabilities between two frames' states: in map to in map (P, C), in map
+    to off (scalar), off to each candidate (C,), off to off. Kept as probabilities (the
+    forward and backward passes are matrix products); ``inside`` etc. give their logs."""
 
-    inside: np.ndarray
-    leave: float
-    enter: np.ndarray
-    stay_off: float
+    inside_p: np.ndarray
+    leave_p: float
+    enter_p: np.ndarray
+    stay_off_p: float
+
+    @property
+    def inside(self) -> np.ndarray:
+        return _log(self.inside_p)
+
+    @property
+    def enter(self) -> np.ndarray:
+        return _log(self.enter_p)
+
+    @property
+    def leave(self) -> float:
+        return _log(self.leave_p)
+
+    @property
+    def stay_off(self) -> float:
+        return _log(self.stay_off_p)
 
 
 def transition(prev_xy: np.ndarray, prev_heading: np.ndarray, xy: np.ndarray,
@@ -184,18 +205,16 @@ def transition(prev_xy: np.ndarray, prev_heading: np.ndarray, xy: np.ndarray,
     """Each previous state's row: moves normalised over the candidates (which hold the map's
     exemplars near it), mixed with a uniform jump; the off-map state's in and out."""
     weights = log_motion(prev_xy, prev_heading, xy, dt, odometry, settings)
-    weights = weights + log_turn(prev_heading, heading, odometry, settings)
-    weights = weights - _logsumexp(weights, axis=1)[:, None]
+    if odometry is not None:
+        weights += log_turn(prev_heading, heading, odometry, settings)
+    weights -= weights.max(axis=1, keepdims=True)
+    moves = np.exp(weights)
+    moves /= moves.sum(axis=1, keepdims=True)
     n = len(xy)
     keep = 1.0 - settings.p_jump - settings.p_leave
-    inside = np.logaddexp(math.log(keep) + weights, math.log(settings.p_jump / n))
-    enter = np.full(n, math.log(settings.p_enter / n)) if settings.p_enter else np.full(
-        n, -np.inf)
-    return Transition(inside, _log(settings.p_leave), enter, math.log(1 - settings.p_enter))
-
-
-def _log(p: float) -> float:
-    return math.log(p) if p > 0 else -math.inf
+    inside = keep * moves + settings.p_jump / n
+    return Transition(inside, settings.p_leave, np.full(n, settings.p_enter / n),
+                      1.0 - settings.p_enter)
 
 
 def emissions(distances: np.ndarray, emission: Emission,
@@ -232,23 +251,32 @@ class Step:
         return self.into
 
 
+def _scaled(log_p: np.ndarray, log_off: float) -> tuple[np.ndarray, float, float]:
+    """A belief as probabilities over its largest one: (p, p_off, the log of that scale)."""
+    top = max(float(np.max(log_p)) if len(log_p) else -math.inf, log_off)
+    return np.exp(log_p - top), math.exp(log_off - top), top
+
+
+def _normalised(p: np.ndarray, p_off: float) -> tuple[np.ndarray, float]:
+    """Unnormalised probabilities to a log belief (summing to 1 with the off-map state)."""
+    total = float(p.sum()) + p_off
+    return _log(p / total), _log(p_off / total)
+
+
 def forward(prev: Step | None, step: Step, settings: FilterSettings) -> Step:
     """``step`` with its posterior filled in from the previous step's (None: a start, from
     the stationary share of "off the map")."""
     if prev is None:
         off = settings.p_leave / max(settings.p_leave + settings.p_enter, 1e-12)
-        predicted = np.full(len(step.names), _log((1 - off) / len(step.names)))
-        predicted_off = _log(off)
+        predicted = np.full(len(step.names), (1 - off) / max(len(step.names), 1))
+        predicted_off = off
     else:
-        log_p, log_off = prev.log_p, prev.log_off
+        p, p_off, _ = _scaled(prev.log_p, prev.log_off)
         t = step.transition_into(prev, settings)
-        predicted = np.logaddexp(_logsumexp(log_p[:, None] + t.inside, axis=0),
-                                 log_off + t.enter)
-        predicted_off = float(np.logaddexp(_logsumexp(log_p) + t.leave, log_off + t.stay_off))
-    joint = predicted + step.log_e
-    joint_off = predicted_off + step.log_e_off
-    total = float(np.logaddexp(_logsumexp(joint), joint_off))
-    step.log_p, step.log_off = joint - total, joint_off - total
+        predicted = p @ t.inside_p + p_off * t.enter_p
+        predicted_off = float(p.sum()) * t.leave_p + p_off * t.stay_off_p
+    e, e_off, _ = _scaled(step.log_e, step.log_e_off)
+    step.log_p, step.log_off = _normalised(predicted * e, predicted_off * e_off)
     return step
 
 
@@ -258,7 +286,7 @@ def carry_headings(prev: Step, step: Step) -> None:
     unknown = np.isnan(step.heading)
     if not unknown.any() or step.into is None:
         return
-    source = np.argmax(prev.log_p[:, None] + step.into.inside[:, unknown], axis=0)
+    source = np.argmax(np.exp(prev.log_p)[:, None] * step.into.inside_p[:, unknown], axis=0)
     turn = 0.0 if step.odometry is None else step.odometry.dyaw_deg
     step.heading = step.heading.copy()
     step.heading[unknown] = (prev.heading[source] + turn) % 360.0
@@ -272,32 +300,30 @@ def pruned(step: Step, settings: FilterSettings, floor: float = -12.0) -> Step:
     order = np.argsort(-step.log_p, kind="stable")[: settings.max_states]
     order = order[step.log_p[order] >= step.log_p[order[0]] + floor]
     into = None if step.into is None else Transition(
-        step.into.inside[:, order], step.into.leave, step.into.enter[order],
-        step.into.stay_off)
+        step.into.inside_p[:, order], step.into.leave_p, step.into.enter_p[order],
+        step.into.stay_off_p)
     kept = Step(step.time_s, step.names[order], step.xy[order], step.heading[order],
                 step.rotation[order], step.log_p[order], step.log_off, step.log_e[order],
                 step.log_e_off, step.dt, step.odometry, into)
-    total = float(np.logaddexp(_logsumexp(kept.log_p), kept.log_off))
-    kept.log_p, kept.log_off = kept.log_p - total, kept.log_off - total
+    p, p_off, _ = _scaled(kept.log_p, kept.log_off)
+    kept.log_p, kept.log_off = _normalised(p, p_off)
     return kept
 
 
 def smooth(steps: list[Step], settings: FilterSettings) -> tuple[np.ndarray, float]:
     """The smoothed (log posterior, log off) of ``steps[0]`` given all of ``steps`` (a
     fixed-lag window, oldest first): the backward pass over the stored transitions."""
-    back, back_off = np.zeros(len(steps[-1].names)), 0.0
+    back, back_off = np.ones(len(steps[-1].names)), 1.0
     for earlier, later in zip(steps[-2::-1], steps[:0:-1]):
         t = later.transition_into(earlier, settings)
-        ahead = later.log_e + back
-        ahead_off = later.log_e_off + back_off
-        back, back_off = (
-            np.logaddexp(_logsumexp(t.inside + ahead[None], axis=1), t.leave + ahead_off),
-            float(np.logaddexp(_logsumexp(t.enter + ahead), t.stay_off + ahead_off)),
-        )
-    first = steps[0]
-    joint, joint_off = first.log_p + back, first.log_off + back_off
-    total = float(np.logaddexp(_logsumexp(joint), joint_off))
-    return joint - total, joint_off - total
+        e, e_off, _ = _scaled(later.log_e, later.log_e_off)
+        ahead, ahead_off = e * back, e_off * back_off
+        back = t.inside_p @ ahead + t.leave_p * ahead_off
+        back_off = float(t.enter_p @ ahead) + t.stay_off_p * ahead_off
+        scale = max(float(back.max()) if len(back) else 0.0, back_off)
+        back, back_off = back / scale, back_off / scale
+    p, p_off, _ = _scaled(steps[0].log_p, steps[0].log_off)
+    return _normalised(p * back, p_off * back_off)
 
 
 @dataclass
@@ -386,7 +412,9 @@ def observe(exemplars: Exemplars, observation: Observation, prev: Step | None, t
     shortlist = exemplars.rows(observation.names)
     near = np.zeros(0, np.int64) if prev is None else near_rows(exemplars, prev, dt,
                                                                  odometry, settings)
-    extra = near[~np.isin(near, shortlist)]
+    listed = np.zeros(len(exemplars.names), bool)
+    listed[shortlist] = True
+    extra = near[~listed[near]]
     rows = np.concatenate([shortlist, extra])
     floor = float(observation.distances[-1]) if len(observation.distances) else 2.0
     distances = np.concatenate([observation.distances, np.full(len(extra), floor)])
@@ -449,8 +477,8 @@ def frame_time(time_s: object) -> float:
 @dataclass
 class TrackState:
     """A track's filter state between frames: the last ``lag + 1`` steps (newest last) and
-    the frame size every frame must keep. Round-trips through `to_bytes` (numpy, no pickle)
-    so that a service's worker processes can share it."""
+    the frame size every frame must keep. Round-trips through `to_bytes` (a JSON header and
+    raw float64, no pickle) so that a service's worker processes can share it."""
 
     steps: list[Step] = field(default_factory=list)
     size: tuple[int, int] | None = None  # (H, W) of the track's frames
@@ -479,36 +507,49 @@ class TrackState:
         return last is not None and time_s - last > max_gap_s
 
     def to_bytes(self) -> bytes:
-        arrays: dict[str, np.ndarray] = {
-            "size": np.array(self.size or (0, 0), np.int64),
-            "frames": np.array(self.frames, np.int64),
-            "last_time_s": np.array(np.nan if self.last_time_s is None else self.last_time_s),
-            "count": np.array(len(self.steps), np.int64),
-        }
-        for i, s in enumerate(self.steps):
-            odometry = (np.full(3, np.nan) if s.odometry is None
-                        else np.array([s.odometry.dx, s.odometry.dy, s.odometry.dyaw_deg]))
-            scalars = np.array([s.time_s, s.log_off, s.log_e_off, s.dt])
-            arrays.update({f"names{i}": s.names.astype(str), f"xy{i}": s.xy,
-                           f"heading{i}": s.heading, f"rotation{i}": s.rotation,
-                           f"log_p{i}": s.log_p, f"log_e{i}": s.log_e,
-                           f"scalars{i}": scalars, f"odometry{i}": odometry})
-        buffer = io.BytesIO()
-        np.savez(buffer, **arrays)
-        return buffer.getvalue()
+        """The state as bytes: a JSON header (scalars, each step's length), the steps' names
+        joined by NUL, then every step's numbers as one float64 buffer (with the transition
+        into each step but the first, so that smoothing after a round trip is the same)."""
+        steps = [(s, s.into if k else None) for k, s in enumerate(self.steps)]
+        header = {"size": list(self.size) if self.size else None, "frames": self.frames,
+                  "last_time_s": self.last_time_s,
+                  "steps": [[len(s.names), s.time_s, s.log_off, s.log_e_off, s.dt,
+                             None if s.odometry is None else
+                             [s.odometry.dx, s.odometry.dy, s.odometry.dyaw_deg],
+                             None if t is None else [len(t.inside_p), t.leave_p, t.stay_off_p]]
+                            for s, t in steps]}
+        head = json.dumps(header).encode()
+        names = "\0".join(str(n) for s in self.steps for n in s.names).encode()
+        numbers = np.concatenate([np.concatenate(
+            [s.xy.ravel(), s.heading, s.rotation, s.log_p, s.log_e]
+            + ([] if t is None else [t.inside_p.ravel(), t.enter_p])) for s, t in steps]
+        ) if steps else np.zeros(0)
+        return b"".join([_MAGIC, struct.pack("<II", len(head), len(names)), head, names,
+                         numbers.astype("<f8").tobytes()])
 
     @classmethod
     def from_bytes(cls, data: bytes) -> TrackState:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            size = tuple(int(v) for v in z["size"])
-            steps = []
-            for i in range(int(z["count"])):
-                time_s, log_off, log_e_off, dt = (float(v) for v in z[f"scalars{i}"])
-                o = z[f"odometry{i}"]
-                steps.append(Step(time_s, z[f"names{i}"], z[f"xy{i}"], z[f"heading{i}"],
-                                  z[f"rotation{i}"], z[f"log_p{i}"], log_off, z[f"log_e{i}"],
-                                  log_e_off, dt,
-                                  None if np.isnan(o).all() else Odometry(*map(float, o))))
-            last = float(z["last_time_s"])
-            return cls(steps, None if size == (0, 0) else size, int(z["frames"]),
-                       None if math.isnan(last) else last)
+        """What `to_bytes` wrote (ValueError for anything else)."""
+        if data[:len(_MAGIC)] != _MAGIC:
+            raise ValueError("not a track state")
+        at = len(_MAGIC) + 8
+        n_head, n_names = struct.unpack("<II", data[len(_MAGIC):at])
+        header = json.loads(data[at:at + n_head])
+        text = data[at + n_head:at + n_head + n_names].decode()
+        names = np.array(text.split("\0") if text else [], dtype=str)
+        numbers = np.frombuffer(data, "<f8", offset=at + n_head + n_names).astype(np.float64)
+        steps, row, taken = [], 0, 0
+        for n, time_s, log_off, log_e_off, dt, odometry, into in header["steps"]:
+            m = 0 if into is None else into[0]
+            length = 6 * n + (0 if into is None else (m + 1) * n)
+            xy, heading, rotation, log_p, log_e, inside, enter = np.split(
+                numbers[taken:taken + length], np.cumsum([2 * n, n, n, n, n, m * n]))
+            steps.append(Step(time_s, names[row:row + n], xy.reshape(n, 2), heading, rotation,
+                              log_p, log_off, log_e, log_e_off, dt,
+                              None if odometry is None else Odometry(*odometry),
+                              None if into is None else Transition(
+                                  inside.reshape(m, n), into[1], enter, into[2])))
+            row, taken = row + n, taken + length
+        size = header["size"]
+        return cls(steps, None if size is None else (int(size[0]), int(size[1])),
+                   int(header["frames"]), header["last_time_s"])

@@ -64,7 +64,7 @@ class Tracking:
         self.localizer = localizer
         self.settings = settings or FilterSettings()
         self._lock = threading.Lock()
-        self._generation: int | None = None
+        self._snapshot: tuple[object, int] | None = None
         self._exemplars: Exemplars | None = None
         self._rows: dict[str, dict[str, Any]] = {}
 
@@ -73,10 +73,10 @@ class Tracking:
         return emission_from_rule(self.localizer.embedder.openset)
 
     def exemplars(self) -> tuple[Exemplars | None, dict[str, dict[str, Any]]]:
-        """The map's exemplar table (None if any exemplar lacks a position), and rows by name."""
-        generation = int(self.localizer.info()["index_generation"])
+        """The map's exemplar table (None if any exemplar lacks a position), and rows by name,
+        read again only when the snapshot the queries search has changed."""
         with self._lock:
-            if generation != self._generation:
+            if self.localizer.snapshot() != self._snapshot:
                 rows = self.localizer.list()
                 self._rows = {row["name"]: row for row in rows}
                 positioned = rows and all(r.get("x") is not None for r in rows)
@@ -86,7 +86,7 @@ class Tracking:
                     np.array([np.nan if r.get("yaw_deg") is None else r["yaw_deg"]
                               for r in rows], np.float64),
                 ) if positioned else None
-                self._generation = generation
+                self._snapshot = self.localizer.snapshot()  # the one `list` read
             return self._exemplars, self._rows
 
     def note(self) -> str | None:

@@ -218,6 +218,9 @@ def test_a_state_round_trips_and_goes_on_as_before():
     assert list(a.step.names) == list(b.step.names)
     assert np.exp(a.step.log_p) == pytest.approx(np.exp(b.step.log_p), abs=1e-6)
     assert a.smoothed.index == b.smoothed.index
+    # the stored transitions come back too: smoothing after a round trip is the same
+    assert b.smoothed.confidence == pytest.approx(a.smoothed.confidence, abs=1e-9)
+    assert b.smoothed.p_off == pytest.approx(a.smoothed.p_off, abs=1e-12)
 
 
 # ------------------------------------------------------------------------------ bad streams

@@ -55,8 +55,13 @@ def bench(
         show_default="one a CPU core",
     ),
     walks: int | None = typer.Option(
-        None, min=2, help="sequence: robot walks an evaluation scene (the validation scenes "
-                          "get half).", show_default="20",
+        None, min=2, help="sequence: robot walks a scene (evaluation and validation scenes "
+                          "alike).", show_default="20",
+    ),
+    cache: Path | None = typer.Option(
+        None, help="sequence: keep the walks' answered frames in this folder and read them "
+                   "back on a later run with the same walks and models (a new filter scored "
+                   "without rendering again).",
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q",
                                help="No progress and no stage lines (--json implies it)."),
@@ -73,7 +78,7 @@ def bench(
 
     with user_errors(), sigterm_raises(), progress_bar("bench", 0, quiet) as update:
         settings = BenchSettings(data=data, episodes=episodes, quick=quick, progress=update,
-                                 on_stage=stage, workers=workers, walks=walks,
+                                 on_stage=stage, workers=workers, walks=walks, cache=cache,
                                  condition=None if condition is None else condition.value)
         try:
             result = run(metric, names, settings)

@@ -36,6 +36,7 @@ class BenchSettings:
     condition: str | None = None
     workers: int | None = None  # --metric all: processes (None: one a CPU core)
     walks: int | None = None  # --metric sequence: walks a scene (None: its default)
+    cache: Path | None = None  # --metric sequence: where the answered frames are kept
     progress: Callable[[int, int], None] | None = field(default=None, compare=False)
     on_stage: Callable[[str], None] | None = field(default=None, compare=False)
 
@@ -240,9 +241,10 @@ def _sequence(names: list[str], settings: BenchSettings) -> BenchReport:
     if settings.data is not None:
         raise BenchError("--metric sequence renders its own walks and maps (no --data)")
     walks = SequenceSettings() if settings.walks is None else SequenceSettings(
-        walks=settings.walks, validation_walks=max(2, settings.walks // 2))
+        walks=settings.walks, validation_walks=settings.walks)
     try:
-        result = run_sequence(names, walks, settings.on_stage, settings.progress)
+        result = run_sequence(names, walks, settings.on_stage, settings.progress,
+                              settings.cache)
     except ValueError as exc:
         raise BenchError(str(exc)) from None
 
@@ -297,6 +299,10 @@ def run(metric: str, methods: list[str] | None = None,
                 raise BenchError(str(exc)) from None
     if settings.walks is not None and metric != "sequence":
         raise BenchError(f"--walks: only with --metric sequence ({metric} has no walks)")
+    if settings.cache is not None and metric != "sequence":
+        raise BenchError(f"--cache: only with --metric sequence ({metric} keeps no frames)")
+    if settings.cache is not None and settings.cache.exists() and not settings.cache.is_dir():
+        raise BenchError(f"--cache {settings.cache}: not a folder")
     if metric != "all" and methods is None:
         methods = list(SEQUENCE_METHODS if metric == "sequence" else DEFAULT_METHODS)
     return METRICS[metric](methods, settings)

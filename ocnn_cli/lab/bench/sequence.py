@@ -20,6 +20,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -27,6 +28,7 @@ from ocnn_cli.descriptors import Embedder, load_embedder
 from ocnn_cli.lab.bench.intervals import Interval, bootstrap_ratios, resample_counts
 from ocnn_cli.lab.bench.metrics import TOLERANCES
 from ocnn_cli.lab.bench.precision_recall import pr_curve, recall_at_precision
+from ocnn_cli.lab.bench.sequence_cache import cache_key, load_frames, save_frames
 from ocnn_cli.lab.world.datasets import mapping_samples
 from ocnn_cli.lab.world.rearrange import rearranged_scene
 from ocnn_cli.lab.world.render import Appearance, render_panoramas
@@ -62,7 +64,7 @@ class SequenceSettings:
     walks: int = 20  # a scene
     frames: tuple[int, int] = (60, 150)  # a walk's length is drawn in this range
     kidnapped: float = 0.3  # the share of walks carried once to another room
-    validation_walks: int = 8  # a validation scene
+    validation_walks: int = 20  # a validation scene
     spacing: float = 0.1  # the map's exemplar spacing
     seed: int = 0
     conditions: tuple[str, ...] = ("as-mapped", "rearranged")
@@ -420,18 +422,19 @@ def _condition_result(split: list[SceneWalks], frames: list[Frames], emission: E
 
 def run_sequence(names: list[str], settings: SequenceSettings = SequenceSettings(),
                  on_stage: Callable[[str], None] | None = None,
-                 progress: Callable[[int, int], None] | None = None) -> SequenceResult:
+                 progress: Callable[[int, int], None] | None = None,
+                 cache: Path | None = None) -> SequenceResult:
     """Validation walks in training scenes choose each method's filter settings; then the
-    evaluation scenes' walks are answered per frame and filtered, in each condition."""
+    evaluation scenes' walks are answered per frame and filtered, in each condition. With
+    ``cache``, the answered frames are kept there and read back on a later run with the same
+    settings and models (`sequence_cache`)."""
     stage = on_stage or (lambda text: None)
     stage("walks and maps")
     validation = render_split(list(VALIDATION_SCENES), settings.validation_walks, settings)
     evaluation = render_split(list(TEST_SCENES), settings.walks,
                               dataclasses.replace(settings, seed=settings.seed + 1))
-    batches = sum(-(-len(d.map_poses) // RENDER_BATCH) + len(c) * -(-sum(
-        len(w.poses) for w in d.walks) // RENDER_BATCH)
-        for split, c in ((validation, ("as-mapped",)), (evaluation, settings.conditions))
-        for d in split)
+    batches = sum(-(-len(d.map_poses) // RENDER_BATCH) + len(settings.conditions) * -(-sum(
+        len(w.poses) for w in d.walks) // RENDER_BATCH) for d in [*validation, *evaluation])
     done = [0]
 
     def tick() -> None:
@@ -441,10 +444,23 @@ def run_sequence(names: list[str], settings: SequenceSettings = SequenceSettings
 
     loaded = [load(name) for name in names]
     embedders = [embedder for embedder, _ in loaded]
-    stage(f"validation walks ({', '.join(VALIDATION_SCENES)})")
-    valid = answer_split(embedders, validation, ("as-mapped",), settings.seed, tick)
-    stage(f"evaluation walks ({', '.join(TEST_SCENES)})")
-    frames = answer_split(embedders, evaluation, settings.conditions, settings.seed, tick)
+
+    def answered(split: list[SceneWalks], label: str) -> list[dict[str, list[Frames]]]:
+        key = cache_key(settings=dataclasses.asdict(settings), split=label,
+                        scenes=[d.scene for d in split],
+                        models=[(e.name, e.sha256) for e in embedders])
+        path = None if cache is None else cache / f"sequence-{label}-{key}.npz"
+        if path is not None and path.exists():
+            stage(f"{label} walks: the kept frames ({path})")
+            return load_frames(path, Frames, len(embedders), settings.conditions, len(split))
+        stage(f"{label} walks ({', '.join(d.scene for d in split)})")
+        out = answer_split(embedders, split, settings.conditions, settings.seed, tick)
+        if path is not None:
+            save_frames(path, out)
+        return out
+
+    valid = answered(validation, "validation")
+    frames = answered(evaluation, "evaluation")
     stage("the filter's settings on validation, then the evaluation walks")
     return score_all(names, [e for _, e in loaded], settings, validation, evaluation, valid,
                      frames)
@@ -462,7 +478,9 @@ def score_all(names: list[str], emissions: list[Emission], settings: SequenceSet
                      "left_out_rooms": {d.scene: d.left_out for d in evaluation}}
     figure = None
     for i, (name, emission) in enumerate(zip(names, emissions)):
-        chosen, tried = choose_settings(validation, valid[i]["as-mapped"], emission)
+        chosen, tried = choose_settings(
+            [d for _ in settings.conditions for d in validation],
+            [f for c in settings.conditions for f in valid[i][c]], emission)
         entry = {"emission": dataclasses.asdict(emission),
                  "filter_settings": dataclasses.asdict(chosen), "validation": tried,
                  "conditions": {}}
