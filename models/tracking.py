@@ -348,6 +348,21 @@ def estimate(xy: np.ndarray, log_p: np.ndarray, log_off: float) -> Estimate:
     return Estimate(best, float(math.exp(log_off)), float(p[near].sum()))
 
 
+def agreed(filtered: Estimate, step: Step, exemplars: Exemplars,
+           observation: Observation) -> Estimate:
+    """The filtered estimate, its confidence raised to the frame's own where the frame's best
+    match lies within `NEAR_M` of the filtered best: two answers that agree are at least as
+    sure as the surer one (on the validation walks this raised recall at 99% precision;
+    keeping the frame's own answer when it is confident did not help)."""
+    if not len(observation.names) or not math.isfinite(observation.confidence):
+        return filtered
+    own = exemplars.xy[exemplars.index[str(observation.names[0])]]
+    if np.linalg.norm(own - step.xy[filtered.index]) > NEAR_M:
+        return filtered
+    return Estimate(filtered.index, filtered.p_off,
+                    max(filtered.confidence, observation.confidence))
+
+
 # ------------------------------------------------------------------ a frame, end to end
 
 
@@ -383,11 +398,13 @@ class Exemplars:
 @dataclass
 class Observation:
     """One frame's shortlist, best first: exemplar names, feature distances, and the roll
-    estimate of the relative rotation (degrees; NaN for a model without rotation)."""
+    estimate of the relative rotation (degrees; NaN for a model without rotation); and the
+    frame's own confidence in its best match (the card's rule; NaN where there is none)."""
 
     names: np.ndarray
     distances: np.ndarray
     rotations: np.ndarray
+    confidence: float = math.nan
 
 
 def near_rows(exemplars: Exemplars, prev: Step, dt: float, odometry: Odometry | None,
@@ -455,7 +472,8 @@ def advance(state: TrackState, exemplars: Exemplars, observation: Observation, t
         carry_headings(last, step)
     step = pruned(step, settings)
     state.steps = [*state.steps, step][-(settings.lag + 1):]
-    update = Update(step, estimate(step.xy, step.log_p, step.log_off), reset=reset)
+    update = Update(step, agreed(estimate(step.xy, step.log_p, step.log_off), step,
+                                 exemplars, observation), reset=reset)
     if settings.lag and len(state.steps) == settings.lag + 1:
         log_p, log_off = smooth(state.steps, settings)
         update.smoothed_step = state.steps[0]

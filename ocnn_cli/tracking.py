@@ -120,7 +120,9 @@ class Tracking:
             rotations = [np.nan if m.rotation_deg is None else m.rotation_deg for m in top]
             observation = Observation(np.array([m.name for m in top]),
                                       np.array([m.feature_distance for m in top]),
-                                      np.array(rotations, np.float64))
+                                      np.array(rotations, np.float64),
+                                      np.nan if result.confidence is None
+                                      else float(result.confidence))
             update = advance(state, exemplars, observation, frame.time_s, frame.size,
                              odometry, emission, self.settings)
         result.top = result.top[:top_k]

@@ -9,8 +9,10 @@ frames are searched against its map (the product's 32-exemplar shortlist, exact 
 answered per frame (best match; confidence from the card's rule) and by the product's filter
 (`ocnn_cli/models/tracking.py`), with the odometry and without.
 
-The filter's settings are chosen per method on validation walks in training scenes (a small
-grid, by the mean recall-tolerance of the filtered answers), never on the evaluation scenes.
+The filter's settings are chosen per method on validation walks in training scenes (as many
+walks a scene as the evaluation's, both conditions; a grid, by the sum of the filtered
+answers' mean recall-tolerance, e = 0 and recall at 99% precision), never on the evaluation
+scenes.
 Intervals are percentile bootstraps over walks within scenes (frames of a walk are not
 independent); differences are paired on the same walks.
 """
@@ -18,6 +20,7 @@ independent); differences are paired on the same walks.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,9 +54,11 @@ VALIDATION_SCENES = ("home-01", "office-01")  # training scenes: where settings 
 PRECISION = 0.99
 STABLE = 5  # a recovery counts once this many answers in a row are right
 RENDER_BATCH = 64
-# The grid searched on the validation walks (the rest of FilterSettings as it is).
-GRID = tuple({"emission_scale": s, "sigma_m": m} for s in (0.25, 0.5, 1.0, 2.0, 4.0)
-             for m in (0.05, 0.1, 0.3, 0.5))
+# The grid searched on the validation walks (the rest of FilterSettings as it is): the
+# emission's tempering (frames are not independent), the step spread, the states kept.
+GRID_KEYS = ("emission_scale", "sigma_m", "max_states")
+GRID = tuple(dict(zip(GRID_KEYS, values)) for values in itertools.product(
+    (0.25, 0.5, 1.0, 2.0), (0.05, 0.1, 0.5), (16, 32)))
 KINDS = ("per-frame", "filtered", "filtered, no odometry")
 
 
@@ -203,7 +208,7 @@ def filtered(frames: Frames, data: SceneWalks, emission: Emission, settings: Fil
         for k, row in enumerate(rows):
             moved = Odometry(*map(float, data.odometry[i][k])) if odometry and k else None
             observation = Observation(frames.names[row].astype(str), frames.distances[row],
-                                      frames.rotations[row])
+                                      frames.rotations[row], float(frames.confidence[row]))
             update = advance(state, exemplars, observation, float(walk.times[k]),
                              (1, 2), moved, emission, settings)
             exemplar[row] = int(update.step.names[update.filtered.index])
@@ -363,17 +368,31 @@ def run_kind(kind: str, split: list[SceneWalks], frames: list[Frames], emission:
                   np.concatenate([s.confidence for s in scored])), answers
 
 
+def validation_scores(split: list[SceneWalks], frames: list[Frames], kind: str,
+                      emission: Emission, settings: FilterSettings) -> dict[str, float]:
+    """One kind of answer's mean recall-tolerance, e = 0 and recall at 99% precision over
+    the in-map frames of ``split`` (point estimates), and the sum the choice is made by."""
+    scored, _ = run_kind(kind, split, frames, emission, settings)
+    in_map = np.concatenate([f.in_map for f in frames])
+    out = {"mean": float(scored.hits[in_map].mean()), "e0": float(scored.hits[in_map, 0].mean()),
+           "recall_at_99": _recall_at_precision(scored, in_map)}
+    out["score"] = out["mean"] + out["e0"] + np.nan_to_num(out["recall_at_99"])
+    return out
+
+
 def choose_settings(split: list[SceneWalks], frames: list[Frames], emission: Emission
-                    ) -> tuple[FilterSettings, list[dict]]:
-    """The grid's best settings by mean recall-tolerance of the filtered answers."""
+                    ) -> tuple[FilterSettings, list[dict], dict[str, float]]:
+    """The grid's best settings by the filtered answers' validation score (the sum of the
+    mean recall-tolerance, e = 0 and recall at 99% precision); every setting's scores, and
+    the per-frame answers' for comparison."""
     tried = []
     for values in GRID:
         settings = dataclasses.replace(FilterSettings(), **values)
-        scored, _ = run_kind("filtered", split, frames, emission, settings)
-        in_map = np.concatenate([f.in_map for f in frames])
-        tried.append({**values, "mean": float(scored.hits[in_map].mean())})
-    best = max(tried, key=lambda t: t["mean"])
-    return dataclasses.replace(FilterSettings(), **{k: best[k] for k in GRID[0]}), tried
+        tried.append({**values, **validation_scores(split, frames, "filtered", emission,
+                                                    settings)})
+    best = max(tried, key=lambda t: t["score"])
+    chosen = dataclasses.replace(FilterSettings(), **{k: best[k] for k in GRID_KEYS})
+    return chosen, tried, validation_scores(split, frames, "per-frame", emission, chosen)
 
 
 def load(name: str) -> tuple[Embedder, Emission]:
@@ -478,11 +497,12 @@ def score_all(names: list[str], emissions: list[Emission], settings: SequenceSet
                      "left_out_rooms": {d.scene: d.left_out for d in evaluation}}
     figure = None
     for i, (name, emission) in enumerate(zip(names, emissions)):
-        chosen, tried = choose_settings(
+        chosen, tried, own = choose_settings(
             [d for _ in settings.conditions for d in validation],
             [f for c in settings.conditions for f in valid[i][c]], emission)
         entry = {"emission": dataclasses.asdict(emission),
                  "filter_settings": dataclasses.asdict(chosen), "validation": tried,
+                 "validation_per_frame": own,
                  "conditions": {}}
         for condition in settings.conditions:
             entry["conditions"][condition], answers = _condition_result(
