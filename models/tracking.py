@@ -526,7 +526,7 @@ class TrackState:
 
     def to_bytes(self) -> bytes:
         """The state as bytes: a JSON header (scalars, each step's length), the steps' names
-        joined by NUL, then every step's numbers as one float64 buffer (with the transition
+        as fixed-width UTF-32, then every step's numbers as one float64 buffer (with the transition
         into each step but the first, so that smoothing after a round trip is the same)."""
         steps = [(s, s.into if k else None) for k, s in enumerate(self.steps)]
         header = {"size": list(self.size) if self.size else None, "frames": self.frames,
@@ -536,8 +536,11 @@ class TrackState:
                              [s.odometry.dx, s.odometry.dy, s.odometry.dyaw_deg],
                              None if t is None else [len(t.inside_p), t.leave_p, t.stay_off_p]]
                             for s, t in steps]}
+        names = (np.concatenate([s.names for s in self.steps]) if steps else np.zeros(0, str)
+                 ).astype(str)
+        header["names"] = names.dtype.itemsize // 4  # characters a name (UTF-32)
         head = json.dumps(header).encode()
-        names = "\0".join(str(n) for s in self.steps for n in s.names).encode()
+        names = names.astype("<U" + str(max(header["names"], 1))).tobytes()
         numbers = np.concatenate([np.concatenate(
             [s.xy.ravel(), s.heading, s.rotation, s.log_p, s.log_e]
             + ([] if t is None else [t.inside_p.ravel(), t.enter_p])) for s, t in steps]
@@ -553,21 +556,24 @@ class TrackState:
         at = len(_MAGIC) + 8
         n_head, n_names = struct.unpack("<II", data[len(_MAGIC):at])
         header = json.loads(data[at:at + n_head])
-        text = data[at + n_head:at + n_head + n_names].decode()
-        names = np.array(text.split("\0") if text else [], dtype=str)
+        names = np.frombuffer(data[at + n_head:at + n_head + n_names],
+                              "<U" + str(max(header["names"], 1))).astype(str)
         numbers = np.frombuffer(data, "<f8", offset=at + n_head + n_names).astype(np.float64)
-        steps, row, taken = [], 0, 0
+        steps, row, at = [], 0, 0
         for n, time_s, log_off, log_e_off, dt, odometry, into in header["steps"]:
-            m = 0 if into is None else into[0]
-            length = 6 * n + (0 if into is None else (m + 1) * n)
-            xy, heading, rotation, log_p, log_e, inside, enter = np.split(
-                numbers[taken:taken + length], np.cumsum([2 * n, n, n, n, n, m * n]))
-            steps.append(Step(time_s, names[row:row + n], xy.reshape(n, 2), heading, rotation,
-                              log_p, log_off, log_e, log_e_off, dt,
-                              None if odometry is None else Odometry(*odometry),
-                              None if into is None else Transition(
-                                  inside.reshape(m, n), into[1], enter, into[2])))
-            row, taken = row + n, taken + length
+            part = numbers[at:at + 6 * n]
+            transition = None
+            if into is not None:
+                m = into[0]
+                inside = numbers[at + 6 * n:at + 6 * n + m * n].reshape(m, n)
+                enter = numbers[at + (6 + m) * n:at + (7 + m) * n]
+                transition = Transition(inside, into[1], enter, into[2])
+                at += (m + 1) * n
+            steps.append(Step(time_s, names[row:row + n], part[:2 * n].reshape(n, 2),
+                              part[2 * n:3 * n], part[3 * n:4 * n], part[4 * n:5 * n], log_off,
+                              part[5 * n:], log_e_off, dt,
+                              None if odometry is None else Odometry(*odometry), transition))
+            row, at = row + n, at + 6 * n
         size = header["size"]
         return cls(steps, None if size is None else (int(size[0]), int(size[1])),
                    int(header["frames"]), header["last_time_s"])

@@ -7,7 +7,8 @@ import pytest
 from ocnn_cli.models.rolls import roll_distances
 from ocnn_cli.models.tracking import Odometry, moved
 
-from ocnn_cli.lab.bench.sequence import Pool, Scored, recovery, shortlists
+from ocnn_cli.lab.bench.sequence import Frames, Pool, Scored, recovery, shortlists
+from ocnn_cli.lab.bench.sequence_cache import FIELDS, load_frames, save_frames
 from ocnn_cli.lab.world.scenes import load_scene
 from ocnn_cli.lab.world.walks import HZ, SPEED, noisy_odometry, random_walk, true_odometry
 
@@ -85,6 +86,8 @@ def test_recovery_counts_frames_until_answers_stay_right():
 @pytest.mark.parametrize("args, message", [
     (["--metric", "sequence", "--data", "somewhere"], "renders its own walks"),
     (["--metric", "recall-tolerance", "--walks", "4"], "--walks: only with --metric sequence"),
+    (["--metric", "recall-tolerance", "--cache", "kept"], "--cache: only with --metric sequence"),
+    (["--metric", "sequence", "--cache", "pyproject.toml"], "not a folder"),
     (["--metric", "sequence", "--methods", "pixels"], "no 'not in the map' rule"),
 ])
 def test_sequence_bench_refuses_what_it_cannot_run(args, message):
@@ -95,3 +98,23 @@ def test_sequence_bench_refuses_what_it_cannot_run(args, message):
     result = CliRunner().invoke(app, ["bench", *args, "--quiet"])
     assert result.exit_code == 2, result.output
     assert message in result.output and "Traceback" not in result.output
+
+
+def test_kept_frames_read_back_as_written(tmp_path):
+    rng = np.random.default_rng(0)
+
+    def frames(n: int) -> Frames:
+        return Frames(np.arange(n) // 3, rng.random(n) < 0.7, rng.integers(0, 50, n),
+                      rng.integers(0, 50, (n, 4)), rng.random((n, 4)),
+                      np.where(rng.random((n, 4)) < 0.5, np.nan, rng.random((n, 4))),
+                      rng.random(n))
+
+    written = [{"as-mapped": [frames(6), frames(4)], "rearranged": [frames(5), frames(3)]}]
+    path = tmp_path / "kept" / "frames.npz"
+    save_frames(path, written)
+    back = load_frames(path, Frames, 1, ("as-mapped", "rearranged"), 2)
+    for condition, scenes in written[0].items():
+        for a, b in zip(scenes, back[0][condition]):
+            for name in FIELDS:
+                np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert sorted(p.name for p in path.parent.iterdir()) == ["frames.npz"]  # no partial left

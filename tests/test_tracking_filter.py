@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 
@@ -221,6 +222,36 @@ def test_a_state_round_trips_and_goes_on_as_before():
     # the stored transitions come back too: smoothing after a round trip is the same
     assert b.smoothed.confidence == pytest.approx(a.smoothed.confidence, abs=1e-9)
     assert b.smoothed.p_off == pytest.approx(a.smoothed.p_off, abs=1e-12)
+
+
+def test_agreeing_answers_are_as_sure_as_the_surer_one():
+    exemplars, settings = two_rooms(), SETTINGS
+    rng = np.random.default_rng(4)
+    obs = look(exemplars, np.array([1.0, 0.0]), rng, twin=False)
+    plain = advance(TrackState(), exemplars, obs, 0.0, (64, 128), None, EMISSION, settings)
+    assert plain.filtered.confidence < 0.99
+    sure = dataclasses.replace(obs, confidence=0.995)
+    raised = advance(TrackState(), exemplars, sure, 0.0, (64, 128), None, EMISSION, settings)
+    assert raised.filtered.confidence == pytest.approx(0.995)
+    assert raised.filtered.index == plain.filtered.index  # the answer itself is the filter's
+
+    # a track sure of the first corridor; a frame whose own best is in the other one
+    state = TrackState()
+    for t in range(10):
+        advance(state, exemplars, look(exemplars, np.array([1 + 0.1 * t, 0.0]), rng, twin=False),
+                t * 0.2, (64, 128), Odometry(0.1, 0.0, 0.0), EMISSION, settings)
+    obs = look(exemplars, np.array([2.0, 0.0]), rng, twin=False)
+    twin = exemplars.names[exemplars.index[str(obs.names[0])] + 100]  # same x, y = 20
+    odd = Observation(np.concatenate([[twin], obs.names[:-1]]),
+                      np.r_[obs.distances[0] - 0.01, obs.distances[:-1]],
+                      np.zeros(len(obs.names)), confidence=0.995)
+    copy = TrackState.from_bytes(state.to_bytes())
+    update = advance(state, exemplars, odd, 2.0, (64, 128), Odometry(0.1, 0.0, 0.0), EMISSION,
+                     settings)
+    alone = advance(copy, exemplars, dataclasses.replace(odd, confidence=math.nan), 2.0,
+                    (64, 128), Odometry(0.1, 0.0, 0.0), EMISSION, settings)
+    assert update.step.xy[update.filtered.index][1] == 0.0  # the filter stays in its corridor
+    assert update.filtered.confidence == alone.filtered.confidence  # and is not raised
 
 
 # ------------------------------------------------------------------------------ bad streams
