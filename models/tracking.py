@@ -136,20 +136,27 @@ def moved(xy: np.ndarray, heading_deg: np.ndarray, odometry: Odometry) -> np.nda
                           odometry.dx * c - odometry.dy * s], axis=1)
 
 
+def _gaps(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)) distances between two sets of points (2-D)."""
+    dx = b[None, :, 0] - a[:, None, 0]
+    dy = b[None, :, 1] - a[:, None, 1]
+    return np.sqrt(dx * dx + dy * dy)
+
+
 def log_motion(prev_xy: np.ndarray, prev_heading: np.ndarray, xy: np.ndarray, dt: float,
                odometry: Odometry | None, settings: FilterSettings) -> np.ndarray:
     """(P, C) log-weights (unnormalised Gaussian) of moving from each previous state to each
     candidate. Without a heading the odometry's distance alone is checked."""
     if odometry is None:
         sigma = settings.sigma_m + settings.speed_mps * dt
-        residual = np.linalg.norm(xy[None] - prev_xy[:, None], axis=2)
+        residual = _gaps(prev_xy, xy)
     else:
         sigma = settings.sigma_m + settings.odometry_noise * odometry.metres
         target = moved(prev_xy, prev_heading, odometry)
-        residual = np.linalg.norm(xy[None] - target[:, None], axis=2)
+        residual = _gaps(target, xy)
         unknown = np.isnan(prev_heading)
         if unknown.any():
-            span = np.linalg.norm(xy[None] - prev_xy[unknown][:, None], axis=2)
+            span = _gaps(prev_xy[unknown], xy)
             residual[unknown] = np.abs(span - odometry.metres)
     return -0.5 * (residual / sigma) ** 2
 
@@ -167,8 +174,10 @@ def log_turn(prev_heading: np.ndarray, heading: np.ndarray, odometry: Odometry |
 
 
 def _log(p: float | np.ndarray) -> float | np.ndarray:
-    with np.errstate(divide="ignore"):
-        return np.log(p) if isinstance(p, np.ndarray) else (math.log(p) if p > 0 else -math.inf)
+    """log, with log 0 = -inf (and no warning)."""
+    if isinstance(p, np.ndarray):
+        return np.log(p, out=np.full(p.shape, -np.inf), where=p > 0)
+    return math.log(p) if p > 0 else -math.inf
 
 
 @dataclass
@@ -253,7 +262,7 @@ class Step:
 
 def _scaled(log_p: np.ndarray, log_off: float) -> tuple[np.ndarray, float, float]:
     """A belief as probabilities over its largest one: (p, p_off, the log of that scale)."""
-    top = max(float(np.max(log_p)) if len(log_p) else -math.inf, log_off)
+    top = max(float(log_p.max()) if len(log_p) else -math.inf, log_off)
     return np.exp(log_p - top), math.exp(log_off - top), top
 
 
@@ -344,7 +353,8 @@ def estimate(xy: np.ndarray, log_p: np.ndarray, log_off: float) -> Estimate:
     """The best state of a belief and its confidence (the mass within 1 m of it)."""
     p = np.exp(log_p)
     best = int(np.argmax(p))
-    near = np.linalg.norm(xy - xy[best], axis=1) <= NEAR_M
+    gap = xy - xy[best]
+    near = gap[:, 0] ** 2 + gap[:, 1] ** 2 <= NEAR_M * NEAR_M
     return Estimate(best, float(math.exp(log_off)), float(p[near].sum()))
 
 
