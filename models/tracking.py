@@ -17,8 +17,12 @@ exemplars near the last frame's likely states) and one "off the map" state. Each
   at which it gives even odds. Exemplars that are candidates but not in the frame's shortlist
   are given the shortlist's last distance (a lower bound of their own).
 
+The answer is the likeliest state; its confidence is the posterior mass within `NEAR_M` of
+it, raised to the frame's own confidence (the card's rule) where the frame's best match lies
+within `NEAR_M` of it too (`agreed`).
+
 Beliefs are kept as logs; the forward and backward passes are matrix products of scaled
-probabilities over a few hundred states (about half a millisecond a frame, benchmarks/tracking.py).
+probabilities over a few hundred states (under a millisecond a frame, benchmarks/tracking.py).
 Fixed-lag smoothing (`smooth`) runs the backward pass over the last few stored steps.
 """
 
