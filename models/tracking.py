@@ -18,8 +18,8 @@ exemplars near the last frame's likely states) and one "off the map" state. Each
   are given the shortlist's last distance (a lower bound of their own).
 
 The answer is the likeliest state; its confidence is the posterior mass within `NEAR_M` of
-it, raised to the frame's own confidence (the card's rule) where the frame's best match lies
-within `NEAR_M` of it too (`agreed`).
+it, with the frame's own confidence (the card's rule) folded in (`agreed`): raised to it
+where the frame's best match lies within `NEAR_M` of the answer, lowered where it does not.
 
 Beliefs are kept as logs; the forward and backward passes are matrix products of scaled
 probabilities over a few hundred states (under a millisecond a frame, benchmarks/tracking.py).
@@ -364,17 +364,19 @@ def estimate(xy: np.ndarray, log_p: np.ndarray, log_off: float) -> Estimate:
 
 def agreed(filtered: Estimate, step: Step, exemplars: Exemplars,
            observation: Observation) -> Estimate:
-    """The filtered estimate, its confidence raised to the frame's own where the frame's best
-    match lies within `NEAR_M` of the filtered best: two answers that agree are at least as
-    sure as the surer one (on the validation walks this raised recall at 99% precision;
-    keeping the frame's own answer when it is confident did not help)."""
+    """The filtered estimate with the frame's own confidence ``c`` (the card's rule) folded
+    in: where the frame's best match lies within `NEAR_M` of the filtered best, two answers
+    that agree are as sure as the surer one (the larger confidence); where it does not, the
+    filtered confidence times ``1 - c`` (a frame sure of another place makes the filter's
+    answer doubtful). Chosen on the sequence benchmark's validation walks, where both raised
+    recall at 99% precision; keeping the frame's own answer when it is confident did not."""
     if not len(observation.names) or not math.isfinite(observation.confidence):
         return filtered
     own = exemplars.xy[exemplars.index[str(observation.names[0])]]
+    c = observation.confidence
     if np.linalg.norm(own - step.xy[filtered.index]) > NEAR_M:
-        return filtered
-    return Estimate(filtered.index, filtered.p_off,
-                    max(filtered.confidence, observation.confidence))
+        return Estimate(filtered.index, filtered.p_off, filtered.confidence * (1.0 - c))
+    return Estimate(filtered.index, filtered.p_off, max(filtered.confidence, c))
 
 
 # ------------------------------------------------------------------ a frame, end to end

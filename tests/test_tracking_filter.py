@@ -224,7 +224,7 @@ def test_a_state_round_trips_and_goes_on_as_before():
     assert b.smoothed.p_off == pytest.approx(a.smoothed.p_off, abs=1e-12)
 
 
-def test_agreeing_answers_are_as_sure_as_the_surer_one():
+def test_the_frames_own_confidence_raises_agreeing_answers_and_lowers_others():
     exemplars, settings = two_rooms(), SETTINGS
     rng = np.random.default_rng(4)
     obs = look(exemplars, np.array([1.0, 0.0]), rng, twin=False)
@@ -251,7 +251,8 @@ def test_agreeing_answers_are_as_sure_as_the_surer_one():
     alone = advance(copy, exemplars, dataclasses.replace(odd, confidence=math.nan), 2.0,
                     (64, 128), Odometry(0.1, 0.0, 0.0), EMISSION, settings)
     assert update.step.xy[update.filtered.index][1] == 0.0  # the filter stays in its corridor
-    assert update.filtered.confidence == alone.filtered.confidence  # and is not raised
+    assert alone.filtered.confidence > 0.5
+    assert update.filtered.confidence == pytest.approx(alone.filtered.confidence * 0.005)
 
 
 # ------------------------------------------------------------------------------ bad streams

@@ -11,8 +11,8 @@ answered per frame (best match; confidence from the card's rule) and by the prod
 
 The filter's settings are chosen per method on validation walks in training scenes (as many
 walks a scene as the evaluation's, both conditions; a grid, by the sum of the filtered
-answers' mean recall-tolerance, e = 0 and recall at 99% precision), never on the evaluation
-scenes.
+answers' mean recall-tolerance, e = 0 and recall at 99% precision, with the odometry and
+without), never on the evaluation scenes.
 Intervals are percentile bootstraps over walks within scenes (frames of a walk are not
 independent); differences are paired on the same walks.
 """
@@ -383,13 +383,14 @@ def validation_scores(split: list[SceneWalks], frames: list[Frames], kind: str,
 def choose_settings(split: list[SceneWalks], frames: list[Frames], emission: Emission
                     ) -> tuple[FilterSettings, list[dict], dict[str, float]]:
     """The grid's best settings by the filtered answers' validation score (the sum of the
-    mean recall-tolerance, e = 0 and recall at 99% precision); every setting's scores, and
-    the per-frame answers' for comparison."""
+    mean recall-tolerance, e = 0 and recall at 99% precision, with the odometry and without:
+    one setting serves both); every setting's scores, and the per-frame answers'."""
     tried = []
     for values in GRID:
         settings = dataclasses.replace(FilterSettings(), **values)
-        tried.append({**values, **validation_scores(split, frames, "filtered", emission,
-                                                    settings)})
+        kinds = {kind: validation_scores(split, frames, kind, emission, settings)
+                 for kind in KINDS[1:]}
+        tried.append({**values, **kinds, "score": sum(k["score"] for k in kinds.values())})
     best = max(tried, key=lambda t: t["score"])
     chosen = dataclasses.replace(FilterSettings(), **{k: best[k] for k in GRID_KEYS})
     return chosen, tried, validation_scores(split, frames, "per-frame", emission, chosen)
