@@ -99,10 +99,12 @@ def emission_from_rule(rule: OpenSetRule | None) -> Emission | None:
 class FilterSettings:
     """The filter's fixed parameters (the emission is the model's; these are the motion's).
 
-    ``emission_scale`` and ``sigma_m`` are what `ocnn bench --metric sequence` chose for
-    ocnn-clcr on its validation walks in training scenes (home-01, office-01; 20 settings by
-    the filtered answers' mean recall-tolerance); the bench chooses them per method (NetVLAD,
-    which gives no rotation to turn the odometry by, chose 2.0 and 0.5 m)."""
+    ``emission_scale``, ``sigma_m`` and ``max_states`` are what `ocnn bench --metric
+    sequence` chose for ocnn-clcr on its validation walks in training scenes (home-01,
+    office-01; 40 walks, both conditions; 24 settings, by the sum of mean recall-tolerance,
+    e = 0 and recall at 99% precision, with odometry and without); the bench chooses them
+    per method (NetVLAD, which gives no rotation to turn the odometry by, chose 1.0, 0.5 m
+    and 32)."""
 
     speed_mps: float = 1.0  # without odometry: how fast the robot may move
     sigma_m: float = 0.05  # spread of a step's position beyond the motion's own
@@ -111,7 +113,7 @@ class FilterSettings:
     p_jump: float = 0.02  # a frame: carried anywhere (a kidnap)
     p_leave: float = 0.02  # a frame: from the map to off it
     p_enter: float = 0.2  # a frame: from off the map back onto it
-    emission_scale: float = 0.25  # multiplies the model's beta (frames are not independent)
+    emission_scale: float = 0.5  # multiplies the model's beta (frames are not independent)
     lag: int = 3  # fixed-lag smoothing: frames
     max_states: int = 32  # kept from one frame to the next
     max_candidates: int = 128  # a frame's candidate exemplars, at most
