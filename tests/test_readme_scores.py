@@ -84,6 +84,20 @@ SPLIT = RESULTS["settings"]["split"]
 OCNN_DISTANCE, NETVLAD_DISTANCE = pr("ocnn-clcr"), pr("netvlad")
 OCNN_CONFIDENCE, NETVLAD_CONFIDENCE = pr("ocnn-clcr rule"), pr("netvlad rule")
 SCENES = navigation("ocnn-clcr")["episodes"] / RESULTS["settings"]["episodes_per_scene"]
+SEQUENCE = json.loads((ROOT / "docs" / "sequence.json").read_text())
+CONDITIONS = ("as-mapped", "rearranged")
+
+
+def streams(kind: str, key: str) -> list[float]:
+    """O-CNN's filtered minus per-frame answers (``kind``: with odometry or without), as
+    mapped then rearranged, in points."""
+    kinds = [SEQUENCE["methods"]["ocnn-clcr"]["conditions"][c]["kinds"][kind] for c in CONDITIONS]
+    return [x for k in kinds for x in points(k["minus_per_frame"][key])]
+
+
+def recovery(key: str) -> float:
+    return SEQUENCE["methods"]["ocnn-clcr"]["conditions"]["as-mapped"]["kinds"]["filtered"][
+        "recovery_frames"][key]
 
 # (pattern, the numbers of its groups, in order)
 CLAIMS: list[tuple[str, list[float]]] = [
@@ -134,6 +148,18 @@ CLAIMS: list[tuple[str, list[float]]] = [
      [*versus(NETVLAD_CONFIDENCE, "versus_main"), *versus(NETVLAD_DISTANCE, "versus_main"),
       *versus(pr("pixels"), "versus_main"), *versus(pr("disloc"), "versus_main"),
       *versus(OCNN_CONFIDENCE, "versus_score", -1.0)]),
+    (r"Streams \(`ocnn bench --metric sequence`, (\d+) walks at (\d) Hz in (\d) scenes, with "
+     r"noisy\s+odometry\): O-CNN's filtered answers minus its per-frame ones, as mapped / "
+     r"rearranged, at the\s+mean (.*?) and at e = (0) (.*?) \(ahead\); recall at (\d+)% "
+     r"precision (.*?) \(not told\s+apart\); without odometry behind at the mean, (.*?)\. "
+     r"After\s+a kidnap the filter is right again within (\d+) frames \(median; (\d+)th "
+     r"percentile (\d+) / (\d+)\)\.",
+     [SEQUENCE["methods"]["ocnn-clcr"]["conditions"]["as-mapped"]["walks"], 5.0,
+      len(SEQUENCE["evaluation_scenes"]), *streams("filtered", "mean"), 0.0,
+      *streams("filtered", "e0"), 99.0, *streams("filtered", "recall_at_99"),
+      *streams("filtered, no odometry", "mean"), recovery("median"), 90.0, recovery("p90"),
+      SEQUENCE["methods"]["ocnn-clcr"]["conditions"]["rearranged"]["kinds"]["filtered"][
+          "recovery_frames"]["p90"]]),
     (r"O-CNN finds a place within (\S+) m for (\S+)% of queries, the relative rotation within "
      r"(\d+)\s+degrees for (\S+)% of those within (\d) m, and the distance in metres within "
      r"(\S+) m for (\S+)% of\s+those within (\d) m",
