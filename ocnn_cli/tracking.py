@@ -67,14 +67,19 @@ class Tracking:
         self._snapshot: tuple[object, int] | None = None
         self._exemplars: Exemplars | None = None
         self._rows: dict[str, dict[str, Any]] = {}
+        self._emission: Emission | None = None
 
     @property
     def emission(self) -> Emission | None:
-        return emission_from_rule(self.localizer.embedder.openset)
+        return self.current()[2]
 
     def exemplars(self) -> tuple[Exemplars | None, dict[str, dict[str, Any]]]:
-        """The map's exemplar table (None if any exemplar lacks a position), and rows by name,
-        read again only when the snapshot the queries search has changed."""
+        """The map's exemplar table (None if any exemplar lacks a position), and rows by name."""
+        return self.current()[:2]
+
+    def current(self) -> tuple[Exemplars | None, dict[str, dict[str, Any]], Emission | None]:
+        """The exemplar table, rows by name and the model's emission calibration, read again
+        only when the snapshot the queries search has changed (no database read a frame)."""
         with self._lock:
             if self.localizer.snapshot() != self._snapshot:
                 rows = self.localizer.list()
@@ -86,8 +91,9 @@ class Tracking:
                     np.array([np.nan if r.get("yaw_deg") is None else r["yaw_deg"]
                               for r in rows], np.float64),
                 ) if positioned else None
+                self._emission = emission_from_rule(self.localizer.embedder.openset)
                 self._snapshot = self.localizer.snapshot()  # the one `list` read
-            return self._exemplars, self._rows
+            return self._exemplars, self._rows, self._emission
 
     def note(self) -> str | None:
         """Why this map and model answer per frame instead of filtered, or None."""
@@ -109,8 +115,7 @@ class Tracking:
         """The filter half: ``frame`` taken into ``state`` (changed in place); the answer
         trimmed to ``top_k`` with its ``filtered`` fields. TrackError for a bad stream."""
         result = frame.answer
-        exemplars, rows = self.exemplars()
-        emission = self.emission
+        exemplars, rows, emission = self.current()
         note = _why_not(emission, exemplars)
         if note is not None:
             update = None
