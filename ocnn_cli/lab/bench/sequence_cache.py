@@ -9,7 +9,6 @@ methods and their cards' files), and a later run with the same key reads them ba
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -43,7 +42,6 @@ def save_frames(path: Path, frames: list[dict[str, list]]) -> None:
 def load_frames(path: Path, frame_type: type, methods: int, conditions: tuple[str, ...],
                 scenes: int) -> list[dict[str, list]]:
     """What `save_frames` wrote, as ``frame_type`` (the bench's `Frames`) instances."""
-    assert dataclasses.is_dataclass(frame_type)
     with np.load(path, allow_pickle=False) as z:
         return [{c: [frame_type(**{name: z[f"{m}/{c}/{s}/{name}"] for name in FIELDS})
                      for s in range(scenes)] for c in conditions} for m in range(methods)]
