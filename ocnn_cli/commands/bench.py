@@ -62,6 +62,7 @@ def bench(
         None, help="sequence: keep the walks' answered frames in this folder and read them "
                    "back on a later run with the same walks and models (a new filter scored "
                    "without rendering again).",
+        show_default="none: render every run",
     ),
     quiet: bool = typer.Option(False, "--quiet", "-q",
                                help="No progress and no stage lines (--json implies it)."),
