@@ -9,8 +9,10 @@ frames are searched against its map (the product's 32-exemplar shortlist, exact 
 answered per frame (best match; confidence from the card's rule) and by the product's filter
 (`ocnn_cli/models/tracking.py`), with the odometry and without.
 
-The filter's settings are chosen per method on validation walks in training scenes (a small
-grid, by the mean recall-tolerance of the filtered answers), never on the evaluation scenes.
+The filter's settings are chosen per method on validation walks in training scenes (as many
+walks a scene as the evaluation's, both conditions; a grid, by the sum of the filtered
+answers' mean recall-tolerance, e = 0 and recall at 99% precision, with the odometry and
+without), never on the evaluation scenes.
 Intervals are percentile bootstraps over walks within scenes (frames of a walk are not
 independent); differences are paired on the same walks.
 """
@@ -18,8 +20,10 @@ independent); differences are paired on the same walks.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -27,6 +31,7 @@ from ocnn_cli.descriptors import Embedder, load_embedder
 from ocnn_cli.lab.bench.intervals import Interval, bootstrap_ratios, resample_counts
 from ocnn_cli.lab.bench.metrics import TOLERANCES
 from ocnn_cli.lab.bench.precision_recall import pr_curve, recall_at_precision
+from ocnn_cli.lab.bench.sequence_cache import cache_key, load_frames, save_frames
 from ocnn_cli.lab.world.datasets import mapping_samples
 from ocnn_cli.lab.world.rearrange import rearranged_scene
 from ocnn_cli.lab.world.render import Appearance, render_panoramas
@@ -49,9 +54,11 @@ VALIDATION_SCENES = ("home-01", "office-01")  # training scenes: where settings 
 PRECISION = 0.99
 STABLE = 5  # a recovery counts once this many answers in a row are right
 RENDER_BATCH = 64
-# The grid searched on the validation walks (the rest of FilterSettings as it is).
-GRID = tuple({"emission_scale": s, "sigma_m": m} for s in (0.25, 0.5, 1.0, 2.0, 4.0)
-             for m in (0.05, 0.1, 0.3, 0.5))
+# The grid searched on the validation walks (the rest of FilterSettings as it is): the
+# emission's tempering (frames are not independent), the step spread, the states kept.
+GRID_KEYS = ("emission_scale", "sigma_m", "max_states")
+GRID = tuple(dict(zip(GRID_KEYS, values)) for values in itertools.product(
+    (0.25, 0.5, 1.0, 2.0), (0.05, 0.1, 0.5), (16, 32)))
 KINDS = ("per-frame", "filtered", "filtered, no odometry")
 
 
@@ -62,7 +69,7 @@ class SequenceSettings:
     walks: int = 20  # a scene
     frames: tuple[int, int] = (60, 150)  # a walk's length is drawn in this range
     kidnapped: float = 0.3  # the share of walks carried once to another room
-    validation_walks: int = 8  # a validation scene
+    validation_walks: int = 20  # a validation scene
     spacing: float = 0.1  # the map's exemplar spacing
     seed: int = 0
     conditions: tuple[str, ...] = ("as-mapped", "rearranged")
@@ -201,7 +208,7 @@ def filtered(frames: Frames, data: SceneWalks, emission: Emission, settings: Fil
         for k, row in enumerate(rows):
             moved = Odometry(*map(float, data.odometry[i][k])) if odometry and k else None
             observation = Observation(frames.names[row].astype(str), frames.distances[row],
-                                      frames.rotations[row])
+                                      frames.rotations[row], float(frames.confidence[row]))
             update = advance(state, exemplars, observation, float(walk.times[k]),
                              (1, 2), moved, emission, settings)
             exemplar[row] = int(update.step.names[update.filtered.index])
@@ -361,17 +368,32 @@ def run_kind(kind: str, split: list[SceneWalks], frames: list[Frames], emission:
                   np.concatenate([s.confidence for s in scored])), answers
 
 
+def validation_scores(split: list[SceneWalks], frames: list[Frames], kind: str,
+                      emission: Emission, settings: FilterSettings) -> dict[str, float]:
+    """One kind of answer's mean recall-tolerance, e = 0 and recall at 99% precision over
+    the in-map frames of ``split`` (point estimates), and the sum the choice is made by."""
+    scored, _ = run_kind(kind, split, frames, emission, settings)
+    in_map = np.concatenate([f.in_map for f in frames])
+    out = {"mean": float(scored.hits[in_map].mean()), "e0": float(scored.hits[in_map, 0].mean()),
+           "recall_at_99": _recall_at_precision(scored, in_map)}
+    out["score"] = out["mean"] + out["e0"] + np.nan_to_num(out["recall_at_99"])
+    return out
+
+
 def choose_settings(split: list[SceneWalks], frames: list[Frames], emission: Emission
-                    ) -> tuple[FilterSettings, list[dict]]:
-    """The grid's best settings by mean recall-tolerance of the filtered answers."""
+                    ) -> tuple[FilterSettings, list[dict], dict[str, float]]:
+    """The grid's best settings by the filtered answers' validation score (the sum of the
+    mean recall-tolerance, e = 0 and recall at 99% precision, with the odometry and without:
+    one setting serves both); every setting's scores, and the per-frame answers'."""
     tried = []
     for values in GRID:
         settings = dataclasses.replace(FilterSettings(), **values)
-        scored, _ = run_kind("filtered", split, frames, emission, settings)
-        in_map = np.concatenate([f.in_map for f in frames])
-        tried.append({**values, "mean": float(scored.hits[in_map].mean())})
-    best = max(tried, key=lambda t: t["mean"])
-    return dataclasses.replace(FilterSettings(), **{k: best[k] for k in GRID[0]}), tried
+        kinds = {kind: validation_scores(split, frames, kind, emission, settings)
+                 for kind in KINDS[1:]}
+        tried.append({**values, **kinds, "score": sum(k["score"] for k in kinds.values())})
+    best = max(tried, key=lambda t: t["score"])
+    chosen = dataclasses.replace(FilterSettings(), **{k: best[k] for k in GRID_KEYS})
+    return chosen, tried, validation_scores(split, frames, "per-frame", emission, chosen)
 
 
 def load(name: str) -> tuple[Embedder, Emission]:
@@ -420,18 +442,19 @@ def _condition_result(split: list[SceneWalks], frames: list[Frames], emission: E
 
 def run_sequence(names: list[str], settings: SequenceSettings = SequenceSettings(),
                  on_stage: Callable[[str], None] | None = None,
-                 progress: Callable[[int, int], None] | None = None) -> SequenceResult:
+                 progress: Callable[[int, int], None] | None = None,
+                 cache: Path | None = None) -> SequenceResult:
     """Validation walks in training scenes choose each method's filter settings; then the
-    evaluation scenes' walks are answered per frame and filtered, in each condition."""
+    evaluation scenes' walks are answered per frame and filtered, in each condition. With
+    ``cache``, the answered frames are kept there and read back on a later run with the same
+    settings and models (`sequence_cache`)."""
     stage = on_stage or (lambda text: None)
     stage("walks and maps")
     validation = render_split(list(VALIDATION_SCENES), settings.validation_walks, settings)
     evaluation = render_split(list(TEST_SCENES), settings.walks,
                               dataclasses.replace(settings, seed=settings.seed + 1))
-    batches = sum(-(-len(d.map_poses) // RENDER_BATCH) + len(c) * -(-sum(
-        len(w.poses) for w in d.walks) // RENDER_BATCH)
-        for split, c in ((validation, ("as-mapped",)), (evaluation, settings.conditions))
-        for d in split)
+    batches = sum(-(-len(d.map_poses) // RENDER_BATCH) + len(settings.conditions) * -(-sum(
+        len(w.poses) for w in d.walks) // RENDER_BATCH) for d in [*validation, *evaluation])
     done = [0]
 
     def tick() -> None:
@@ -441,10 +464,23 @@ def run_sequence(names: list[str], settings: SequenceSettings = SequenceSettings
 
     loaded = [load(name) for name in names]
     embedders = [embedder for embedder, _ in loaded]
-    stage(f"validation walks ({', '.join(VALIDATION_SCENES)})")
-    valid = answer_split(embedders, validation, ("as-mapped",), settings.seed, tick)
-    stage(f"evaluation walks ({', '.join(TEST_SCENES)})")
-    frames = answer_split(embedders, evaluation, settings.conditions, settings.seed, tick)
+
+    def answered(split: list[SceneWalks], label: str) -> list[dict[str, list[Frames]]]:
+        key = cache_key(settings=dataclasses.asdict(settings), split=label,
+                        scenes=[d.scene for d in split],
+                        models=[(e.name, e.sha256) for e in embedders])
+        path = None if cache is None else cache / f"sequence-{label}-{key}.npz"
+        if path is not None and path.exists():
+            stage(f"{label} walks: the kept frames ({path})")
+            return load_frames(path, Frames, len(embedders), settings.conditions, len(split))
+        stage(f"{label} walks ({', '.join(d.scene for d in split)})")
+        out = answer_split(embedders, split, settings.conditions, settings.seed, tick)
+        if path is not None:
+            save_frames(path, out)
+        return out
+
+    valid = answered(validation, "validation")
+    frames = answered(evaluation, "evaluation")
     stage("the filter's settings on validation, then the evaluation walks")
     return score_all(names, [e for _, e in loaded], settings, validation, evaluation, valid,
                      frames)
@@ -462,9 +498,12 @@ def score_all(names: list[str], emissions: list[Emission], settings: SequenceSet
                      "left_out_rooms": {d.scene: d.left_out for d in evaluation}}
     figure = None
     for i, (name, emission) in enumerate(zip(names, emissions)):
-        chosen, tried = choose_settings(validation, valid[i]["as-mapped"], emission)
+        chosen, tried, own = choose_settings(
+            [d for _ in settings.conditions for d in validation],
+            [f for c in settings.conditions for f in valid[i][c]], emission)
         entry = {"emission": dataclasses.asdict(emission),
                  "filter_settings": dataclasses.asdict(chosen), "validation": tried,
+                 "validation_per_frame": own,
                  "conditions": {}}
         for condition in settings.conditions:
             entry["conditions"][condition], answers = _condition_result(
