@@ -31,7 +31,9 @@ def roll_key(z: np.ndarray) -> np.ndarray:
 # exemplars; 8,000 queries of both conditions; ocnn-clcr; benchmarks/key_shortlist.py): the
 # best exemplar equalled the exhaustive search's for 99.875% of queries at 128 and for all
 # at 192; at 256, k = 32 (the rows the open-set rule reads), the best, the top 5, in_map and
-# the confidence did for all (the whole top 32 for 93.4%).
+# the confidence did for all (the whole top 32 for 93.4%). Measured once afterwards on the
+# evaluation split (19,000 queries, maps of 353 to 578): 99.989%, 99.932% (top 5), 100%
+# (in_map) and 99.921% (confidence).
 SHORTLIST_FACTOR = 8
 SHORTLIST_MIN = 192
 
