@@ -2,7 +2,9 @@
 
 `exemplars` has one row a stored vector (`id` = the FAISS id); `meta` maps a key to a JSON
 value, holding the caller's keys (model, variant, w, d, ...) and the store's own (dim,
-index_type, index_generation, index_sha256, ...). `sqlite3 map.db` shows both.
+index_type, index_generation, index_sha256, ...). `fine` holds one blob an exemplar (`id` as
+in `exemplars`), its fine descriptor as `fine_dim` little-endian float16 values, in a map
+created with a `fine_dim` (older maps have no such table). `sqlite3 map.db` shows them all.
 """
 
 from __future__ import annotations
@@ -17,6 +19,8 @@ from ocnn_cli.db.errors import MapError
 from sqlite_utils import Database
 
 FORMAT_VERSION = 1
+FINE = "fine"  # the table of the exemplars' fine descriptors
+FINE_DTYPE = "<f2"  # how a fine descriptor is stored: float16, half the bytes of float32
 _TEXT = ("name", "source", "sha256", "scene", "room")
 _REAL = ("x", "y", "z", "yaw_deg")
 _INT = ("width", "height")
@@ -33,6 +37,7 @@ RESERVED_META = frozenset(
     {
         "format_version",
         "dim",
+        "fine_dim",
         "index_type",
         "ocnn_version",
         "created",
@@ -55,6 +60,7 @@ def create_schema(db: Database) -> None:
     exemplars.create_index(["name"], unique=True)
     exemplars.create_index(["sha256"])
     db.table("meta").create({"key": str, "value": str}, pk="key")
+    db.table(FINE).create({"id": int, "data": bytes}, pk="id")
 
 
 def is_map_db(db: Database) -> bool:

@@ -1,7 +1,9 @@
 """MapStore: the exemplar map, a directory holding `map.db` (SQLite) and `index.faiss` (FAISS).
 
-Layout: `map.db` has the `exemplars` rows (`id` = FAISS id) and the `meta` key/values;
-`index.faiss` holds one float32 vector per row; `map.lock` is the writer lock. See
+Layout: `map.db` has the `exemplars` rows (`id` = FAISS id), the `meta` key/values and, in
+a map created with a `fine_dim`, the `fine` descriptors that a query's second stage compares
+(one float16 blob an exemplar, added and removed with its row); `index.faiss` holds one
+float32 vector per row; `map.lock` is the writer lock. See
 `db.schema` for the tables and `db.index` for the index kinds and how IVF gets trained.
 
 Crash safety. `map.db` is the single point of truth: its `meta` records the committed index
@@ -57,6 +59,8 @@ from ocnn_cli.db.index import (
 )
 from ocnn_cli.db.lock import WriterLock
 from ocnn_cli.db.schema import (
+    FINE,
+    FINE_DTYPE,
     FORMAT_VERSION,
     check_records,
     check_user_meta,
@@ -188,19 +192,23 @@ class MapStore:
         dim: int,
         index_type: str = "flat",
         exist_ok: bool = False,
+        fine_dim: int | None = None,
     ) -> MapStore:
         """Create an empty map at `path` and return it open for writing.
 
         `meta` is stored in the `meta` table (model, variant, w, d, ...); its `w`, the number
-        of descriptor columns, tells IVF tuning how to roll a vector. With `exist_ok`, an
-        existing map is opened instead, provided its dim, index type and the given meta keys
-        agree (new meta keys are added).
+        of descriptor columns, tells IVF tuning how to roll a vector. With `fine_dim`, every
+        exemplar also keeps a fine descriptor of that many values (`add`'s ``fine``). With
+        `exist_ok`, an existing map is opened instead, provided its dim, index type and the
+        given meta keys agree (new meta keys are added; one without fine descriptors stays so).
         """
         path = Path(path)
         if index_type not in INDEX_TYPES:
             raise MapError(f"{path}: index_type must be one of {INDEX_TYPES}, not {index_type!r}")
         if not isinstance(dim, int) or dim < 1:
             raise MapError(f"{path}: dim must be a positive integer, not {dim!r}")
+        if fine_dim is not None and (not isinstance(fine_dim, int) or fine_dim < 1):
+            raise MapError(f"{path}: fine_dim must be a positive integer, not {fine_dim!r}")
         user_meta = check_user_meta(path, meta)
         w = user_meta.get("w", 1)
         if not isinstance(w, int) or w < 1 or dim % w:
@@ -221,14 +229,15 @@ class MapStore:
                     store.close()
                     raise
                 return store
-            cls._build(path, user_meta, dim, index_type)
+            cls._build(path, user_meta, dim, index_type, fine_dim)
             return cls._open(path, lock)
         except BaseException:
             lock.release()
             raise
 
     @classmethod
-    def _build(cls, path: Path, user_meta: dict[str, Any], dim: int, index_type: str) -> None:
+    def _build(cls, path: Path, user_meta: dict[str, Any], dim: int, index_type: str,
+               fine_dim: int | None) -> None:
         building = path / f"{DB_NAME}.creating"
         try:
             sha, size = write_index(new_flat(dim), path / INDEX_NAME)
@@ -242,6 +251,7 @@ class MapStore:
                         **user_meta,
                         "format_version": FORMAT_VERSION,
                         "dim": dim,
+                        "fine_dim": fine_dim,
                         "index_type": index_type,
                         "ocnn_version": _ocnn_version(),
                         "created": _now(),
@@ -416,6 +426,13 @@ class MapStore:
         return int(self._meta["dim"])
 
     @property
+    def fine_dim(self) -> int | None:
+        """Values in each exemplar's fine descriptor; None: the map keeps none (made before
+        they were, or without them)."""
+        value = self._meta.get("fine_dim")
+        return None if value is None else int(value)
+
+    @property
     def meta(self) -> dict[str, Any]:
         """A copy of the `meta` table (the caller's keys and the store's own)."""
         return dict(self._meta)
@@ -437,15 +454,18 @@ class MapStore:
 
     # ----------------------------------------------------------------------------- changes
 
-    def add(self, records: Sequence[Mapping[str, Any]], vectors: np.ndarray) -> list[int]:
+    def add(self, records: Sequence[Mapping[str, Any]], vectors: np.ndarray,
+            fine: np.ndarray | None = None) -> list[int]:
         """Add exemplars (one record and one row of `vectors` (N, dim) each); return their ids.
 
         Records hold `name` (unique in the map) and optionally source, sha256, scene, room,
-        x, y, z, yaw_deg, width, height. Nothing changes if any name is already taken.
+        x, y, z, yaw_deg, width, height. `fine` (N, fine_dim) is required in a map with a
+        `fine_dim` and refused in one without. Nothing changes if any name is already taken.
         """
         self._check_writable()
         rows = check_records(self.path, records)
         x = self._check_vectors(vectors, len(rows))
+        blobs = self._fine_blobs(fine, len(rows))
         if not rows:
             return []
         names = [row["name"] for row in rows]
@@ -476,7 +496,13 @@ class MapStore:
         else:
             index = self._index
             index.add_with_ids(x, ids)
-        self._commit(index, lambda: self._db.table("exemplars").insert_all(rows), updates)
+        def insert() -> None:
+            self._db.table("exemplars").insert_all(rows)
+            if blobs is not None:
+                self._db.table(FINE).insert_all(
+                    {"id": int(i), "data": blob} for i, blob in zip(ids, blobs))
+
+        self._commit(index, insert, updates)
         return ids.tolist()
 
     def remove(self, names: Iterable[str]) -> int:
@@ -492,11 +518,14 @@ class MapStore:
         ids = np.array(sorted(found.values()), dtype=np.int64)
         self._index.remove_ids(ids)
 
+        tables = ["exemplars"] + ([FINE] if FINE in self._db.table_names() else [])
+
         def delete() -> None:
-            table = self._db.table("exemplars")
             for start in range(0, len(ids), 500):
                 part = ids[start : start + 500].tolist()
-                table.delete_where(f"id in ({', '.join('?' * len(part))})", part)
+                for table in tables:
+                    self._db.table(table).delete_where(
+                        f"id in ({', '.join('?' * len(part))})", part)
 
         self._commit(self._index, delete, {})
         return len(ids)
@@ -563,6 +592,22 @@ class MapStore:
             raise MapError(f"{self.path}: vectors contain NaN or infinity")
         return x
 
+    def _fine_blobs(self, fine: np.ndarray | None, n: int) -> list[bytes] | None:
+        if self.fine_dim is None:
+            if fine is not None:
+                raise MapError(f"{self.path}: this map keeps no fine descriptors")
+            return None
+        x = None if fine is None else np.asarray(fine)
+        if x is None or x.shape != (n, self.fine_dim) or not np.issubdtype(x.dtype, np.floating):
+            got = "none" if x is None else f"{x.dtype} {x.shape}"
+            raise MapError(f"{self.path}: fine descriptors are {got}, expected float "
+                           f"({n}, {self.fine_dim})")
+        x = x.astype(FINE_DTYPE)
+        if not np.isfinite(x).all():
+            raise MapError(f"{self.path}: fine descriptors contain NaN or infinity "
+                           "(or values beyond float16)")
+        return [row.tobytes() for row in x]
+
     # ----------------------------------------------------------------------------- queries
 
     def search(self, query_rolls: np.ndarray, k: int = 1,
@@ -611,6 +656,24 @@ class MapStore:
         if missing:
             raise UnknownExemplar(f"{self.path}: not in the map: {_listing(missing)}")
         return [by_key[k] for k in keys]
+
+    def fine(self, ids: Sequence[int]) -> np.ndarray | None:
+        """(M, fine_dim) float16 fine descriptors of the exemplars ``ids``, in that order; None
+        where the map keeps none, or lacks one of these (`verify` names it)."""
+        if self.fine_dim is None or not len(ids):
+            return None
+        wanted = [int(i) for i in ids]
+        found: dict[int, bytes] = {}
+        for start in range(0, len(wanted), 500):
+            part = sorted(set(wanted[start : start + 500]))
+            marks = ", ".join("?" * len(part))
+            found.update(self._db.execute(
+                f"select id, data from {FINE} where id in ({marks})", part).fetchall())
+        size = self.fine_dim * np.dtype(FINE_DTYPE).itemsize
+        if any(len(found.get(i) or b"") != size for i in wanted):
+            return None
+        return np.frombuffer(b"".join(found[i] for i in wanted), FINE_DTYPE).reshape(
+            len(wanted), self.fine_dim)
 
     def list(self) -> list[dict[str, Any]]:
         """Every exemplar row, by id."""
@@ -665,4 +728,31 @@ class MapStore:
             problems.append(f"id {db_ids[-1]} is not below next_id {meta['next_id']}")
         if is_ivf(self._index) and not self._index.is_trained:
             problems.append("IVF index is not trained")
+        problems += self._verify_fine(meta, db_ids)
+        return problems
+
+    def _verify_fine(self, meta: dict[str, Any], db_ids: np.ndarray) -> list[str]:
+        """Every exemplar's fine descriptor is there, whole and finite, and no other is."""
+        if meta.get("fine_dim") is None:
+            return []
+        if FINE not in self._db.table_names():
+            return [f"{DB_NAME} has no {FINE} table, but fine_dim is {meta['fine_dim']}"]
+        size = int(meta["fine_dim"]) * np.dtype(FINE_DTYPE).itemsize
+        problems, seen = [], set()
+        for i, data in self._db.execute(f"select id, data from {FINE} order by id"):
+            seen.add(i)
+            blob = data if isinstance(data, bytes) else b""
+            if len(blob) != size:
+                problems.append(f"exemplar id {i}: fine descriptor has {len(blob)} bytes, "
+                                f"expected {size}")
+            elif not np.isfinite(np.frombuffer(blob, FINE_DTYPE)).all():
+                problems.append(f"exemplar id {i}: fine descriptor holds NaN or infinity")
+        missing = sorted(set(db_ids.tolist()) - seen)
+        orphans = sorted(seen - set(db_ids.tolist()))
+        if missing:
+            problems.append(f"{len(missing)} exemplar(s) without a fine descriptor (ids "
+                            f"{_listing(missing)}); rebuild the map (map build --rebuild)")
+        if orphans:
+            problems.append(f"{len(orphans)} fine descriptor(s) of no exemplar (ids "
+                            f"{_listing(orphans)})")
         return problems

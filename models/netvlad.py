@@ -21,6 +21,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from ocnn_cli.models.efficientnet import EfficientNetLite0
+from ocnn_cli.models.fine import fine_map
 from ocnn_cli.models.netvlad_card import NETVLAD_DEFAULT, NetVLADCard, NetVLADConfig
 from torch import Tensor, nn
 
@@ -131,6 +132,12 @@ class NetVLADModel(nn.Module):
 
     def forward(self, images: Tensor) -> Tensor:
         return self.pool(self.features(images))
+
+    def forward_with_fine(self, images: Tensor) -> tuple[Tensor, Tensor]:
+        """(VLAD vector, fine map): the descriptor and the trunk's un-pooled map that the
+        re-rank compares (models/fine.py), from one pass of the trunk."""
+        features = self.features(images)
+        return self.pool(features), fine_map(features)
 
 
 def triplet_loss(q: Tensor, pos: Tensor, negs: Tensor, margin: float = MARGIN) -> Tensor:

@@ -13,6 +13,7 @@ from collections.abc import Callable
 import torch
 import torch.nn.functional as F
 from ocnn_cli.models.efficientnet import EfficientNetLite0
+from ocnn_cli.models.fine import fine_map
 from ocnn_cli.models.inception import GoogLeNet
 from ocnn_cli.models.ocnn_card import VARIANTS, ModelConfig, OCNNCard, check_shape
 from torch import Tensor, nn
@@ -103,11 +104,24 @@ class OCNN(nn.Module):
         return self.config.w
 
     def forward(self, images: Tensor) -> Tensor:
+        return self.descriptor(self.features(images))
+
+    def forward_with_fine(self, images: Tensor) -> tuple[Tensor, Tensor]:
+        """(z, fine map): the descriptor and the un-pooled map the re-rank compares
+        (models/fine.py), from one pass of the backbone."""
+        features = self.features(images)
+        return self.descriptor(features), fine_map(features)
+
+    def features(self, images: Tensor) -> Tensor:
+        """The backbone's feature map (B, C, h, W') of images (B, 3, H, W)."""
         if tuple(images.shape[-2:]) != tuple(self.config.input_size):
             raise ValueError(
                 f"input {tuple(images.shape[-2:])} != model input size {self.config.input_size}"
             )
-        features = self.backbone((images - self.mean) / self.std)  # (B, C, h, W')
+        return self.backbone((images - self.mean) / self.std)
+
+    def descriptor(self, features: Tensor) -> Tensor:
+        """Feature map (B, C, h, W') -> z (B, w, d): bands, column groups, projection."""
         batch, channels, height, width = features.shape
         rows = self.config.rows
         bands = features.unflatten(2, (rows, height // rows)).mean(dim=3)  # (B, C, rows, W')

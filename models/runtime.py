@@ -3,7 +3,9 @@
 The query path runs the exported graph (models/export.py) in ONNX Runtime and never imports
 torch; ``backend="torch"`` runs the checkpoint's weights in PyTorch instead (the
 `--backend torch` of the CLI, to check the two against each other; it needs the training
-install). Both take (B, 3, H, W) float32 in [0, 1] and give (B, ...) float32.
+install). Both take (B, 3, H, W) float32 in [0, 1] and give (B, ...) float32 descriptors
+and, as a second array, the fine maps (B, W', h, C) that the re-rank compares (None from
+a graph exported before it had them: its queries are single-stage).
 """
 
 from __future__ import annotations
@@ -47,12 +49,20 @@ class OnnxNetwork:
         self.session = ort.InferenceSession(str(graph), options,
                                             providers=["CPUExecutionProvider"])
         self.input = self.session.get_inputs()[0].name
-        self.output_shape = tuple(self.session.get_outputs()[0].shape[1:])
+        outputs = self.session.get_outputs()
+        self.output_shape = tuple(outputs[0].shape[1:])
+        self.fine_shape = tuple(outputs[1].shape[1:]) if len(outputs) > 1 else None
 
-    def __call__(self, batch: np.ndarray) -> np.ndarray:
-        out = [self.session.run(None, {self.input: batch[i : i + 1]})[0]
-               for i in range(len(batch))]
-        return np.concatenate(out) if out else np.zeros((0, *self.output_shape), np.float32)
+    def __call__(self, batch: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        runs = [self.session.run(None, {self.input: batch[i : i + 1]})
+                for i in range(len(batch))]
+        descriptors = (np.concatenate([r[0] for r in runs]) if runs
+                       else np.zeros((0, *self.output_shape), np.float32))
+        if self.fine_shape is None:
+            return descriptors, None
+        fine = (np.concatenate([r[1] for r in runs]) if runs
+                else np.zeros((0, *self.fine_shape), np.float32))
+        return descriptors, fine
 
 
 class TorchNetwork:
@@ -67,13 +77,15 @@ class TorchNetwork:
                                   "pip install 'ocnn[train]'") from None
         del torch  # imported here only to say what is missing
         self.model, _ = load_model(weights)
-        self.output_shape = tuple(self(np.zeros((1, 3, *input_size), np.float32)).shape[1:])
+        descriptors, fine = self(np.zeros((1, 3, *input_size), np.float32))
+        self.output_shape, self.fine_shape = descriptors.shape[1:], fine.shape[1:]
 
-    def __call__(self, batch: np.ndarray) -> np.ndarray:
+    def __call__(self, batch: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         import torch
 
         with torch.inference_mode():
-            return self.model(torch.from_numpy(batch)).numpy().astype(np.float32)
+            descriptors, fine = self.model.forward_with_fine(torch.from_numpy(batch))
+        return descriptors.numpy().astype(np.float32), fine.numpy().astype(np.float32)
 
 
 def load_network(weights: Path, card: Card, input_size: tuple[int, int],

@@ -49,19 +49,38 @@ class Embedder:
     def prepare(self, images: list[np.ndarray] | np.ndarray) -> Any:
         raise NotImplementedError
 
-    def forward(self, batch: Any) -> np.ndarray:
+    @property
+    def fine_shape(self) -> tuple[int, int] | None:
+        """(columns, values a column) of the fine map the re-rank compares (ocnn_cli/rerank.py),
+        or None where the embedder has none (pixels, a graph exported before it had one)."""
+        return None
+
+    def forward(self, batch: Any) -> tuple[np.ndarray, np.ndarray | None]:
+        """(B, w, d) descriptors and (B, *fine_shape) fine maps (None: no fine map)."""
         raise NotImplementedError
 
     def embed(self, images: list[np.ndarray] | np.ndarray,
               timings: dict[str, float] | None = None) -> np.ndarray:
         """(N, w, d) descriptors; ``timings`` (ocnn_cli/timing.py) gets prepare and network."""
-        out = []
+        return self.embed_with_fine(images, timings)[0]
+
+    def embed_with_fine(self, images: list[np.ndarray] | np.ndarray,
+                        timings: dict[str, float] | None = None
+                        ) -> tuple[np.ndarray, np.ndarray | None]:
+        """`embed`, and the (N, *fine_shape) float32 fine maps (None: the embedder has none)."""
+        out, fine = [], []
         for i in range(0, len(images), self.batch_size):
             with stage(timings, "prepare"):
                 batch = self.prepare(images[i : i + self.batch_size])
             with stage(timings, "network"):
-                out.append(self.forward(batch))
-        return np.concatenate(out) if out else np.zeros((0, self.w, self.d), np.float32)
+                z, maps = self.forward(batch)
+            out.append(z)
+            fine.append(maps)
+        if not out:
+            empty = None if self.fine_shape is None else np.zeros((0, *self.fine_shape),
+                                                                   np.float32)
+            return np.zeros((0, self.w, self.d), np.float32), empty
+        return np.concatenate(out), None if fine[0] is None else np.concatenate(fine)
 
     def metres(self, feature_distance: float) -> float | None:
         """Estimated metres for a feature distance, from the checkpoint's calibration."""
@@ -83,8 +102,15 @@ class ModelEmbedder(Embedder):
         batch = np.stack([resize(image, self.input_size) for image in images])
         return batch.transpose(0, 3, 1, 2).astype(np.float32) / np.float32(255.0)
 
-    def forward(self, batch: np.ndarray) -> np.ndarray:
-        return self.network(batch).reshape(-1, self.w, self.d)  # NetVLAD's (B, K * D): w = 1
+    @property
+    def fine_shape(self) -> tuple[int, int] | None:
+        shape = self.network.fine_shape  # (W', h, C)
+        return None if shape is None else (int(shape[0]), int(np.prod(shape[1:])))
+
+    def forward(self, batch: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        z, fine = self.network(batch)
+        fine = None if fine is None else fine.reshape(len(fine), *self.fine_shape)
+        return z.reshape(-1, self.w, self.d), fine  # NetVLAD's (B, K * D): w = 1
 
 
 @dataclass
@@ -95,13 +121,13 @@ class PixelEmbedder(Embedder):
         return [cv2.cvtColor(resize(image, self.input_size), cv2.COLOR_RGB2GRAY)
                 for image in images]
 
-    def forward(self, batch: list[np.ndarray]) -> np.ndarray:
+    def forward(self, batch: list[np.ndarray]) -> tuple[np.ndarray, None]:
         out = np.empty((len(batch), self.w, self.d), np.float32)
         for i, grey in enumerate(batch):
             z = grey.astype(np.float32).T  # (columns, rows): a roll of the image rolls z
             z -= z.mean()
             out[i] = z / max(float(np.linalg.norm(z)), 1e-8)
-        return out
+        return out, None  # the thumbnail is all it has: nothing finer to re-rank by
 
 
 def pixel_embedder(height: int = 16, width: int = 32) -> PixelEmbedder:

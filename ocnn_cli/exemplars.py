@@ -97,6 +97,12 @@ def sha256_of(data: bytes | np.ndarray) -> str:
     return hashlib.sha256(data if isinstance(data, bytes) else data.tobytes()).hexdigest()
 
 
+def fine_dim(embedder: Embedder) -> int | None:
+    """Values in the fine descriptor a new map keeps for each exemplar (None: none)."""
+    shape = embedder.fine_shape
+    return None if shape is None else int(np.prod(shape))
+
+
 def map_meta(embedder: Embedder) -> dict:
     """What the map records about the model that made its descriptors."""
     return {
@@ -211,10 +217,13 @@ def prepare(
 
 def add_batch(store: MapStore, embedder: Embedder, pending: list[tuple[dict, np.ndarray]],
               report: BuildReport | None = None) -> None:
-    """Embed prepared sources (`prepare`) and add them to the map in one atomic change."""
+    """Embed prepared sources (`prepare`) and add them to the map in one atomic change, with
+    their fine descriptors where the map keeps them (a map made before they were does not:
+    it stays single-stage until rebuilt)."""
     records = [record for record, _ in pending]
-    vectors = embedder.embed([image for _, image in pending]).reshape(len(pending), -1)
-    store.add(records, vectors)
+    z, fine = embedder.embed_with_fine([image for _, image in pending])
+    kept = None if store.fine_dim is None or fine is None else fine.reshape(len(pending), -1)
+    store.add(records, z.reshape(len(pending), -1), kept)
     if report is not None:
         report.added.extend(r["name"] for r in records)
         report.unposed.extend(r["name"] for r in records if r["x"] is None)

@@ -32,7 +32,7 @@ import numpy as np
 from ocnn_cli.db.errors import MapError, MapLocked, UnknownExemplar
 from ocnn_cli.db.lock import WriterLock
 from ocnn_cli.db.store import DB_NAME, MapStore
-from ocnn_cli.defaults import DEFAULT_EVERY, DEFAULT_MODEL, DEFAULT_TOP_K
+from ocnn_cli.defaults import DEFAULT_EVERY, DEFAULT_MODEL, DEFAULT_RERANK, DEFAULT_TOP_K
 from ocnn_cli.exemplars import (
     BuildReport,
     Source,
@@ -40,6 +40,7 @@ from ocnn_cli.exemplars import (
     add_sources,
     check_model,
     check_name,
+    fine_dim,
     map_meta,
     prepare,
     sha256_of,
@@ -54,7 +55,7 @@ from ocnn_cli.models.openset import TOP_K, decide, metres_limit
 from ocnn_cli.models.poses import Pose
 from ocnn_cli.models.rolls import rotation_from_roll_distances
 from ocnn_cli.panorama import folder_images
-from ocnn_cli.ranking import Ranked, rank, search_depth
+from ocnn_cli.ranking import Ranked, rank, rerank_depth, search_depth
 from ocnn_cli.spelling import CLI, PYTHON, Spelling
 from ocnn_cli.timing import stage
 from ocnn_cli.video import is_video, read_frames
@@ -69,6 +70,8 @@ MODEL_RETRIES = 3  # a query embedded again when the map is rebuilt with another
 
 # A panorama: a JPEG/PNG file path, encoded JPEG/PNG bytes, or RGB uint8 pixels (H, W, 3).
 ImageInput = str | os.PathLike | bytes | np.ndarray
+# The second stage: "auto" (the model's default), "none" (the search alone) or a depth.
+Rerank = str | int
 
 
 class ModelChanged(MapError):
@@ -123,6 +126,8 @@ class Answer:
     in_map: bool | None = None
     confidence: float | None = None
     in_map_null_reason: str | None = None  # why in_map is None, when it is
+    decided_by: str = "search"  # which stage ordered the answer: "search" or "rerank"
+    rerank_note: str | None = None  # why a re-rank that was asked for did not run
     # A tracked frame's filtered answer (ocnn_cli/tracking.py); only in tracked answers.
     filtered: dict[str, Any] | None = None
 
@@ -136,6 +141,8 @@ class Answer:
             "in_map": self.in_map,
             "confidence": _rounded(self.confidence, 4),
             "in_map_null_reason": self.in_map_null_reason,
+            "decided_by": self.decided_by,
+            "rerank_note": self.rerank_note,
             "top": [m.to_dict() for m in self.top],
             **tracked,
         }
@@ -144,12 +151,14 @@ class Answer:
 def answer(embedder: Embedder, ranked: Ranked, name: str, top_k: int | None = None,
            max_metres: float | None = None) -> Answer:
     """The answer to one query from its ranked rows, best first: the first ``top_k`` listed,
-    the "not in the map" rule reading its inputs, or ``max_metres`` deciding instead."""
+    the "not in the map" rule reading its inputs, or ``max_metres`` deciding instead. A
+    re-ranked exemplar's rotation is read from its fine roll distances, the finer map."""
     matches = []
     for hit, row in zip(ranked.hits[:top_k], ranked.rows):
         rotation = None
         if embedder.roll:
-            rotation = float(rotation_from_roll_distances(hit.roll_distances))
+            rolls = ranked.fine_rolls.get(hit.id, hit.roll_distances)
+            rotation = float(rotation_from_roll_distances(rolls))
         matches.append(
             Match(
                 name=row["name"],
@@ -172,7 +181,8 @@ def answer(embedder: Embedder, ranked: Ranked, name: str, top_k: int | None = No
                f"{sum(r.get('x') is None for r in rows)} of the {len(rows)} closest "
                "exemplars have no position, which the model's rule needs")
     return Answer(query=name, best=best, metres=embedder.metres(best.feature_distance),
-                  top=matches, in_map=in_map, confidence=confidence, in_map_null_reason=why)
+                  top=matches, in_map=in_map, confidence=confidence, in_map_null_reason=why,
+                  decided_by=ranked.decided_by, rerank_note=ranked.note)
 
 
 class Localizer:
@@ -222,8 +232,8 @@ class Localizer:
         path = Path(map_dir)
         if create and not (path / DB_NAME).exists():
             embedder = load_embedder(model or DEFAULT_MODEL) if _is_model_name(model) else model
-            MapStore.create(path, map_meta(embedder), dim=embedder.dim,
-                            index_type=index_type, exist_ok=True).close()
+            MapStore.create(path, map_meta(embedder), dim=embedder.dim, index_type=index_type,
+                            exist_ok=True, fine_dim=fine_dim(embedder)).close()
             model = embedder
         localizer = cls(path, MapStore.open(path), model, spelling)
         if localizer._embedder is not None:
@@ -273,13 +283,16 @@ class Localizer:
     def query(
         self, image: ImageInput, top_k: int = DEFAULT_TOP_K, *, name: str | None = None,
         force: bool = False, max_metres: float | None = None,
-        timings: dict[str, float] | None = None,
+        timings: dict[str, float] | None = None, rerank: Rerank = DEFAULT_RERANK,
     ) -> Answer:
         """Where was this panorama taken? ``name`` labels the answer (default: the path as
         given); ``max_metres`` judges `in_map` by the metres estimate instead of the model's
-        rule; ``timings`` gets the seconds of each stage (`ocnn_cli.timing.STAGES`)."""
+        rule; ``timings`` gets the seconds of each stage (`ocnn_cli.timing.STAGES`);
+        ``rerank``: the second stage (``"auto"``: the model's default, ``"none"``: the
+        search alone, or a shortlist depth; ocnn_cli/rerank.py)."""
         return self.query_many([image], top_k, names=None if name is None else [name],
-                               force=force, max_metres=max_metres, timings=timings)[0]
+                               force=force, max_metres=max_metres, timings=timings,
+                               rerank=rerank)[0]
 
     def query_many(
         self,
@@ -290,11 +303,12 @@ class Localizer:
         force: bool = False,
         max_metres: float | None = None,
         timings: dict[str, float] | None = None,
+        rerank: Rerank = DEFAULT_RERANK,
     ) -> list[Answer]:
         """`query` for several panoramas in one forward pass (none: no answers); any bad
         image raises."""
         answers = self.query_each(images, top_k, names=names, force=force,
-                                  max_metres=max_metres, timings=timings)
+                                  max_metres=max_metres, timings=timings, rerank=rerank)
         for result in answers:
             if isinstance(result, PanoramaError):
                 raise result
@@ -309,6 +323,7 @@ class Localizer:
         force: bool = False,
         max_metres: float | None = None,
         timings: dict[str, float] | None = None,
+        rerank: Rerank = DEFAULT_RERANK,
     ) -> list[Answer | PanoramaError]:
         """`query_many`, where a bad image gives its `PanoramaError` in its place and the
         others are answered (in one forward pass).
@@ -328,6 +343,7 @@ class Localizer:
             embedder = self.embedder
             if max_metres is not None:
                 metres_limit(embedder.calibration, max_metres, self.spelling.max_metres)
+            depth = rerank_depth(embedder, rerank, self.spelling.rerank)
             results: list[Answer | PanoramaError] = []
             with stage(timings, "decode"):
                 for im, label in zip(images, labels):
@@ -338,12 +354,13 @@ class Localizer:
             good = [i for i, r in enumerate(results) if not isinstance(r, PanoramaError)]
             if not good:
                 return results
-            z = embedder.embed([results[i] for i in good], timings)
-            with stage(timings, "search"), self._lock:
+            z, fine = embedder.embed_with_fine([results[i] for i in good], timings)
+            with self._lock:
                 store = self._fresh_store()
                 if store.meta.get("model_sha256") != embedder.sha256:
                     continue  # rebuilt with another model while embedding
-                rankings = rank(store, embedder, z, search_depth(embedder, top_k))
+                rankings = rank(store, embedder, z, search_depth(embedder, top_k, depth),
+                                fine=fine, depth=depth, timings=timings)
             with stage(timings, "answer"):
                 for i, ranked in zip(good, rankings):
                     results[i] = answer(embedder, ranked, labels[i], top_k, max_metres)
@@ -353,13 +370,13 @@ class Localizer:
 
     def query_video(
         self, path: str | os.PathLike, every: float = DEFAULT_EVERY, top_k: int = DEFAULT_TOP_K,
-        force: bool = False, max_metres: float | None = None,
+        force: bool = False, max_metres: float | None = None, rerank: Rerank = DEFAULT_RERANK,
     ) -> Iterator[Answer]:
         """One answer for each frame sampled every ``every`` seconds, with its ``time_s``,
         labelled ``PATH@TIME`` (the path as given)."""
         for frame in read_frames(path, every, force, self.spelling):
             result = self.query(frame.image, top_k, name=f"{path}@{frame.time_s:.2f}",
-                                max_metres=max_metres)
+                                max_metres=max_metres, rerank=rerank)
             result.time_s = frame.time_s
             yield result
 
@@ -628,6 +645,7 @@ def localize_files(
     force: bool = False,
     every: float = DEFAULT_EVERY,
     max_metres: float | None = None,
+    rerank: Rerank = DEFAULT_RERANK,
 ) -> Iterator[Answer | PanoramaError]:
     """`ocnn query`: answer each query image (and each sampled frame of a video) in turn,
     labelled by its path as given (``DIR/NAME`` for a folder's image); a bad image or video
@@ -637,14 +655,17 @@ def localize_files(
     with Localizer.open(map_path, spelling=CLI) as localizer:
         if max_metres is not None:
             metres_limit(localizer.embedder.calibration, max_metres, CLI.max_metres)
+        rerank_depth(localizer.embedder, rerank, CLI.rerank)  # a bad value fails first
         for path in queries:
             if isinstance(path, PanoramaError):
                 yield path
                 continue
             try:
                 if is_video(path):
-                    yield from localizer.query_video(path, every, top_k, force, max_metres)
+                    yield from localizer.query_video(path, every, top_k, force, max_metres,
+                                                     rerank)
                 else:
-                    yield localizer.query(path, top_k, force=force, max_metres=max_metres)
+                    yield localizer.query(path, top_k, force=force, max_metres=max_metres,
+                                          rerank=rerank)
             except PanoramaError as exc:
                 yield exc

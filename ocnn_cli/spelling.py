@@ -15,8 +15,12 @@ class Spelling:
     max_metres: str
     every: str
     top_k: str
+    rerank: str
 
 
-PYTHON = Spelling(force="force=True", max_metres="max_metres", every="every", top_k="top_k")
-CLI = Spelling(force="--force", max_metres="--max-metres", every="--every", top_k="--top-k")
-HTTP = Spelling(force="force=true", max_metres="max_metres", every="every", top_k="top_k")
+PYTHON = Spelling(force="force=True", max_metres="max_metres", every="every", top_k="top_k",
+                  rerank="rerank")
+CLI = Spelling(force="--force", max_metres="--max-metres", every="--every", top_k="--top-k",
+               rerank="--rerank")
+HTTP = Spelling(force="force=true", max_metres="max_metres", every="every", top_k="top_k",
+                rerank="rerank")

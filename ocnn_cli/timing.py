@@ -1,4 +1,4 @@
-"""Per-stage wall-clock times of a query (decode, prepare, network, search, answer).
+"""Per-stage wall-clock times of a query (decode, prepare, network, search, rerank, answer).
 
 A caller that wants them passes a dict; each stage adds its seconds under its name. Without
 one nothing is measured.
@@ -10,7 +10,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 
-STAGES = ("decode", "prepare", "network", "search", "answer")
+STAGES = ("decode", "prepare", "network", "search", "rerank", "answer")
 
 
 @contextmanager
