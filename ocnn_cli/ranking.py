@@ -19,7 +19,7 @@ import numpy as np
 from ocnn_cli.db.store import Hit, MapStore
 from ocnn_cli.models.openset import TOP_K
 from ocnn_cli.models.rolls import roll_branches
-from ocnn_cli.rerank import RERANK, reorder
+from ocnn_cli.rerank import RERANK, RerankError, reorder
 from ocnn_cli.timing import stage
 
 if TYPE_CHECKING:  # descriptors loads a runtime: imported when a model is, not with this module
@@ -93,7 +93,7 @@ def rerank_depth(embedder: Embedder, rerank: str | int, name: str = "rerank") ->
         rerank = int(rerank)
     if isinstance(rerank, bool) or not isinstance(rerank, (int, np.integer)) or not (
             1 <= rerank <= TOP_K):
-        raise ValueError(f"{name} must be auto, none or a depth from 1 to {TOP_K}, "
+        raise RerankError(f"{name} must be auto, none or a depth from 1 to {TOP_K}, "
                          f"not {rerank!r}")
     return int(rerank)
 

@@ -29,6 +29,10 @@ from ocnn_cli.defaults import DEFAULT_RERANK_DEPTH
 from ocnn_cli.models.rolls import rotation_from_roll_distances
 
 
+class RerankError(ValueError):
+    """A ``rerank`` value that is not auto, none or a shortlist depth."""
+
+
 @dataclass(frozen=True)
 class RerankSettings:
     """How the second stage scores and fuses (each chosen on the validation split: the

@@ -34,6 +34,7 @@ from ocnn_cli.db.errors import MapEmpty, MapError, MapLocked, NameTaken, Unknown
 from ocnn_cli.defaults import (
     DEFAULT_MAX_BODY,
     DEFAULT_MAX_TRACKS,
+    DEFAULT_RERANK,
     DEFAULT_TOP_K,
     DEFAULT_TRACK_IDLE_S,
 )
@@ -43,6 +44,7 @@ from ocnn_cli.models.images import PanoramaError
 from ocnn_cli.models.openset import OpenSetError
 from ocnn_cli.models.poses import Pose, PosesError
 from ocnn_cli.models.tracking import Odometry, TrackError
+from ocnn_cli.rerank import RerankError
 from ocnn_cli.spelling import HTTP
 from ocnn_cli.track_store import TooManyTracks, TrackStore, UnknownTrack
 from ocnn_cli.tracking import Tracking
@@ -102,6 +104,10 @@ class AnswerModel(MatchModel):
     confidence: float | None = Field(
         description="estimated probability that `exemplar` lies within 1 m of the true place")
     in_map_null_reason: str | None = Field(description="why in_map is null, when it is")
+    decided_by: str = Field(
+        description="which stage ordered the answer: `search` (the descriptors alone) or "
+        "`rerank` (the second stage, by the fine maps)")
+    rerank_note: str | None = Field(description="why a re-rank that was asked for did not run")
     top: list[MatchModel]
 
 
@@ -167,6 +173,7 @@ ERROR_STATUS: tuple[tuple[type[Exception], int], ...] = (
     (BuildError, 503),
     (MapError, 503),
     (OpenSetError, 422),  # max_metres outside the model's calibration: a bad parameter
+    (RerankError, 422),
     (TrackError, 422),
     (UnknownTrack, 404),
     (TooManyTracks, 429),
@@ -328,11 +335,14 @@ def create_app(
         force: bool = Query(False, description="Accept a panorama that is not 2:1."),
         max_metres: float | None = Query(
             None, gt=0, description="Judge `in_map` by the metres estimate instead of the rule."),
+        rerank: str = Query(
+            DEFAULT_RERANK, description="The second stage: `auto` (the model's default), "
+            "`none` (the search alone) or a shortlist depth (1 to 32)."),
     ) -> JSONResponse:
         """Where was this panorama (JPEG/PNG bytes) taken?"""
         data = await _image_body(request)
         result = await run_in_threadpool(localizer.query, data, top_k, name=name, force=force,
-                                          max_metres=max_metres)
+                                          max_metres=max_metres, rerank=rerank)
         return JSONResponse(result.to_dict())  # as is: the schema documents it, not re-checked
 
     @app.post("/v1/query/batch", response_model=BatchModel, responses=errors)
@@ -342,13 +352,16 @@ def create_app(
         force: bool = Query(False),
         max_metres: float | None = Query(
             None, gt=0, description="Judge `in_map` by the metres estimate instead of the rule."),
+        rerank: str = Query(
+            DEFAULT_RERANK, description="The second stage: `auto` (the model's default), "
+            "`none` (the search alone) or a shortlist depth (1 to 32)."),
     ) -> JSONResponse:
         """Several panoramas in one forward pass; each answer is labelled by its file name.
         An image that cannot be used gets ``{"query", "error"}`` in its place."""
         datas = [await image.read() for image in images]
         names = [image.filename or f"image-{i}" for i, image in enumerate(images)]
         results = await run_in_threadpool(localizer.query_each, datas, top_k, names=names,
-                                          force=force, max_metres=max_metres)
+                                          force=force, max_metres=max_metres, rerank=rerank)
         return JSONResponse({"answers": [
             {"query": name, "error": " ".join(str(r).split())}
             if isinstance(r, PanoramaError) else r.to_dict()

@@ -47,6 +47,7 @@ USER_ERRORS = (  # (module, class): the library's errors that are the user's to 
     ("ocnn_cli.db.errors", "MapError"),
     ("ocnn_cli.models.zoo", "CheckpointError"),
     ("ocnn_cli.models.openset", "OpenSetError"),
+    ("ocnn_cli.rerank", "RerankError"),
     ("ocnn_cli.exemplars", "BuildError"),
     ("ocnn_cli.exemplars", "ExemplarNameError"),
     ("ocnn_cli.models.images", "PanoramaError"),

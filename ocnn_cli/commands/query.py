@@ -17,7 +17,7 @@ from ocnn_cli.commands.common import (
     stdout_console,
     user_errors,
 )
-from ocnn_cli.defaults import DEFAULT_EVERY, DEFAULT_TOP_K
+from ocnn_cli.defaults import DEFAULT_EVERY, DEFAULT_RERANK, DEFAULT_TOP_K
 
 if TYPE_CHECKING:
     from rich.table import Table
@@ -45,6 +45,12 @@ def query(
         help="Judge 'in the map' by the metres estimate being at most this, instead of the "
         "model's rule (within its calibration's range).", show_default="none: the model's rule",
     ),
+    rerank: str = typer.Option(
+        DEFAULT_RERANK, "--rerank",
+        help="The second stage: auto (the model's default: re-rank the search's shortlist by "
+        "the fine maps), none (the search alone, the paper's single stage) or a shortlist "
+        "depth (1 to 32).",
+    ),
     sequence: bool = typer.Option(
         False, "--sequence",
         help="Track each video's frames as one stream: add the filtered answer "
@@ -70,6 +76,8 @@ def query(
         fail("--odometry needs --sequence (odometry moves a track)")
     if sequence and max_metres is not None:
         fail("--max-metres cannot be used with --sequence (the filter judges in_map)")
+    if sequence and rerank != DEFAULT_RERANK:
+        fail("--rerank cannot be used with --sequence (a track's frames take the default)")
     skipped = 0
     with user_errors():
         if sequence:
@@ -77,7 +85,7 @@ def query(
                                   odometry)
         else:
             results = localize_files(images, map_path_or_default(map_path), top_k, force,
-                                     every, max_metres)
+                                     every, max_metres, rerank)
         for result in results:
             if isinstance(result, PanoramaError):
                 skipped += 1
@@ -124,6 +132,8 @@ def _table(answer: Answer) -> Table:
         title += f"\nin the map{chance}"
     else:
         title += f"\nin the map: unknown ({answer.in_map_null_reason})"
+    if answer.rerank_note:
+        title += f"\nsingle stage: {answer.rerank_note}"
     if answer.filtered is not None:
         title += f"\n{_filtered(answer.filtered)}"
     table = Table("rank", "exemplar", "room", "x", "y", "feature dist", "rotation", title=title,

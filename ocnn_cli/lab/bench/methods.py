@@ -1,7 +1,9 @@
 """The bench's methods by name (O-CNN variants, baselines, checkpoint paths).
 
 O-CNN variants and ``pixels`` run through the product's own map and query path
-(`build_map`, `Localizer.query`), so the bench measures what a user gets.
+(`build_map`, `Localizer.query`), so the bench measures what a user gets. Each row is the
+paper's single stage (``rerank="none"``) but the ``-rerank`` rows, which add the second stage
+(ocnn_cli/rerank.py) at its chosen depth; the ablation variants stay single-stage.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from ocnn_cli.mapping import build_map
 from ocnn_cli.models.posenet import PoseNetConfig
 from ocnn_cli.models.poses import read_poses
 from ocnn_cli.models.zoo import list_models
+from ocnn_cli.rerank import RERANK
 
 
 class EmbeddingMethod(Method):
@@ -32,9 +35,10 @@ class EmbeddingMethod(Method):
 
     has_distance = True
 
-    def __init__(self, name: str, embedder: Embedder) -> None:
+    def __init__(self, name: str, embedder: Embedder, rerank: str | int = "none") -> None:
         self.name = name
         self.embedder = embedder
+        self.rerank = rerank
         self.has_rotation = embedder.roll
 
     def navigator(self) -> DistanceField:
@@ -56,7 +60,7 @@ class EmbeddingMethod(Method):
         exemplar, rotation, distance, metres, seconds = [], [], [], [], []
         start = time.perf_counter()
         for name in names:
-            result = localizer.query(queries_dir / name, top_k=1)
+            result = localizer.query(queries_dir / name, top_k=1, rerank=self.rerank)
             now = time.perf_counter()
             seconds.append(now - start)
             start = now
@@ -77,6 +81,10 @@ def _ocnn(variant: str) -> Callable[[], Method]:
     return lambda: EmbeddingMethod(f"ocnn-{variant}", load_embedder(f"ocnn-{variant}"))
 
 
+def _reranked(model: str) -> Callable[[], Method]:
+    return lambda: EmbeddingMethod(f"{model}-rerank", load_embedder(model), RERANK.depth)
+
+
 def _posenet(progress: Callable[[int, int], None] | None = None, **settings) -> Method:
     """PoseNet with its default PoseNetConfig, or these settings changed (e.g. iterations);
     ``progress(step, total)`` follows its per-map training."""
@@ -86,10 +94,12 @@ def _posenet(progress: Callable[[int, int], None] | None = None, **settings) -> 
 
 METHODS: dict[str, Callable[..., Method]] = {
     **{f"ocnn-{v}": _ocnn(v) for v in ("clcr", "l", "lc", "lcr", "cl", "clc", "clr")},
+    "ocnn-clcr-rerank": _reranked("ocnn-clcr"),
     "ocnn-clcr-ablation": _ocnn("clcr-ablation"),
     "pixels": lambda: EmbeddingMethod("pixels", load_embedder("pixels")),
     "disloc": DislocMethod,
     "netvlad": lambda: EmbeddingMethod("netvlad", load_embedder("netvlad")),
+    "netvlad-rerank": _reranked("netvlad"),
     "posenet": _posenet,
 }
 
