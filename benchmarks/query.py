@@ -1,14 +1,18 @@
 """Query latency by stage, and `map build` throughput, with the shipped default model.
 
     .venv/bin/python benchmarks/query.py [--model ocnn-clcr] [--queries 200] [--search]
-        [--backends onnx torch]
+        [--backends onnx torch] [--rerank none auto]
 
 Warm per-query latency is measured through `Localizer.query` (what the CLI, the service and
 the API run, with its lock and freshness check) and split into its stages: decode (read +
 validate the file, at reduced size), prepare (resize, to an array), network (one forward
-pass), search (FAISS over the w rolls, the rows read) and answer (rotation, "not in the
-map"), on a dense split's home-11 (`LATENCY_SPLIT`, rendered into ./ocnn-data/ if missing);
-each backend (models/runtime.py: ONNX Runtime, torch) in turn, on the same maps and queries.
+pass), search (FAISS over the w rolls, the rows read), rerank (the second stage: the
+shortlist's fine descriptors read and compared, ocnn_cli/rerank.py) and answer (rotation,
+"not in the map"), on a dense split's home-11 (`LATENCY_SPLIT`, rendered into ./ocnn-data/
+if missing);
+each backend (models/runtime.py: ONNX Runtime, torch) in turn, on the same maps and queries,
+and each ``--rerank`` value on the same map, interleaved query by query (both stages back to
+back in one run, so that a load that comes and goes is shared alike).
 ``--search`` then runs benchmarks/search.py for search latency and recall@1 at 10k-1M
 synthetic descriptors.
 All times are medians on this machine, measured in one run.
@@ -59,11 +63,14 @@ def main() -> None:
     parser.add_argument("--scene", default="home-11")
     parser.add_argument("--search", action="store_true", help="also run benchmarks/search.py")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
+    parser.add_argument("--rerank", nargs="+", default=["none", "auto"],
+                        help="the second stage's settings to time side by side")
     args = parser.parse_args()
 
     data = ensure_test_split(None, LATENCY_SPLIT)
     for backend in args.backends:
-        measure(load_embedder(args.model, backend=backend), data, args.scene, args.queries)
+        measure(load_embedder(args.model, backend=backend), data, args.scene, args.queries,
+                args.rerank)
     print(f"\nload average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs at the end")
     if args.search:
         here = Path(__file__).resolve().parent
@@ -71,8 +78,10 @@ def main() -> None:
                         "1000000"], check=True)
 
 
-def measure(embedder: Embedder, data: Path, scene: str, queries: int) -> None:
-    """One backend's map build throughput and warm query latency by stage."""
+def measure(embedder: Embedder, data: Path, scene: str, queries: int,
+            reranks: list[str]) -> None:
+    """One backend's map build throughput and warm query latency by stage, for each of
+    ``reranks`` on the same queries in turn."""
     mapping_dir = data / scene / "mapping"
     queries_dir = data / scene / "localization"
     print(f"\nmodel {embedder.name} ({embedder.input_size[0]}x{embedder.input_size[1]} input, "
@@ -91,23 +100,35 @@ def measure(embedder: Embedder, data: Path, scene: str, queries: int) -> None:
 
         build_map(mapping_dir, map_path, embedder)
         names = list(read_poses(queries_dir / "poses.csv"))[:queries]
-        stages: dict[str, list[float]] = {key: [] for key in (*STAGES, "total")}
+        keys = (*STAGES, "total")
+        stages = {rerank: {key: [] for key in keys} for rerank in reranks}
+        decided = {rerank: 0 for rerank in reranks}
         with Localizer.open(map_path, embedder) as localizer:
             for warm, name in enumerate(["warm-up"] * 5 + names):
                 path = queries_dir / (names[0] if name == "warm-up" else name)
-                timings: dict[str, float] = {}
-                start = time.perf_counter()
-                localizer.query(path, top_k=5, timings=timings)
-                timings["total"] = time.perf_counter() - start
-                if warm >= 5:
-                    for key, values in stages.items():
-                        values.append(timings[key])
+                for rerank in reranks:
+                    timings: dict[str, float] = {}
+                    start = time.perf_counter()
+                    answer = localizer.query(path, top_k=5, timings=timings, rerank=rerank)
+                    timings["total"] = time.perf_counter() - start
+                    if warm >= 5:
+                        decided[rerank] += answer.decided_by == "rerank"
+                        for key, values in stages[rerank].items():
+                            values.append(timings[key])
             info = localizer.info()
         print(f"warm per-query latency over {len(names)} queries (Localizer.query), map of "
               f"{info['exemplars']} exemplars ({info['index']}):")
-        for key, values in stages.items():
-            print(f"  {key:<10} {_ms(values)}")
-
+        for rerank in reranks:
+            print(f" --rerank {rerank} (answers the re-rank decided: {decided[rerank]}):")
+            for key, values in stages[rerank].items():
+                print(f"  {key:<10} {_ms(values)}")
+        if len(reranks) > 1:
+            base = np.asarray(stages[reranks[0]]["total"])
+            for rerank in reranks[1:]:
+                extra = (np.asarray(stages[rerank]["total"]) - base) * 1000
+                print(f" total, --rerank {rerank} minus --rerank {reranks[0]}, query by query: "
+                      f"median {np.median(extra):+.2f} ms (p10 {np.percentile(extra, 10):+.2f}, "
+                      f"p90 {np.percentile(extra, 90):+.2f})")
 
 if __name__ == "__main__":
     main()

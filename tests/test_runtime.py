@@ -44,11 +44,17 @@ def test_every_shipped_embedder_ships_its_graph():
 @pytest.mark.parametrize("name", EMBEDDERS)
 def test_runtime_gives_the_torch_descriptors(name, panoramas):
     runtime, torch_path = load_embedder(name), load_embedder(name, backend="torch")
-    got, expected = runtime.embed(panoramas), torch_path.embed(panoramas)
+    (got, got_fine), (expected, expected_fine) = (runtime.embed_with_fine(panoramas),
+                                                  torch_path.embed_with_fine(panoramas))
     assert got.shape == expected.shape == (len(panoramas), runtime.w, runtime.d)
     assert np.abs(got - expected).max() < 1e-4
+    # The fine maps that the re-rank compares, the graph's second output, likewise.
+    assert runtime.fine_shape == torch_path.fine_shape
+    assert got_fine.shape == expected_fine.shape == (len(panoramas), *runtime.fine_shape)
+    assert np.abs(got_fine - expected_fine).max() < 1e-4
     # Not the same by accident: the panoramas' descriptors differ from one another.
     assert np.abs(expected[0] - expected[1]).max() > 1e-2
+    assert np.abs(expected_fine[0] - expected_fine[1]).max() > 1e-2
 
 
 def _copy(name, folder):

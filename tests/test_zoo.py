@@ -171,6 +171,9 @@ def test_a_saved_embedder_ships_its_exported_network(model, images, tmp_path):
     graph = graph_path(tmp_path / "m.safetensors")
     assert card.onnx_sha256 == sha256_of(graph)
     assert json.loads((tmp_path / "m.json").read_text())["onnx_sha256"] == card.onnx_sha256
-    got = OnnxNetwork(graph, threads=1)(images.numpy())
+    got, fine = OnnxNetwork(graph, threads=1)(images.numpy())
     with torch.no_grad():
+        z, expected_fine = model.forward_with_fine(images)
         assert abs(got - model(images).numpy()).max() < 1e-5
+        assert abs(got - z.numpy()).max() < 1e-5
+        assert abs(fine - expected_fine.numpy()).max() < 1e-5
