@@ -36,7 +36,7 @@ from ocnn_cli.lab.bench.metrics import (
     ground_truth_places,
 )
 from ocnn_cli.lab.bench.recall import QUERY_FOLDERS, Condition, split_conditions
-from ocnn_cli.rerank import RerankSettings, reorder
+from ocnn_cli.rerank import RerankSettings, encode, reorder
 
 SHORTLIST = 32
 
@@ -57,6 +57,21 @@ def _embed(embedder, folder: Path, names: list[str], cache: Path) -> tuple[np.nd
     cache.parent.mkdir(parents=True, exist_ok=True)
     np.savez(cache, z=z, fine=fine)
     return z, fine
+
+
+def _projection(model: str):
+    """The fine maps' cells through the O-CNN's own projection, renormalised."""
+    from ocnn_cli.models.zoo import load_model
+
+    weight = load_model(model)[0].project.weight.detach().numpy().astype(np.float32)
+
+    def project(fine: np.ndarray) -> np.ndarray:
+        n, w, values = fine.shape
+        cells = fine.astype(np.float32).reshape(n, w, -1, weight.shape[1]) @ weight.T
+        cells /= np.linalg.norm(cells, axis=3, keepdims=True).clip(1e-12)
+        return (cells / np.sqrt(w * cells.shape[2])).reshape(n, w, -1)
+
+    return project
 
 
 def _sample(names: list[str], poses, per_room: int, seed: int = 0) -> list[str]:
@@ -104,6 +119,9 @@ def main() -> None:
     parser.add_argument("--models", nargs="+", default=["ocnn-clcr", "netvlad"])
     parser.add_argument("--queries", type=int, default=150, help="queries a room")
     parser.add_argument("--cache", type=Path, default=Path("runs/rerank-choice"))
+    parser.add_argument("--project", action="store_true",
+                        help="O-CNN only: compare the cells through the model's own 1x1 "
+                        "projection (C -> d / rows channels), a map 2.5x smaller")
     args = parser.parse_args()
     conditions = split_conditions(args.data)
     scenes = sorted(s for s in args.data.iterdir() if (s / "mapping" / "poses.csv").exists())
@@ -112,6 +130,7 @@ def main() -> None:
                                  (None, 0.3, 0.5, 1.0), (0, 1))]
     for model in args.models:
         embedder = load_embedder(model)
+        compress = _projection(model) if args.project else None
         results: dict[tuple, dict[Condition, dict]] = {}
         for condition in conditions:
             parts: dict = {"single": []} | {s: [] for s in grid}
@@ -125,6 +144,9 @@ def main() -> None:
                 cache = args.cache / model / scene.name
                 ze, fe = _embed(embedder, scene / "mapping", m_names, cache / "mapping.npz")
                 zq, fq = _embed(embedder, folder, q_names, cache / f"{condition.value}.npz")
+                if compress is not None:
+                    fe, fq = compress(fe), compress(fq)
+                fe = encode(fe).reshape(fe.shape)  # as the map keeps them
                 m_xy = np.array([[m_poses[n].x, m_poses[n].y] for n in m_names])
                 q_xy = np.array([[q_poses[n].x, q_poses[n].y] for n in q_names])
                 m_yaw = np.array([m_poses[n].yaw_deg for n in m_names])

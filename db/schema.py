@@ -3,7 +3,7 @@
 `exemplars` has one row a stored vector (`id` = the FAISS id); `meta` maps a key to a JSON
 value, holding the caller's keys (model, variant, w, d, ...) and the store's own (dim,
 index_type, index_generation, index_sha256, ...). `fine` holds one blob an exemplar (`id` as
-in `exemplars`), its fine descriptor as `fine_dim` little-endian float16 values, in a map
+in `exemplars`), its fine descriptor as `fine_dim` int8 codes (the caller's quantisation), in a map
 created with a `fine_dim` (older maps have no such table). `sqlite3 map.db` shows them all.
 """
 
@@ -20,7 +20,7 @@ from sqlite_utils import Database
 
 FORMAT_VERSION = 1
 FINE = "fine"  # the table of the exemplars' fine descriptors
-FINE_DTYPE = "<f2"  # how a fine descriptor is stored: float16, half the bytes of float32
+FINE_DTYPE = "i1"  # how a fine descriptor is stored: int8 codes, a quarter of float32
 _TEXT = ("name", "source", "sha256", "scene", "room")
 _REAL = ("x", "y", "z", "yaw_deg")
 _INT = ("width", "height")

@@ -2,7 +2,7 @@
 
 Layout: `map.db` has the `exemplars` rows (`id` = FAISS id), the `meta` key/values and, in
 a map created with a `fine_dim`, the `fine` descriptors that a query's second stage compares
-(one float16 blob an exemplar, added and removed with its row); `index.faiss` holds one
+(one blob of int8 codes an exemplar, added and removed with its row); `index.faiss` holds one
 float32 vector per row; `map.lock` is the writer lock. See
 `db.schema` for the tables and `db.index` for the index kinds and how IVF gets trained.
 
@@ -598,14 +598,10 @@ class MapStore:
                 raise MapError(f"{self.path}: this map keeps no fine descriptors")
             return None
         x = None if fine is None else np.asarray(fine)
-        if x is None or x.shape != (n, self.fine_dim) or not np.issubdtype(x.dtype, np.floating):
+        if x is None or x.shape != (n, self.fine_dim) or x.dtype != np.dtype(FINE_DTYPE):
             got = "none" if x is None else f"{x.dtype} {x.shape}"
-            raise MapError(f"{self.path}: fine descriptors are {got}, expected float "
+            raise MapError(f"{self.path}: fine descriptors are {got}, expected int8 "
                            f"({n}, {self.fine_dim})")
-        x = x.astype(FINE_DTYPE)
-        if not np.isfinite(x).all():
-            raise MapError(f"{self.path}: fine descriptors contain NaN or infinity "
-                           "(or values beyond float16)")
         return [row.tobytes() for row in x]
 
     # ----------------------------------------------------------------------------- queries
@@ -658,7 +654,7 @@ class MapStore:
         return [by_key[k] for k in keys]
 
     def fine(self, ids: Sequence[int]) -> np.ndarray | None:
-        """(M, fine_dim) float16 fine descriptors of the exemplars ``ids``, in that order; None
+        """(M, fine_dim) int8 fine descriptors of the exemplars ``ids``, in that order; None
         where the map keeps none, or lacks one of these (`verify` names it)."""
         if self.fine_dim is None or not len(ids):
             return None
@@ -732,7 +728,7 @@ class MapStore:
         return problems
 
     def _verify_fine(self, meta: dict[str, Any], db_ids: np.ndarray) -> list[str]:
-        """Every exemplar's fine descriptor is there, whole and finite, and no other is."""
+        """Every exemplar's fine descriptor is there, whole, and no other is."""
         if meta.get("fine_dim") is None:
             return []
         if FINE not in self._db.table_names():
@@ -745,8 +741,6 @@ class MapStore:
             if len(blob) != size:
                 problems.append(f"exemplar id {i}: fine descriptor has {len(blob)} bytes, "
                                 f"expected {size}")
-            elif not np.isfinite(np.frombuffer(blob, FINE_DTYPE)).all():
-                problems.append(f"exemplar id {i}: fine descriptor holds NaN or infinity")
         missing = sorted(set(db_ids.tolist()) - seen)
         orphans = sorted(seen - set(db_ids.tolist()))
         if missing:

@@ -25,6 +25,7 @@ from ocnn_cli.models.images import (
     image_header,
 )
 from ocnn_cli.models.poses import Pose
+from ocnn_cli.rerank import encode
 from ocnn_cli.spelling import PYTHON, Spelling
 
 if TYPE_CHECKING:  # descriptors loads a runtime
@@ -222,7 +223,7 @@ def add_batch(store: MapStore, embedder: Embedder, pending: list[tuple[dict, np.
     it stays single-stage until rebuilt)."""
     records = [record for record, _ in pending]
     z, fine = embedder.embed_with_fine([image for _, image in pending])
-    kept = None if store.fine_dim is None or fine is None else fine.reshape(len(pending), -1)
+    kept = None if store.fine_dim is None or fine is None else encode(fine)
     store.add(records, z.reshape(len(pending), -1), kept)
     if report is not None:
         report.added.extend(r["name"] for r in records)

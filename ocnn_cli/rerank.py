@@ -9,13 +9,17 @@ panorama the geometric model between two nearby views is a circular column shift
 little parallax: ``tolerance`` lets each column of the exemplar match the query's within
 that many columns of the roll (max-pooled), so one bin of parallax is not a mismatch.
 
-The fine distance at roll k is sqrt(2 - 2 s_k) for the mean cell similarity s_k (the L2
-distance of unit maps, like the coarse one). The shortlist's first ``depth`` candidates
-are reordered by coarse + ``weight`` x fine distance, among those within ``radius_m`` of
-the coarse best (the rest keep their coarse order after them): the re-rank moves the
-answer among neighbours of the search's own answer, so a query that the search places
-well is not sent to a look-alike far away. The relative rotation comes from the fine roll
-distances (a bin refined by a parabola, models/rolls.py).
+The map keeps each fine map as int8 codes (`encode`: a quarter of float32's bytes, and
+decoded ten times faster than float16); the similarity at roll k, s_k, is the cosine of the
+query's rolled map and the exemplar's decoded one, so the codes' scale drops out. The fine
+distance is sqrt(2 - 2 s_k), the L2 distance of unit maps like the coarse one.
+
+The shortlist's first ``depth`` candidates are reordered by coarse + ``weight`` x fine
+distance, among those within ``radius_m`` of the coarse best (the rest keep their coarse
+order after them): the re-rank moves the answer among neighbours of the search's own
+answer, so a query that the search places well is not sent to a look-alike far away. The
+relative rotation comes from the fine roll distances (a bin refined by a parabola,
+models/rolls.py).
 """
 
 from __future__ import annotations
@@ -54,12 +58,27 @@ def _roll_index(w: int) -> np.ndarray:
     return (np.arange(w)[None, :] + np.arange(w)[:, None]) % w
 
 
+CODE_MAX = 127  # int8 codes span -127 .. 127
+
+
+def encode(fine: np.ndarray) -> np.ndarray:
+    """(N, ...) fine maps -> (N, values) int8 codes, each map scaled by its own largest value
+    (what the map keeps; `fine_similarities` reads them as they are)."""
+    flat = np.asarray(fine, np.float32).reshape(len(fine), -1)
+    scale = np.abs(flat).max(axis=1, keepdims=True).clip(1e-12)
+    return np.rint(flat * (CODE_MAX / scale)).astype(np.int8)
+
+
 def _cell_similarities(query: np.ndarray, candidates: np.ndarray) -> np.ndarray:
-    """(W, V), (K, W, V) -> (K, W, W): [k, roll, c] = <query column c + roll, column c>."""
+    """(W, V), (K, W, V) -> (K, W, W): [k, roll, c] = <query column c + roll, column c>,
+    over the norms of the two maps (any scale of either: float maps or int8 codes)."""
     k, w, v = candidates.shape
     q = np.asarray(query, np.float32)
-    cells = np.asarray(candidates, np.float32).reshape(k * w, v) @ q.T  # [(k, c), query col]
-    return cells.reshape(k, w, w)[:, np.arange(w)[None, :], _roll_index(w)]
+    e = np.asarray(candidates, np.float32).reshape(k * w, v)
+    cells = (e @ q.T).reshape(k, w, w)  # [k, c, query column]
+    norms = np.sqrt(np.einsum("kcv,kcv->k", e.reshape(k, w, v), e.reshape(k, w, v)))
+    cells /= (norms * np.linalg.norm(q)).clip(1e-12)[:, None, None]
+    return cells[:, np.arange(w)[None, :], _roll_index(w)]
 
 
 def _tolerant(per_roll: np.ndarray, tolerance: int) -> np.ndarray:

@@ -15,7 +15,13 @@ from typer.testing import CliRunner
 from ocnn_cli.cli import app
 from ocnn_cli.descriptors import Embedder
 from ocnn_cli.ranking import OLD_MAP, RERANKED, SEARCH, rank, rerank_depth
-from ocnn_cli.rerank import RERANK, RerankError, fine_roll_distances, fine_similarities
+from ocnn_cli.rerank import (
+    RERANK,
+    RerankError,
+    encode,
+    fine_roll_distances,
+    fine_similarities,
+)
 
 W, D, V = 8, 4, 6  # descriptor columns and values a column; fine values a column
 runner = CliRunner()
@@ -41,7 +47,7 @@ def _store(tmp_path, z: np.ndarray, fine: np.ndarray, xs) -> MapStore:
     store = MapStore.create(tmp_path / "map", {"model": "arrays", "w": W}, W * D,
                             fine_dim=W * V)
     store.add([{"name": f"e{i}", "x": float(x), "y": 0.0} for i, x in enumerate(xs)],
-              z.reshape(len(z), -1), fine.reshape(len(fine), -1))
+              z.reshape(len(z), -1), encode(fine))
     return store
 
 
@@ -62,7 +68,7 @@ def test_the_fine_stage_picks_the_exemplar_that_the_pooled_descriptors_miss(tmp_
     # the rule reads the search's own ranking, which the re-rank leaves as it was
     assert np.array_equal(two.decision_inputs()[0], single.decision_inputs()[0])
     # e1's column c is the query's column c + 3: roll 3 (the query turned left by 3 bins)
-    assert np.argmin(two.fine_rolls[1]) == 3 and two.fine_rolls[1].min() < 1e-3
+    assert np.argmin(two.fine_rolls[1]) == 3 and two.fine_rolls[1].min() < 0.02  # int8 codes
 
 
 def test_fine_similarities_are_the_rolled_inner_products_and_tolerate_one_column():
@@ -97,8 +103,11 @@ def test_fine_descriptors_go_with_their_exemplar_and_verify_checks_them(tmp_path
     z = np.stack([_unit(rng.normal(size=(W, D))) for _ in range(3)])
     fine = np.stack([_unit(rng.normal(size=(W, V))) for _ in range(3)])
     store = _store(tmp_path, z, fine, [0, 1, 2])
-    assert np.allclose(store.fine([2, 0]), fine[[2, 0]].reshape(2, -1), atol=1e-3)
-    with pytest.raises(MapError, match=r"fine descriptors are none, expected float \(1, 48\)"):
+    assert np.array_equal(store.fine([2, 0]), encode(fine[[2, 0]]))
+    # the codes keep the maps: their cosine with the float map is 1 within 1e-4
+    assert np.allclose(fine_similarities(fine[2], store.fine([2]).reshape(1, W, V)).max(),
+                       1.0, atol=1e-4)
+    with pytest.raises(MapError, match=r"fine descriptors are none, expected int8 \(1, 48\)"):
         store.add([{"name": "e9"}], z[:1].reshape(1, -1))
     store.remove(["e1"])
     assert store.verify() == []
@@ -110,7 +119,7 @@ def test_fine_descriptors_go_with_their_exemplar_and_verify_checks_them(tmp_path
     db.close()
     problems = store.verify()
     store.close()
-    assert any("id 2: fine descriptor has 10 bytes, expected 96" in p for p in problems)
+    assert any("id 2: fine descriptor has 10 bytes, expected 48" in p for p in problems)
     assert any("1 exemplar(s) without a fine descriptor (ids 0)" in p for p in problems)
 
 
