@@ -329,7 +329,11 @@ def test_precision_recall_bench_answers_as_a_map_without_the_room_would(two_scen
     _copy_without_room(scenes[0].mapping_dir, tmp_path / "reduced", trial.room)
     build_map(tmp_path / "reduced", tmp_path / "reduced-map", embedder)
     with Localizer.open(tmp_path / "reduced-map", embedder) as localizer:
-        answers = localizer.query_many(asked, top_k=TOP_K)
+        answers = localizer.query_many(asked, top_k=TOP_K, rerank="none")  # the bench's stage
+        two_stage = localizer.query_many(asked, top_k=TOP_K)
+    # the second stage reorders, but the rule reads the search's ranking: the same decision
+    assert [a.decided_by for a in two_stage] == ["rerank"] * len(asked)
+    assert [a.confidence for a in two_stage] == [a.confidence for a in answers]
     assert all(len(a.top) == min(TOP_K, int(trial.keep.sum())) for a in answers)
     np.testing.assert_allclose(-scores.score, [a.best.feature_distance for a in answers],
                                atol=1e-6)

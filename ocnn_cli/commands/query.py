@@ -132,6 +132,8 @@ def _table(answer: Answer) -> Table:
         title += f"\nin the map{chance}"
     else:
         title += f"\nin the map: unknown ({answer.in_map_null_reason})"
+    if answer.decided_by == "rerank":
+        title += "\nre-ranked by the fine maps (the second stage)"
     if answer.rerank_note:
         title += f"\nsingle stage: {answer.rerank_note}"
     if answer.filtered is not None:
