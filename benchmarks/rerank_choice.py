@@ -117,7 +117,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, required=True)
     parser.add_argument("--models", nargs="+", default=["ocnn-clcr", "netvlad"])
-    parser.add_argument("--queries", type=int, default=150, help="queries a room")
+    parser.add_argument("--queries", type=int, default=100, help="queries a room")
     parser.add_argument("--cache", type=Path, default=Path("runs/rerank-choice"))
     parser.add_argument("--project", action="store_true",
                         help="O-CNN only: compare the cells through the model's own 1x1 "
@@ -126,8 +126,7 @@ def main() -> None:
     conditions = split_conditions(args.data)
     scenes = sorted(s for s in args.data.iterdir() if (s / "mapping" / "poses.csv").exists())
     grid = [RerankSettings(depth, weight, radius, tolerance) for depth, weight, radius, tolerance
-            in itertools.product((5, 10, 20, 32), (0.5, 1.0, 2.0, 4.0, 1e6),
-                                 (None, 0.3, 0.5, 1.0), (0, 1))]
+            in itertools.product((5, 10, 20), (0.5, 1.0, 2.0, None), (None, 0.3, 0.5), (0, 1))]
     for model in args.models:
         embedder = load_embedder(model)
         compress = _projection(model) if args.project else None

@@ -19,7 +19,7 @@ import numpy as np
 from ocnn_cli.db.store import Hit, MapStore
 from ocnn_cli.models.openset import TOP_K
 from ocnn_cli.models.rolls import roll_branches
-from ocnn_cli.rerank import RERANK, RerankError, reorder
+from ocnn_cli.rerank import RerankError, RerankSettings, reorder, settings_for
 from ocnn_cli.timing import stage
 
 if TYPE_CHECKING:  # descriptors loads a runtime: imported when a model is, not with this module
@@ -82,11 +82,13 @@ def search_depth(embedder: Embedder, top_k: int, rerank: int = 0) -> int:
 
 
 def rerank_depth(embedder: Embedder, rerank: str | int, name: str = "rerank") -> int:
-    """The shortlist a query re-ranks: ``"auto"`` is the model's default (`RERANK`: O-CNN
-    and NetVLAD checkpoints; 0 for those without a fine map), ``"none"`` 0 (the paper's
+    """The shortlist a query re-ranks: ``"auto"`` is the model's default (`settings_for`:
+    O-CNN and NetVLAD checkpoints; 0 for those without a fine map), ``"none"`` 0 (the paper's
     single stage), a whole number that depth. ``name``: how errors spell the parameter."""
     if rerank == "auto":
-        return RERANK.depth if embedder.fine_shape is not None else 0
+        if embedder.fine_shape is None:
+            return 0
+        return settings_for(embedder.meta.get("variant")).depth
     if rerank == "none":
         return 0
     if isinstance(rerank, str) and rerank.isdigit():
@@ -117,17 +119,19 @@ def rank(store: MapStore, embedder: Embedder, z: np.ndarray, k: int,
             return [Ranked(r.hits, r.rows, note=NO_FINE_MAP) for r in ranked]
         if store.fine_dim != int(np.prod(fine.shape[1:])):
             return [Ranked(r.hits, r.rows, note=OLD_MAP) for r in ranked]
-        return [_second_stage(store, r, f, depth) for r, f in zip(ranked, fine)]
+        settings = settings_for(embedder.meta.get("variant"))
+        return [_second_stage(store, r, f, depth, settings) for r, f in zip(ranked, fine)]
 
 
-def _second_stage(store: MapStore, ranked: Ranked, fine: np.ndarray, depth: int) -> Ranked:
+def _second_stage(store: MapStore, ranked: Ranked, fine: np.ndarray, depth: int,
+                  settings: RerankSettings) -> Ranked:
     """One query's ranking re-ranked by its fine map (ocnn_cli/rerank.py)."""
     n = min(depth, len(ranked.hits))
     candidates = store.fine([h.id for h in ranked.hits[:n]])
     if candidates is None:  # an exemplar without one: `map verify` names it
         return Ranked(ranked.hits, ranked.rows, note=OLD_MAP)
     shape = (n, *fine.shape)
-    done = reorder(ranked.hits, ranked.positions, fine, candidates.reshape(shape), RERANK)
+    done = reorder(ranked.hits, ranked.positions, fine, candidates.reshape(shape), settings)
     return Ranked([ranked.hits[i] for i in done.order], [ranked.rows[i] for i in done.order],
                   decided_by=RERANKED, coarse=ranked,
                   fine_rolls={ranked.hits[i].id: done.fine_rolls[i] for i in range(n)})

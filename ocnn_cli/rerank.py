@@ -15,7 +15,8 @@ query's rolled map and the exemplar's decoded one, so the codes' scale drops out
 distance is sqrt(2 - 2 s_k), the L2 distance of unit maps like the coarse one.
 
 The shortlist's first ``depth`` candidates are reordered by coarse + ``weight`` x fine
-distance, among those within ``radius_m`` of the coarse best (the rest keep their coarse
+distance (or the fine distance alone, the product's choice), among those within
+``radius_m`` of the coarse best (the rest keep their coarse
 order after them): the re-rank moves the answer among neighbours of the search's own
 answer, so a query that the search places well is not sent to a look-alike far away. The
 relative rotation comes from the fine roll distances (a bin refined by a parabola,
@@ -43,14 +44,22 @@ class RerankSettings:
     module `RERANK` constants below say which values, and docs/RESULTS.md how)."""
 
     depth: int  # the shortlist's first candidates that are re-ranked
-    weight: float  # fused distance = coarse + weight * fine
+    weight: float | None  # fused distance = coarse + weight * fine; None: fine alone
     radius_m: float | None  # only candidates this close to the coarse best (None: all)
     tolerance: int  # columns of parallax each exemplar column may match within
 
 
-# The product's second stage: depth, weight, radius and tolerance chosen on the validation
-# split (benchmarks/rerank_choice.py; docs/RESULTS.md), never on the evaluation split.
-RERANK = RerankSettings(depth=DEFAULT_RERANK_DEPTH, weight=1.0, radius_m=0.5, tolerance=0)
+# The product's second stage, a model family's own: depth, weight, radius and tolerance each
+# chosen on the validation split (benchmarks/rerank_choice.py; docs/RESULTS.md), never on
+# the evaluation split. O-CNN's and NetVLAD's best differ only in the parallax tolerance.
+RERANK = RerankSettings(depth=DEFAULT_RERANK_DEPTH, weight=None, radius_m=0.5, tolerance=1)
+NETVLAD_RERANK = RerankSettings(depth=DEFAULT_RERANK_DEPTH, weight=None, radius_m=0.5,
+                                tolerance=0)
+
+
+def settings_for(variant: str | None) -> RerankSettings:
+    """The second stage's settings for a model of this variant (its card's; `map_meta`)."""
+    return NETVLAD_RERANK if variant == "netvlad" else RERANK
 
 
 def _roll_index(w: int) -> np.ndarray:
@@ -130,7 +139,10 @@ def reorder(hits: list[Hit], positions: np.ndarray | None, query_fine: np.ndarra
     cells = _cell_similarities(query_fine, candidates_fine)
     fine = _distances(_tolerant(cells, settings.tolerance).sum(axis=2)).min(axis=1)
     coarse = np.array([h.distance for h in hits[:n]], np.float64)
-    fused = coarse + settings.weight * fine
+    if settings.weight is None:  # the fine distance alone; the coarse one breaks its ties
+        fused = np.lexsort((coarse, fine)).argsort().astype(np.float64)
+    else:
+        fused = coarse + settings.weight * fine
     eligible = np.ones(n, bool)
     if settings.radius_m is not None and positions is not None:
         eligible = np.linalg.norm(positions[:n] - positions[0], axis=1) <= settings.radius_m

@@ -3,7 +3,8 @@
 O-CNN variants and ``pixels`` run through the product's own map and query path
 (`build_map`, `Localizer.query`), so the bench measures what a user gets. Each row is the
 paper's single stage (``rerank="none"``) but the ``-rerank`` rows, which add the second stage
-(ocnn_cli/rerank.py) at its chosen depth; the ablation variants stay single-stage.
+(ocnn_cli/rerank.py) as the product runs it by default; the ablation variants stay
+single-stage.
 """
 
 from __future__ import annotations
@@ -27,7 +28,6 @@ from ocnn_cli.mapping import build_map
 from ocnn_cli.models.posenet import PoseNetConfig
 from ocnn_cli.models.poses import read_poses
 from ocnn_cli.models.zoo import list_models
-from ocnn_cli.rerank import RERANK
 
 
 class EmbeddingMethod(Method):
@@ -82,7 +82,8 @@ def _ocnn(variant: str) -> Callable[[], Method]:
 
 
 def _reranked(model: str) -> Callable[[], Method]:
-    return lambda: EmbeddingMethod(f"{model}-rerank", load_embedder(model), RERANK.depth)
+    """The model with its second stage as the product runs it (`rerank="auto"`)."""
+    return lambda: EmbeddingMethod(f"{model}-rerank", load_embedder(model), "auto")
 
 
 def _posenet(progress: Callable[[int, int], None] | None = None, **settings) -> Method:
