@@ -36,7 +36,7 @@ from ocnn_cli.lab.bench.metrics import (
     ground_truth_places,
 )
 from ocnn_cli.lab.bench.recall import QUERY_FOLDERS, Condition, split_conditions
-from ocnn_cli.rerank import RerankSettings, encode, reorder
+from ocnn_cli.rerank import RerankSettings, encode, reorder, settings_for
 
 SHORTLIST = 32
 
@@ -119,6 +119,8 @@ def main() -> None:
     parser.add_argument("--models", nargs="+", default=["ocnn-clcr", "netvlad"])
     parser.add_argument("--queries", type=int, default=100, help="queries a room")
     parser.add_argument("--cache", type=Path, default=Path("runs/rerank-choice"))
+    parser.add_argument("--product", action="store_true",
+                        help="score only the product's settings for each model (settings_for)")
     parser.add_argument("--project", action="store_true",
                         help="O-CNN only: compare the cells through the model's own 1x1 "
                         "projection (C -> d / rows channels), a map 2.5x smaller")
@@ -129,10 +131,11 @@ def main() -> None:
             in itertools.product((5, 10, 20), (0.5, 1.0, 2.0, None), (None, 0.3, 0.5), (0, 1))]
     for model in args.models:
         embedder = load_embedder(model)
+        settings_grid = [settings_for(embedder.meta.get("variant"))] if args.product else grid
         compress = _projection(model) if args.project else None
         results: dict[tuple, dict[Condition, dict]] = {}
         for condition in conditions:
-            parts: dict = {"single": []} | {s: [] for s in grid}
+            parts: dict = {"single": []} | {s: [] for s in settings_grid}
             maps: dict[str, tuple[np.ndarray, np.ndarray]] = {}
             for scene in scenes:
                 m_poses = read_poses(scene / "mapping" / "poses.csv")
@@ -156,7 +159,7 @@ def main() -> None:
                 rot = (np.array([rotation_from_roll_distances(h[0].roll_distances)
                                  for h in lists]) if embedder.roll else None)
                 parts["single"].append((single, rot, q_xy, truth, q_yaw))
-                for settings in grid:
+                for settings in settings_grid:
                     answers, rotations = [], []
                     for hits, qf in zip(lists, fq):
                         ids = [h.id for h in hits]

@@ -1,5 +1,6 @@
-"""Every number in the README's "What it scores" is the one in docs/results.json or
-docs/precision_recall.json (the run the section quotes), at the README's rounding.
+"""Every number in the README's "What it scores" is the one in docs/results.json,
+docs/precision_recall.json or docs/rerank.json (the runs the section quotes), at the README's
+rounding.
 
 Each claim below is a pattern over the section (``.`` spans lines) and the numbers its groups
 must hold; what is
@@ -18,6 +19,8 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = json.loads((ROOT / "docs" / "results.json").read_text())
 PRECISION_RECALL = json.loads((ROOT / "docs" / "precision_recall.json").read_text())
+RERANK = json.loads((ROOT / "docs" / "rerank.json").read_text())  # the two-stage run
+RERANK_TABLE = ("ocnn-clcr-rerank", "ocnn-clcr", "netvlad-rerank", "netvlad", "pixels")
 TABLE = ("ocnn-clcr", "netvlad", "disloc", "pixels", "posenet")  # the table's columns
 NUMBER = r"[-+]?\d[\d,]*(?:\.\d+)?"
 
@@ -51,6 +54,26 @@ def mean_ci(name: str, condition: str = "recall") -> list[float]:
 
 def exact_ci(name: str, condition: str = "recall") -> list[float]:
     return points(recall(name, condition)["intervals"]["recall_tolerance"][0])
+
+
+def reranked(name: str, condition: str) -> dict:
+    return next(r for r in RERANK["methods"] if r["name"] == name and r["condition"] == condition)
+
+
+def reranked_ci(name: str, condition: str, key: str) -> list[float]:
+    intervals = reranked(name, condition)["intervals"]
+    return points(intervals["mean_recall_tolerance"] if key == "mean"
+                  else intervals["recall_tolerance"][0])
+
+
+def two_stage_lead(other: str, key: str) -> list[float]:
+    """The two-stage O-CNN (the run's reference) minus ``other``, as mapped then rearranged."""
+    out = []
+    for condition in ("as-mapped", "rearranged"):
+        versus = reranked(other, condition)["versus_reference"]
+        out += ocnn_minus(versus["mean_recall_tolerance"] if key == "mean"
+                          else versus["recall_tolerance"][0])
+    return out
 
 
 def pr(name: str) -> dict:
@@ -139,6 +162,21 @@ CLAIMS: list[tuple[str, list[float]]] = [
      r"(\S+) m for (\S+)% of\s+those within (\d) m",
      [OCNN["tolerances_m"][5], 100 * OCNN["recall_tolerance"][5], 18.0,
       100 * OCNN["rotation_within_18deg"], 1.0, 0.5, 100 * OCNN["metres_within_0.5m"], 2.0]),
+    (r"Two stages \(issue (22)\): one run of `ocnn bench --metric recall-tolerance --condition "
+     r"both`\s+on the same split, (\S+) queries a condition",
+     [22.0, RERANK["methods"][0]["queries"]]),
+    *[(rf"\| {label} \|([^\n]*)\|\n",
+       [x for name in RERANK_TABLE for x in reranked_ci(name, condition, key)])
+      for label, condition, key in (
+          (r"recall at e = 0, as mapped \(%\)", "as-mapped", "exact"),
+          (r"recall at e = 0, rearranged \(%\)", "rearranged", "exact"),
+          (r"mean recall-tolerance, two-stage run, as mapped \(%\)", "as-mapped", "mean"),
+          (r"mean recall-tolerance, two-stage run, rearranged \(%\)", "rearranged", "mean"))],
+    *[(rf"{label}: (.*?) at e = 0 and (.*?) at the mean\.\n",
+       [*two_stage_lead(name, "exact"), *two_stage_lead(name, "mean")])
+      for label, name in (("minus its single stage", "ocnn-clcr"),
+                          ("minus NetVLAD's two stages", "netvlad-rerank"),
+                          ("minus pixels", "pixels"))],
 ]
 
 
