@@ -168,8 +168,8 @@ CLAIMS: list[tuple[str, list[float]]] = [
     *[(rf"\| {label} \|([^\n]*)\|\n",
        [x for name in RERANK_TABLE for x in reranked_ci(name, condition, key)])
       for label, condition, key in (
-          (r"recall at e = 0, as mapped \(%\)", "as-mapped", "exact"),
-          (r"recall at e = 0, rearranged \(%\)", "rearranged", "exact"),
+          (r"recall at e = 0, two-stage run, as mapped \(%\)", "as-mapped", "exact"),
+          (r"recall at e = 0, two-stage run, rearranged \(%\)", "rearranged", "exact"),
           (r"mean recall-tolerance, two-stage run, as mapped \(%\)", "as-mapped", "mean"),
           (r"mean recall-tolerance, two-stage run, rearranged \(%\)", "rearranged", "mean"))],
     *[(rf"{label}: (.*?) at e = 0 and (.*?) at the mean\.\n",
