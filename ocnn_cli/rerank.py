@@ -134,7 +134,8 @@ class Reordered:
 def reorder(hits: list[Hit], positions: np.ndarray | None, query_fine: np.ndarray,
             candidates_fine: np.ndarray, settings: RerankSettings) -> Reordered:
     """The shortlist ``hits`` (coarse order; positions (N, 2) or None) reordered by the fused
-    distance of its first ``len(candidates_fine)`` (module docstring)."""
+    distance of its first ``len(candidates_fine)`` (module docstring). Without positions (a
+    map of unposed exemplars) the radius gate cannot apply, and all of them take part."""
     n = len(candidates_fine)
     cells = _cell_similarities(query_fine, candidates_fine)
     fine = _distances(_tolerant(cells, settings.tolerance).sum(axis=2)).min(axis=1)
