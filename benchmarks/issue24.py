@@ -4,11 +4,11 @@
 
 Runs, one after the other on the same maps and JPEGs: benchmarks/runtime.py (the network
 alone, one thread), benchmarks/query.py (map build and warm `Localizer.query` by stage, on
-the split's home-11), benchmarks/serve.py (`ocnn serve` with 1, 2 and 4 clients, 1 and then
-2 workers; the in-process query; cold `ocnn query img.jpg` and `ocnn --help`), each backend
-in turn inside each. Prints the load average at the start and the end, and the figures the
-issue's targets name with the ratio of the two backends; every script's full output is kept
-in ``--logs``. About 5 minutes on an idle 2-core machine.
+the split's home-11, the default second stage), benchmarks/serve.py (`ocnn serve` with 1, 2
+and 4 clients, 1 and then 2 workers; the in-process query; cold `ocnn query img.jpg` and
+`ocnn --help`), each backend in turn inside each. Prints the load average at the start and
+the end, and the figures the issue's targets name with the ratio of the two backends; every
+script's full output is kept in ``--logs``. About 5 minutes on an idle 2-core machine.
 """
 
 from __future__ import annotations
@@ -25,6 +25,7 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 SPLIT = Path("ocnn-data/test-128x256-seed0-s0.1-l4-r500-d3-nfov256-rearranged")
 BACKENDS = ("onnx", "torch")
+QUERY_STAGES = ("decode", "network", "search", "rerank", "total")
 
 
 def run(script: str, args: list[str], logs: Path) -> str:
@@ -59,10 +60,10 @@ def query_rows(out: str) -> list[tuple[str, float, float, str]]:
     blocks = out.split("\nmodel ")[1:]
     per = [{"build": _number(r"= ([\d.]+) panoramas/s", b),
             **{stage: _number(rf"^  {stage}\s+([\d.]+) ms", b)
-               for stage in ("decode", "network", "search", "total")}} for b in blocks]
+               for stage in QUERY_STAGES}} for b in blocks]
     rows = [("map build, panoramas/s", per[0]["build"], per[1]["build"], "/s")]
     rows += [(f"Localizer.query (.png), {stage}, p50", per[0][stage], per[1][stage], "ms")
-             for stage in ("decode", "network", "search", "total")]
+             for stage in QUERY_STAGES]
     return rows
 
 
@@ -102,7 +103,7 @@ def main() -> None:
         (one_scene / "home-11").symlink_to((args.split / "home-11").resolve())
         rows = runtime_rows(run("runtime.py", ["--repeats", "10"], logs))
         rows += query_rows(run("query.py", ["--data", str(one_scene), "--queries", "100",
-                                            "--backends", *BACKENDS], logs))
+                                            "--backends", *BACKENDS, "--rerank", "auto"], logs))
         rows += serve_rows(run("serve.py", ["--queries", "100", "--workers", "1", "2",
                                             "--backends", *BACKENDS], logs))
     end_load = os.getloadavg()
