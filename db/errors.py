@@ -2,6 +2,15 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
+
+def listing(items: Sequence[Any], limit: int = 5) -> str:
+    """The first few of ``items`` for a message: 'a', 'b' and 3 more."""
+    shown = ", ".join(repr(i) for i in items[:limit])
+    return shown + (f" and {len(items) - limit} more" if len(items) > limit else "")
+
 
 class MapError(Exception):
     """Any problem with a map directory: missing, corrupt, read-only, misuse."""
@@ -21,3 +30,7 @@ class UnknownExemplar(MapError):
 
 class NameTaken(MapError):
     """An exemplar name that the map already holds (for another image)."""
+
+
+class MapUnavailable(MapError):
+    """The map's database server cannot be reached now (down, restarting, network): retry."""

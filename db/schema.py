@@ -2,7 +2,8 @@
 
 `exemplars` has one row a stored vector (`id` = the FAISS id); `meta` maps a key to a JSON
 value, holding the caller's keys (model, variant, w, d, ...) and the store's own (dim,
-index_type, index_generation, index_sha256, ...). `sqlite3 map.db` shows both.
+index_type, index_generation, index_sha256, ...). `sqlite3 map.db` shows both. The record
+and meta rules (`check_records`, `check_user_meta`, `now`) are both stores'.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
+from datetime import datetime, timezone
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +49,19 @@ RESERVED_META = frozenset(
     }
 )
 _IN_CHUNK = 500  # values per `IN (...)` query, well under SQLite's variable limit
+
+
+def now() -> str:
+    """The time a map or a row is made, as both stores record it."""
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def ocnn_version() -> str:
+    """The installed ocnn's version, recorded in a new map's meta."""
+    try:
+        return version("ocnn")
+    except PackageNotFoundError:
+        return "unknown"
 
 
 def create_schema(db: Database) -> None:

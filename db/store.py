@@ -30,16 +30,21 @@ import os
 import sqlite3
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from contextlib import suppress
-from datetime import datetime, timezone
-from importlib.metadata import PackageNotFoundError, version
+from contextlib import AbstractContextManager, suppress
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
 import faiss
 import numpy as np
-from ocnn_cli.db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
+from ocnn_cli.db.errors import (
+    MapEmpty,
+    MapError,
+    MapLocked,
+    NameTaken,
+    UnknownExemplar,
+    listing,
+)
 from ocnn_cli.db.index import (
     Hit,
     all_vectors,
@@ -55,6 +60,7 @@ from ocnn_cli.db.index import (
     tune_nprobe,
     write_index,
 )
+from ocnn_cli.db.kept import keeping, kept_path, kept_problems
 from ocnn_cli.db.lock import WriterLock
 from ocnn_cli.db.schema import (
     FORMAT_VERSION,
@@ -62,6 +68,8 @@ from ocnn_cli.db.schema import (
     check_user_meta,
     create_schema,
     is_map_db,
+    now,
+    ocnn_version,
     read_meta,
     rows_in,
     write_meta,
@@ -94,6 +102,15 @@ def _fsync_dir(path: Path) -> None:
 def _can_write(path: Path) -> bool:
     """Whether this process may write the map at ``path`` (its directory and map.db)."""
     return os.access(path, os.W_OK) and os.access(path / DB_NAME, os.W_OK)
+
+
+def _db_key(path: Path) -> tuple[int, int] | None:
+    """map.db's (device, inode): a `--rebuild` swaps in another file."""
+    try:
+        st = os.stat(path / DB_NAME)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
 
 
 def _generation_of(path: Path) -> int:
@@ -145,22 +162,6 @@ def replace_map(new: str | os.PathLike[str], path: str | os.PathLike[str]) -> No
         _fsync_dir(path)
 
 
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
-def _ocnn_version() -> str:
-    try:
-        return version("ocnn")
-    except PackageNotFoundError:
-        return "unknown"
-
-
-def _listing(items: Sequence[Any], limit: int = 5) -> str:
-    shown = ", ".join(repr(i) for i in items[:limit])
-    return shown + (f" and {len(items) - limit} more" if len(items) > limit else "")
-
-
 class MapStore:
     """An open map. Make one with `MapStore.create` or `MapStore.open`; close it after use."""
 
@@ -177,6 +178,7 @@ class MapStore:
         self._index = index
         self._meta = meta
         self._lock = lock
+        self._db_key = _db_key(path)
 
     # ----------------------------------------------------------------- opening and closing
 
@@ -243,8 +245,8 @@ class MapStore:
                         "format_version": FORMAT_VERSION,
                         "dim": dim,
                         "index_type": index_type,
-                        "ocnn_version": _ocnn_version(),
-                        "created": _now(),
+                        "ocnn_version": ocnn_version(),
+                        "created": now(),
                         "next_id": 0,
                         "index_generation": 1,
                         "index_sha256": sha,
@@ -453,11 +455,11 @@ class MapStore:
         taken += sorted(row["name"] for row in rows_in(self._db, "name", set(names)))
         if taken:
             raise NameTaken(
-                f"{self.path}: names already in the map or repeated: {_listing(taken)}"
+                f"{self.path}: names already in the map or repeated: {listing(taken)}"
             )
         first = int(self._meta["next_id"])
         ids = np.arange(first, first + len(rows), dtype=np.int64)
-        added = _now()
+        added = now()
         for row, i in zip(rows, ids, strict=True):
             row.update(id=int(i), added=added)
         updates: dict[str, Any] = {"next_id": first + len(rows)}
@@ -486,10 +488,11 @@ class MapStore:
         found = {row["name"]: row["id"] for row in rows_in(self._db, "name", names)}
         missing = [n for n in names if n not in found]
         if missing:
-            raise UnknownExemplar(f"{self.path}: not in the map: {_listing(missing)}")
+            raise UnknownExemplar(f"{self.path}: not in the map: {listing(missing)}")
         if not names:
             return 0
         ids = np.array(sorted(found.values()), dtype=np.int64)
+        kept = [kept_path(self.path, row) for row in rows_in(self._db, "id", ids.tolist())]
         self._index.remove_ids(ids)
 
         def delete() -> None:
@@ -499,7 +502,20 @@ class MapStore:
                 table.delete_where(f"id in ({', '.join('?' * len(part))})", part)
 
         self._commit(self._index, delete, {})
+        for path in kept:  # after the commit: a failed removal keeps the images
+            if path is not None:
+                path.unlink(missing_ok=True)
         return len(ids)
+
+    def keep_image(self, data: bytes, sha256: str) -> AbstractContextManager[str]:
+        """The image kept in the map directory (`db.kept`) for the add in the block."""
+        self._check_writable()
+        return keeping(self.path, data, sha256)
+
+    def kept_image(self, row: Mapping[str, Any]) -> Callable[[], bytes] | None:
+        """Reads the kept image of a row added through the API; None for others."""
+        path = kept_path(self.path, row)
+        return None if path is None else path.read_bytes
 
     def _commit(
         self, index: faiss.Index, apply_rows: Callable[[], object], updates: dict[str, Any]
@@ -547,6 +563,19 @@ class MapStore:
             "select value from meta where key = 'index_generation'"
         ).fetchone()
         return int(row[0])
+
+    def is_current(self) -> bool:
+        """False once another process committed a change or swapped in a rebuilt map.db;
+        True while nothing newer can be read (map.db moved away, a writer holds it)."""
+        key = _db_key(self.path)
+        if key is None:
+            return True
+        if key != self._db_key:
+            return False
+        try:
+            return self.generation() == self._meta["index_generation"]
+        except sqlite3.Error:
+            return True
 
     def _check_writable(self) -> None:
         if not self.writable:
@@ -609,7 +638,7 @@ class MapStore:
         by_key = {row[column]: row for row in rows_in(self._db, column, set(keys))}
         missing = [k for k in keys if k not in by_key]
         if missing:
-            raise UnknownExemplar(f"{self.path}: not in the map: {_listing(missing)}")
+            raise UnknownExemplar(f"{self.path}: not in the map: {listing(missing)}")
         return [by_key[k] for k in keys]
 
     def list(self) -> list[dict[str, Any]]:
@@ -665,4 +694,4 @@ class MapStore:
             problems.append(f"id {db_ids[-1]} is not below next_id {meta['next_id']}")
         if is_ivf(self._index) and not self._index.is_trained:
             problems.append("IVF index is not trained")
-        return problems
+        return problems + kept_problems(self.path, self.list())

@@ -8,9 +8,8 @@ Standard library only: every command module imports it for its help texts, and a
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
-MAP_ENV = "OCNN_MAP"  # the environment variable naming the map directory
+MAP_ENV = "OCNN_MAP"  # the environment variable naming the map (a directory or a URI)
 DEFAULT_MAP = "ocnn-map"  # the map directory when neither --map nor $OCNN_MAP says
 DEFAULT_MAP_HELP = f"${MAP_ENV} or ./{DEFAULT_MAP}"  # the same, as the help texts show it
 DEFAULT_MODEL = "ocnn-clcr"  # the shipped model a new map is built with
@@ -28,6 +27,6 @@ DEFAULT_MAX_TRACKS = 64  # tracks the service keeps open at once (each a few hun
 DEFAULT_TRACK_IDLE_S = 300.0  # a track without a frame this long is closed
 
 
-def default_map_path() -> Path:
+def default_map_path() -> str:
     """``$OCNN_MAP`` or ``./ocnn-map``: so `map build` then `query` needs no flag."""
-    return Path(os.environ.get(MAP_ENV) or DEFAULT_MAP)
+    return os.environ.get(MAP_ENV) or DEFAULT_MAP

@@ -2,7 +2,7 @@
 batches, add each batch atomically.
 
 A source is anything that yields a panorama: a file, an upload (bytes), a video frame. Each
-batch is one atomic `MapStore.add`, so a writer killed halfway leaves a valid map holding the
+batch is one atomic `Store.add`, so a writer killed halfway leaves a valid map holding the
 batches before the kill; a rerun skips what is there and adds the rest.
 """
 
@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from ocnn_cli.db.errors import NameTaken
-from ocnn_cli.db.store import MapStore
+from ocnn_cli.db.interface import Store
 from ocnn_cli.models.images import (
     PanoramaError,
     check_equirectangular,
@@ -62,7 +62,7 @@ class Source:
 
 @dataclass
 class BuildReport:
-    map_path: Path
+    map_path: Path | str  # the map, as messages name it
     added: list[str] = field(default_factory=list)
     already: list[str] = field(default_factory=list)
     skipped: list[tuple[str, str]] = field(default_factory=list)  # (source, reason)
@@ -111,7 +111,7 @@ def map_meta(embedder: Embedder) -> dict:
     }
 
 
-def check_model(store: MapStore, embedder: Embedder) -> None:
+def check_model(store: Store, embedder: Embedder) -> None:
     """Refuse a map that was built with another model: its descriptors are not comparable."""
     built_with = store.meta.get("model_sha256")
     if built_with != embedder.sha256:
@@ -123,7 +123,7 @@ def check_model(store: MapStore, embedder: Embedder) -> None:
 
 
 def add_sources(
-    store: MapStore,
+    store: Store,
     embedder: Embedder,
     sources: Iterable[Source],
     total: int,
@@ -162,7 +162,7 @@ def add_sources(
 
 def prepare(
     source: Source,
-    store: MapStore,
+    store: Store,
     embedder: Embedder,
     names_in_map: Container[str],
     force: bool = False,
@@ -209,7 +209,7 @@ def prepare(
     return record, pixels
 
 
-def add_batch(store: MapStore, embedder: Embedder, pending: list[tuple[dict, np.ndarray]],
+def add_batch(store: Store, embedder: Embedder, pending: list[tuple[dict, np.ndarray]],
               report: BuildReport | None = None) -> None:
     """Embed prepared sources (`prepare`) and add them to the map in one atomic change."""
     records = [record for record, _ in pending]

@@ -4,7 +4,7 @@ hloc (cvg/Hierarchical-Localization) keeps global descriptors in an HDF5 file wi
 per image name (its path relative to the image folder) holding ``global_descriptor`` (1-D)
 and ``image_size`` (width, height): `hloc/extract_features.py`; `pairs_from_retrieval.py`
 reads ``fd[name]["global_descriptor"]`` and ranks by the inner product. O-CNN's z depends on
-the heading, so the file holds its rotation-invariant key (`models/roll_key.py`: |DFT| of z
+the heading, so the file holds its rotation-invariant key (`db/roll_key.py`: |DFT| of z
 along the roll axis, unit-norm like z, so the inner product ranks like the key's distance, a
 lower bound of ocnn's min-over-rolls distance); a model without roll branching writes z.
 
@@ -23,10 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ocnn_cli.db.store import MapStore
+from ocnn_cli.db.maps import Location, as_location, open_store
+from ocnn_cli.db.roll_key import roll_key
 from ocnn_cli.localize import Localizer, expand_queries
 from ocnn_cli.models.images import PanoramaError, image_header, load_panorama
-from ocnn_cli.models.roll_key import roll_key
 
 DESCRIPTOR = "global_descriptor"
 IMAGE_SIZE = "image_size"
@@ -52,7 +52,7 @@ def global_descriptors(z: np.ndarray, roll: bool) -> np.ndarray:
 Progress = Callable[[int, int], None]
 
 
-def export_global_features(map_path: Path, out: Path, queries: list[Path] | None = None,
+def export_global_features(map_path: Location, out: Path, queries: list[Path] | None = None,
                            force: bool = False, progress: Progress | None = None,
                            prefixes: tuple[str, str] = ("", "")) -> ExportReport:
     """Every exemplar's global descriptor (and each query image's, embedded by the map's
@@ -62,7 +62,7 @@ def export_global_features(map_path: Path, out: Path, queries: list[Path] | None
     import h5py
 
     map_prefix, query_prefix = prefixes
-    with Localizer.open(map_path) as localizer, MapStore.open(map_path) as store:
+    with Localizer.open(map_path) as localizer, open_store(as_location(map_path)) as store:
         meta = store.meta
         rows = store.list()
         ids, vectors = store.vectors()
@@ -100,7 +100,7 @@ def export_global_features(map_path: Path, out: Path, queries: list[Path] | None
     return report
 
 
-def export_pairs(map_path: Path, queries: list[Path], out: Path, top_k: int,
+def export_pairs(map_path: Location, queries: list[Path], out: Path, top_k: int,
                  force: bool = False, progress: Progress | None = None,
                  prefixes: tuple[str, str] = ("", "")) -> ExportReport:
     """hloc's pairs file: each query's ``top_k`` exemplars by ocnn's search, best first;

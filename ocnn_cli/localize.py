@@ -4,24 +4,23 @@ A query is decoded, embedded, and its descriptor ranked against the map (ocnn_cl
 its w rolls in one batch); the best roll, refined below one bin from the exact per-roll
 distances, is the relative rotation.
 
-The Localizer keeps the model and a read-only snapshot of the map (index and rows) in
-memory. Before each query it compares the generation that map.db last committed (one
-indexed SQLite read) and map.db's inode (one stat, for a `--rebuild` that swapped the map's
-files) with its snapshot's, and reopens the map when either changed, so a change made by
-another process is seen by the next query and a half-written change never is. A map rebuilt
-with another model is searched only with that model's descriptors (`query_many`). Changes
-take the map's writer lock for their duration (`MapLocked` while another process holds it);
-an add keeps its image in the map directory, a failed one keeps nothing, and a removal
-deletes what was kept.
+The map is a directory or a database URI (`ocnn_cli.db.maps`); the Localizer uses only the
+store interface (`ocnn_cli.db.interface.Store`). It keeps the model and an open store: before
+each query it asks the store whether it still answers as the map now is (a directory map:
+its committed generation and map.db's inode against its snapshot's; a database map: whether
+it was rebuilt, its rows being read as committed at each query) and reopens it when not, so
+a change made by another process is seen by the next query and a half-written change never
+is. A map rebuilt with another model is searched only with that model's descriptors
+(`query_many`). Changes take the map's writer lock for their duration (`MapLocked` while
+another process holds it); an add keeps its image where every reader of the map can read it
+(`Store.keep_image`), a failed one keeps nothing, and a removal deletes what was kept.
 """
 
 from __future__ import annotations
 
 import os
-import sqlite3
 import threading
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
@@ -29,9 +28,16 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ocnn_cli.db.errors import MapError, MapLocked, UnknownExemplar
-from ocnn_cli.db.lock import WriterLock
-from ocnn_cli.db.store import DB_NAME, MapStore
+from ocnn_cli.db.errors import MapError, MapUnavailable, UnknownExemplar
+from ocnn_cli.db.interface import Store
+from ocnn_cli.db.maps import (
+    Location,
+    as_location,
+    create_store,
+    map_exists,
+    open_store,
+    verify_lock,
+)
 from ocnn_cli.defaults import DEFAULT_EVERY, DEFAULT_MODEL, DEFAULT_TOP_K
 from ocnn_cli.exemplars import (
     BuildReport,
@@ -63,7 +69,6 @@ if TYPE_CHECKING:  # descriptors loads a runtime: imported when a model is, not 
     from ocnn_cli.descriptors import Embedder
     from ocnn_cli.tracking import Tracker
 
-KEPT_IMAGES = "images"  # inside the map directory: panoramas added through the API
 NO_RULE = "the model has no 'not in the map' rule (judge by the metres with max_metres)"
 MODEL_RETRIES = 3  # a query embedded again when the map is rebuilt with another model meanwhile
 
@@ -185,13 +190,12 @@ class Localizer:
     embedding is not. The model loads on the first query or add (or `embedder`).
     """
 
-    def __init__(self, path: Path, store: MapStore, model: str | Embedder | None,
+    def __init__(self, location: Location, store: Store, model: str | Embedder | None,
                  spelling: Spelling = PYTHON) -> None:
-        self.path = path
+        self.path = store.path  # how messages name the map (a URI without its password)
         self.spelling = spelling  # how error messages name parameters: the caller's face
+        self._location = location
         self._store = store
-        self._generation = int(store.meta["index_generation"])
-        self._db_key = self._stat_db()
         self._model = model  # None: whichever model built the map, followed across rebuilds
         self._embedder: Embedder | None = None if _is_model_name(model) else model
         self._lock = threading.Lock()  # the snapshot and its SQLite connection
@@ -203,14 +207,15 @@ class Localizer:
     @classmethod
     def open(
         cls,
-        map_dir: str | os.PathLike,
+        map_dir: Location,
         model: str | Embedder | None = None,
         *,
         create: bool = False,
         index_type: str = "flat",
         spelling: Spelling = PYTHON,
     ) -> Localizer:
-        """Open the map at ``map_dir``; ``model`` (a name, a checkpoint path or an `Embedder`)
+        """Open the map at ``map_dir`` (a directory, or a ``postgresql://...?map=NAME`` URI:
+        README "A shared map"); ``model`` (a name, a checkpoint path or an `Embedder`)
         defaults to the one that built the map and must match it (`BuildError` otherwise).
 
         With ``create``, a missing map is created empty for ``model`` (default ocnn-clcr)
@@ -219,13 +224,13 @@ class Localizer:
         """
         from ocnn_cli.descriptors import load_embedder
 
-        path = Path(map_dir)
-        if create and not (path / DB_NAME).exists():
+        location = as_location(map_dir)
+        if create and not map_exists(location):
             embedder = load_embedder(model or DEFAULT_MODEL) if _is_model_name(model) else model
-            MapStore.create(path, map_meta(embedder), dim=embedder.dim,
-                            index_type=index_type, exist_ok=True).close()
+            create_store(location, map_meta(embedder), dim=embedder.dim,
+                         index_type=index_type, exist_ok=True).close()
             model = embedder
-        localizer = cls(path, MapStore.open(path), model, spelling)
+        localizer = cls(location, open_store(location), model, spelling)
         if localizer._embedder is not None:
             check_model(localizer._store, localizer._embedder)
         return localizer
@@ -253,7 +258,7 @@ class Localizer:
             store = self._fresh_store()
         return self._embedder_for(store)
 
-    def _embedder_for(self, store: MapStore) -> Embedder:
+    def _embedder_for(self, store: Store) -> Embedder:
         """The model for ``store``'s descriptors: the map's own unless one was given at open
         (then `BuildError` if the map was built with another)."""
         from ocnn_cli.descriptors import load_embedder
@@ -387,20 +392,21 @@ class Localizer:
     ) -> bool:
         """Add one panorama as exemplar ``name``; False if the map already holds this image.
 
-        The image is kept inside the map directory (``images/<sha256>.jpg|png``), so the map
-        can be rebuilt with another model. A name the map holds for another image raises
-        `NameTaken`; a bad image `PanoramaError`; another writer `MapLocked`.
+        The image is kept with the map (``images/<sha256>.jpg|png`` in a directory map, a
+        row of the database's), so the map can be rebuilt with another model. A name the map
+        holds for another image raises `NameTaken`; a bad image `PanoramaError`; another
+        writer `MapLocked`.
         """
         check_name(name)
         data = _encoded(image, name)
-        with self._write_lock, MapStore.open(self.path, writable=True) as store:
+        with self._write_lock, open_store(self._location, writable=True) as store:
             embedder = self._embedder_for(store)  # the map's model now, rebuilt or not
             taken = {name} if _holds_name(store, name) else set()
             entry = prepare(Source(name=name, source=name, pose=pose, data=data), store,
                             embedder, taken, force, self.spelling)
             if entry is None:
                 return False
-            with self._keeping(data, entry[0]["sha256"]) as kept:
+            with store.keep_image(data, entry[0]["sha256"]) as kept:
                 entry[0]["source"] = kept  # the row names the kept copy; errors named the input
                 add_batch(store, embedder, [entry])
         return True
@@ -420,7 +426,7 @@ class Localizer:
     ) -> BuildReport:
         """Add every source the map does not hold yet (by sha256), in atomic batches; bad
         images and names taken by other images are skipped and reported, not raised."""
-        with self._write_lock, MapStore.open(self.path, writable=True) as store:
+        with self._write_lock, open_store(self._location, writable=True) as store:
             return add_sources(store, self._embedder_for(store), sources, total, force,
                                progress, self.spelling)
 
@@ -428,48 +434,20 @@ class Localizer:
         """Remove exemplars by name, and the images kept for them (`UnknownExemplar` if one
         is not there; then none goes)."""
         names = [names] if isinstance(names, str) else list(names)
-        with self._write_lock, MapStore.open(self.path, writable=True) as store:
-            kept = [self.kept_image(row) for row in store.get(names)]
-            removed = store.remove(names)
-            for path in kept:
-                if path is not None:
-                    path.unlink(missing_ok=True)
-        return removed
+        with self._write_lock, open_store(self._location, writable=True) as store:
+            return store.remove(names)
 
-    def kept_image(self, row: dict[str, Any]) -> Path | None:
-        """Where the image of an exemplar added through the API is kept; None for others."""
-        source = row.get("source") or ""
-        return self.path / source if source.startswith(f"{KEPT_IMAGES}/") else None
+    def kept_image(self, row: dict[str, Any]) -> Callable[[], bytes] | None:
+        """How to read the kept image of an exemplar added through the API; None for others."""
+        with self._lock:
+            return self._fresh_store().kept_image(row)
 
     def verify(self) -> list[str]:
-        """`MapStore.verify`'s problems, and kept images without an exemplar or exemplars
-        whose kept image is gone. Under the writer lock where the map is writable, so that an
-        add in progress (its image written, its row not yet committed) is not a problem."""
-        try:
-            lock: WriterLock | None = WriterLock(self.path)
-        except MapLocked:
-            raise
-        except MapError:  # a read-only map: nobody can be adding to it
-            lock = None
-        folder = self.path / KEPT_IMAGES
-        try:
-            with self._lock:
-                store = self._fresh_store()
-                problems = store.verify()
-                rows = store.list()
-            on_disk = set(folder.iterdir()) if folder.is_dir() else set()
-        finally:
-            if lock is not None:
-                lock.release()
-        kept = {self.kept_image(row): row["name"] for row in rows}
-        kept.pop(None, None)
-        problems += [f"{KEPT_IMAGES}/{path.name}: a kept image no exemplar uses (left by a "
-                     "failed or interrupted add); remove it"
-                     for path in sorted(on_disk - set(kept))]
-        problems += [f"{name!r}: its kept image {path.relative_to(self.path)} is missing, so "
-                     "a rebuild cannot keep it"
-                     for path, name in kept.items() if path not in on_disk]
-        return problems
+        """The store's problems, kept images included. A directory map is checked under its
+        writer lock where it is writable, so that an add in progress (its image written, its
+        row not yet committed) is not a problem; a database map in one snapshot."""
+        with verify_lock(self._location), self._lock:
+            return self._fresh_store().verify()
 
     # --------------------------------------------------------------------------- internals
 
@@ -484,64 +462,28 @@ class Localizer:
         check_equirectangular(pixels, label, force, self.spelling.force)
         return pixels
 
-    @contextmanager
-    def _keeping(self, data: bytes, sha: str) -> Iterator[str]:
-        """The image written into the map directory (atomically) for the change in the block,
-        and removed again if the change fails; yields its path relative to the map."""
-        folder = self.path / KEPT_IMAGES
-        made_folder = not folder.is_dir()
-        suffix = "png" if data.startswith(b"\x89PNG") else "jpg"
-        relative = f"{KEPT_IMAGES}/{sha}.{suffix}"
-        target = self.path / relative
-        wrote = not target.exists()  # one there already (an orphan) stays as it was
-        try:
-            folder.mkdir(exist_ok=True)
-            if wrote:
-                _write_file(target, data)
-            yield relative
-        except BaseException:
-            if wrote:
-                target.unlink(missing_ok=True)
-            if made_folder:
-                with suppress(OSError):
-                    folder.rmdir()
-            raise
-
-    def _stat_db(self) -> tuple[int, int] | None:
-        try:
-            st = os.stat(self.path / DB_NAME)
-        except OSError:
-            return None
-        return st.st_dev, st.st_ino
-
-    def _fresh_store(self) -> MapStore:
-        """The newest committed snapshot (call with ``_lock`` held); see the module docstring."""
-        key = self._stat_db()
-        if key is None:  # map.db is gone (the directory moved or deleted): keep the snapshot
+    def _fresh_store(self) -> Store:
+        """The store as the map now is (call with ``_lock`` held); see the module docstring."""
+        if self._store.is_current():
             return self._store
-        if key == self._db_key:
-            try:
-                if self._store.generation() == self._generation:
-                    return self._store
-            except sqlite3.Error:  # a writer holds the database: the snapshot stays valid
-                return self._store
         try:
-            store = MapStore.open(self.path)
+            store = open_store(self._location)
+        except MapUnavailable:
+            raise
         except MapError:  # caught between a rename and the next: retry at the next query
             return self._store
         old, self._store = self._store, store
         old.close()
-        self._generation = int(store.meta["index_generation"])
-        self._db_key = key
         return store
 
 
-def map_model(map_dir: str | os.PathLike) -> str | None:
+def map_model(map_dir: Location) -> str | None:
     """The model (a shipped name or a checkpoint path) that built the map at ``map_dir``, or
     None where there is no map yet: what a rerun of `map build` embeds with."""
-    if not (Path(map_dir) / DB_NAME).exists():
+    location = as_location(map_dir)
+    if not map_exists(location):
         return None
-    with MapStore.open(map_dir) as store:
+    with open_store(location) as store:
         return _model_of(store.meta)
 
 
@@ -549,21 +491,7 @@ def _model_of(meta: dict[str, Any]) -> str:
     return meta.get("model_source") or meta["model"]
 
 
-def _write_file(target: Path, data: bytes) -> None:
-    """``data`` as ``target``, whole or not at all (a partial file never stays)."""
-    partial = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-    try:
-        with open(partial, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(partial, target)
-    except BaseException:
-        partial.unlink(missing_ok=True)
-        raise
-
-
-def _holds_name(store: MapStore, name: str) -> bool:
+def _holds_name(store: Store, name: str) -> bool:
     try:
         store.get([name])
     except UnknownExemplar:
@@ -623,7 +551,7 @@ def expand_queries(paths: list[Path]) -> list[Path | PanoramaError]:
 
 def localize_files(
     paths: list[Path],
-    map_path: Path,
+    map_path: Location,
     top_k: int = DEFAULT_TOP_K,
     force: bool = False,
     every: float = DEFAULT_EVERY,

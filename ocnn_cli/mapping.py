@@ -1,30 +1,37 @@
 """`map build`: a map from a folder of panoramas or a 360 video, through the Localizer.
 
-A rerun adds only what the map does not hold (by sha256). ``rebuild`` builds a fresh map in
-a folder inside the map directory, under the old map's writer lock, embeds again the
+A rerun adds only what the map does not hold (by sha256). ``rebuild`` builds a fresh map
+beside the old one (`ocnn_cli.db.maps.staging`: a folder inside the map directory, or a
+staging map in the same database), under the old map's writer lock, embeds again the
 exemplars added through the API (from their kept images; it refuses, changing nothing,
-where one cannot be), and swaps the new map's files in (`replace_map`) only when done: the
-directory itself is never renamed (it may be a mount point), a failed or interrupted
-rebuild (SIGTERM included) leaves the old map and no folder behind, and a reader sees the
-old map or the new one.
+where one cannot be), and swaps the new map in (`ocnn_cli.db.maps.replace`: one rename, or
+one transaction) only when done: a directory itself is never renamed (it may be a mount
+point), a failed or interrupted rebuild (SIGTERM included) leaves the old map and no
+staging map behind, and a reader sees the old map or the new one.
 """
 
 from __future__ import annotations
 
 import itertools
-import shutil
-import tempfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from ocnn_cli.db.errors import MapError
-from ocnn_cli.db.lock import WriterLock
-from ocnn_cli.db.store import DB_NAME, replace_map
+from ocnn_cli.db.maps import (
+    Location,
+    as_location,
+    display,
+    has_kept_images,
+    map_exists,
+    replace,
+    staging,
+    writer_lock,
+)
 from ocnn_cli.defaults import DEFAULT_EVERY
 from ocnn_cli.exemplars import BuildError, BuildReport, Source
-from ocnn_cli.localize import KEPT_IMAGES, Localizer
+from ocnn_cli.localize import Localizer
 from ocnn_cli.models.poses import Pose, read_poses
 from ocnn_cli.panorama import folder_images
 from ocnn_cli.sfm.poses import SfmPoses
@@ -51,7 +58,6 @@ class MapSources:
     # cameras without an image.
     left_out: list[tuple[str, str]] = field(default_factory=list)
 
-STAGING_PREFIX = ".rebuild-"  # the new map's folder inside the map directory, while built
 
 
 def map_sources(
@@ -105,7 +111,7 @@ def map_sources(
 
 def build_map(
     source: Path,
-    map_path: Path,
+    map_path: Location,
     embedder: Embedder,
     poses_path: Path | SfmPoses | None = None,
     index_type: str = "flat",
@@ -117,10 +123,10 @@ def build_map(
     """Embed every panorama of ``source`` (a folder or a video) into the map at ``map_path``
     (created if missing) with ``embedder``; ``poses_path`` is a poses CSV or the poses of a
     reconstruction (`ocnn_cli.sfm.poses.read_reconstruction`); see the module docstring."""
-    source, map_path = Path(source), Path(map_path)
+    source, map_path = Path(source), as_location(map_path)
     found = map_sources(source, poses_path, every, force)
     sources, total = found.items, found.total
-    if rebuild and (map_path / DB_NAME).exists():
+    if rebuild and map_exists(map_path):
         with sigterm_raises():
             report = _rebuild(map_path, embedder, index_type, sources, total, force, progress)
     else:
@@ -132,49 +138,41 @@ def build_map(
 
 
 def _rebuild(map_path, embedder, index_type, sources, total, force, progress) -> BuildReport:
-    """The map built anew in a folder inside it, then swapped in (module docstring)."""
-    lock = WriterLock(map_path)  # no change to the old map meanwhile: it would be lost
+    """The map built anew beside the old one, then swapped in (module docstring)."""
+    lock = writer_lock(map_path)  # no change to the old map meanwhile: it would be lost
     try:
-        for stale in map_path.glob(f"{STAGING_PREFIX}*"):  # left by a killed rebuild
-            shutil.rmtree(stale, ignore_errors=True)
-        kept = _kept_sources(map_path)
-        try:
-            staging = Path(tempfile.mkdtemp(prefix=STAGING_PREFIX, dir=map_path))
-        except OSError as exc:
-            raise BuildError(f"{map_path}: cannot rebuild the map here ({exc.strerror})") from None
-        try:
-            report = _add(staging, embedder, index_type, sources, total, force, progress)
-            if kept:  # accepted once, so not refused as not 2:1 now
-                again = _add(staging, embedder, index_type, kept, len(kept), True, None)
-                _refuse_losses(map_path, kept, again.skipped)
-                report.kept = again.added + again.already
-            replace_map(staging, map_path)
-        except OSError as exc:
-            raise BuildError(f"{map_path}: cannot rebuild the map here "
-                             f"({exc.strerror or exc}); the map is as it was") from None
-        finally:
-            shutil.rmtree(staging, ignore_errors=True)
+        with staging(map_path) as new:
+            kept = _kept_sources(map_path)
+            try:
+                report = _add(new, embedder, index_type, sources, total, force, progress)
+                if kept:  # accepted once, so not refused as not 2:1 now
+                    again = _add(new, embedder, index_type, kept, len(kept), True, None)
+                    _refuse_losses(map_path, kept, again.skipped)
+                    report.kept = again.added + again.already
+                replace(new, map_path)
+            except OSError as exc:
+                raise BuildError(f"{display(map_path)}: cannot rebuild the map here "
+                                 f"({exc.strerror or exc}); the map is as it was") from None
     finally:
         lock.release()
-    report.map_path = map_path
+    report.map_path = as_location(display(map_path))  # the map's, not the staging map's
     return report
 
 
-def _kept_sources(map_path: Path) -> list[Source]:
+def _kept_sources(map_path: Location) -> list[Source]:
     """The exemplars added through the API, to be embedded again from their kept images."""
     try:
         localizer = Localizer.open(map_path)
     except MapError as exc:
-        folder = map_path / KEPT_IMAGES
-        if folder.is_dir() and any(folder.iterdir()):
+        if has_kept_images(map_path):
             raise BuildError(f"{exc}; so the exemplars added through the API cannot be kept: "
-                             f"move {folder} away to rebuild without them") from None
+                             f"move {Path(map_path) / 'images'} away to rebuild without them"
+                             ) from None
         return []
     with localizer:
         rows = localizer.list()
-        return [Source(name=row["name"], source=row["source"], pose=_pose(row),
-                       read=image.read_bytes)
-                for row in rows if (image := localizer.kept_image(row)) is not None]
+        return [Source(name=row["name"], source=row["source"], pose=_pose(row), read=read)
+                for row in rows if (read := localizer.kept_image(row)) is not None]
 
 
 def _pose(row: dict) -> Pose | None:
@@ -184,15 +182,15 @@ def _pose(row: dict) -> Pose | None:
                 yaw_deg=row.get("yaw_deg"), scene=row.get("scene"), room=row.get("room"))
 
 
-def _refuse_losses(map_path: Path, kept: list[Source], skipped: list[tuple[str, str]]) -> None:
+def _refuse_losses(map_path: Location, kept: list[Source], skipped: list[tuple[str, str]]) -> None:
     """A rebuild that cannot keep an exemplar added through the API does not happen."""
     if skipped:
         names = {source.source: source.name for source in kept}
         first = "; ".join(f"{names[source]!r}: {reason}" for source, reason in skipped[:3])
         raise BuildError(
-            f"{map_path}: the rebuild would lose {len(skipped)} exemplar(s) added through the "
-            f"API ({first}); remove them first (ocnn map remove NAME) or keep their images; "
-            "the map is as it was")
+            f"{display(map_path)}: the rebuild would lose {len(skipped)} exemplar(s) added "
+            f"through the API ({first}); remove them first (ocnn map remove NAME) or keep "
+            "their images; the map is as it was")
 
 
 def _add(map_path, embedder, index_type, sources, total, force, progress) -> BuildReport:

@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ocnn_cli.db.store import Hit, MapStore
+from ocnn_cli.db.hits import Hit
+from ocnn_cli.db.interface import Store
 from ocnn_cli.models.openset import TOP_K
 from ocnn_cli.models.rolls import roll_branches
 
@@ -62,7 +63,7 @@ def search_depth(embedder: Embedder, top_k: int) -> int:
     return max(top_k, TOP_K) if embedder.openset is not None else top_k
 
 
-def rank(store: MapStore, embedder: Embedder, z: np.ndarray, k: int,
+def rank(store: Store, embedder: Embedder, z: np.ndarray, k: int,
          exclude: Iterable[int] = ()) -> list[Ranked]:
     """The ``k`` nearest rows of ``store`` for each descriptor of ``z`` (B, w, d), by
     min-over-rolls distance, leaving out the rows whose ids are in ``exclude``."""

@@ -30,7 +30,15 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from swagger_ui_bundle import swagger_ui_path
 
 from ocnn_cli import __version__
-from ocnn_cli.db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
+from ocnn_cli.db.errors import (
+    MapEmpty,
+    MapError,
+    MapLocked,
+    MapUnavailable,
+    NameTaken,
+    UnknownExemplar,
+)
+from ocnn_cli.db.maps import as_location
 from ocnn_cli.defaults import (
     DEFAULT_MAX_BODY,
     DEFAULT_MAX_TRACKS,
@@ -178,7 +186,7 @@ def _library_error(request: Request, exc: Exception) -> JSONResponse:
         return _error(409, exc, {"Retry-After": str(RETRY_AFTER_S)})
     if isinstance(exc, TooManyTracks):
         return _error(429, exc, {"Retry-After": str(RETRY_AFTER_S)})
-    if isinstance(exc, ModelChanged):
+    if isinstance(exc, (ModelChanged, MapUnavailable)):
         return _error(503, exc, {"Retry-After": str(RETRY_AFTER_S)})
     status = next(code for kind, code in ERROR_STATUS if isinstance(exc, kind))
     return _error(status, exc)
@@ -472,7 +480,7 @@ def create_app(
 class ServeSettings:
     """What `ocnn serve` hands each uvicorn worker (through the environment)."""
 
-    map_path: Path
+    map_path: Path | str  # a directory, or a database map's URI
     token_file: Path | None = None
     max_body: int = DEFAULT_MAX_BODY
     threads: int = 1  # the runtime's, FAISS's and OpenCV's threads per worker (`ocnn --threads`)
@@ -492,7 +500,7 @@ class ServeSettings:
     def from_env(cls) -> ServeSettings:
         token_file = os.environ.get(ENV_TOKEN_FILE) or None
         tracks_path = os.environ.get(ENV_TRACKS) or None
-        return cls(Path(os.environ[ENV_MAP]), Path(token_file) if token_file else None,
+        return cls(as_location(os.environ[ENV_MAP]), Path(token_file) if token_file else None,
                    int(os.environ.get(ENV_MAX_BODY, DEFAULT_MAX_BODY)),
                    int(os.environ.get(ENV_THREADS, 1)), bool(os.environ.get(ENV_LOG)),
                    Path(tracks_path) if tracks_path else None,

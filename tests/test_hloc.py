@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 import pytest
 from conftest import write_rgb
-from ocnn_cli.models.roll_key import roll_key
+from ocnn_cli.db.roll_key import roll_key
 from typer.testing import CliRunner
 
 from ocnn_cli.cli import app

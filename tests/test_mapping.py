@@ -468,7 +468,7 @@ def test_verify_reports_stray_and_missing_kept_images(tmp_path, pano_dir):
     assert runner.invoke(app, ["map", "verify", "--map", str(map_path)]).exit_code == 0
     with Localizer.open(map_path) as localizer:
         assert localizer.add(photo_panorama(23)[:, ::-1].copy(), "window")
-        window = next(localizer.kept_image(r) for r in localizer.list() if r["name"] == "window")
+        window = next(map_path / r["source"] for r in localizer.list() if r["name"] == "window")
     window.unlink()
     (map_path / "images" / f"{'0' * 64}.png").write_bytes(b"left by a crash")
     result = runner.invoke(app, ["map", "verify", "--map", str(map_path)])

@@ -28,13 +28,19 @@ def stdout_console() -> Console:
 
 SKIPPED_EXIT = 3  # a command that went on past files it could not use, each listed
 
-# `--map DIR`, declared once for every command that opens a map; None: `map_path_or_default`.
-MapOption = typer.Option(None, "--map", help="Map directory.", show_default=DEFAULT_MAP_HELP)
+# `--map DIR|URI`, declared once for every command that opens a map; None:
+# `map_path_or_default`. A string: a URI must reach the store as typed (a Path folds its //).
+MapOption = typer.Option(
+    None, "--map", help="Map directory, or a database map: postgresql://USER@HOST:PORT/DB?map=NAME.",
+    show_default=DEFAULT_MAP_HELP)
 
 
-def map_path_or_default(map_path: Path | None) -> Path:
-    """The map directory a command was given, else ``$OCNN_MAP`` or ``./ocnn-map``."""
-    return map_path or default_map_path()
+def map_path_or_default(map_path: str | None) -> str | Path:
+    """The map a command was given, else ``$OCNN_MAP`` or ``./ocnn-map``: a URI as a string,
+    a directory as a Path."""
+    from ocnn_cli.db.maps import as_location
+
+    return as_location(map_path or default_map_path())
 
 
 def fail(message: str, code: int = 2) -> None:

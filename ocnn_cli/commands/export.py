@@ -32,7 +32,7 @@ QueryPrefix = typer.Option("", "--query-prefix", help="Starts every query's name
 @app.command()
 def hloc(
     out: Path = typer.Argument(..., help="The HDF5 file to write (hloc's global features)."),
-    map_path: Path | None = MapOption,
+    map_path: str | None = MapOption,
     queries: list[Path] = typer.Option(
         [], "--queries", help="Query panoramas or folders of them, described too.",
         show_default="none: the exemplars only"),
@@ -46,7 +46,7 @@ def hloc(
     One group an image name with `global_descriptor` and `image_size`, as
     hloc/extract_features.py writes them, for hloc/pairs_from_retrieval.py. O-CNN's
     descriptor depends on the heading, so the file holds its rotation-invariant form: |DFT|
-    along the roll axis (models/roll_key.py). Exit status 3 when query images were skipped.
+    along the roll axis (db/roll_key.py). Exit status 3 when query images were skipped.
     """
     from ocnn_cli.hloc import export_global_features
 
@@ -59,7 +59,7 @@ def hloc(
 @app.command()
 def pairs(
     out: Path = typer.Argument(..., help="The pairs file to write (hloc's pairs-*.txt)."),
-    map_path: Path | None = MapOption,
+    map_path: str | None = MapOption,
     queries: list[Path] = typer.Option(
         ..., "--queries", help="Query panoramas or folders of them."),
     top_k: int = typer.Option(DEFAULT_PAIRS_TOP_K, "--top-k", min=1, help="Exemplars a query."),

@@ -39,7 +39,7 @@ def build(
     source: Path = typer.Argument(
         ..., help="Folder of equirectangular JPEG/PNG panoramas, or a 360 video."
     ),
-    map_path: Path | None = MapOption,
+    map_path: str | None = MapOption,
     model: str | None = typer.Option(
         None, help="Shipped model name or checkpoint path.",
         show_default=f"the map's own model; {DEFAULT_MODEL} for a new map"
@@ -119,7 +119,7 @@ def build(
     if not quiet:
         kept = f"; kept {len(report.kept)} added through the API" if report.kept else ""
         console.print(
-            f"{map_path}: added {len(report.added)}, already there {len(report.already)}, "
+            f"{report.map_path}: added {len(report.added)}, already there {len(report.already)}, "
             f"skipped {len(report.skipped)} of {report.total} files{kept}"
         )
     if report.skipped:
@@ -148,7 +148,7 @@ def _first(names: list[str], shown: int = 3) -> str:
 
 
 @app.command()
-def info(map_path: Path | None = MapOption,
+def info(map_path: str | None = MapOption,
          as_json: bool = typer.Option(False, "--json", help="One JSON object.")) -> None:
     """What the map holds and which model built it."""
     from ocnn_cli.localize import Localizer
@@ -167,7 +167,7 @@ def info(map_path: Path | None = MapOption,
 
 
 @app.command("list")
-def list_(map_path: Path | None = MapOption,
+def list_(map_path: str | None = MapOption,
           as_json: bool = typer.Option(False, "--json", help="One JSON object a row.")) -> None:
     """Every exemplar: name, scene, room, position, yaw."""
     from ocnn_cli.localize import Localizer
@@ -190,7 +190,7 @@ def list_(map_path: Path | None = MapOption,
 
 
 @app.command()
-def remove(names: list[str], map_path: Path | None = MapOption) -> None:
+def remove(names: list[str], map_path: str | None = MapOption) -> None:
     """Remove exemplars by name."""
     from ocnn_cli.localize import Localizer
 
@@ -200,7 +200,7 @@ def remove(names: list[str], map_path: Path | None = MapOption) -> None:
 
 
 @app.command()
-def verify(map_path: Path | None = MapOption) -> None:
+def verify(map_path: str | None = MapOption) -> None:
     """Check the index and the database against each other.
 
     Exit status 1 when the map has a problem (each is listed), 2 when it cannot be opened."""
@@ -213,7 +213,7 @@ def verify(map_path: Path | None = MapOption) -> None:
         stderr.print(f"problem: {problem}", markup=False)
     if problems:
         raise typer.Exit(1)
-    console.print(f"{path}: ok")
+    console.print(f"{localizer.path}: ok")
 
 
 def _num(value) -> str:

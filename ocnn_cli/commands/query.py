@@ -31,7 +31,7 @@ def query(
     images: list[Path] = typer.Argument(
         ..., help="Panoramas, folders of them, or equirectangular videos."
     ),
-    map_path: Path | None = MapOption,
+    map_path: str | None = MapOption,
     top_k: int = typer.Option(DEFAULT_TOP_K, "--top-k", min=1, help="How many exemplars to list."),
     every: float = typer.Option(
         DEFAULT_EVERY, "--every", min=0.001, help="Seconds between the frames sampled from a video."

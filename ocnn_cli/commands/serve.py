@@ -31,7 +31,7 @@ def is_loopback(host: str) -> bool:
 
 
 def serve(
-    map_path: Path | None = MapOption,
+    map_path: str | None = MapOption,
     host: str = typer.Option(DEFAULT_HOST, help="Address to bind; loopback unless a token."),
     port: int = typer.Option(DEFAULT_PORT, min=0, max=65535, help="TCP port (0: any free port)."),
     workers: int = typer.Option(1, min=1, help="Processes, each with the model and the map."),
@@ -69,10 +69,11 @@ def serve(
             fail(str(exc))
     with user_errors(), Localizer.open(map_path) as localizer:
         count = localizer.info()["exemplars"]
+        shown = localizer.path  # a URI without its password
     from ocnn_cli.models.runtime import default_threads  # the root callback's --threads
 
     with tempfile.TemporaryDirectory(prefix="ocnn-tracks-") as tracks_dir:
-        settings = ServeSettings(map_path.resolve(),
+        settings = ServeSettings(map_path.resolve() if isinstance(map_path, Path) else map_path,
                                  token_file.resolve() if token_file else None,
                                  int(max_body_mb * 1024 * 1024), default_threads(),
                                  log_requests=not quiet,
@@ -81,7 +82,7 @@ def serve(
         os.environ.update(settings.to_env())
         listener = listen(host, port)
         bound = listener.getsockname()[1]
-        stderr.print(f"serving {map_path} ({count} exemplars) on {url(host, bound)} "
+        stderr.print(f"serving {shown} ({count} exemplars) on {url(host, bound)} "
                      f"with {workers} worker(s); API at /docs", markup=False)
         import uvicorn
 
