@@ -1,6 +1,7 @@
 # make demo: install into .venv, then run the demo on the embedded defaults.
 # make test: install into .venv, then run the whole (non-slow) test suite.
-# Both install everything (`.[dev,train]`: PyTorch included); `pip install .` is the slim one.
+# Both install everything (`.[dev,train,postgres]`: PyTorch and psycopg included); `pip install .`
+# is the slim one.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -14,7 +15,7 @@ $(BIN)/python:
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[dev,train]'
+	$(BIN)/pip install --quiet -e '.[dev,train,postgres]'
 	touch $(STAMP)
 
 install: $(STAMP)

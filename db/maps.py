@@ -27,6 +27,16 @@ class Lock(Protocol):
     def release(self) -> None: ...
 
 
+def _pg():
+    """The database store's module; a one-line `MapError` where psycopg is not installed."""
+    try:
+        from ocnn_cli.db import pg_store
+    except ImportError as exc:
+        raise MapError(f"a postgresql:// map needs psycopg ({exc.name} is not installed): "
+                       "pip install 'ocnn[postgres]'") from None
+    return pg_store
+
+
 def is_uri(location: Location) -> bool:
     """Whether ``location`` names a database map (a URI) rather than a directory."""
     return isinstance(location, str) and location.startswith(URI_SCHEMES)
@@ -40,18 +50,14 @@ def as_location(text: Location) -> str | Path:
 def display(location: Location) -> str:
     """The map's name in messages: the URI without its password, or the directory."""
     if is_uri(location):
-        from ocnn_cli.db.pg_store import redact
-
-        return redact(str(location))
+        return _pg().redact(str(location))
     return str(location)
 
 
 def open_store(location: Location, writable: bool = False) -> Store:
     """Open an existing map; ``writable`` takes its writer lock (`MapLocked` if held)."""
     if is_uri(location):
-        from ocnn_cli.db.pg_store import PgStore
-
-        return PgStore.open(str(location), writable)
+        return _pg().PgStore.open(str(location), writable)
     from ocnn_cli.db.store import MapStore
 
     return MapStore.open(location, writable)
@@ -61,9 +67,7 @@ def create_store(location: Location, meta: Mapping[str, Any], dim: int,
                  index_type: str = "flat", exist_ok: bool = False) -> Store:
     """Create an empty map (open for writing); with ``exist_ok`` open a matching one."""
     if is_uri(location):
-        from ocnn_cli.db.pg_store import PgStore
-
-        return PgStore.create(str(location), meta, dim, index_type, exist_ok)
+        return _pg().PgStore.create(str(location), meta, dim, index_type, exist_ok)
     from ocnn_cli.db.store import MapStore
 
     return MapStore.create(location, meta, dim, index_type, exist_ok)
@@ -72,9 +76,7 @@ def create_store(location: Location, meta: Mapping[str, Any], dim: int,
 def map_exists(location: Location) -> bool:
     """Whether a map is there (`MapUnavailable` where its database cannot be reached)."""
     if is_uri(location):
-        from ocnn_cli.db.pg_store import map_exists as pg_map_exists
-
-        return pg_map_exists(str(location))
+        return _pg().map_exists(str(location))
     from ocnn_cli.db.store import DB_NAME
 
     return (Path(location) / DB_NAME).exists()
@@ -83,9 +85,7 @@ def map_exists(location: Location) -> bool:
 def writer_lock(location: Location) -> Lock:
     """The map's writer lock, held until ``release()`` (`MapLocked` if another holds it)."""
     if is_uri(location):
-        from ocnn_cli.db.pg_store import PgWriterLock
-
-        return PgWriterLock(str(location))
+        return _pg().PgWriterLock(str(location))
     from ocnn_cli.db.lock import WriterLock
 
     return WriterLock(Path(location))
@@ -132,9 +132,7 @@ def staging(location: Location) -> Iterator[str | Path]:
     the map directory, or a map beside it in the database; gone at the end, and the stale ones
     a killed rebuild left go first."""
     if is_uri(location):
-        from ocnn_cli.db.pg_store import staging as pg_staging
-
-        with pg_staging(str(location)) as new:
+        with _pg().staging(str(location)) as new:
             yield new
         return
     path = Path(location)
@@ -154,9 +152,7 @@ def replace(new: Location, location: Location) -> None:
     """Make the finished map ``new`` (from `staging`) the map at ``location``, in one commit:
     a reader sees the old map or the new one (the caller holds the writer lock)."""
     if is_uri(location):
-        from ocnn_cli.db.pg_store import replace_map as pg_replace
-
-        pg_replace(str(new), str(location))
+        _pg().replace_map(str(new), str(location))
         return
     from ocnn_cli.db.store import replace_map
 

@@ -27,6 +27,7 @@ swaps it in with one transaction (`replace_map`). The schema has a version
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import secrets
@@ -809,10 +810,11 @@ def _drop_map(conn: psycopg.Connection, map_id: int) -> None:
 
 @contextmanager
 def staging(uri: str) -> Iterator[str]:
-    """A new map beside ``uri``'s, named ``NAME.rebuild-XXXX``, for a rebuild (the caller
+    """A new map beside ``uri``'s, named ``NAME.rebuild-HASH-XXXX``, for a rebuild (the caller
     holds the map's writer lock); dropped at the end, as are the ones a killed rebuild left."""
     target = parse(uri)
-    prefix = f"{target.map_name[:48]}.rebuild-"
+    own = hashlib.sha256(target.map_name.encode()).hexdigest()[:8]  # this map's, not another's
+    prefix = f"{target.map_name[:32]}.rebuild-{own}-"
     with _connect(target) as conn, conn.transaction():
         for (map_id,) in conn.execute("select id from ocnn_maps where name like %s",
                                       [prefix.replace("_", r"\_") + "%"]).fetchall():
@@ -829,12 +831,18 @@ def staging(uri: str) -> Iterator[str]:
 
 def replace_map(new: str, uri: str) -> None:
     """Make the finished map ``new`` the map at ``uri`` in one transaction: the old map's
-    rows and images go, the new one takes its name and a generation above the old one's."""
+    rows go, its kept images that the new rows use move over, and the new map takes its name
+    and a generation above the old one's."""
     target, staged = parse(uri), parse(new)
     with _connect(target) as conn, conn.transaction():
         old = conn.execute("select id, generation, epoch from ocnn_maps where name = %s "
                            "for update", [target.map_name]).fetchone()
-        if old is not None:
+        if old is not None:  # the kept images the new map's rows still use come along
+            conn.execute(
+                "insert into ocnn_images (map_id, sha256, data) select n.id, i.sha256, i.data "
+                "from ocnn_images i, ocnn_maps n where i.map_id = %s and n.name = %s and "
+                "exists (select 1 from ocnn_exemplars e where e.map_id = n.id and "
+                "e.sha256 = i.sha256) on conflict do nothing", [old[0], staged.map_name])
             _drop_map(conn, old[0])
         generation, epoch = (int(old[1]) + 1, int(old[2]) + 1) if old else (1, 1)
         done = conn.execute("update ocnn_maps set name = %s, generation = greatest(generation, "

@@ -264,3 +264,31 @@ def write_colmap(folder: Path, views: dict, camera: str = "EQUIRECTANGULAR",
         lines.append("" if image_id % 2 else "10.5 20.5 -1 30.0 40.0 7")
     (folder / "images.txt").write_text("\n".join(lines) + "\n")
     return folder / "images.txt"
+
+
+# --- PostgreSQL with pgvector (tests/postgres.py): one throwaway server for the session -----
+
+
+@pytest.fixture(scope="session")
+def pg_cluster(tmp_path_factory):
+    """A real Postgres + pgvector on 127.0.0.1 at an ephemeral port, stopped at the end."""
+    from ocnn_cli.lab.postgres import Cluster
+
+    cluster = Cluster(tmp_path_factory.mktemp("pg") / "primary").init().start()
+    try:
+        yield cluster
+    finally:
+        cluster.stop()
+
+
+@pytest.fixture(scope="session")
+def pg_database(pg_cluster) -> str:
+    """The URI (no map) of one database of `pg_cluster`: the session's maps live in it."""
+    return pg_cluster.new_database("ocnn_test")
+
+
+@pytest.fixture
+def pg_map(pg_database, request) -> str:
+    """A map URI of its own for each test: several maps in one database."""
+    name = "".join(c if c.isalnum() else "_" for c in request.node.name)[-60:]
+    return f"{pg_database}?map={name}"

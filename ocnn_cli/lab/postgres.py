@@ -1,7 +1,8 @@
-"""Throwaway PostgreSQL servers with pgvector for the tests: the `pgserver` package's bundled
-binaries (initdb, pg_ctl, pg_basebackup), a data folder in a temporary directory, listening
-on 127.0.0.1 at an ephemeral port. As root (CI) the server runs as pgserver's unprivileged
-user `pgserver`, as Postgres requires; as anyone else, as that user.
+"""Throwaway PostgreSQL servers with pgvector for the tests and `benchmarks/fleet.py`: the
+`pgserver` package's bundled binaries (initdb, pg_ctl, pg_basebackup; a dev dependency), a
+data folder in a temporary directory, listening on 127.0.0.1 at an ephemeral port. As root
+(CI) the server runs as pgserver's unprivileged user `pgserver`, as Postgres requires; as
+anyone else, as that user.
 """
 
 from __future__ import annotations
