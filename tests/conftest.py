@@ -270,15 +270,12 @@ def write_colmap(folder: Path, views: dict, camera: str = "EQUIRECTANGULAR",
 
 
 @pytest.fixture(scope="session")
-def pg_cluster(tmp_path_factory):
+def pg_cluster():
     """A real Postgres + pgvector on 127.0.0.1 at an ephemeral port, stopped at the end."""
-    from ocnn_cli.lab.postgres import Cluster
+    from ocnn_cli.lab.postgres import throwaway
 
-    cluster = Cluster(tmp_path_factory.mktemp("pg") / "primary").init().start()
-    try:
+    with throwaway() as cluster:
         yield cluster
-    finally:
-        cluster.stop()
 
 
 @pytest.fixture(scope="session")

@@ -24,7 +24,7 @@ from typer.testing import CliRunner
 
 from ocnn_cli.cli import app
 from ocnn_cli.descriptors import load_embedder
-from ocnn_cli.lab.postgres import PASSWORD, PASSWORD_ROLE, Cluster, wait_for
+from ocnn_cli.lab.postgres import PASSWORD, PASSWORD_ROLE, throwaway, wait_for
 from ocnn_cli.localize import Localizer
 from ocnn_cli.mapping import build_map
 
@@ -262,19 +262,16 @@ def test_schema_versions_newer_are_refused_and_older_upgraded(pg_cluster):
 
 
 @pytest.fixture(scope="module")
-def own_cluster(tmp_path_factory):
+def own_cluster():
     """A server of this module's own, to stop and start (the session's keeps running)."""
-    cluster = Cluster(tmp_path_factory.mktemp("pg-own") / "primary").init().start()
-    try:
+    with throwaway("ocnn-pg-own-") as cluster:
         yield cluster
-    finally:
-        cluster.stop()
 
 
-def test_reads_go_to_a_streaming_replica(own_cluster, tmp_path, pano_dir, tiny_checkpoint):
+def test_reads_go_to_a_streaming_replica(own_cluster, pano_dir, tiny_checkpoint):
     uri = own_cluster.new_database("fleet") + "?map=floor"
     build_map(pano_dir, uri, load_embedder(str(tiny_checkpoint)))
-    replica = own_cluster.standby(tmp_path / "replica").start()
+    replica = own_cluster.standby(own_cluster.data.parent / "replica").start()
     try:
         assert replica.execute("select pg_is_in_recovery()") == [(True,)]
         read_uri = f"{uri}&replica=127.0.0.1:{replica.port}"

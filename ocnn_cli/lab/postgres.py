@@ -10,7 +10,10 @@ from __future__ import annotations
 import os
 import socket
 import subprocess
+import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import psycopg
@@ -58,8 +61,11 @@ class Cluster:
             data.parent.chmod(data.parent.stat().st_mode | 0o777)
 
     def _run(self, *args: str, timeout: float = 60) -> None:
-        subprocess.run(args, check=True, user=self.user, timeout=timeout, capture_output=True,
-                       cwd=self.data.parent)
+        done = subprocess.run(args, user=self.user, timeout=timeout, capture_output=True,
+                              text=True, cwd=self.data.parent)
+        if done.returncode:
+            raise RuntimeError(f"{Path(args[0]).name} failed ({done.returncode}): "
+                               f"{(done.stderr or done.stdout).strip()[-2000:]}")
 
     def init(self) -> Cluster:
         """A new data folder: trust on 127.0.0.1 except `PASSWORD_ROLE`, which needs its
@@ -103,6 +109,18 @@ class Cluster:
         self.execute(f'create database "{name}"')
         self.execute("create extension if not exists vector", name)
         return self.uri(name)
+
+
+@contextmanager
+def throwaway(prefix: str = "ocnn-pg-") -> Iterator[Cluster]:
+    """A new server in a temporary directory of its own (not under pytest's, which another
+    pytest run as the same user may clean up), stopped and deleted at the end."""
+    with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
+        cluster = Cluster(Path(tmp) / "primary").init().start()
+        try:
+            yield cluster
+        finally:
+            cluster.stop()
 
 
 def wait_for(check, timeout: float = 20.0, every: float = 0.05) -> bool:
