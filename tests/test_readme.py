@@ -64,6 +64,7 @@ class Run:
     curl: bool = False  # a `curl` line, sent to the server the line before started
     exit_codes: tuple[int, ...] = (0,)
     needs_split: bool = False
+    database: bool = False  # with $OCNN_MAP naming a map in the suite's Postgres (conftest)
 
 
 def _args(text: str) -> tuple[str, ...]:
@@ -85,6 +86,9 @@ COMMANDS: dict[str, list[Run]] = {
     "serve --map ocnn-map": [Run(serve=True)],
     "curl --data-binary @now.jpg -H Content-Type: image/jpeg "
     "http://127.0.0.1:8765/v1/query?top_k=3": [Run(curl=True)],
+    "map build my_panoramas/ --model ocnn-clcr": [Run(database=True)],
+    "query now.jpg --top-k 3": [Run(database=True)],
+    "serve --workers 2": [Run(serve=True, database=True)],
     "map build site/images/ --poses site/reconstruction.json --map site-map": [Run()],
     "query now.jpg --map site-map": [Run()],
     "map build site/images/ --poses colmap-site/sparse_equirectangular/0 --level --scale "
@@ -391,7 +395,8 @@ def _curl(folder: Folder, words: list[str]) -> None:
 
 
 @pytest.mark.parametrize(("line", "words", "run"), _steps())
-def test_readme_line(folder: Folder, line: str, words: list[str], run: Run | None) -> None:
+def test_readme_line(folder: Folder, line: str, words: list[str], run: Run | None,
+                     request) -> None:
     if run is None:
         pytest.fail(f"README line `{line}` has no entry in COMMANDS")
     if not run.curl:
@@ -399,12 +404,17 @@ def test_readme_line(folder: Folder, line: str, words: list[str], run: Run | Non
     if run.needs_split and not folder.split_ready:
         _run(folder, _ocnn(SPLIT_COMMAND))
         folder.split_ready = True
-    if run.curl:
-        _curl(folder, words)
-    elif run.serve:
-        _serve(folder, run.args or tuple(words))
-    else:
-        _run(folder, _ocnn(run.args or words), run.exit_codes)
+    if run.database:
+        folder.env["OCNN_MAP"] = request.getfixturevalue("pg_database") + "?map=readme"
+    try:
+        if run.curl:
+            _curl(folder, words)
+        elif run.serve:
+            _serve(folder, run.args or tuple(words))
+        else:
+            _run(folder, _ocnn(run.args or words), run.exit_codes)
+    finally:
+        folder.env.pop("OCNN_MAP", None)
 
 
 def test_readme_python_examples(folder: Folder) -> None:
