@@ -2,7 +2,8 @@
 FAISS stores, side by side in one run. Three stages (each prints one JSON line a result):
 
 - ``embed SPLIT OUT.npz``: the default model's descriptors of a rendered split's scenes
-  (mapping/, localization/, localization-rearranged/), cached for the other stages.
+  (mapping/, and a random ``--queries`` of each of localization/ and
+  localization-rearranged/), cached for the other stages.
 - ``depth OUT.npz``: how deep the roll key's shortlist must be. Per scene, the map is its
   mapping descriptors and the queries both localization conditions; the exhaustive answer is
   the embedded flat store's (min over all rolls). Prints, for each depth M, the share of
@@ -65,12 +66,15 @@ ADD_BATCH = 1000
 # ------------------------------------------------------------------------------ embed
 
 
-def embed(split: Path, out: Path, model: str) -> None:
+def embed(split: Path, out: Path, model: str, queries: int) -> None:
     embedder = load_embedder(model)
     arrays: dict[str, np.ndarray] = {}
+    rng = np.random.default_rng(0)
     for scene in sorted(p for p in split.iterdir() if (p / "mapping").is_dir()):
         for condition in (c for c in CONDITIONS if (scene / c).is_dir()):
             files = folder_images(scene / condition).files
+            if condition != "mapping" and len(files) > queries:  # a random sample of them
+                files = [files[i] for i in sorted(rng.choice(len(files), queries, False))]
             z = []
             with progress_bar(f"{scene.name}/{condition}", len(files)) as update:
                 for start in range(0, len(files), BATCH):
@@ -335,6 +339,8 @@ def main() -> None:
     p.add_argument("split", type=Path)
     p.add_argument("out", type=Path)
     p.add_argument("--model", default=DEFAULT_MODEL)
+    p.add_argument("--queries", type=int, default=1000,
+                   help="Queries a scene and condition at most (a random sample).")
     p = stages.add_parser("depth")
     p.add_argument("descriptors", type=Path)
     p.add_argument("--pg", help="A database URI with pgvector (default: a throwaway server).")
@@ -351,7 +357,7 @@ def main() -> None:
     p.add_argument("--pg")
     args = parser.parse_args()
     if args.stage == "embed":
-        embed(args.split, args.out, args.model)
+        embed(args.split, args.out, args.model, args.queries)
     elif args.stage == "depth":
         depth(args.descriptors, args.pg)
     elif args.stage == "scale":

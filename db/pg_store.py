@@ -51,6 +51,7 @@ from ocnn_cli.db.errors import (
     listing,
 )
 from ocnn_cli.db.hits import Hit, rescore
+from ocnn_cli.db.inputs import checked_queries, checked_vectors, key_column, one_query
 from ocnn_cli.db.interface import KEPT_IMAGES, kept_source
 from ocnn_cli.db.roll_key import roll_key
 from ocnn_cli.db.schema import RECORD_FIELDS, check_records, check_user_meta, now, ocnn_version
@@ -510,7 +511,7 @@ class PgStore:
         if not self._writable:
             raise MapError(f"{self.path}: the map is open read-only")
         rows = check_records(self.path, records)
-        x = self._check_vectors(vectors, len(rows))
+        x = checked_vectors(self.path, vectors, len(rows), self.dim)
         if not rows:
             return []
         names = [row["name"] for row in rows]
@@ -597,16 +598,6 @@ class PgStore:
 
         return read
 
-    def _check_vectors(self, vectors: np.ndarray, n: int) -> np.ndarray:
-        x = np.asarray(vectors)
-        if x.shape != (n, self.dim) or not np.issubdtype(x.dtype, np.floating):
-            raise MapError(f"{self.path}: vectors are {x.dtype} {x.shape}, expected float "
-                           f"({n}, {self.dim})")
-        x = np.ascontiguousarray(x, dtype=np.float32)
-        if not np.isfinite(x).all():
-            raise MapError(f"{self.path}: vectors contain NaN or infinity")
-        return x
-
     # ----------------------------------------------------------------------------- queries
 
     def generation(self) -> int:
@@ -627,24 +618,13 @@ class PgStore:
     def search(self, query_rolls: np.ndarray, k: int = 1,
                exclude: Iterable[int] = ()) -> list[Hit]:
         """Top-k exemplars for one query given as its R rolls (R, dim), best first."""
-        q = np.asarray(query_rolls)
-        if q.ndim != 2:
-            raise MapError(f"{self.path}: search takes one query as (R, {self.dim}) rolls, "
-                           f"got {q.shape}; use search_batch for (B, R, dim)")
-        return self.search_batch(q[None], k, exclude)[0]
+        return self.search_batch(one_query(self.path, query_rolls, self.dim), k, exclude)[0]
 
     def search_batch(self, queries: np.ndarray, k: int = 1,
                      exclude: Iterable[int] = ()) -> list[list[Hit]]:
         """Top-k for B queries (B, R, dim) by min-over-rolls distance: the key's `SHORTLIST`
         nearest rows from SQL, re-scored exactly at all rolls (module docstring)."""
-        q = np.asarray(queries)
-        if q.ndim != 3 or q.shape[2] != self.dim or 0 in q.shape[:2]:
-            raise MapError(f"{self.path}: queries are {q.shape}, expected (B, R, {self.dim})")
-        if not isinstance(k, (int, np.integer)) or k < 1:
-            raise MapError(f"{self.path}: k must be a positive integer, not {k!r}")
-        q = np.ascontiguousarray(q, dtype=np.float32)
-        if not np.isfinite(q).all():
-            raise MapError(f"{self.path}: queries contain NaN or infinity")
+        q = checked_queries(self.path, queries, k, self.dim)
         excluded = sorted({int(i) for i in exclude})
         depth = max(int(k), self.shortlist)
         keys = roll_key(q[:, 0].reshape(len(q), self._w, -1))
@@ -677,13 +657,7 @@ class PgStore:
     def get(self, keys: Iterable[int] | Iterable[str]) -> list[dict[str, Any]]:
         """Rows for the given ids or names, in the same order (`UnknownExemplar` if one is
         missing)."""
-        keys = list(keys)
-        if all(isinstance(k, str) for k in keys):
-            column = "name"
-        elif all(isinstance(k, (int, np.integer)) and not isinstance(k, bool) for k in keys):
-            column, keys = "id", [int(k) for k in keys]
-        else:
-            raise MapError(f"{self.path}: get takes either all ids or all names")
+        column, keys = key_column(self.path, keys)
         with self._reading() as conn:
             found = self._rows(conn, sql.SQL("and {} = any(%s)").format(sql.Identifier(column)),
                                [keys])

@@ -60,6 +60,7 @@ from ocnn_cli.db.index import (
     tune_nprobe,
     write_index,
 )
+from ocnn_cli.db.inputs import checked_queries, checked_vectors, key_column, one_query
 from ocnn_cli.db.kept import keeping, kept_path, kept_problems
 from ocnn_cli.db.lock import WriterLock
 from ocnn_cli.db.schema import (
@@ -447,7 +448,7 @@ class MapStore:
         """
         self._check_writable()
         rows = check_records(self.path, records)
-        x = self._check_vectors(vectors, len(rows))
+        x = checked_vectors(self.path, vectors, len(rows), self.dim)
         if not rows:
             return []
         names = [row["name"] for row in rows]
@@ -581,17 +582,6 @@ class MapStore:
         if not self.writable:
             raise MapError(f"{self.path}: the map is open read-only")
 
-    def _check_vectors(self, vectors: np.ndarray, n: int) -> np.ndarray:
-        x = np.asarray(vectors)
-        if x.shape != (n, self.dim) or not np.issubdtype(x.dtype, np.floating):
-            raise MapError(
-                f"{self.path}: vectors are {x.dtype} {x.shape}, expected float ({n}, {self.dim})"
-            )
-        x = np.ascontiguousarray(x, dtype=np.float32)
-        if not np.isfinite(x).all():
-            raise MapError(f"{self.path}: vectors contain NaN or infinity")
-        return x
-
     # ----------------------------------------------------------------------------- queries
 
     def search(self, query_rolls: np.ndarray, k: int = 1,
@@ -601,13 +591,7 @@ class MapStore:
         Distance to an exemplar is the minimum over rolls of the L2 distance; `Hit.best_roll`
         is the roll reaching it (CONVENTIONS.md: times 360 / w gives yaw_e - yaw_q).
         """
-        q = np.asarray(query_rolls)
-        if q.ndim != 2:
-            raise MapError(
-                f"{self.path}: search takes one query as (R, {self.dim}) rolls, got {q.shape}; "
-                "use search_batch for (B, R, dim)"
-            )
-        return self.search_batch(q[None], k, exclude)[0]
+        return self.search_batch(one_query(self.path, query_rolls, self.dim), k, exclude)[0]
 
     def search_batch(self, queries: np.ndarray, k: int = 1,
                      exclude: Iterable[int] = ()) -> list[list[Hit]]:
@@ -615,26 +599,13 @@ class MapStore:
         Exemplars whose ids are in `exclude` are left out (fewer than k hits if few remain)."""
         if len(self) == 0:
             raise MapEmpty(f"{self.path}: the map is empty; add exemplars before searching")
-        q = np.asarray(queries)
-        if q.ndim != 3 or q.shape[2] != self.dim or 0 in q.shape[:2]:
-            raise MapError(f"{self.path}: queries are {q.shape}, expected (B, R, {self.dim})")
-        if not isinstance(k, (int, np.integer)) or k < 1:
-            raise MapError(f"{self.path}: k must be a positive integer, not {k!r}")
-        q = np.ascontiguousarray(q, dtype=np.float32)
-        if not np.isfinite(q).all():
-            raise MapError(f"{self.path}: queries contain NaN or infinity")
+        q = checked_queries(self.path, queries, k, self.dim)
         nprobe = self._meta.get("nprobe") if is_ivf(self._index) else None
         return search_rolls(self._index, q, int(k), nprobe, np.fromiter(exclude, np.int64))
 
     def get(self, keys: Iterable[int] | Iterable[str]) -> list[dict[str, Any]]:
         """Rows for the given ids or names, in the same order (`MapError` if one is missing)."""
-        keys = list(keys)
-        if all(isinstance(k, str) for k in keys):
-            column = "name"
-        elif all(isinstance(k, (int, np.integer)) and not isinstance(k, bool) for k in keys):
-            column, keys = "id", [int(k) for k in keys]
-        else:
-            raise MapError(f"{self.path}: get takes either all ids or all names")
+        column, keys = key_column(self.path, keys)
         by_key = {row[column]: row for row in rows_in(self._db, column, set(keys))}
         missing = [k for k in keys if k not in by_key]
         if missing:

@@ -1,0 +1,54 @@
+"""The checks of what a caller hands a store, the same for every store: vectors to add,
+queries to search, keys to get. Each raises a one-line `MapError` naming the map."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from ocnn_cli.db.errors import MapError
+
+
+def checked_vectors(where: Path | str, vectors: np.ndarray, n: int, dim: int) -> np.ndarray:
+    """``vectors`` as contiguous float32 (n, dim), all finite."""
+    x = np.asarray(vectors)
+    if x.shape != (n, dim) or not np.issubdtype(x.dtype, np.floating):
+        raise MapError(f"{where}: vectors are {x.dtype} {x.shape}, expected float ({n}, {dim})")
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    if not np.isfinite(x).all():
+        raise MapError(f"{where}: vectors contain NaN or infinity")
+    return x
+
+
+def one_query(where: Path | str, query_rolls: np.ndarray, dim: int) -> np.ndarray:
+    """One query's rolls (R, dim) as a batch of one (1, R, dim)."""
+    q = np.asarray(query_rolls)
+    if q.ndim != 2:
+        raise MapError(f"{where}: search takes one query as (R, {dim}) rolls, got {q.shape}; "
+                       "use search_batch for (B, R, dim)")
+    return q[None]
+
+
+def checked_queries(where: Path | str, queries: np.ndarray, k: Any, dim: int) -> np.ndarray:
+    """Queries (B, R, dim) as contiguous float32, all finite, and ``k`` a positive integer."""
+    q = np.asarray(queries)
+    if q.ndim != 3 or q.shape[2] != dim or 0 in q.shape[:2]:
+        raise MapError(f"{where}: queries are {q.shape}, expected (B, R, {dim})")
+    if not isinstance(k, (int, np.integer)) or k < 1:
+        raise MapError(f"{where}: k must be a positive integer, not {k!r}")
+    q = np.ascontiguousarray(q, dtype=np.float32)
+    if not np.isfinite(q).all():
+        raise MapError(f"{where}: queries contain NaN or infinity")
+    return q
+
+
+def key_column(where: Path | str, keys: Iterable[int] | Iterable[str]) -> tuple[str, list]:
+    """Which column `get` looks keys up in ("id" or "name"), and the keys as that type."""
+    keys = list(keys)
+    if all(isinstance(k, str) for k in keys):
+        return "name", keys
+    if all(isinstance(k, (int, np.integer)) and not isinstance(k, bool) for k in keys):
+        return "id", [int(k) for k in keys]
+    raise MapError(f"{where}: get takes either all ids or all names")
