@@ -58,7 +58,7 @@ from ocnn_cli.panorama import folder_images
 from ocnn_cli.ranking import query_rolls
 
 CONDITIONS = ("mapping", "localization", "localization-rearranged")
-DEPTHS = (5, 10, 20, 50, 100, 200)
+DEPTHS = (5, 10, 20, 50, 100, 200, 400)
 BATCH = 32
 ADD_BATCH = 1000
 
@@ -215,7 +215,7 @@ def _pg_bytes(store: PgStore) -> int:
 
 
 def scale(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
-          pg: str | None) -> None:
+          depths: list[int], pg: str | None) -> None:
     scenes = _load(descriptors)
     real = np.concatenate([p["mapping"] for p in scenes.values()])
     queries = np.concatenate([p[c] for p in scenes.values() for c in CONDITIONS[1:] if c in p])
@@ -246,9 +246,11 @@ def scale(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
             store = _pg_store(uri, f"s{n}", z, quiet=False)
             build = time.perf_counter() - start
             try:
-                ids, ms = _latencies(store, rolls)
-                print(json.dumps(_row("pgvector", n, build, ids, truth, ms, _pg_bytes(store),
-                                      shortlist=store.shortlist)), flush=True)
+                for m in depths:
+                    store.shortlist = m
+                    ids, ms = _latencies(store, rolls)
+                    print(json.dumps(_row("pgvector", n, build, ids, truth, ms,
+                                          _pg_bytes(store), shortlist=m)), flush=True)
             finally:
                 store._conn.execute("delete from ocnn_maps where id = %s", [store._map_id])
                 store.close()
@@ -348,7 +350,11 @@ def main() -> None:
     p.add_argument("descriptors", type=Path)
     p.add_argument("--sizes", type=int, nargs="+", default=[10_000, 50_000])
     p.add_argument("--queries", type=int, default=300)
-    p.add_argument("--noise", type=float, default=0.3)
+    p.add_argument("--noise", type=float, default=0.12,
+                   help="Perturbation, times the RMS: 0.12 puts copies as close as the dense "
+                   "maps' neighbouring exemplars (median 0.16).")
+    p.add_argument("--depths", type=int, nargs="+", default=[100, 200, 400],
+                   help="The key shortlists pgvector is measured at.")
     p.add_argument("--pg")
     p = stages.add_parser("serve")
     p.add_argument("split", type=Path)
@@ -361,7 +367,7 @@ def main() -> None:
     elif args.stage == "depth":
         depth(args.descriptors, args.pg)
     elif args.stage == "scale":
-        scale(args.descriptors, args.sizes, args.queries, args.noise, args.pg)
+        scale(args.descriptors, args.sizes, args.queries, args.noise, args.depths, args.pg)
     else:
         serve(args.split, args.seconds, args.pg, args.model)
 

@@ -97,7 +97,8 @@ MIGRATIONS: tuple[str, ...] = (
     );
     """,
 )
-SHORTLIST = 50  # key neighbours re-scored exactly at all rolls (README: chosen on validation)
+SHORTLIST = 200  # key neighbours re-scored at all rolls: the exhaustive answer for >= 99.9% of
+# the validation split's queries (README "One map for a fleet"; benchmarks/fleet.py depth)
 HNSW_MAX_DIMS = 2000  # pgvector 0.6's limit for an HNSW index
 EF_SEARCH_MAX = 1000  # pgvector's limit for hnsw.ef_search
 INDEX_TYPE = "hnsw"  # what `map info` calls the index: the key's HNSW, then exact re-scoring

@@ -88,6 +88,9 @@ def test_an_unreachable_database_is_exit_2_one_line(pg_cluster):
         assert len(lines) == 1 and "cannot reach the database" in lines[0], lines
     missing = _cli("map", "info", "--map", pg_cluster.uri("postgres", map="nothere"))
     assert missing.exit_code == 2 and "no map here" in missing.stderr
+    tls = _cli("map", "info", "--map", pg_cluster.uri("postgres", map="a", sslmode="require"))
+    assert tls.exit_code == 2 and "SSL" in tls.stderr  # libpq got sslmode (no TLS here)
+    assert len(tls.stderr.strip().splitlines()) == 1
 
 
 # ------------------------------------------------------------ the same as a directory map
