@@ -7,9 +7,9 @@ FAISS stores, side by side in one run. Three stages (each prints one JSON line a
 - ``depth OUT.npz``: how deep the roll key's shortlist must be. Per scene, the map is its
   mapping descriptors and the queries both localization conditions; the exhaustive answer is
   the embedded flat store's (min over all rolls). Prints, for each depth M, the share of
-  queries whose exhaustive best exemplar is among the key's exact top M, and the share whose
-  final answer through a Postgres map (HNSW on the key, then the exact re-scoring) equals
-  the exhaustive one.
+  queries whose exhaustive best exemplar is among the key's exact top M, and (at
+  ``--pg-depths``, default the store's shortlist) the share whose final answer through a
+  Postgres map (HNSW on the key, then the exact re-scoring) equals the exhaustive one.
 - ``scale OUT.npz --sizes 10000 50000``: synthetic maps drawn like real ones (real exemplar
   descriptors of the split, each rolled to a random heading, perturbed by Gaussian noise of
   ``--noise`` times the descriptor's own RMS, normalised), queried by the real queries: build
@@ -47,7 +47,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
-from ocnn_cli.db.pg_store import PgStore
+from ocnn_cli.db.pg_store import SHORTLIST, PgStore
 from ocnn_cli.db.roll_key import roll_key
 from ocnn_cli.db.store import MapStore
 from ocnn_cli.models.images import load_panorama
@@ -137,7 +137,7 @@ def _pg_store(uri: str, name: str, map_z: np.ndarray, quiet: bool = True) -> PgS
 # ------------------------------------------------------------------------------ depth
 
 
-def depth(descriptors: Path, pg: str | None) -> None:
+def depth(descriptors: Path, pg_depths: list[int], pg: str | None) -> None:
     scenes = _load(descriptors)
     with database(pg) as uri, tempfile.TemporaryDirectory() as tmp:
         totals = {m: [0, 0] for m in DEPTHS}
@@ -148,19 +148,23 @@ def depth(descriptors: Path, pg: str | None) -> None:
             rolls = query_rolls(queries, True)
             truth = _exhaustive(map_z, rolls, Path(tmp) / scene)
             keys, query_keys = roll_key(map_z), roll_key(queries)
-            d = np.linalg.norm(query_keys[:, None] - keys[None], axis=2)
+            d = ((query_keys ** 2).sum(1)[:, None] + (keys ** 2).sum(1)[None]
+                 - 2 * query_keys @ keys.T)  # squared: the same order, no (Q, N, dims) array
             rank = (d < d[np.arange(len(d)), truth][:, None]).sum(axis=1)
             store = _pg_store(uri, scene.replace("-", "_"), map_z)
             try:
                 for m in DEPTHS:
-                    store.shortlist = m
-                    got = np.array([h[0].id for h in store.search_batch(rolls, 1)])
+                    equal = None
+                    if m in pg_depths:
+                        store.shortlist = m
+                        got = np.array([h[0].id for h in store.search_batch(rolls, 1)])
+                        equal = float(np.mean(got == truth))
+                        totals[m][1] += int((got == truth).sum())
                     totals[m][0] += int((rank < m).sum())
-                    totals[m][1] += int((got == truth).sum())
                     print(json.dumps({"scene": scene, "exemplars": len(map_z),
                                       "queries": len(queries), "depth": m,
                                       "exact_key_top_m": float(np.mean(rank < m)),
-                                      "pgvector_equal": float(np.mean(got == truth)),
+                                      "pgvector_equal": equal,
                                       "worst_rank": int(rank.max())}), flush=True)
             finally:
                 store.close()
@@ -168,7 +172,8 @@ def depth(descriptors: Path, pg: str | None) -> None:
         for m, (in_key, equal) in totals.items():
             print(json.dumps({"scene": "all", "queries": count, "depth": m,
                               "exact_key_top_m": in_key / count,
-                              "pgvector_equal": equal / count}), flush=True)
+                              "pgvector_equal": equal / count if m in pg_depths else None}),
+                  flush=True)
 
 
 # ------------------------------------------------------------------------------ scale
@@ -345,6 +350,9 @@ def main() -> None:
                    help="Queries a scene and condition at most (a random sample).")
     p = stages.add_parser("depth")
     p.add_argument("descriptors", type=Path)
+    p.add_argument("--pg-depths", type=int, nargs="+", default=[SHORTLIST],
+                   help="The depths also searched through Postgres (the others: the key's "
+                   "exact ranking only).")
     p.add_argument("--pg", help="A database URI with pgvector (default: a throwaway server).")
     p = stages.add_parser("scale")
     p.add_argument("descriptors", type=Path)
@@ -353,7 +361,7 @@ def main() -> None:
     p.add_argument("--noise", type=float, default=0.12,
                    help="Perturbation, times the RMS: 0.12 puts copies as close as the dense "
                    "maps' neighbouring exemplars (median 0.16).")
-    p.add_argument("--depths", type=int, nargs="+", default=[100, 200, 400],
+    p.add_argument("--depths", type=int, nargs="+", default=[SHORTLIST],
                    help="The key shortlists pgvector is measured at.")
     p.add_argument("--pg")
     p = stages.add_parser("serve")
@@ -365,7 +373,7 @@ def main() -> None:
     if args.stage == "embed":
         embed(args.split, args.out, args.model, args.queries)
     elif args.stage == "depth":
-        depth(args.descriptors, args.pg)
+        depth(args.descriptors, args.pg_depths, args.pg)
     elif args.stage == "scale":
         scale(args.descriptors, args.sizes, args.queries, args.noise, args.depths, args.pg)
     else:
