@@ -298,11 +298,11 @@ def map_exists(uri: str) -> bool:
 class PgStore:
     """An open database map. Make one with `PgStore.create` or `PgStore.open`; close it."""
 
-    def __init__(self, target: Target, conn: psycopg.Connection, row: tuple,
+    def __init__(self, target: Target, conn: psycopg.Connection | None, row: tuple,
                  writable: bool) -> None:
         self.path = target.shown
         self._target = target
-        self._conn: psycopg.Connection | None = conn  # the primary
+        self._conn = conn  # the primary (None: connected when first needed)
         self._reader: psycopg.Connection | None = None  # the replica, when one is named
         self._writable = writable
         self._pending_images: dict[str, bytes] = {}
@@ -365,18 +365,18 @@ class PgStore:
     def open(cls, uri: str, writable: bool = False) -> PgStore:
         """Open an existing map; ``writable`` takes the writer lock (`MapLocked` if held)."""
         target = parse(uri)
-        conn = _connect(target)
+        replica = target.replica is not None and not writable  # it alone serves the reads
+        conn = _connect(target, replica)
         try:
             if not _checked_schema(conn, target, writable):
                 raise MapError(f"{target.shown}: no map here (the database has no ocnn maps)")
             if writable:
                 _take_lock(conn, target, target.map_name)
-            store = cls(target, conn, _map_row(conn, target), writable)
+            store = cls(target, None if replica else conn, _map_row(conn, target), writable)
         except BaseException:
             conn.close()
             raise
-        if target.replica is not None and not writable:
-            store._reader = _connect(target, replica=True)
+        store._reader = conn if replica else None
         return store
 
     def _adopt_meta(self, user_meta: dict[str, Any], dim: int) -> None:

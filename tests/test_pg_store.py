@@ -288,6 +288,8 @@ def test_reads_go_to_a_streaming_replica(own_cluster, pano_dir, tiny_checkpoint)
             try:
                 assert reader.query(window).best.name == "window"
                 assert reader.info()["exemplars"] == 9
+                with Localizer.open(read_uri) as late:  # opened with the primary down
+                    assert late.query(window).best.name == "window"
                 with pytest.raises(MapUnavailable):
                     Localizer.open(uri).close()
             finally:
