@@ -64,19 +64,24 @@ class Tracking:
         self.localizer = localizer
         self.settings = settings or FilterSettings()
         self._lock = threading.Lock()
-        self._generation: int | None = None
+        self._snapshot: tuple[object, int] | None = None
         self._exemplars: Exemplars | None = None
         self._rows: dict[str, dict[str, Any]] = {}
+        self._emission: Emission | None = None
 
     @property
     def emission(self) -> Emission | None:
-        return emission_from_rule(self.localizer.embedder.openset)
+        return self.current()[2]
 
     def exemplars(self) -> tuple[Exemplars | None, dict[str, dict[str, Any]]]:
         """The map's exemplar table (None if any exemplar lacks a position), and rows by name."""
-        generation = int(self.localizer.info()["index_generation"])
+        return self.current()[:2]
+
+    def current(self) -> tuple[Exemplars | None, dict[str, dict[str, Any]], Emission | None]:
+        """The exemplar table, rows by name and the model's emission calibration, read again
+        only when the snapshot the queries search has changed (no database read a frame)."""
         with self._lock:
-            if generation != self._generation:
+            if self.localizer.snapshot() != self._snapshot:
                 rows = self.localizer.list()
                 self._rows = {row["name"]: row for row in rows}
                 positioned = rows and all(r.get("x") is not None for r in rows)
@@ -86,8 +91,9 @@ class Tracking:
                     np.array([np.nan if r.get("yaw_deg") is None else r["yaw_deg"]
                               for r in rows], np.float64),
                 ) if positioned else None
-                self._generation = generation
-            return self._exemplars, self._rows
+                self._emission = emission_from_rule(self.localizer.embedder.openset)
+                self._snapshot = self.localizer.snapshot()  # the one `list` read
+            return self._exemplars, self._rows, self._emission
 
     def note(self) -> str | None:
         """Why this map and model answer per frame instead of filtered, or None."""
@@ -109,8 +115,7 @@ class Tracking:
         """The filter half: ``frame`` taken into ``state`` (changed in place); the answer
         trimmed to ``top_k`` with its ``filtered`` fields. TrackError for a bad stream."""
         result = frame.answer
-        exemplars, rows = self.exemplars()
-        emission = self.emission
+        exemplars, rows, emission = self.current()
         note = _why_not(emission, exemplars)
         if note is not None:
             update = None
@@ -120,7 +125,9 @@ class Tracking:
             rotations = [np.nan if m.rotation_deg is None else m.rotation_deg for m in top]
             observation = Observation(np.array([m.name for m in top]),
                                       np.array([m.feature_distance for m in top]),
-                                      np.array(rotations, np.float64))
+                                      np.array(rotations, np.float64),
+                                      np.nan if result.confidence is None
+                                      else float(result.confidence))
             update = advance(state, exemplars, observation, frame.time_s, frame.size,
                              odometry, emission, self.settings)
         result.top = result.top[:top_k]
