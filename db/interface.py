@@ -74,6 +74,10 @@ class Store(Protocol):
     def generation(self) -> int:
         """The generation last committed (by any process); it grows with every change."""
 
+    def snapshot(self) -> tuple[object, int]:
+        """Which state of the map the last search or listing read (its file or map, and its
+        generation), without reading the database."""
+
     def is_current(self) -> bool:
         """Whether this open store still answers as the map now is (False: reopen it)."""
 

@@ -312,6 +312,7 @@ class PgStore:
         self._w = w
         self._key_dims = (w // 2 + 1) * (self.dim // w)
         self.shortlist = SHORTLIST  # key neighbours re-scored (the benchmark varies it)
+        self._seen = -1  # the generation the last search or listing read
 
     # ----------------------------------------------------------------- opening and closing
 
@@ -608,6 +609,15 @@ class PgStore:
                                [self._map_id]).fetchone()
         return -1 if row is None else int(row[0])
 
+    def snapshot(self) -> tuple[object, int]:
+        """The map and the generation the last search or listing read."""
+        return self._map_id, self._seen
+
+    def _note_generation(self, conn: psycopg.Connection) -> None:
+        row = conn.execute("select generation from ocnn_maps where id = %s",
+                           [self._map_id]).fetchone()
+        self._seen = -1 if row is None else int(row[0])
+
     def is_current(self) -> bool:
         """False once the map was rebuilt or its meta changed (reopen it); rows need no
         reloading: every query reads them as committed."""
@@ -636,6 +646,7 @@ class PgStore:
                 map=sql.Literal(self._map_id), dims=dims)
         results: list[list[Hit]] = []
         with self._reading(snapshot=True) as conn:
+            self._note_generation(conn)  # in the snapshot the rows are read in
             ef = min(EF_SEARCH_MAX, max(40, depth + len(excluded)))
             conn.execute("select set_config('hnsw.ef_search', %s, true)", [str(ef)])
             for rolls, key in zip(q, keys):
@@ -677,7 +688,8 @@ class PgStore:
 
     def list(self) -> list[dict[str, Any]]:
         """Every exemplar row, by id."""
-        with self._reading() as conn:
+        with self._reading(snapshot=True) as conn:
+            self._note_generation(conn)
             return self._rows(conn, sql.SQL(""), [])
 
     def vectors(self) -> tuple[np.ndarray, np.ndarray]:

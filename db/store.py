@@ -565,6 +565,10 @@ class MapStore:
         ).fetchone()
         return int(row[0])
 
+    def snapshot(self) -> tuple[object, int]:
+        """map.db's file and the generation of the snapshot this store holds."""
+        return self._db_key, int(self._meta["index_generation"])
+
     def is_current(self) -> bool:
         """False once another process committed a change or swapped in a rebuilt map.db;
         True while nothing newer can be read (map.db moved away, a writer holds it)."""

@@ -376,10 +376,10 @@ class Localizer:
         return Tracker(Tracking(self), top_k, force)
 
     def snapshot(self) -> tuple[object, int]:
-        """Which snapshot of the map the last query or listing read (map.db's file and its
-        index generation), without reading the database: it changes when the map does."""
+        """Which snapshot of the map the last query or listing read (`Store.snapshot`),
+        without reading the database: it changes when the map does."""
         with self._lock:
-            return self._db_key, self._generation
+            return self._store.snapshot()
 
     def info(self) -> dict[str, Any]:
         """What `ocnn map info --json` says: meta, path, exemplar count, index."""

@@ -359,3 +359,21 @@ def test_a_password_is_never_shown(own_cluster, pano_dir, tiny_checkpoint, tmp_p
         seen.append(process.communicate(timeout=30)[0])
     assert "database is unavailable" in seen[-2]
     assert all(PASSWORD not in text for text in seen), [t for t in seen if PASSWORD in t]
+
+
+def test_a_track_on_a_database_map_sees_another_process_add(pano_dir, pg_map, tiny_checkpoint):
+    from ocnn_cli.models.poses import Pose
+
+    from ocnn_cli.tracking import Tracking
+
+    build_map(pano_dir, pg_map, load_embedder(str(tiny_checkpoint)))
+    window = photo_panorama(23)[:, ::-1].copy()
+    with Localizer.open(pg_map) as reader, Localizer.open(pg_map) as writer:
+        tracking = Tracking(reader)
+        assert "window" not in tracking.exemplars()[1]
+        seen = reader.snapshot()
+        assert writer.add(window, "window", Pose(name="window", x=9.0, y=0.0))
+        assert tracking.exemplars()[1].keys() == {f"p{i}.png" for i in range(8)}  # no query
+        assert reader.query(window).best.name == "window"  # it reads the new generation
+        assert reader.snapshot() != seen
+        assert tracking.exemplars()[1]["window"]["x"] == 9.0
