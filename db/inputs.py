@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 from ocnn_cli.db.errors import MapError
+from ocnn_cli.db.schema import FINE_DTYPE
 
 
 def checked_vectors(where: Path | str, vectors: np.ndarray, n: int, dim: int) -> np.ndarray:
@@ -20,6 +21,21 @@ def checked_vectors(where: Path | str, vectors: np.ndarray, n: int, dim: int) ->
     if not np.isfinite(x).all():
         raise MapError(f"{where}: vectors contain NaN or infinity")
     return x
+
+
+def checked_fine(where: Path | str, fine: np.ndarray | None, n: int,
+                 fine_dim: int | None) -> list[bytes] | None:
+    """The fine descriptors (n, fine_dim) int8 as one blob each; None for a map without them
+    (which refuses any)."""
+    if fine_dim is None:
+        if fine is not None:
+            raise MapError(f"{where}: this map keeps no fine descriptors")
+        return None
+    x = None if fine is None else np.asarray(fine)
+    if x is None or x.shape != (n, fine_dim) or x.dtype != np.dtype(FINE_DTYPE):
+        got = "none" if x is None else f"{x.dtype} {x.shape}"
+        raise MapError(f"{where}: fine descriptors are {got}, expected int8 ({n}, {fine_dim})")
+    return [row.tobytes() for row in x]
 
 
 def one_query(where: Path | str, query_rolls: np.ndarray, dim: int) -> np.ndarray:

@@ -34,6 +34,10 @@ class Store(Protocol):
     @property
     def writable(self) -> bool: ...
 
+    @property
+    def fine_dim(self) -> int | None:
+        """Values in each exemplar's fine descriptor (the re-rank's); None: none kept."""
+
     def __len__(self) -> int: ...
 
     def __enter__(self) -> Store: ...
@@ -45,8 +49,10 @@ class Store(Protocol):
     def info(self) -> dict[str, Any]:
         """Meta plus path, exemplars, index, index_generation and writable."""
 
-    def add(self, records: Sequence[Mapping[str, Any]], vectors: np.ndarray) -> list[int]:
-        """Add exemplars atomically; return their ids."""
+    def add(self, records: Sequence[Mapping[str, Any]], vectors: np.ndarray,
+            fine: np.ndarray | None = None) -> list[int]:
+        """Add exemplars (with their int8 fine descriptors where the map keeps them)
+        atomically; return their ids."""
 
     def remove(self, names: Iterable[str]) -> int:
         """Remove exemplars by name (and their kept images) atomically."""
@@ -59,6 +65,9 @@ class Store(Protocol):
         """Top-k by min-over-rolls distance for (B, R, dim) queries, `exclude` ids left out."""
 
     def get(self, keys: Iterable[int] | Iterable[str]) -> list[dict[str, Any]]: ...
+
+    def fine(self, ids: Sequence[int]) -> np.ndarray | None:
+        """(M, fine_dim) int8 fine descriptors of ``ids`` in order; None if any is missing."""
 
     def list(self) -> list[dict[str, Any]]: ...
 

@@ -64,13 +64,15 @@ def open_store(location: Location, writable: bool = False) -> Store:
 
 
 def create_store(location: Location, meta: Mapping[str, Any], dim: int,
-                 index_type: str = "flat", exist_ok: bool = False) -> Store:
-    """Create an empty map (open for writing); with ``exist_ok`` open a matching one."""
+                 index_type: str = "flat", exist_ok: bool = False,
+                 fine_dim: int | None = None) -> Store:
+    """Create an empty map (open for writing); with ``exist_ok`` open a matching one;
+    ``fine_dim``: each exemplar keeps a fine descriptor of that many int8 values."""
     if is_uri(location):
-        return _pg().PgStore.create(str(location), meta, dim, index_type, exist_ok)
+        return _pg().PgStore.create(str(location), meta, dim, index_type, exist_ok, fine_dim)
     from ocnn_cli.db.store import MapStore
 
-    return MapStore.create(location, meta, dim, index_type, exist_ok)
+    return MapStore.create(location, meta, dim, index_type, exist_ok, fine_dim)
 
 
 def map_exists(location: Location) -> bool:

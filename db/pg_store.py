@@ -51,10 +51,23 @@ from ocnn_cli.db.errors import (
     listing,
 )
 from ocnn_cli.db.hits import Hit, rescore
-from ocnn_cli.db.inputs import checked_queries, checked_vectors, key_column, one_query
+from ocnn_cli.db.inputs import (
+    checked_fine,
+    checked_queries,
+    checked_vectors,
+    key_column,
+    one_query,
+)
 from ocnn_cli.db.interface import KEPT_IMAGES, kept_source
 from ocnn_cli.db.roll_key import roll_key
-from ocnn_cli.db.schema import RECORD_FIELDS, check_records, check_user_meta, now, ocnn_version
+from ocnn_cli.db.schema import (
+    FINE_DTYPE,
+    RECORD_FIELDS,
+    check_records,
+    check_user_meta,
+    now,
+    ocnn_version,
+)
 from psycopg import sql
 from psycopg.adapt import Dumper
 from psycopg.pq import Format
@@ -84,6 +97,7 @@ MIGRATIONS: tuple[str, ...] = (
         added text not null,
         vector bytea not null,
         key vector not null,
+        fine bytea,
         primary key (map_id, id),
         unique (map_id, name)
     );
@@ -318,8 +332,9 @@ class PgStore:
 
     @classmethod
     def create(cls, uri: str, meta: Mapping[str, Any], dim: int, index_type: str = "flat",
-               exist_ok: bool = False) -> PgStore:
-        """Create an empty map (open for writing); ``exist_ok`` opens a matching one."""
+               exist_ok: bool = False, fine_dim: int | None = None) -> PgStore:
+        """Create an empty map (open for writing); ``exist_ok`` opens a matching one;
+        ``fine_dim``: each exemplar keeps a fine descriptor (int8) of that many values."""
         target = parse(uri)
         if index_type != "flat":
             raise MapError(f"{target.shown}: a database map indexes the roll key with HNSW "
@@ -327,6 +342,9 @@ class PgStore:
                            "directory maps")
         if not isinstance(dim, int) or dim < 1:
             raise MapError(f"{target.shown}: dim must be a positive integer, not {dim!r}")
+        if fine_dim is not None and (not isinstance(fine_dim, int) or fine_dim < 1):
+            raise MapError(f"{target.shown}: fine_dim must be a positive integer, not "
+                           f"{fine_dim!r}")
         user_meta = check_user_meta(target.shown, meta)
         w = user_meta.get("w", 1)
         if not isinstance(w, int) or w < 1 or dim % w:
@@ -337,6 +355,7 @@ class PgStore:
             _checked_schema(conn, target, writable=True)
             _take_lock(conn, target, target.map_name)
             stored = {**user_meta, "format_version": SCHEMA_VERSION, "dim": dim,
+                      "fine_dim": fine_dim,
                       "index_type": INDEX_TYPE, "ocnn_version": ocnn_version(),
                       "created": now()}
             with conn.transaction():
@@ -473,6 +492,11 @@ class PgStore:
         return int(self._meta["dim"])
 
     @property
+    def fine_dim(self) -> int | None:
+        value = self._meta.get("fine_dim")
+        return None if value is None else int(value)
+
+    @property
     def meta(self) -> dict[str, Any]:
         """A copy of the map's meta (the caller's keys and the store's own)."""
         return dict(self._meta)
@@ -507,13 +531,16 @@ class PgStore:
 
     # ----------------------------------------------------------------------------- changes
 
-    def add(self, records: Sequence[Mapping[str, Any]], vectors: np.ndarray) -> list[int]:
-        """Add exemplars (one record and one row of ``vectors`` each) in one transaction, with
-        the images kept for them (`keep_image`); nothing changes if a name is taken."""
+    def add(self, records: Sequence[Mapping[str, Any]], vectors: np.ndarray,
+            fine: np.ndarray | None = None) -> list[int]:
+        """Add exemplars (one record and one row of ``vectors`` each, and of ``fine`` in a map
+        with a ``fine_dim``) in one transaction, with the images kept for them
+        (`keep_image`); nothing changes if a name is taken."""
         if not self._writable:
             raise MapError(f"{self.path}: the map is open read-only")
         rows = check_records(self.path, records)
         x = checked_vectors(self.path, vectors, len(rows), self.dim)
+        blobs = checked_fine(self.path, fine, len(rows), self.fine_dim) or [None] * len(rows)
         if not rows:
             return []
         names = [row["name"] for row in rows]
@@ -533,8 +560,8 @@ class PgStore:
             ids = list(range(int(first), int(first) + len(rows)))
             self._insert(conn, [
                 [self._map_id, i, *(row[f] for f in RECORD_FIELDS), added,
-                 vector.tobytes(), _Key(key)]
-                for i, row, vector, key in zip(ids, rows, x, keys, strict=True)])
+                 vector.tobytes(), blob, _Key(key)]
+                for i, row, vector, blob, key in zip(ids, rows, x, blobs, keys, strict=True)])
             kept = [(row["sha256"], self._pending_images[row["sha256"]]) for row in rows
                     if row.get("sha256") in self._pending_images
                     and (row.get("source") or "").startswith(f"{KEPT_IMAGES}/")]
@@ -546,8 +573,8 @@ class PgStore:
         return ids
 
     def _insert(self, conn: psycopg.Connection, values: list[list[Any]]) -> None:
-        columns = ", ".join(("map_id", "id", *RECORD_FIELDS, "added", "vector", "key"))
-        marks = ", ".join(["%s"] * (len(RECORD_FIELDS) + 4) + ["%b::vector"])
+        columns = ", ".join(("map_id", "id", *RECORD_FIELDS, "added", "vector", "fine", "key"))
+        marks = ", ".join(["%s"] * (len(RECORD_FIELDS) + 5) + ["%b::vector"])
         with conn.cursor() as cur:
             cur.executemany(f"insert into ocnn_exemplars ({columns}) values ({marks})", values)
 
@@ -679,6 +706,21 @@ class PgStore:
             raise UnknownExemplar(f"{self.path}: not in the map: {listing(missing)}")
         return [by_key[k] for k in keys]
 
+    def fine(self, ids: Sequence[int]) -> np.ndarray | None:
+        """(M, fine_dim) int8 fine descriptors of the exemplars ``ids``, in that order; None
+        where the map keeps none, or lacks one of these (`verify` names it)."""
+        if self.fine_dim is None or not len(ids):
+            return None
+        wanted = [int(i) for i in ids]
+        with self._reading() as conn:
+            found = dict(conn.execute("select id, fine from ocnn_exemplars where map_id = %s "
+                                      "and id = any(%s)", [self._map_id, wanted]).fetchall())
+        size = self.fine_dim * np.dtype(FINE_DTYPE).itemsize
+        if any(len(found.get(i) or b"") != size for i in wanted):
+            return None
+        return np.frombuffer(b"".join(bytes(found[i]) for i in wanted), FINE_DTYPE).reshape(
+            len(wanted), self.fine_dim)
+
     def _rows(self, conn: psycopg.Connection, where: sql.Composable,
               params: list[Any]) -> list[dict[str, Any]]:
         query = sql.SQL("select {} from ocnn_exemplars where map_id = %s {} order by id").format(
@@ -726,6 +768,15 @@ class PgStore:
                 "select name from ocnn_exemplars where map_id = %s and (length(vector) <> %s "
                 "or vector_dims(key) <> %s or id >= %s) order by id limit 6",
                 [self._map_id, 4 * self.dim, self._key_dims, next_id]).fetchall()
+            if self.fine_dim is not None:
+                short = conn.execute(
+                    "select name from ocnn_exemplars where map_id = %s and (fine is null or "
+                    "length(fine) <> %s) order by id limit 6",
+                    [self._map_id, self.fine_dim * np.dtype(FINE_DTYPE).itemsize]).fetchall()
+                if short:
+                    problems.append("exemplars without a whole fine descriptor: "
+                                    f"{listing([r[0] for r in short])}; rebuild the map "
+                                    "(map build --rebuild)")
             if bad:
                 problems.append(f"exemplars with a vector of the wrong size, a key of the "
                                 f"wrong dims or an id not below next_id {next_id}: "

@@ -2,8 +2,10 @@
 
 `exemplars` has one row a stored vector (`id` = the FAISS id); `meta` maps a key to a JSON
 value, holding the caller's keys (model, variant, w, d, ...) and the store's own (dim,
-index_type, index_generation, index_sha256, ...). `sqlite3 map.db` shows both. The record
-and meta rules (`check_records`, `check_user_meta`, `now`) are both stores'.
+index_type, index_generation, index_sha256, ...). `fine` holds one blob an exemplar (`id` as
+in `exemplars`), its fine descriptor as `fine_dim` int8 codes (the caller's quantisation), in a map
+created with a `fine_dim` (older maps have no such table). `sqlite3 map.db` shows them all. The
+record and meta rules (`check_records`, `check_user_meta`, `now`) are both stores'.
 """
 
 from __future__ import annotations
@@ -20,6 +22,8 @@ from ocnn_cli.db.errors import MapError
 from sqlite_utils import Database
 
 FORMAT_VERSION = 1
+FINE = "fine"  # the table of the exemplars' fine descriptors
+FINE_DTYPE = "i1"  # how a fine descriptor is stored: int8 codes, a quarter of float32
 _TEXT = ("name", "source", "sha256", "scene", "room")
 _REAL = ("x", "y", "z", "yaw_deg")
 _INT = ("width", "height")
@@ -36,6 +40,7 @@ RESERVED_META = frozenset(
     {
         "format_version",
         "dim",
+        "fine_dim",
         "index_type",
         "ocnn_version",
         "created",
@@ -71,6 +76,7 @@ def create_schema(db: Database) -> None:
     exemplars.create_index(["name"], unique=True)
     exemplars.create_index(["sha256"])
     db.table("meta").create({"key": str, "value": str}, pk="key")
+    db.table(FINE).create({"id": int, "data": bytes}, pk="id")
 
 
 def is_map_db(db: Database) -> bool:

@@ -1,7 +1,9 @@
 """MapStore: the exemplar map, a directory holding `map.db` (SQLite) and `index.faiss` (FAISS).
 
-Layout: `map.db` has the `exemplars` rows (`id` = FAISS id) and the `meta` key/values;
-`index.faiss` holds one float32 vector per row; `map.lock` is the writer lock. See
+Layout: `map.db` has the `exemplars` rows (`id` = FAISS id), the `meta` key/values and, in
+a map created with a `fine_dim`, the `fine` descriptors that a query's second stage compares
+(one blob of int8 codes an exemplar, added and removed with its row); `index.faiss` holds one
+float32 vector per row; `map.lock` is the writer lock. See
 `db.schema` for the tables and `db.index` for the index kinds and how IVF gets trained.
 
 Crash safety. `map.db` is the single point of truth: its `meta` records the committed index
@@ -60,10 +62,18 @@ from ocnn_cli.db.index import (
     tune_nprobe,
     write_index,
 )
-from ocnn_cli.db.inputs import checked_queries, checked_vectors, key_column, one_query
+from ocnn_cli.db.inputs import (
+    checked_fine,
+    checked_queries,
+    checked_vectors,
+    key_column,
+    one_query,
+)
 from ocnn_cli.db.kept import keeping, kept_path, kept_problems
 from ocnn_cli.db.lock import WriterLock
 from ocnn_cli.db.schema import (
+    FINE,
+    FINE_DTYPE,
     FORMAT_VERSION,
     check_records,
     check_user_meta,
@@ -191,19 +201,23 @@ class MapStore:
         dim: int,
         index_type: str = "flat",
         exist_ok: bool = False,
+        fine_dim: int | None = None,
     ) -> MapStore:
         """Create an empty map at `path` and return it open for writing.
 
         `meta` is stored in the `meta` table (model, variant, w, d, ...); its `w`, the number
-        of descriptor columns, tells IVF tuning how to roll a vector. With `exist_ok`, an
-        existing map is opened instead, provided its dim, index type and the given meta keys
-        agree (new meta keys are added).
+        of descriptor columns, tells IVF tuning how to roll a vector. With `fine_dim`, every
+        exemplar also keeps a fine descriptor of that many values (`add`'s ``fine``). With
+        `exist_ok`, an existing map is opened instead, provided its dim, index type and the
+        given meta keys agree (new meta keys are added; one without fine descriptors stays so).
         """
         path = Path(path)
         if index_type not in INDEX_TYPES:
             raise MapError(f"{path}: index_type must be one of {INDEX_TYPES}, not {index_type!r}")
         if not isinstance(dim, int) or dim < 1:
             raise MapError(f"{path}: dim must be a positive integer, not {dim!r}")
+        if fine_dim is not None and (not isinstance(fine_dim, int) or fine_dim < 1):
+            raise MapError(f"{path}: fine_dim must be a positive integer, not {fine_dim!r}")
         user_meta = check_user_meta(path, meta)
         w = user_meta.get("w", 1)
         if not isinstance(w, int) or w < 1 or dim % w:
@@ -224,14 +238,15 @@ class MapStore:
                     store.close()
                     raise
                 return store
-            cls._build(path, user_meta, dim, index_type)
+            cls._build(path, user_meta, dim, index_type, fine_dim)
             return cls._open(path, lock)
         except BaseException:
             lock.release()
             raise
 
     @classmethod
-    def _build(cls, path: Path, user_meta: dict[str, Any], dim: int, index_type: str) -> None:
+    def _build(cls, path: Path, user_meta: dict[str, Any], dim: int, index_type: str,
+               fine_dim: int | None) -> None:
         building = path / f"{DB_NAME}.creating"
         try:
             sha, size = write_index(new_flat(dim), path / INDEX_NAME)
@@ -245,6 +260,7 @@ class MapStore:
                         **user_meta,
                         "format_version": FORMAT_VERSION,
                         "dim": dim,
+                        "fine_dim": fine_dim,
                         "index_type": index_type,
                         "ocnn_version": ocnn_version(),
                         "created": now(),
@@ -419,6 +435,13 @@ class MapStore:
         return int(self._meta["dim"])
 
     @property
+    def fine_dim(self) -> int | None:
+        """Values in each exemplar's fine descriptor; None: the map keeps none (made before
+        they were, or without them)."""
+        value = self._meta.get("fine_dim")
+        return None if value is None else int(value)
+
+    @property
     def meta(self) -> dict[str, Any]:
         """A copy of the `meta` table (the caller's keys and the store's own)."""
         return dict(self._meta)
@@ -440,15 +463,18 @@ class MapStore:
 
     # ----------------------------------------------------------------------------- changes
 
-    def add(self, records: Sequence[Mapping[str, Any]], vectors: np.ndarray) -> list[int]:
+    def add(self, records: Sequence[Mapping[str, Any]], vectors: np.ndarray,
+            fine: np.ndarray | None = None) -> list[int]:
         """Add exemplars (one record and one row of `vectors` (N, dim) each); return their ids.
 
         Records hold `name` (unique in the map) and optionally source, sha256, scene, room,
-        x, y, z, yaw_deg, width, height. Nothing changes if any name is already taken.
+        x, y, z, yaw_deg, width, height. `fine` (N, fine_dim) is required in a map with a
+        `fine_dim` and refused in one without. Nothing changes if any name is already taken.
         """
         self._check_writable()
         rows = check_records(self.path, records)
         x = checked_vectors(self.path, vectors, len(rows), self.dim)
+        blobs = checked_fine(self.path, fine, len(rows), self.fine_dim)
         if not rows:
             return []
         names = [row["name"] for row in rows]
@@ -479,7 +505,13 @@ class MapStore:
         else:
             index = self._index
             index.add_with_ids(x, ids)
-        self._commit(index, lambda: self._db.table("exemplars").insert_all(rows), updates)
+        def insert() -> None:
+            self._db.table("exemplars").insert_all(rows)
+            if blobs is not None:
+                self._db.table(FINE).insert_all(
+                    {"id": int(i), "data": blob} for i, blob in zip(ids, blobs))
+
+        self._commit(index, insert, updates)
         return ids.tolist()
 
     def remove(self, names: Iterable[str]) -> int:
@@ -496,11 +528,14 @@ class MapStore:
         kept = [kept_path(self.path, row) for row in rows_in(self._db, "id", ids.tolist())]
         self._index.remove_ids(ids)
 
+        tables = ["exemplars"] + ([FINE] if FINE in self._db.table_names() else [])
+
         def delete() -> None:
-            table = self._db.table("exemplars")
             for start in range(0, len(ids), 500):
                 part = ids[start : start + 500].tolist()
-                table.delete_where(f"id in ({', '.join('?' * len(part))})", part)
+                for table in tables:
+                    self._db.table(table).delete_where(
+                        f"id in ({', '.join('?' * len(part))})", part)
 
         self._commit(self._index, delete, {})
         for path in kept:  # after the commit: a failed removal keeps the images
@@ -616,6 +651,24 @@ class MapStore:
             raise UnknownExemplar(f"{self.path}: not in the map: {listing(missing)}")
         return [by_key[k] for k in keys]
 
+    def fine(self, ids: Sequence[int]) -> np.ndarray | None:
+        """(M, fine_dim) int8 fine descriptors of the exemplars ``ids``, in that order; None
+        where the map keeps none, or lacks one of these (`verify` names it)."""
+        if self.fine_dim is None or not len(ids):
+            return None
+        wanted = [int(i) for i in ids]
+        found: dict[int, bytes] = {}
+        for start in range(0, len(wanted), 500):
+            part = sorted(set(wanted[start : start + 500]))
+            marks = ", ".join("?" * len(part))
+            found.update(self._db.execute(
+                f"select id, data from {FINE} where id in ({marks})", part).fetchall())
+        size = self.fine_dim * np.dtype(FINE_DTYPE).itemsize
+        if any(len(found.get(i) or b"") != size for i in wanted):
+            return None
+        return np.frombuffer(b"".join(found[i] for i in wanted), FINE_DTYPE).reshape(
+            len(wanted), self.fine_dim)
+
     def list(self) -> list[dict[str, Any]]:
         """Every exemplar row, by id."""
         return list(self._db.table("exemplars").rows_where(order_by="id"))
@@ -669,4 +722,29 @@ class MapStore:
             problems.append(f"id {db_ids[-1]} is not below next_id {meta['next_id']}")
         if is_ivf(self._index) and not self._index.is_trained:
             problems.append("IVF index is not trained")
+        problems += self._verify_fine(meta, db_ids)
         return problems + kept_problems(self.path, self.list())
+
+    def _verify_fine(self, meta: dict[str, Any], db_ids: np.ndarray) -> list[str]:
+        """Every exemplar's fine descriptor is there, whole, and no other is."""
+        if meta.get("fine_dim") is None:
+            return []
+        if FINE not in self._db.table_names():
+            return [f"{DB_NAME} has no {FINE} table, but fine_dim is {meta['fine_dim']}"]
+        size = int(meta["fine_dim"]) * np.dtype(FINE_DTYPE).itemsize
+        problems, seen = [], set()
+        for i, data in self._db.execute(f"select id, data from {FINE} order by id"):
+            seen.add(i)
+            blob = data if isinstance(data, bytes) else b""
+            if len(blob) != size:
+                problems.append(f"exemplar id {i}: fine descriptor has {len(blob)} bytes, "
+                                f"expected {size}")
+        missing = sorted(set(db_ids.tolist()) - seen)
+        orphans = sorted(seen - set(db_ids.tolist()))
+        if missing:
+            problems.append(f"{len(missing)} exemplar(s) without a fine descriptor (ids "
+                            f"{listing(missing)}); rebuild the map (map build --rebuild)")
+        if orphans:
+            problems.append(f"{len(orphans)} fine descriptor(s) of no exemplar (ids "
+                            f"{listing(orphans)})")
+        return problems

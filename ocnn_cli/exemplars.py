@@ -25,6 +25,7 @@ from ocnn_cli.models.images import (
     image_header,
 )
 from ocnn_cli.models.poses import Pose
+from ocnn_cli.rerank import encode
 from ocnn_cli.spelling import PYTHON, Spelling
 
 if TYPE_CHECKING:  # descriptors loads a runtime
@@ -95,6 +96,12 @@ def check_name(name: str) -> str:
 def sha256_of(data: bytes | np.ndarray) -> str:
     """The sha256 that identifies an image in the map: of its encoded bytes, or its pixels."""
     return hashlib.sha256(data if isinstance(data, bytes) else data.tobytes()).hexdigest()
+
+
+def fine_dim(embedder: Embedder) -> int | None:
+    """Values in the fine descriptor a new map keeps for each exemplar (None: none)."""
+    shape = embedder.fine_shape
+    return None if shape is None else int(np.prod(shape))
 
 
 def map_meta(embedder: Embedder) -> dict:
@@ -211,10 +218,13 @@ def prepare(
 
 def add_batch(store: Store, embedder: Embedder, pending: list[tuple[dict, np.ndarray]],
               report: BuildReport | None = None) -> None:
-    """Embed prepared sources (`prepare`) and add them to the map in one atomic change."""
+    """Embed prepared sources (`prepare`) and add them to the map in one atomic change, with
+    their fine descriptors where the map keeps them (a map made before they were does not:
+    it stays single-stage until rebuilt)."""
     records = [record for record, _ in pending]
-    vectors = embedder.embed([image for _, image in pending]).reshape(len(pending), -1)
-    store.add(records, vectors)
+    z, fine = embedder.embed_with_fine([image for _, image in pending])
+    kept = None if store.fine_dim is None or fine is None else encode(fine)
+    store.add(records, z.reshape(len(pending), -1), kept)
     if report is not None:
         report.added.extend(r["name"] for r in records)
         report.unposed.extend(r["name"] for r in records if r["x"] is None)

@@ -128,7 +128,7 @@ def test_cli_build_query_remove_verify_match_a_directory_map(tmp_path, pano_dir,
     assert _rows(listed[str(directory)]) == _rows(listed[pg_map])
     info = {where: json.loads(_cli("map", "info", "--map", where, "--json").stdout)
             for where in (str(directory), pg_map)}
-    for key in ("model", "model_sha256", "variant", "w", "d", "dim", "exemplars"):
+    for key in ("model", "model_sha256", "variant", "w", "d", "dim", "fine_dim", "exemplars"):
         assert info[str(directory)][key] == info[pg_map][key], key
     other = _cli("map", "build", str(pano_dir), "--map", pg_map, "--model", "pixels")
     mine = _cli("map", "build", str(pano_dir), "--map", str(directory), "--model", "pixels")
