@@ -4,7 +4,8 @@
 value, holding the caller's keys (model, variant, w, d, ...) and the store's own (dim,
 index_type, index_generation, index_sha256, ...). `fine` holds one blob an exemplar (`id` as
 in `exemplars`), its fine descriptor as `fine_dim` int8 codes (the caller's quantisation), in a map
-created with a `fine_dim` (older maps have no such table). `sqlite3 map.db` shows them all.
+created with a `fine_dim` (older maps have no such table). `sqlite3 map.db` shows them all. The
+record and meta rules (`check_records`, `check_user_meta`, `now`) are both stores'.
 """
 
 from __future__ import annotations
@@ -12,6 +13,8 @@ from __future__ import annotations
 import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
+from datetime import datetime, timezone
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
@@ -51,6 +54,19 @@ RESERVED_META = frozenset(
     }
 )
 _IN_CHUNK = 500  # values per `IN (...)` query, well under SQLite's variable limit
+
+
+def now() -> str:
+    """The time a map or a row is made, as both stores record it."""
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def ocnn_version() -> str:
+    """The installed ocnn's version, recorded in a new map's meta."""
+    try:
+        return version("ocnn")
+    except PackageNotFoundError:
+        return "unknown"
 
 
 def create_schema(db: Database) -> None:

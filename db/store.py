@@ -32,16 +32,21 @@ import os
 import sqlite3
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from contextlib import suppress
-from datetime import datetime, timezone
-from importlib.metadata import PackageNotFoundError, version
+from contextlib import AbstractContextManager, suppress
 from pathlib import Path
 from types import TracebackType
 from typing import Any
 
 import faiss
 import numpy as np
-from ocnn_cli.db.errors import MapEmpty, MapError, MapLocked, NameTaken, UnknownExemplar
+from ocnn_cli.db.errors import (
+    MapEmpty,
+    MapError,
+    MapLocked,
+    NameTaken,
+    UnknownExemplar,
+    listing,
+)
 from ocnn_cli.db.index import (
     Hit,
     all_vectors,
@@ -57,6 +62,14 @@ from ocnn_cli.db.index import (
     tune_nprobe,
     write_index,
 )
+from ocnn_cli.db.inputs import (
+    checked_fine,
+    checked_queries,
+    checked_vectors,
+    key_column,
+    one_query,
+)
+from ocnn_cli.db.kept import keeping, kept_path, kept_problems
 from ocnn_cli.db.key_index import KeyIndex, are_rolls, search_keys
 from ocnn_cli.db.lock import WriterLock
 from ocnn_cli.db.schema import (
@@ -67,6 +80,8 @@ from ocnn_cli.db.schema import (
     check_user_meta,
     create_schema,
     is_map_db,
+    now,
+    ocnn_version,
     read_meta,
     rows_in,
     write_meta,
@@ -99,6 +114,15 @@ def _fsync_dir(path: Path) -> None:
 def _can_write(path: Path) -> bool:
     """Whether this process may write the map at ``path`` (its directory and map.db)."""
     return os.access(path, os.W_OK) and os.access(path / DB_NAME, os.W_OK)
+
+
+def _db_key(path: Path) -> tuple[int, int] | None:
+    """map.db's (device, inode): a `--rebuild` swaps in another file."""
+    try:
+        st = os.stat(path / DB_NAME)
+    except OSError:
+        return None
+    return st.st_dev, st.st_ino
 
 
 def _generation_of(path: Path) -> int:
@@ -150,22 +174,6 @@ def replace_map(new: str | os.PathLike[str], path: str | os.PathLike[str]) -> No
         _fsync_dir(path)
 
 
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat(timespec="seconds")
-
-
-def _ocnn_version() -> str:
-    try:
-        return version("ocnn")
-    except PackageNotFoundError:
-        return "unknown"
-
-
-def _listing(items: Sequence[Any], limit: int = 5) -> str:
-    shown = ", ".join(repr(i) for i in items[:limit])
-    return shown + (f" and {len(items) - limit} more" if len(items) > limit else "")
-
-
 class MapStore:
     """An open map. Make one with `MapStore.create` or `MapStore.open`; close it after use."""
 
@@ -182,6 +190,7 @@ class MapStore:
         self._index = index
         self._meta = meta
         self._lock = lock
+        self._db_key = _db_key(path)
         self._keys: KeyIndex | None = None  # built by the first search through the key
 
     # ----------------------------------------------------------------- opening and closing
@@ -255,8 +264,8 @@ class MapStore:
                         "dim": dim,
                         "fine_dim": fine_dim,
                         "index_type": index_type,
-                        "ocnn_version": _ocnn_version(),
-                        "created": _now(),
+                        "ocnn_version": ocnn_version(),
+                        "created": now(),
                         "next_id": 0,
                         "index_generation": 1,
                         "index_sha256": sha,
@@ -466,8 +475,8 @@ class MapStore:
         """
         self._check_writable()
         rows = check_records(self.path, records)
-        x = self._check_vectors(vectors, len(rows))
-        blobs = self._fine_blobs(fine, len(rows))
+        x = checked_vectors(self.path, vectors, len(rows), self.dim)
+        blobs = checked_fine(self.path, fine, len(rows), self.fine_dim)
         if not rows:
             return []
         names = [row["name"] for row in rows]
@@ -475,11 +484,11 @@ class MapStore:
         taken += sorted(row["name"] for row in rows_in(self._db, "name", set(names)))
         if taken:
             raise NameTaken(
-                f"{self.path}: names already in the map or repeated: {_listing(taken)}"
+                f"{self.path}: names already in the map or repeated: {listing(taken)}"
             )
         first = int(self._meta["next_id"])
         ids = np.arange(first, first + len(rows), dtype=np.int64)
-        added = _now()
+        added = now()
         for row, i in zip(rows, ids, strict=True):
             row.update(id=int(i), added=added)
         updates: dict[str, Any] = {"next_id": first + len(rows)}
@@ -516,10 +525,11 @@ class MapStore:
         found = {row["name"]: row["id"] for row in rows_in(self._db, "name", names)}
         missing = [n for n in names if n not in found]
         if missing:
-            raise UnknownExemplar(f"{self.path}: not in the map: {_listing(missing)}")
+            raise UnknownExemplar(f"{self.path}: not in the map: {listing(missing)}")
         if not names:
             return 0
         ids = np.array(sorted(found.values()), dtype=np.int64)
+        kept = [kept_path(self.path, row) for row in rows_in(self._db, "id", ids.tolist())]
         self._index.remove_ids(ids)
 
         tables = ["exemplars"] + ([FINE] if FINE in self._db.table_names() else [])
@@ -534,7 +544,20 @@ class MapStore:
         self._commit(self._index, delete, {})
         if self._keys is not None:
             self._keys.remove(ids)
+        for path in kept:  # after the commit: a failed removal keeps the images
+            if path is not None:
+                path.unlink(missing_ok=True)
         return len(ids)
+
+    def keep_image(self, data: bytes, sha256: str) -> AbstractContextManager[str]:
+        """The image kept in the map directory (`db.kept`) for the add in the block."""
+        self._check_writable()
+        return keeping(self.path, data, sha256)
+
+    def kept_image(self, row: Mapping[str, Any]) -> Callable[[], bytes] | None:
+        """Reads the kept image of a row added through the API; None for others."""
+        path = kept_path(self.path, row)
+        return None if path is None else path.read_bytes
 
     def _commit(
         self, index: faiss.Index, apply_rows: Callable[[], object], updates: dict[str, Any]
@@ -584,32 +607,26 @@ class MapStore:
         ).fetchone()
         return int(row[0])
 
+    def snapshot(self) -> tuple[object, int]:
+        """map.db's file and the generation of the snapshot this store holds."""
+        return self._db_key, int(self._meta["index_generation"])
+
+    def is_current(self) -> bool:
+        """False once another process committed a change or swapped in a rebuilt map.db;
+        True while nothing newer can be read (map.db moved away, a writer holds it)."""
+        key = _db_key(self.path)
+        if key is None:
+            return True
+        if key != self._db_key:
+            return False
+        try:
+            return self.generation() == self._meta["index_generation"]
+        except sqlite3.Error:
+            return True
+
     def _check_writable(self) -> None:
         if not self.writable:
             raise MapError(f"{self.path}: the map is open read-only")
-
-    def _check_vectors(self, vectors: np.ndarray, n: int) -> np.ndarray:
-        x = np.asarray(vectors)
-        if x.shape != (n, self.dim) or not np.issubdtype(x.dtype, np.floating):
-            raise MapError(
-                f"{self.path}: vectors are {x.dtype} {x.shape}, expected float ({n}, {self.dim})"
-            )
-        x = np.ascontiguousarray(x, dtype=np.float32)
-        if not np.isfinite(x).all():
-            raise MapError(f"{self.path}: vectors contain NaN or infinity")
-        return x
-
-    def _fine_blobs(self, fine: np.ndarray | None, n: int) -> list[bytes] | None:
-        if self.fine_dim is None:
-            if fine is not None:
-                raise MapError(f"{self.path}: this map keeps no fine descriptors")
-            return None
-        x = None if fine is None else np.asarray(fine)
-        if x is None or x.shape != (n, self.fine_dim) or x.dtype != np.dtype(FINE_DTYPE):
-            got = "none" if x is None else f"{x.dtype} {x.shape}"
-            raise MapError(f"{self.path}: fine descriptors are {got}, expected int8 "
-                           f"({n}, {self.fine_dim})")
-        return [row.tobytes() for row in x]
 
     # ----------------------------------------------------------------------------- queries
 
@@ -620,13 +637,7 @@ class MapStore:
         Distance to an exemplar is the minimum over rolls of the L2 distance; `Hit.best_roll`
         is the roll reaching it (CONVENTIONS.md: times 360 / w gives yaw_e - yaw_q).
         """
-        q = np.asarray(query_rolls)
-        if q.ndim != 2:
-            raise MapError(
-                f"{self.path}: search takes one query as (R, {self.dim}) rolls, got {q.shape}; "
-                "use search_batch for (B, R, dim)"
-            )
-        return self.search_batch(q[None], k, exclude)[0]
+        return self.search_batch(one_query(self.path, query_rolls, self.dim), k, exclude)[0]
 
     def search_batch(self, queries: np.ndarray, k: int = 1,
                      exclude: Iterable[int] = ()) -> list[list[Hit]]:
@@ -641,14 +652,7 @@ class MapStore:
         """
         if len(self) == 0:
             raise MapEmpty(f"{self.path}: the map is empty; add exemplars before searching")
-        q = np.asarray(queries)
-        if q.ndim != 3 or q.shape[2] != self.dim or 0 in q.shape[:2]:
-            raise MapError(f"{self.path}: queries are {q.shape}, expected (B, R, {self.dim})")
-        if not isinstance(k, (int, np.integer)) or k < 1:
-            raise MapError(f"{self.path}: k must be a positive integer, not {k!r}")
-        q = np.ascontiguousarray(q, dtype=np.float32)
-        if not np.isfinite(q).all():
-            raise MapError(f"{self.path}: queries contain NaN or infinity")
+        q = checked_queries(self.path, queries, k, self.dim)
         exclude = np.fromiter(exclude, np.int64)
         w = int(self._meta.get("w", 1))
         if not is_ivf(self._index) and are_rolls(q, w):
@@ -660,17 +664,11 @@ class MapStore:
 
     def get(self, keys: Iterable[int] | Iterable[str]) -> list[dict[str, Any]]:
         """Rows for the given ids or names, in the same order (`MapError` if one is missing)."""
-        keys = list(keys)
-        if all(isinstance(k, str) for k in keys):
-            column = "name"
-        elif all(isinstance(k, (int, np.integer)) and not isinstance(k, bool) for k in keys):
-            column, keys = "id", [int(k) for k in keys]
-        else:
-            raise MapError(f"{self.path}: get takes either all ids or all names")
+        column, keys = key_column(self.path, keys)
         by_key = {row[column]: row for row in rows_in(self._db, column, set(keys))}
         missing = [k for k in keys if k not in by_key]
         if missing:
-            raise UnknownExemplar(f"{self.path}: not in the map: {_listing(missing)}")
+            raise UnknownExemplar(f"{self.path}: not in the map: {listing(missing)}")
         return [by_key[k] for k in keys]
 
     def fine(self, ids: Sequence[int]) -> np.ndarray | None:
@@ -745,7 +743,7 @@ class MapStore:
         if is_ivf(self._index) and not self._index.is_trained:
             problems.append("IVF index is not trained")
         problems += self._verify_fine(meta, db_ids)
-        return problems
+        return problems + kept_problems(self.path, self.list())
 
     def _verify_fine(self, meta: dict[str, Any], db_ids: np.ndarray) -> list[str]:
         """Every exemplar's fine descriptor is there, whole, and no other is."""
@@ -765,8 +763,8 @@ class MapStore:
         orphans = sorted(seen - set(db_ids.tolist()))
         if missing:
             problems.append(f"{len(missing)} exemplar(s) without a fine descriptor (ids "
-                            f"{_listing(missing)}); rebuild the map (map build --rebuild)")
+                            f"{listing(missing)}); rebuild the map (map build --rebuild)")
         if orphans:
             problems.append(f"{len(orphans)} fine descriptor(s) of no exemplar (ids "
-                            f"{_listing(orphans)})")
+                            f"{listing(orphans)})")
         return problems

@@ -23,8 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ocnn_cli.db.maps import Location, as_location, open_store
 from ocnn_cli.db.roll_key import roll_key
-from ocnn_cli.db.store import MapStore
 from ocnn_cli.localize import Localizer, expand_queries
 from ocnn_cli.models.images import PanoramaError, image_header, load_panorama
 
@@ -52,7 +52,7 @@ def global_descriptors(z: np.ndarray, roll: bool) -> np.ndarray:
 Progress = Callable[[int, int], None]
 
 
-def export_global_features(map_path: Path, out: Path, queries: list[Path] | None = None,
+def export_global_features(map_path: Location, out: Path, queries: list[Path] | None = None,
                            force: bool = False, progress: Progress | None = None,
                            prefixes: tuple[str, str] = ("", "")) -> ExportReport:
     """Every exemplar's global descriptor (and each query image's, embedded by the map's
@@ -62,7 +62,7 @@ def export_global_features(map_path: Path, out: Path, queries: list[Path] | None
     import h5py
 
     map_prefix, query_prefix = prefixes
-    with Localizer.open(map_path) as localizer, MapStore.open(map_path) as store:
+    with Localizer.open(map_path) as localizer, open_store(as_location(map_path)) as store:
         meta = store.meta
         rows = store.list()
         ids, vectors = store.vectors()
@@ -100,7 +100,7 @@ def export_global_features(map_path: Path, out: Path, queries: list[Path] | None
     return report
 
 
-def export_pairs(map_path: Path, queries: list[Path], out: Path, top_k: int,
+def export_pairs(map_path: Location, queries: list[Path], out: Path, top_k: int,
                  force: bool = False, progress: Progress | None = None,
                  prefixes: tuple[str, str] = ("", "")) -> ExportReport:
     """hloc's pairs file: each query's ``top_k`` exemplars by ocnn's search, best first;

@@ -16,7 +16,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from ocnn_cli.db.store import Hit, MapStore
+from ocnn_cli.db.hits import Hit
+from ocnn_cli.db.interface import Store
 from ocnn_cli.models.openset import TOP_K
 from ocnn_cli.models.rolls import roll_branches
 from ocnn_cli.rerank import RerankError, RerankSettings, reorder, settings_for
@@ -100,7 +101,7 @@ def rerank_depth(embedder: Embedder, rerank: str | int, name: str = "rerank") ->
     return int(rerank)
 
 
-def rank(store: MapStore, embedder: Embedder, z: np.ndarray, k: int,
+def rank(store: Store, embedder: Embedder, z: np.ndarray, k: int,
          exclude: Iterable[int] = (), fine: np.ndarray | None = None, depth: int = 0,
          timings: dict[str, float] | None = None) -> list[Ranked]:
     """The ``k`` nearest rows of ``store`` for each descriptor of ``z`` (B, w, d), by
@@ -123,7 +124,7 @@ def rank(store: MapStore, embedder: Embedder, z: np.ndarray, k: int,
         return [_second_stage(store, r, f, depth, settings) for r, f in zip(ranked, fine)]
 
 
-def _second_stage(store: MapStore, ranked: Ranked, fine: np.ndarray, depth: int,
+def _second_stage(store: Store, ranked: Ranked, fine: np.ndarray, depth: int,
                   settings: RerankSettings) -> Ranked:
     """One query's ranking re-ranked by its fine map (ocnn_cli/rerank.py)."""
     n = min(depth, len(ranked.hits))

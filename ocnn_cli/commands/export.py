@@ -32,7 +32,7 @@ QueryPrefix = typer.Option("", "--query-prefix", help="Starts every query's name
 @app.command()
 def hloc(
     out: Path = typer.Argument(..., help="The HDF5 file to write (hloc's global features)."),
-    map_path: Path | None = MapOption,
+    map_path: str | None = MapOption,
     queries: list[Path] = typer.Option(
         [], "--queries", help="Query panoramas or folders of them, described too.",
         show_default="none: the exemplars only"),
@@ -59,7 +59,7 @@ def hloc(
 @app.command()
 def pairs(
     out: Path = typer.Argument(..., help="The pairs file to write (hloc's pairs-*.txt)."),
-    map_path: Path | None = MapOption,
+    map_path: str | None = MapOption,
     queries: list[Path] = typer.Option(
         ..., "--queries", help="Query panoramas or folders of them."),
     top_k: int = typer.Option(DEFAULT_PAIRS_TOP_K, "--top-k", min=1, help="Exemplars a query."),
