@@ -144,6 +144,7 @@ def test_cli_build_query_remove_verify_match_a_directory_map(tmp_path, pano_dir,
 
 
 def test_search_with_exclusions_equals_the_exhaustive_search(tmp_path, pg_map):
+    from ocnn_cli.db.hits import rescore
     from ocnn_cli.db.store import MapStore
 
     z = _random(400)
@@ -161,8 +162,9 @@ def test_search_with_exclusions_equals_the_exhaustive_search(tmp_path, pg_map):
         rolled = rolled.reshape(30, 20, 160)
         exclude = list(range(0, 400, 3))
         pg.shortlist = 400  # the whole map: the SQL path must then be exact
-        for got, want in zip(pg.search_batch(rolled, 5, exclude),
-                             embedded.search_batch(rolled, 5, exclude), strict=True):
+        kept = np.array([i for i in range(400) if i % 3])  # the exhaustive search: rescore
+        exhaustive = [rescore(q, kept, z[kept], 5) for q in rolled]  # (the store shortlists)
+        for got, want in zip(pg.search_batch(rolled, 5, exclude), exhaustive, strict=True):
             assert [h.id for h in got] == [h.id for h in want]
             assert all(h.id % 3 for h in got)
             np.testing.assert_allclose([h.distance for h in got], [h.distance for h in want],
