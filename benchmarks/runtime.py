@@ -87,7 +87,12 @@ def main() -> None:
     def dynamic_batch(batch: np.ndarray) -> np.ndarray:
         return dynamic.session.run(None, {dynamic.input: batch})[0]
 
-    runners = {"torch eager": eager, "onnxruntime, static batch 1 (shipped)": shipped,
+    def shipped_batch(batch: np.ndarray) -> np.ndarray:
+        """The shipped graph's descriptors (its second output, the fine map, is computed too:
+        that is what a query pays)."""
+        return shipped(batch)[0]
+
+    runners = {"torch eager": eager, "onnxruntime, static batch 1 (shipped)": shipped_batch,
                "onnxruntime, dynamic batch": dynamic_batch}
     openvino = openvino_runner(graph_path(weights))
     if openvino is not None:

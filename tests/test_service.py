@@ -478,3 +478,17 @@ def test_serve_on_ipv6_loopback_prints_a_bracketed_url_and_quiet_logs_nothing(tm
     finally:
         output = _stop(process)
     assert "/v1/map" not in output and "/healthz" not in output, output
+
+
+def test_served_connections_send_without_nagle_delay():
+    """`ocnn serve` hands uvicorn its own listening socket, which uvicorn wraps as AF_UNIX, so
+    asyncio never sets TCP_NODELAY on the connections: each answer then waited ~40 ms for
+    the client's delayed ACK. The listener carries the option, and accepted sockets inherit
+    it."""
+    from ocnn_cli.commands.serve import listen
+
+    listener = listen("127.0.0.1", 0)
+    with listener, socket.create_connection(listener.getsockname()[:2], timeout=5):
+        accepted, _ = listener.accept()
+        with accepted:
+            assert accepted.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0

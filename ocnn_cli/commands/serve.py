@@ -103,6 +103,10 @@ def listen(host: str, port: int) -> socket.socket:
         fail(f"--host {host}: cannot listen there ({getattr(exc, 'strerror', None) or exc})")
     try:
         listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        # Accepted connections inherit it (Linux). uvicorn wraps a passed socket as AF_UNIX,
+        # so asyncio never sets TCP_NODELAY itself, and Nagle's algorithm against the
+        # client's delayed ACK held every answer about 40 ms.
+        listener.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         listener.bind(address)
         listener.listen(2048)
     except OSError as exc:
