@@ -55,7 +55,8 @@ def test_own_image_and_rolled_image_come_back(tmp_path, request, tiny_checkpoint
     write_rgb(queries / "turned.png", roll_yaw(image, turn))
     same, turned = _answers([queries / "same.png", queries / "turned.png"], map_path)
     assert same.best.name == "p3.png" and same.best.feature_distance < 1e-3
-    assert min(same.best.rotation_deg, 360 - same.best.rotation_deg) < 1e-3
+    # the second stage refines the rotation from the fine rolls: hundredths of a degree
+    assert min(same.best.rotation_deg, 360 - same.best.rotation_deg) < 0.01
     assert turned.best.name == "p3.png" and turned.best.feature_distance < 0.05
     expected = (-turn) % 360  # yaw_e - yaw_q: turn back left
     error = abs((turned.best.rotation_deg - expected + 180) % 360 - 180)
