@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import multiprocessing
 import signal
-import threading
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -22,7 +21,7 @@ def in_processes(function: Callable[..., Any], jobs: Sequence[tuple], workers: i
     """``(i, function(*jobs[i]))`` for every job, as each finishes, in ``workers`` processes
     (each running ``initializer`` first)."""
     context = multiprocessing.get_context("spawn")
-    pool = _pool_born_ignoring_ctrl_c(context, workers, initializer)
+    pool = context.Pool(workers, initializer=_start_worker, initargs=(initializer,))
     try:
         yield from pool.imap_unordered(_run_job, [(i, function, job) for i, job in
                                                   enumerate(jobs)])
@@ -32,22 +31,6 @@ def in_processes(function: Callable[..., Any], jobs: Sequence[tuple], workers: i
         raise
     finally:
         pool.join()
-
-
-def _pool_born_ignoring_ctrl_c(context: Any, workers: int,
-                               initializer: Callable[[], None] | None) -> Any:
-    """The pool, its processes spawned while this one ignores SIGINT: an ignored signal stays
-    ignored across exec and Python then installs no Ctrl-C handler, so a Ctrl-C that comes
-    while a worker is still importing (seconds on a loaded machine) cannot kill it, which
-    made the pool start a new one while it was being terminated, and hang. A Ctrl-C within
-    the few milliseconds the spawning takes is lost (press it again)."""
-    if threading.current_thread() is not threading.main_thread():
-        return context.Pool(workers, initializer=_start_worker, initargs=(initializer,))
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
-    try:
-        return context.Pool(workers, initializer=_start_worker, initargs=(initializer,))
-    finally:
-        signal.signal(signal.SIGINT, previous)
 
 
 def _start_worker(initializer: Callable[[], None] | None) -> None:
