@@ -45,9 +45,22 @@ class TrackStore:
         self._db = sqlite3.connect(str(path), timeout=30, isolation_level=None,
                                    check_same_thread=False)
         if str(path) != ":memory:":
-            self._db.execute("pragma journal_mode=wal")
+            self._use_wal()
         self._db.execute("create table if not exists tracks (id text primary key, "
                          "created real not null, touched real not null, state blob not null)")
+
+    def _use_wal(self) -> None:
+        """Switch the file to WAL. SQLite answers a journal-mode change that meets another
+        connection's (the `--workers` of one server start together) with "database is
+        locked" at once, without waiting the busy timeout: retried for up to 10 s."""
+        for attempt in range(100):
+            try:
+                self._db.execute("pragma journal_mode=wal")
+                return
+            except sqlite3.OperationalError as exc:
+                if "locked" not in str(exc) or attempt == 99:
+                    raise
+                time.sleep(0.1)
 
     def close(self) -> None:
         with self._lock:
