@@ -68,3 +68,13 @@ def key_column(where: Path | str, keys: Iterable[int] | Iterable[str]) -> tuple[
     if all(isinstance(k, (int, np.integer)) and not isinstance(k, bool) for k in keys):
         return "id", [int(k) for k in keys]
     raise MapError(f"{where}: get takes either all ids or all names")
+
+
+def fine_codes(found: dict[int, Any], wanted: list[int], fine_dim: int) -> np.ndarray | None:
+    """(M, fine_dim) fine codes of ``wanted`` from a store's ``found`` id -> blob, in that
+    order; None where one is missing or not of the map's size."""
+    size = fine_dim * np.dtype(FINE_DTYPE).itemsize
+    if any(len(found.get(i) or b"") != size for i in wanted):
+        return None
+    return np.frombuffer(b"".join(bytes(found[i]) for i in wanted), FINE_DTYPE).reshape(
+        len(wanted), fine_dim)

@@ -55,6 +55,7 @@ from ocnn_cli.db.inputs import (
     checked_fine,
     checked_queries,
     checked_vectors,
+    fine_codes,
     key_column,
     one_query,
 )
@@ -715,11 +716,7 @@ class PgStore:
         with self._reading() as conn:
             found = dict(conn.execute("select id, fine from ocnn_exemplars where map_id = %s "
                                       "and id = any(%s)", [self._map_id, wanted]).fetchall())
-        size = self.fine_dim * np.dtype(FINE_DTYPE).itemsize
-        if any(len(found.get(i) or b"") != size for i in wanted):
-            return None
-        return np.frombuffer(b"".join(bytes(found[i]) for i in wanted), FINE_DTYPE).reshape(
-            len(wanted), self.fine_dim)
+        return fine_codes(found, wanted, self.fine_dim)
 
     def _rows(self, conn: psycopg.Connection, where: sql.Composable,
               params: list[Any]) -> list[dict[str, Any]]:

@@ -66,6 +66,7 @@ from ocnn_cli.db.inputs import (
     checked_fine,
     checked_queries,
     checked_vectors,
+    fine_codes,
     key_column,
     one_query,
 )
@@ -683,11 +684,7 @@ class MapStore:
             marks = ", ".join("?" * len(part))
             found.update(self._db.execute(
                 f"select id, data from {FINE} where id in ({marks})", part).fetchall())
-        size = self.fine_dim * np.dtype(FINE_DTYPE).itemsize
-        if any(len(found.get(i) or b"") != size for i in wanted):
-            return None
-        return np.frombuffer(b"".join(found[i] for i in wanted), FINE_DTYPE).reshape(
-            len(wanted), self.fine_dim)
+        return fine_codes(found, wanted, self.fine_dim)
 
     def list(self) -> list[dict[str, Any]]:
         """Every exemplar row, by id."""
