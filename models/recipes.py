@@ -13,15 +13,24 @@ from dataclasses import dataclass, field
 
 from ocnn_cli.models.netvlad_training import NetVLADTrainConfig
 
-# The training sets the shipped checkpoints were trained on, and the command that renders each:
-TRAIN_DATA = "data/train-128x256-n0.1"  # 5,712 panoramas of the 12 training scenes
+# The training sets the shipped checkpoints were trained on, and the command that renders each.
+# Every shipped checkpoint predates the validation hold-out: its set holds all 12 scenes
+# (`--split train-before-holdout`). The retrained ones (issue 23: the default and NetVLAD,
+# seeds 0-2, `--data HELD_OUT_DATA`) see the 10 training scenes only.
+TRAIN_DATA = "data/train-128x256-n0.1"
+HELD_OUT_DATA = "data/train10-128x256-n0.1"
 TRAINING_SETS = {
-    # the first version's set: near samples within 0.5 m of their place
-    "data/train-128x256": "ocnn world generate data/train-128x256 --split train --places 6 "
-                          "--size 128x256",
-    # the same places with near samples within 0.1 m, so that the loss must separate them
-    TRAIN_DATA: "ocnn world generate data/train-128x256-n0.1 --split train --places 6 "
-                "--size 128x256 --near-radius 0.1",
+    # near samples within 0.1 m of their place, so that the loss must separate them
+    TRAIN_DATA: "ocnn world generate data/train-128x256-n0.1 --split train-before-holdout "
+                "--places 6 --size 128x256 --near-radius 0.1",
+    # the first version's set: near samples within 0.5 m
+    "data/train-128x256": "ocnn world generate data/train-128x256 --split train-before-holdout "
+                          "--places 6 --size 128x256",
+    # the same two on the 10 training scenes, the validation scenes held out
+    HELD_OUT_DATA: "ocnn world generate data/train10-128x256-n0.1 --split train --places 6 "
+                   "--size 128x256 --near-radius 0.1",
+    "data/train10-128x256": "ocnn world generate data/train10-128x256 --split train "
+                            "--places 6 --size 128x256",
 }
 TRAIN_DATA_COMMAND = TRAINING_SETS[TRAIN_DATA]
 DEFAULT_RECIPE = "ocnn-clcr"

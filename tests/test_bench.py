@@ -194,6 +194,27 @@ def test_quick_only_with_all(split):
     assert result.exit_code == 2 and "--quick" in result.stderr
 
 
+def test_validation_split_is_its_own_folder_and_only_for_choosing_metrics(split, monkeypatch,
+                                                                         tmp_path):
+    from ocnn_cli.lab.bench import evalset
+    from ocnn_cli.lab.world.scenes import VALIDATION_SCENES
+
+    folder = evalset.default_test_dir(evalset.VALIDATION_SPLIT, VALIDATION_SCENES)
+    assert folder.name.startswith("val-home-01-office-01-") and "nfov0" in folder.name
+    assert folder != evalset.default_test_dir()
+    seen = []
+    monkeypatch.setattr(evalset, "generate_test_set",
+                        lambda out, split, scenes, **kw: seen.append(scenes) or 1 / 0)
+    monkeypatch.chdir(tmp_path)  # no split on disk: it would be rendered, of the val scenes
+    with pytest.raises(ZeroDivisionError):
+        run("recall-tolerance", ["pixels"], BenchSettings(validation=True))
+    assert seen == [VALIDATION_SCENES]
+    result = CliRunner().invoke(app, ["bench", "--split", "val", "--metric", "navigation"])
+    assert result.exit_code == 2 and "--split val: only with --metric" in result.stderr
+    result = CliRunner().invoke(app, ["bench", "--split", "train", "--data", str(split)])
+    assert result.exit_code == 2 and "--split 'train'" in result.stderr
+
+
 def test_run_is_the_api_of_the_command(split):
     report = run("recall-distance", ["pixels"], BenchSettings(data=split))
     method = report.payload["methods"][0]

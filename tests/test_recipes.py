@@ -64,7 +64,11 @@ def test_every_recipe_names_a_training_set_with_its_command():
     for recipe in RECIPES.values():
         command = shlex.split(TRAINING_SETS[recipe.data])
         assert command[:4] == ["ocnn", "world", "generate", recipe.data], recipe.name
-        assert command[command.index("--split") + 1] == "train"
+        # the shipped checkpoints predate the hold-out of the validation scenes
+        assert command[command.index("--split") + 1] == "train-before-holdout", recipe.name
+    for data, command in TRAINING_SETS.items():  # and a held-out set never renders them
+        split = shlex.split(command)[shlex.split(command).index("--split") + 1]
+        assert (split == "train") == ("train10" in data), data
 
 
 def test_recipe_names_are_the_shipped_checkpoints():
@@ -131,12 +135,43 @@ def test_cli_defaults_are_the_default_recipe(tmp_path, monkeypatch):
     result = runner.invoke(app, ["train", "--size", "128x256", "--data", str(tmp_path),
                                  "--out", "x", "-q"])  # w = 20: 256 is not a multiple of 160
     assert result.exit_code == 2 and "multiple of w x stride = 160" in result.stderr
+    # another seed keeps the recipe (the seed study's runs); the card records the seed
+    result = runner.invoke(app, ["train", "--seed", "2", "--data", str(tmp_path), "--out", "x",
+                                 "-q"])
+    assert result.exit_code == 0, result.output
+    assert seen["config"].seed == 2 and seen["recipe"] == "ocnn-clcr"
+    assert "--seed 2" in seen["command"]
     # without --data the recipe's training set is used, and named when it is missing
     monkeypatch.chdir(tmp_path)
     result = runner.invoke(app, ["train", "--out", "x"])
     assert result.exit_code == 2 and "data/train-128x256-n0.1: no poses.csv" in result.stderr
     result = runner.invoke(app, ["train", "--recipe", "nope", "--out", "x"])
     assert result.exit_code == 2 and "--recipe 'nope'" in result.stderr
+
+
+def test_netvlad_recipe_takes_a_seed_and_nothing_else(tmp_path, monkeypatch):
+    seen = {}
+
+    def fake(data, out, **kw):
+        seen.update(kw, data=data)
+        return NetVLADCard(config=None, iterations=1, final_loss=1.0)
+
+    monkeypatch.setattr("ocnn_cli.commands.train_netvlad.train_netvlad", fake)
+    (tmp_path / "poses.csv").write_text("name\n")
+    runner = CliRunner()
+    result = runner.invoke(app, ["train", "--recipe", "netvlad", "--seed", "1", "--data",
+                                 str(tmp_path), "--out", "x", "-q"])
+    assert result.exit_code == 0, result.output
+    assert seen["config"] == dataclasses.replace(RECIPES["netvlad"].config, seed=1)
+    assert seen["recipe"] == "netvlad"
+    assert seen["command"] == f"ocnn train --recipe netvlad --seed 1 --data {tmp_path} --out x"
+    result = runner.invoke(app, ["train", "--recipe", "netvlad", "--iterations", "9", "--data",
+                                 str(tmp_path), "--out", "x"])
+    assert result.exit_code == 2 and "--iterations is an O-CNN setting" in result.stderr
+    # the baseline's own command: a changed budget is a custom run, a seed is not
+    result = runner.invoke(app, ["train", "netvlad", "--iterations", "9", "--data",
+                                 str(tmp_path), "--out", "x", "-q"])
+    assert result.exit_code == 0 and seen["recipe"] == "", result.output
 
 
 def _one_place_a_room(folder):

@@ -31,6 +31,7 @@ from ocnn_cli.lab.world.scenes import (
     SCENE_IDS,
     TEST_SCENES,
     TRAIN_SCENES,
+    VALIDATION_SCENES,
     load_scene,
 )
 
@@ -52,11 +53,13 @@ def _free_poses(scene, n, seed=0):
 
 def test_ids_and_splits():
     assert len(SCENE_IDS) == 15
-    assert TRAIN_SCENES == tuple(f"home-{i:02d}" for i in range(1, 11)) + ("office-01",
-                                                                          "office-02")
+    assert TRAIN_SCENES == tuple(f"home-{i:02d}" for i in range(2, 11)) + ("office-02",)
+    assert VALIDATION_SCENES == ("home-01", "office-01")
     assert TEST_SCENES == ("home-11", "home-12", "office-03")
-    assert set(TRAIN_SCENES) | set(TEST_SCENES) == set(SCENE_IDS)
-    assert {load_scene(s).split for s in TEST_SCENES} == {"test"}
+    splits = (TRAIN_SCENES, VALIDATION_SCENES, TEST_SCENES)
+    assert sorted(sum(splits, ())) == sorted(SCENE_IDS)  # each scene in exactly one split
+    for name, scenes in zip(("train", "val", "test"), splits):
+        assert {load_scene(s).split for s in scenes} == {name}
 
 
 def test_unknown_scene_names_the_id():
@@ -349,8 +352,10 @@ def test_cli_render_writes_a_2_to_1_png(tmp_path):
     (["render", "home-11", "--size", "big", "x.png"], "HxW"),
     (["render", "home-11", "--x", "-50", "--y", "0", "x.png"], "not inside any room"),
     (["preview", "nowhere", "x.png"], "nowhere"),
-    (["generate", "out", "--split", "validation"], "train or test"),
+    (["generate", "out", "--split", "validation"], "use train, val or test"),
     (["generate", "out", "--split", "test", "--scene", "home-01"], "not a test scene"),
+    # a validation scene never enters a training set
+    (["generate", "out", "--split", "train", "--scene", "office-01"], "not a train scene"),
 ])
 def test_cli_bad_input_is_one_line(tmp_path, args, message):
     result = runner.invoke(app, ["world", *args])
@@ -370,11 +375,11 @@ def test_cli_generate_small(tmp_path):
     mapping = read_pose_rows(tmp_path / "test" / "office-03" / "mapping")
     assert len(mapping) > 20 and all(r["stage"] == "mapping" for r in mapping)
     result = runner.invoke(app, ["world", "generate", str(tmp_path / "train"), "--split",
-                                 "train", "--scene", "home-01", "--places", "1", "--size",
+                                 "train", "--scene", "home-02", "--places", "1", "--size",
                                  "16x32", "--near-radius", "0.1", "--quiet"])
     assert result.exit_code == 0, result.output
     rows = read_pose_rows(tmp_path / "train")
-    assert len(rows) == 14 * len(load_scene("home-01").rooms)
+    assert len(rows) == 14 * len(load_scene("home-02").rooms)
     assert {r["role"] for r in rows} == {"centre", "near", "far"}
     centres = {r["place"]: r for r in rows if r["role"] == "centre"}
     gaps = {role: [np.hypot(float(r["x"]) - float(centres[r["place"]]["x"]),
@@ -385,6 +390,19 @@ def test_cli_generate_small(tmp_path):
                                  "--near-radius", "0"])
     assert result.exit_code != 0 and "--near-radius" in result.output
     assert not (tmp_path / "bad").exists()
+
+
+def test_cli_generate_val_is_the_test_layout_of_the_held_out_scenes(tmp_path):
+    result = runner.invoke(app, ["world", "generate", str(tmp_path / "val"), "--split", "val",
+                                 "--queries-per-room", "1", "--size", "16x32", "--spacing",
+                                 "0.5", "--rearranged", "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in (tmp_path / "val").iterdir()) == ["home-01", "office-01"]
+    for scene in VALIDATION_SCENES:
+        rooms = len(load_scene(scene).rooms)
+        for folder in ("localization", "localization-rearranged"):
+            assert len(read_pose_rows(tmp_path / "val" / scene / folder)) == rooms
+        assert read_pose_rows(tmp_path / "val" / scene / "mapping")
 
 
 def test_cli_preview(tmp_path):

@@ -97,10 +97,10 @@ def splits_fingerprint() -> dict:
     """The default training split, and per test scene the sparse split (`--spacing 0.5
     --queries 400`, the split the shipped results were measured on)."""
     from ocnn_cli.lab.world import datasets
-    from ocnn_cli.lab.world.scenes import TEST_SCENES, TRAIN_SCENES, load_scene
+    from ocnn_cli.lab.world.scenes import TEST_SCENES, TRAIN_SCENES_BEFORE_HOLDOUT, load_scene
 
     train, first = [], 0
-    for scene_id in TRAIN_SCENES:
+    for scene_id in TRAIN_SCENES_BEFORE_HOLDOUT:  # the golden predates the hold-out
         train += datasets.training_samples(load_scene(scene_id), first_place=first)
         first = 1 + dict(train[-1].extra)["place"]
     out = {"train": samples_digest(train)}

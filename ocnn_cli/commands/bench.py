@@ -28,8 +28,12 @@ def bench(
         None, help="Comma-separated method names.",
         show_default=f"{','.join(DEFAULT_METHODS)}; all: every one",
     ),
+    split: str = typer.Option(
+        "test", help="test: the evaluation scenes; val: the validation scenes, held out of "
+                     "training, where every setting is chosen (recall metrics, "
+                     "precision-recall)."),
     data: Path | None = typer.Option(
-        None, help="Evaluation split folder.", show_default="generated once under ./ocnn-data/"
+        None, help="The split's folder.", show_default="generated once under ./ocnn-data/"
     ),
     out: Path | None = typer.Option(None, help="Write the JSON and PNG figures here.",
                                     show_default="none: print the tables only"),
@@ -70,6 +74,8 @@ def bench(
     """Run methods on the evaluation scenes and print the paper's tables."""
     from ocnn_cli.lab.bench.run import BenchError, BenchSettings, run
 
+    if split not in ("test", "val"):
+        fail(f"--split {split!r}: use test or val")
     names = None if methods is None else [m.strip() for m in methods.split(",") if m.strip()]
     quiet = quiet or as_json
 
@@ -78,8 +84,9 @@ def bench(
             stderr.print(f"{text} ...", markup=False)
 
     with user_errors(), sigterm_raises(), progress_bar("bench", 0, quiet) as update:
-        settings = BenchSettings(data=data, episodes=episodes, quick=quick, progress=update,
-                                 on_stage=stage, workers=workers, walks=walks, cache=cache,
+        settings = BenchSettings(data=data, validation=split == "val", episodes=episodes,
+                                 quick=quick, progress=update, on_stage=stage,
+                                 workers=workers, walks=walks, cache=cache,
                                  condition=None if condition is None else condition.value)
         try:
             result = run(metric, names, settings)

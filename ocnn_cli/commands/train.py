@@ -3,6 +3,7 @@ train the learnt baselines (their commands live beside this one)."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import typer
@@ -11,7 +12,13 @@ from rich.console import Console
 from ocnn_cli.commands.common import fail, parse_size, progress_bar, user_errors
 from ocnn_cli.lab.command_line import command_line, parsed_settings
 from ocnn_cli.models.ocnn import BACKBONES, VARIANTS
-from ocnn_cli.models.recipes import DEFAULT_RECIPE, OCNN_RECIPES, OCNN_SETTINGS, TRAIN_DATA_COMMAND
+from ocnn_cli.models.recipes import (
+    DEFAULT_RECIPE,
+    OCNN_RECIPES,
+    OCNN_SETTINGS,
+    RECIPES,
+    TRAIN_DATA_COMMAND,
+)
 from ocnn_cli.models.training import TrainConfig, TrainingSetError, ocnn_config, train_ocnn
 
 console = Console(highlight=False)
@@ -44,7 +51,8 @@ def _from_recipe(setting: str) -> str:
 def train(
     ctx: typer.Context,
     recipe: str = typer.Option(
-        DEFAULT_RECIPE, help=f"A named recipe: {', '.join(OCNN_RECIPES)} (models/recipes.py)."
+        DEFAULT_RECIPE,
+        help=f"A named recipe: {', '.join(RECIPES)} (models/recipes.py); --seed S keeps it.",
     ),
     out: Path | None = typer.Option(
         None, help="Checkpoint path (.safetensors; a .json card beside it). Required."
@@ -97,12 +105,15 @@ def train(
     `ocnn train posenet --help` for the baselines."""
     if ctx.invoked_subcommand is not None:
         return
-    if recipe not in OCNN_RECIPES:
-        fail(f"--recipe {recipe!r}: choose from {', '.join(OCNN_RECIPES)}")
+    if recipe not in RECIPES:
+        fail(f"--recipe {recipe!r}: choose from {', '.join(RECIPES)}")
     if out is None:
         fail("ocnn train: --out is required (or name a baseline: netvlad, posenet)")
-    chosen = OCNN_RECIPES[recipe]
     given = {k: v for k, v in parsed_settings(ctx).items() if k in OCNN_SETTINGS and v is not None}
+    if recipe not in OCNN_RECIPES:
+        _netvlad_recipe(recipe, given, data, out, quiet)
+        return
+    chosen = OCNN_RECIPES[recipe]
     settings = {**chosen.settings(), **given}
     data = Path(chosen.data) if data is None else data
     if settings["variant"] not in VARIANTS:
@@ -131,7 +142,8 @@ def train(
         positive_radius=settings["positive_radius"],
         seed=settings["seed"],
     )
-    custom = settings != chosen.settings()
+    # Another seed is the same recipe (the card records it): the seed study's runs.
+    custom = {**settings, "seed": chosen.seed} != chosen.settings()
     command = command_line(["train"], {"recipe": recipe, **settings, "data": data, "out": out})
     total = config.iterations
     with user_errors(), progress_bar(f"training {recipe}", total, quiet) as update:
@@ -155,6 +167,24 @@ def train(
             f"{' with changed settings' if custom else ''}, variant {settings['variant']}, "
             f"{card.iterations} iterations, final loss {card.final_loss:.4f})"
         )
+
+
+def _netvlad_recipe(name: str, given: dict, data: Path | None, out: Path, quiet: bool) -> None:
+    """`ocnn train --recipe netvlad [--seed S]`: the NetVLAD recipe (its other settings are
+    `ocnn train netvlad`'s options)."""
+    from ocnn_cli.commands.train_netvlad import run_netvlad
+
+    other = sorted(set(given) - {"seed"})
+    if other:
+        fail(f"--recipe {name}: only --seed, --data and --out go with it (--"
+             f"{other[0].replace('_', '-')} is an O-CNN setting; `ocnn train netvlad --help` "
+             "lists NetVLAD's)")
+    chosen = RECIPES[name]
+    config = dataclasses.replace(chosen.config, seed=given.get("seed", chosen.config.seed))
+    data = Path(chosen.data) if data is None else data
+    command = command_line(["train"], {"recipe": name, "seed": config.seed, "data": data,
+                                       "out": out})
+    run_netvlad(data, out, config, command, quiet)
 
 
 def _mount_baselines() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import typer
@@ -43,23 +44,31 @@ def netvlad(
         config.validate()  # the settings' ranges: one rule, the library's
     except ValueError as exc:
         fail(f"invalid settings: {exc}")
+    run_netvlad(data, out, config, command_line(["train", "netvlad"], parsed_settings(ctx)),
+                quiet)
+
+
+def run_netvlad(data: Path, out: Path, config: NetVLADTrainConfig, command: str,
+                quiet: bool) -> None:
+    """Train and save; the card names the recipe when only the seed differs from it."""
     if not (data / "poses.csv").exists():
         fail(f"{data}: no poses.csv (make one with `ocnn world generate DIR --split train`)")
-    command = command_line(["train", "netvlad"], parsed_settings(ctx))
-    with user_errors(), progress_bar("training netvlad", iterations, quiet) as update:
+    same = dataclasses.replace(config, seed=RECIPE.config.seed) == RECIPE.config
+    with user_errors(), progress_bar("training netvlad", config.iterations, quiet) as update:
         try:
             card = train_netvlad(
                 data,
                 out,
                 command=command,
                 config=config,
-                recipe=RECIPE.name if config == RECIPE.config else "",
-                on_step=lambda step, loss: update(step, iterations),
+                recipe=RECIPE.name if same else "",
+                on_step=lambda step, loss: update(step, config.iterations),
             )
         except ValueError as exc:  # a training set the mining cannot use
             fail(" ".join(str(exc).split()))
     if not quiet:
         console.print(
-            f"saved {Path(out).with_suffix('.safetensors')} and its .onnx (netvlad, K={clusters}, "
-            f"{card.iterations} iterations, final loss {card.final_loss:.4f})"
+            f"saved {Path(out).with_suffix('.safetensors')} and its .onnx (netvlad, "
+            f"K={config.clusters}, {card.iterations} iterations, final loss "
+            f"{card.final_loss:.4f})"
         )

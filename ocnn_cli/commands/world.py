@@ -18,9 +18,21 @@ from ocnn_cli.lab.world.protocol import (
     QUERIES_PER_ROOM,
     TestSplit,
 )
-from ocnn_cli.lab.world.scenes import SCENE_IDS, TEST_SCENES, TRAIN_SCENES, Scene, load_scene
+from ocnn_cli.lab.world.scenes import (
+    SCENE_IDS,
+    TEST_SCENES,
+    TRAIN_SCENES,
+    TRAIN_SCENES_BEFORE_HOLDOUT,
+    VALIDATION_SCENES,
+    Scene,
+    load_scene,
+)
 
 DEFAULT_SIZE = f"{PANORAMA_SIZE[0]}x{PANORAMA_SIZE[1]}"
+# `world generate --split`: the scenes each split may render (val and train-maps: the test
+# layout for validation and training scenes).
+SPLIT_SCENES = {"train": TRAIN_SCENES, "train-before-holdout": TRAIN_SCENES_BEFORE_HOLDOUT,
+                "val": VALIDATION_SCENES, "test": TEST_SCENES, "train-maps": TRAIN_SCENES}
 
 app = typer.Typer(help="The virtual world: scenes, renders, datasets, previews.",
                   no_args_is_help=True)
@@ -100,7 +112,8 @@ def render(
 @app.command()
 def generate(
     out_dir: Path = typer.Argument(..., help="Output folder."),
-    split: str = typer.Option(..., "--split", help="train, test, or train-maps."),
+    split: str = typer.Option(..., "--split",
+                              help="train, val, test, train-maps, or train-before-holdout."),
     size: str = typer.Option(DEFAULT_SIZE, "--size", help="Panorama HxW."),
     seed: int = typer.Option(0, "--seed", help="Seed of positions, yaws and appearances."),
     places: int = typer.Option(14, "--places", help="train: picked places per room."),
@@ -139,9 +152,13 @@ def generate(
 ) -> None:
     """Render a dataset: PNG panoramas plus poses.csv (name,scene,room,x,y,yaw_deg,stage,...).
 
-    train: one folder, all training scenes (home-01..10, office-01..02); extra columns place
+    train: one folder, all training scenes (home-02..10, office-02); extra columns place
     and role (centre / near / far): 9 near samples (< --near-radius m) and 4 far ones (beyond
-    twice it, in the same room) per place.
+    twice it, in the same room) per place. train-before-holdout: the same with the two
+    validation scenes too (the 12 scenes of checkpoints trained before they were held out).
+
+    val: the test layout (below) for the validation scenes home-01 and office-01, held out
+    of training: where settings are chosen.
 
     test (the paper's protocol): OUT_DIR/<scene>/mapping/ (a serpentine path, an exemplar
     every --spacing m, canonical look; extra column step) and OUT_DIR/<scene>/localization/
@@ -155,13 +172,15 @@ def generate(
     from ocnn_cli.lab.workers import default_workers
     from ocnn_cli.lab.world import datasets
 
-    if split not in ("train", "test", "train-maps"):
-        fail(f"--split {split!r}: use train or test (or train-maps: the training scenes laid "
-             "out as test, for `ocnn train open-set`)")
+    if split not in SPLIT_SCENES:
+        fail(f"--split {split!r}: use train, val or test (or train-maps: the training scenes "
+             "laid out as test, for `ocnn train open-set`; train-before-holdout: the 12 "
+             "scenes of the checkpoints trained before the validation scenes were held out)")
     shape = _size(size)
     if shape[1] != 2 * shape[0]:
         fail(f"--size {size!r}: a panorama is H x 2H, e.g. {DEFAULT_SIZE}")
-    allowed = TEST_SCENES if split == "test" else TRAIN_SCENES
+    allowed = SPLIT_SCENES[split]
+    training = split in ("train", "train-before-holdout")
     chosen = tuple(scenes) if scenes else allowed
     wrong = [s for s in chosen if s not in allowed]
     if wrong:
@@ -171,10 +190,10 @@ def generate(
         fail("counts must be >= 0 and spacings > 0")
     if min(near_radius) <= 0:
         fail(f"--near-radius {min(near_radius)}: must be > 0 metres")
-    if split == "test" and rearranged and queries:
+    if not training and rearranged and queries:
         fail("--rearranged: needs queries per room (--queries-per-room), not --queries")
     with progress_bar(f"rendering {split}", 1, quiet) as update:
-        if split == "train":
+        if training:
             paths = [datasets.generate_training_set(
                 out_dir, chosen, shape, seed, places, nfov, not same_look, update,
                 tuple(near_radius))]

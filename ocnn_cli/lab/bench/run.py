@@ -29,6 +29,7 @@ class BenchSettings:
     """What a run uses besides its metric and methods."""
 
     data: Path | None = None  # evaluation split folder; None: the default, rendered once
+    validation: bool = False  # recall metrics: the validation split instead (`--split val`)
     episodes: int | None = None  # navigation episodes a scene; None: the metric's default
     quick: bool = False  # --metric all only: a small smoke run
     # recall metrics: "as-mapped" (None), "rearranged" or "both"; all: both where the split
@@ -72,10 +73,14 @@ def _methods(names: list[str], **options) -> list:
 
 
 def _split(settings: BenchSettings) -> Path:
-    from ocnn_cli.lab.bench.evalset import ensure_test_split
+    from ocnn_cli.lab.bench.evalset import EVAL_SPLIT, VALIDATION_SPLIT, ensure_test_split
+    from ocnn_cli.lab.world.scenes import TEST_SCENES, VALIDATION_SCENES
 
-    return ensure_test_split(settings.data, progress=settings.progress,
-                             on_stage=settings.on_stage)
+    if settings.validation:
+        return ensure_test_split(settings.data, VALIDATION_SPLIT, settings.progress,
+                                 settings.on_stage, VALIDATION_SCENES)
+    return ensure_test_split(settings.data, EVAL_SPLIT, settings.progress, settings.on_stage,
+                             TEST_SCENES)
 
 
 CONDITIONS = ("as-mapped", "rearranged", "both")  # `ocnn bench --condition`
@@ -297,6 +302,9 @@ def run(metric: str, methods: list[str] | None = None,
                 check_method_name(name)
             except ValueError as exc:
                 raise BenchError(str(exc)) from None
+    if settings.validation and metric not in (*RECALL_METRICS, "precision-recall"):
+        raise BenchError(f"--split val: only with --metric {', '.join(RECALL_METRICS)} or "
+                         "precision-recall (where settings are chosen)")
     if settings.walks is not None and metric != "sequence":
         raise BenchError(f"--walks: only with --metric sequence ({metric} has no walks)")
     if settings.cache is not None and metric != "sequence":

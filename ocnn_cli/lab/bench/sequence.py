@@ -35,7 +35,7 @@ from ocnn_cli.lab.bench.sequence_cache import cache_key, load_frames, save_frame
 from ocnn_cli.lab.world.datasets import mapping_samples
 from ocnn_cli.lab.world.rearrange import rearranged_scene
 from ocnn_cli.lab.world.render import Appearance, render_panoramas
-from ocnn_cli.lab.world.scenes import TEST_SCENES, Scene, load_scene
+from ocnn_cli.lab.world.scenes import TEST_SCENES, VALIDATION_SCENES, Scene, load_scene
 from ocnn_cli.lab.world.walks import Walk, noisy_odometry, random_walk
 from ocnn_cli.models.openset import NEAR_M, TOP_K, match_features
 from ocnn_cli.models.rolls import rotation_from_roll_distances
@@ -50,7 +50,6 @@ from ocnn_cli.models.tracking import (
     emission_from_rule,
 )
 
-VALIDATION_SCENES = ("home-01", "office-01")  # training scenes: where settings are chosen
 PRECISION = 0.99
 STABLE = 5  # a recovery counts once this many answers in a row are right
 RENDER_BATCH = 64

@@ -25,9 +25,21 @@ from ocnn_cli.lab.world.geometry import BOX_KINDS, WALL, Boxes, Light, Rect
 HOMES = tuple(f"home-{i:02d}" for i in range(1, 13))
 OFFICES = tuple(f"office-{i:02d}" for i in range(1, 4))
 SCENE_IDS: tuple[str, ...] = HOMES + OFFICES
-TRAIN_SCENES: tuple[str, ...] = HOMES[:10] + OFFICES[:2]
+# Validation: one home and one office held out of training, where every setting is chosen
+# (the first of each kind: the scenes the sequence bench already chose on). The evaluation
+# never sees a choice made on its own scenes.
+VALIDATION_SCENES: tuple[str, ...] = (HOMES[0], OFFICES[0])
+TRAIN_SCENES: tuple[str, ...] = HOMES[1:10] + OFFICES[1:2]
+# The 12 scenes the checkpoints trained before the hold-out saw (validation ones included).
+TRAIN_SCENES_BEFORE_HOLDOUT: tuple[str, ...] = HOMES[:10] + OFFICES[:2]
 TEST_SCENES: tuple[str, ...] = HOMES[10:] + OFFICES[2:]
 ROOM_COUNTS = {"home": (4, 7), "office": (4, 8)}
+
+
+def _split_of(scene_id: str) -> str:
+    if scene_id in VALIDATION_SCENES:
+        return "val"
+    return "train" if scene_id in TRAIN_SCENES else "test"
 
 
 @dataclass(frozen=True)
@@ -191,7 +203,7 @@ def _build(scene_id: str) -> Scene:
         room_objs.append(Room(i, name, rk, tuple(float(v) for v in rect), style.wall, style.floor,
                               lights))
     return Scene(
-        id=scene_id, kind=kind, split="train" if scene_id in TRAIN_SCENES else "test",
+        id=scene_id, kind=kind, split=_split_of(scene_id),
         rooms=tuple(room_objs), doors=tuple(doors), **boxes.arrays(), furniture=tuple(items))
 
 
