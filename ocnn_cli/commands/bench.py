@@ -41,7 +41,7 @@ def bench(
     episodes: int | None = typer.Option(
         None, min=1,
         help="Navigation episodes a scene.",
-        show_default=f"{DEFAULT_EPISODES}; all: 34; quick: 1",
+        show_default=f"{DEFAULT_EPISODES}; all: 60; quick: 1",
     ),
     quick: bool = typer.Option(
         False, "--quick",

@@ -59,7 +59,11 @@ class SuiteSettings:
     """How much of the evaluation split a run uses."""
 
     split: TestSplit = EVAL_SPLIT  # the evaluation split (each one cached on its own)
-    episodes: int = 34  # navigation episodes per scene (102 paired episodes a method)
+    # Navigation episodes per scene: 180 paired episodes a method. At the last full run's
+    # discordance (102 episodes: O-CNN minus NetVLAD +5.9 [-1.0, +11.8] points, half-width
+    # 6.4), the paired interval's half-width falls to about 5 points at 170 episodes: enough
+    # to tell apart a 5-point difference in success.
+    episodes: int = 60
     method_options: tuple[tuple[str, tuple[tuple[str, object], ...]], ...] = ()
 
 
