@@ -66,8 +66,9 @@ def _figures(result: MethodResult, reference: MethodResult | None = None) -> dic
             "e0": intervals.recall_tolerance[0].to_dict()}
 
 
-def _text(interval: dict) -> str:
-    return f"{interval['estimate']:+.1f} [{interval['low']:+.1f}, {interval['high']:+.1f}]"
+def _text(interval: dict, sign: str = "") -> str:
+    return (f"{interval['estimate']:{sign}.1f} [{interval['low']:{sign}.1f}, "
+            f"{interval['high']:{sign}.1f}]")
 
 
 def _percent(interval: dict) -> dict:
@@ -121,7 +122,8 @@ def main() -> None:
             row = report["methods"][label][c.value]
             print(f"| {label} | {_text(row['mean'])} | {_text(row['e0'])} |")
         for name, row in report["pairs"].items():
-            print(f"| {name} | {_text(row[c.value]['mean'])} | {_text(row[c.value]['e0'])} |")
+            print(f"| {name} | {_text(row[c.value]['mean'], '+')} | "
+                  f"{_text(row[c.value]['e0'], '+')} |")
     if args.out is not None:
         args.out.write_text(json.dumps(report, indent=1) + "\n")
 

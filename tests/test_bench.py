@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -213,6 +214,16 @@ def test_validation_split_is_its_own_folder_and_only_for_choosing_metrics(split,
     assert result.exit_code == 2 and "--split val: only with --metric" in result.stderr
     result = CliRunner().invoke(app, ["bench", "--split", "train", "--data", str(split)])
     assert result.exit_code == 2 and "--split 'train'" in result.stderr
+
+
+def test_a_checkpoint_path_is_a_method_and_the_reference(split, tiny_checkpoint):
+    """A path's method is named by its stem: the reference used to be looked up by the path
+    and not found (StopIteration, a traceback for `--methods runs/x.safetensors`)."""
+    report = run("recall-tolerance", [str(tiny_checkpoint), "pixels"], BenchSettings(data=split))
+    assert report.payload["reference"] == Path(tiny_checkpoint).stem
+    pixels = report.payload["methods"][1]
+    assert pixels["name"] == "pixels"
+    assert pixels["versus_reference"]["reference"] == Path(tiny_checkpoint).stem
 
 
 def test_run_is_the_api_of_the_command(split):

@@ -47,7 +47,7 @@ PANORAMAS = "my_panoramas"
 QUERY_IMAGE = "now.jpg"
 SPLIT = "small-split"  # a one-scene evaluation split, for the lines that evaluate
 SPLIT_SCENE = "home-11"
-TRAIN_SCENE = "home-01"
+TRAIN_SCENE = "home-02"
 SPLIT_COMMAND = ["world", "generate", SPLIT, "--split", "test", "--scene", SPLIT_SCENE,
                  "--queries", "12", "--spacing", "1.0", "--size", "64x128", "--nfov-size", "0",
                  "--quiet"]
@@ -102,12 +102,19 @@ COMMANDS: dict[str, list[Run]] = {
     "world generate data/train --split train": [
         Run(_args(f"world generate data/train --split train --scene {TRAIN_SCENE} --places 2 "
                   "--size 64x128 --quiet"), slow=True)],
-    "train --variant clcr --data data/train --out runs/clcr": [
-        Run(_args("train --variant clcr --data data/train --out runs/clcr --iterations 20 "
-                  "--batch 16 --quiet"), slow=True)],
-    "train netvlad --data data/train --out runs/netvlad": [
-        Run(_args("train netvlad --data data/train --out runs/netvlad --iterations 3 "
+    "train --recipe ocnn-clcr --seed 1 --data data/train --out runs/clcr": [
+        Run(_args("train --recipe ocnn-clcr --seed 1 --data data/train --out runs/clcr "
+                  "--iterations 20 --batch 32 --quiet"), slow=True)],
+    "train --recipe netvlad --seed 1 --data data/train --out runs/netvlad": [
+        Run(_args("train netvlad --seed 1 --data data/train --out runs/netvlad --iterations 3 "
                   "--queries-per-batch 2 --quiet"), slow=True)],
+    "bench --split val --metric recall-tolerance --condition both --methods "
+    "runs/clcr.safetensors": [
+        Run(_args(f"world generate {SPLIT}-val --split val --scene office-01 "
+                  "--queries-per-room 1 --spacing 1.0 --size 64x128 --rearranged --quiet"),
+            slow=True),
+        Run(_args(f"bench --split val --metric recall-tolerance --condition both --methods "
+                  f"runs/clcr.safetensors --data {SPLIT}-val --quiet"), slow=True)],
     "train posenet --map-data ocnn-data/<split>/home-11/mapping --out runs/posenet": [
         Run(_args(f"train posenet --map-data {SPLIT}/{SPLIT_SCENE}/mapping --out runs/posenet "
                   "--iterations 5 --batch 8 --quiet"), slow=True, needs_split=True)],

@@ -122,11 +122,12 @@ def _recall(metric: str, names: list[str], settings: BenchSettings) -> BenchRepo
     data = _split(settings)
     conditions = _conditions(data, settings.condition, "as-mapped")
     by_condition: dict = {c: [] for c in conditions}
-    for method in _methods(names):
+    methods = _methods(names)
+    for method in methods:
         settings.stage(f"{metric}: {method.name}")
         for condition, result in evaluate_conditions(method, data, conditions).items():
             by_condition[condition].append(result)
-    name = reference_method(names)
+    name = reference_method([m.name for m in methods])  # a checkpoint path's is its stem
     references = {c: next(r for r in rs if r.name == name) for c, rs in by_condition.items()}
     payload = {"metric": metric, "data": str(data), "reference": name,
                "conditions": [c.value for c in conditions],
@@ -163,7 +164,7 @@ def _navigation(names: list[str], settings: BenchSettings) -> BenchReport:
         results.append(run_navigation(name, navigator,
                                       episodes=settings.episodes or DEFAULT_EPISODES,
                                       progress=settings.progress))
-    reference = next(r for r in results if r.name == reference_method(names))
+    reference = next(r for r in results if r.name == reference_method(list(fields)))
     payload = {"metric": "navigation", "reference": reference.name,
                "methods": [r.to_dict(reference) for r in results]}
     return BenchReport("navigation", payload, [report.navigation_table(results, reference)],
@@ -180,7 +181,9 @@ def _speed(names: list[str], settings: BenchSettings) -> BenchReport:
     mapping_dir, queries_dir = scene_dirs(_split(settings))[0]
     scene = mapping_dir.parent.name
     settings.stage(f"speed on {scene}")
-    results = measure_speed(_methods(names), mapping_dir, queries_dir, reference_method(names))
+    methods = _methods(names)
+    results = measure_speed(methods, mapping_dir, queries_dir,
+                            reference_method([m.name for m in methods]))
     payload = {"metric": "speed", "scene": scene, "methods": [r.to_dict() for r in results]}
     table = report.speed_table(results, f"Warm per-query time on {scene}")
     return BenchReport("speed", payload, [table], _write_json(payload, "speed.json"))
@@ -192,8 +195,9 @@ def _precision_recall(names: list[str], settings: BenchSettings) -> BenchReport:
     from ocnn_cli.lab.bench import precision_recall_report as pr_report
     from ocnn_cli.lab.bench.method import reference_method
 
+    methods = _methods(names)
     payload = pr.run_precision_recall(
-        _methods(names), _split(settings), main=reference_method(names),
+        methods, _split(settings), main=reference_method([m.name for m in methods]),
         on_method=lambda name: settings.stage(f"precision-recall: {name}"),
         progress=settings.progress)
 
