@@ -10,7 +10,9 @@ applied with the product's own `reorder`. Printed per model and condition: exact
 (e = 0), mean recall-tolerance, recall at 0.5 m in each distance bin, and the
 median rotation error of the answers within 1 m, for the single stage and each setting;
 the chosen one (the best e = 0 among the settings whose mean is not below the single stage's
-and whose distance bins each lose at most 0.5 point, on both conditions) last.
+and whose distance bins each lose at most 0.5 point, on both conditions) last. With
+``--pool`` the models are seeds of one recipe, and the rule chooses once more on their
+average.
 Never run it on the evaluation split: its settings would then be fitted to what they score.
 """
 
@@ -121,6 +123,9 @@ def main() -> None:
     parser.add_argument("--cache", type=Path, default=Path("runs/rerank-choice"))
     parser.add_argument("--product", action="store_true",
                         help="score only the product's settings for each model (settings_for)")
+    parser.add_argument("--pool", action="store_true",
+                        help="the models are seeds of one recipe: the rule also chooses on "
+                        "their average (every figure averaged over the models)")
     parser.add_argument("--project", action="store_true",
                         help="O-CNN only: compare the cells through the model's own 1x1 "
                         "projection (C -> d / rows channels), a map 2.5x smaller")
@@ -129,6 +134,7 @@ def main() -> None:
     scenes = sorted(s for s in args.data.iterdir() if (s / "mapping" / "poses.csv").exists())
     grid = [RerankSettings(depth, weight, radius, tolerance) for depth, weight, radius, tolerance
             in itertools.product((5, 10, 20), (0.5, 1.0, 2.0, None), (None, 0.3, 0.5), (0, 1))]
+    pooled: list[dict] = []
     for model in args.models:
         embedder = load_embedder(model)
         settings_grid = [settings_for(embedder.meta.get("variant"))] if args.product else grid
@@ -180,6 +186,16 @@ def main() -> None:
                         if k != "rotation" else float(np.median([m[k] for m in merged])))
                     for k in merged[0]}
         _report(model, results, conditions)
+        pooled.append(results)
+    if args.pool:
+        _report(f"average of {len(pooled)}", _average(pooled), conditions)
+
+
+def _average(runs: list[dict]) -> dict:
+    """Each setting's figures averaged over the runs (the rotation: the medians' mean)."""
+    return {key: {c: {k: np.mean([r[key][c][k] for r in runs], axis=0)
+                      for k in runs[0][key][c]} for c in runs[0][key]}
+            for key in runs[0]}
 
 
 def _report(model: str, results: dict, conditions: list[Condition]) -> None:
