@@ -150,7 +150,8 @@ CLAIMS: list[tuple[str, list[float]]] = [
                           ("PoseNet", "posenet"))],
     (r"At e = (0) \(the exact exemplar, (\S+) m from its neighbours\) O-CNN is not ahead: "
      r"pixels is\s+ahead of it, (.*?); NetVLAD and O-CNN are not told apart\s+as mapped, "
-     r"(.*?), and NetVLAD is ahead rearranged, (.*?)\.\n",
+     r"(.*?), nor across seeds rearranged: this run's (.*?)\s+does not hold for all three "
+     r"retrained seed pairs",
      [0.0, SPLIT["spacing"], *exact_lead("pixels", "recall"),
       *exact_lead("pixels", "recall_rearranged"), *exact_lead("netvlad", "recall"),
       *exact_lead("netvlad", "recall_rearranged")]),
@@ -224,3 +225,16 @@ def test_every_number_of_the_section_is_a_claims():
     for pattern, _ in CLAIMS:
         left = re.sub(pattern, "", left, count=1, flags=re.S)
     assert not re.findall(r"\d", left), re.findall(rf".{{0,40}}{NUMBER}.{{0,20}}", left)
+
+
+def test_the_seed_claims_hold_for_the_three_same_seed_pairs():
+    """README: O-CNN ahead of NetVLAD at the mean in every same-seed pair; NetVLAD not ahead
+    at e = 0 rearranged in all three (docs/seeds.json, the retrained checkpoints)."""
+    seeds = json.loads((ROOT / "docs" / "seeds.json").read_text())
+    pairs = [seeds["pairs"][f"ocnn-s{s} - netvlad-s{s}"] for s in range(3)]
+    text = (ROOT / "README.md").read_text()
+    assert "retrained with three seeds, it is ahead in every same-seed pair" in text
+    assert all(p[c]["mean"]["low"] > 0 for p in pairs for c in ("as-mapped", "rearranged"))
+    assert "does not hold for all three retrained seed pairs" in text
+    assert not all(p["rearranged"]["e0"]["high"] < 0 for p in pairs)
+
