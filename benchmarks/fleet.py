@@ -16,6 +16,10 @@ FAISS stores, side by side in one run. Three stages (each prints one JSON line a
   time, recall@1 against the exhaustive answer, p50/p99 latency of one query (all its rolls),
   and the memory it holds, for FAISS flat, FAISS IVF (the store's ``index_type="ivf"``) and
   pgvector, at each size.
+- ``keydepth OUT.npz --sizes 10000 50000 --depths 200 1000 2000 5000``: the key alone on
+  the synthetic maps of ``scale``: the share of queries whose exhaustive best exemplar is
+  among the key's exact top M (no ANN index: what any engine on the key could reach at that
+  depth).
 - ``serve SPLIT``: three ``ocnn serve`` processes on one Postgres map of a scene's mapping
   panoramas, four clients querying its localization panoramas for ``--seconds`` while one
   of them adds panoramas (new names) through the API: queries a second, errors, and whether
@@ -47,6 +51,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+from ocnn_cli.db.index import search_rolls
 from ocnn_cli.db.pg_store import SHORTLIST, PgStore
 from ocnn_cli.db.roll_key import roll_key
 from ocnn_cli.db.store import MapStore
@@ -116,10 +121,11 @@ def _meta(z: np.ndarray) -> dict:
 
 
 def _exhaustive(map_z: np.ndarray, rolls: np.ndarray, folder: Path) -> np.ndarray:
-    """The embedded flat store's best exemplar (min over rolls) of every query: exact."""
+    """The best exemplar (min over rolls) of every query: exact, every roll against every
+    exemplar (`search_rolls` on the flat index; the store's own search shortlists by key)."""
     with MapStore.create(folder, _meta(map_z), map_z[0].size) as store:
         store.add([{"name": str(i)} for i in range(len(map_z))], map_z.reshape(len(map_z), -1))
-        return np.array([h[0].id for h in store.search_batch(rolls, 1)])
+        return np.array([h[0].id for h in search_rolls(store._index, rolls, 1, None)])
 
 
 def _pg_store(uri: str, name: str, map_z: np.ndarray, quiet: bool = True) -> PgStore:
@@ -263,6 +269,30 @@ def scale(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
                 resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)}), flush=True)
 
 
+def keydepth(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
+             depths: list[int]) -> None:
+    scenes = _load(descriptors)
+    real = np.concatenate([p["mapping"] for p in scenes.values()])
+    queries = np.concatenate([p[c] for p in scenes.values() for c in CONDITIONS[1:] if c in p])
+    rng = np.random.default_rng(1)
+    queries = queries[rng.choice(len(queries), min(queries_n, len(queries)), replace=False)]
+    rolls = query_rolls(queries, True)
+    query_keys = roll_key(queries)
+    with tempfile.TemporaryDirectory() as tmp:
+        for n in sizes:
+            z = synthetic(real, n, noise)
+            truth = _exhaustive(z, rolls, Path(tmp) / f"s{n}")
+            keys = roll_key(z)
+            key_d = ((query_keys ** 2).sum(1)[:, None] + (keys ** 2).sum(1)[None]
+                     - 2 * query_keys @ keys.T)
+            order = np.argsort(key_d, axis=1)
+            rank = np.argmax(order == truth[:, None], axis=1)  # the truth's place in the key
+            for m in depths:
+                print(json.dumps({"exemplars": n, "depth": m,
+                                  "truth_in_key_shortlist": float(np.mean(rank < m))}),
+                      flush=True)
+
+
 # ------------------------------------------------------------------------------ serve
 
 
@@ -364,6 +394,12 @@ def main() -> None:
     p.add_argument("--depths", type=int, nargs="+", default=[SHORTLIST],
                    help="The key shortlists pgvector is measured at.")
     p.add_argument("--pg")
+    p = stages.add_parser("keydepth")
+    p.add_argument("descriptors", type=Path)
+    p.add_argument("--sizes", type=int, nargs="+", default=[10_000, 50_000])
+    p.add_argument("--queries", type=int, default=300)
+    p.add_argument("--noise", type=float, default=0.12)
+    p.add_argument("--depths", type=int, nargs="+", default=[SHORTLIST, 1000, 2000, 5000])
     p = stages.add_parser("serve")
     p.add_argument("split", type=Path)
     p.add_argument("--seconds", type=float, default=60)
@@ -374,6 +410,8 @@ def main() -> None:
         embed(args.split, args.out, args.model, args.queries)
     elif args.stage == "depth":
         depth(args.descriptors, args.pg_depths, args.pg)
+    elif args.stage == "keydepth":
+        keydepth(args.descriptors, args.sizes, args.queries, args.noise, args.depths)
     elif args.stage == "scale":
         scale(args.descriptors, args.sizes, args.queries, args.noise, args.depths, args.pg)
     else:

@@ -83,7 +83,7 @@ def search_keys(keys: KeyIndex, index: faiss.Index, queries: np.ndarray, k: int,
     is chosen so that the answers equal an exhaustive search's on real descriptors
     (benchmarks/key_shortlist.py); a map no larger than it is searched exhaustively.
     """
-    m = min(shortlist_depth(k), len(keys))
+    m = min(shortlist_depth(k, len(keys)), len(keys))
     selector = excluding(exclude)
     results: list[list[Hit]] = []
     for start in range(0, len(queries), _CHUNK):

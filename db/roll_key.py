@@ -11,6 +11,8 @@ the feature distance D (docs/CONVENTIONS.md), and equals it when a is b rolled.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -36,8 +38,15 @@ def roll_key(z: np.ndarray) -> np.ndarray:
 # (in_map) and 99.921% (confidence).
 SHORTLIST_FACTOR = 8
 SHORTLIST_MIN = 192
+# A share of the map, for large maps: the key drops the phases, so the exemplars that tie
+# with the true best under it grow with the map. On synthetic maps drawn from the validation
+# split's descriptors (`benchmarks/fleet.py keydepth`, 300 queries), the exhaustive best was
+# in the key's top 192 for 92.3% (10k exemplars) and 76.3% (50k) of queries; in its top
+# tenth for 99.7% at both sizes; in its top fifth for all of them at both.
+SHORTLIST_SHARE = 0.2
 
 
-def shortlist_depth(k: int) -> int:
-    """How many exemplars to shortlist by key distance for the k best by feature distance."""
-    return max(SHORTLIST_MIN, SHORTLIST_FACTOR * k)
+def shortlist_depth(k: int, size: int = 0) -> int:
+    """How many exemplars to shortlist by key distance for the k best by feature distance, in
+    a map of ``size`` exemplars."""
+    return max(SHORTLIST_MIN, SHORTLIST_FACTOR * k, math.ceil(SHORTLIST_SHARE * size))

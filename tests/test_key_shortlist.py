@@ -59,11 +59,28 @@ def test_look_alike_keys_ahead_of_the_nearest_exemplar_stay_in_the_shortlist(
         rolls = roll_branches(query[None])[0]
         assert exhaustive(store, rolls, TOP_K)[0] == 10
         assert store.search(rolls, TOP_K)[0].id == 10
-        monkeypatch.setattr(key_index, "shortlist_depth", lambda k: 1)
+        monkeypatch.setattr(key_index, "shortlist_depth", lambda k, size=0: 1)
         assert store.search(rolls, TOP_K)[0].id in range(10)  # a look-alike: too shallow
         # Left-out exemplars are left out of the key search itself (FAISS's selector):
         # without the look-alikes, the nearest exemplar is the key's first.
         assert [h.id for h in store.search(rolls, TOP_K, exclude=range(10))] == [10]
+
+
+def test_the_shortlist_grows_with_the_map(tmp_path: Path) -> None:
+    """More look-alikes than the smallest shortlist (256 at k = 32): a large map shortlists
+    a share of itself, so the nearest exemplar is still found (a fixed depth missed it)."""
+    rng = np.random.default_rng(1)
+    query = unit(rng.normal(size=(W, D)))
+    nearest = unit(np.roll(query, 5, axis=0) + 0.03 * rng.normal(size=(W, D)))
+    decoys = [unit(look_alike(query, rng)) for _ in range(300)]
+    others = list(unit(rng.normal(size=(1600, W, D))))
+    z = np.stack([*decoys, nearest, *others])
+    assert shortlist_depth(TOP_K) < 301 <= shortlist_depth(TOP_K, len(z))
+    with MapStore.create(tmp_path / "map", META, W * D) as store:
+        store.add([{"name": f"e{i}"} for i in range(len(z))], z.reshape(len(z), -1))
+        rolls = roll_branches(query[None])[0]
+        assert exhaustive(store, rolls, TOP_K)[0] == 300
+        assert store.search(rolls, TOP_K)[0].id == 300
 
 
 def test_queries_that_are_not_rolls_are_searched_at_every_row(tmp_path: Path) -> None:
@@ -94,7 +111,7 @@ def test_answers_on_real_descriptors_equal_the_exhaustive_search(
     embedder = load_embedder("ocnn-clcr")
     poses = read_poses(dense_home / "mapping" / "poses.csv")
     z = embedder.embed([load_panorama(dense_home / "mapping" / n) for n in poses])
-    assert len(z) > shortlist_depth(TOP_K)
+    assert len(z) > shortlist_depth(TOP_K, len(z))
     queries = [load_panorama(folder / n) for folder in
                (dense_home / "localization", dense_home / "localization-rearranged")
                for n in read_poses(folder / "poses.csv")]
