@@ -19,7 +19,8 @@ FAISS stores, side by side in one run. Three stages (each prints one JSON line a
 - ``keydepth OUT.npz --sizes 10000 50000 --depths 200 1000 2000 5000``: the key alone on
   the synthetic maps of ``scale``: the share of queries whose exhaustive best exemplar is
   among the key's exact top M (no ANN index: what any engine on the key could reach at that
-  depth).
+  depth), and the embedded store's own search (its shortlist depth) against the exhaustive
+  one: answers and p50 latency of a few queries, side by side.
 - ``serve SPLIT``: three ``ocnn serve`` processes on one Postgres map of a scene's mapping
   panoramas, four clients querying its localization panoramas for ``--seconds`` while one
   of them adds panoramas (new names) through the API: queries a second, errors, and whether
@@ -269,6 +270,9 @@ def scale(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
                 resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)}), flush=True)
 
 
+TIMED = 30  # keydepth: queries timed through the store and exhaustively
+
+
 def keydepth(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
              depths: list[int]) -> None:
     scenes = _load(descriptors)
@@ -281,7 +285,20 @@ def keydepth(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
     with tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
             z = synthetic(real, n, noise)
-            truth = _exhaustive(z, rolls, Path(tmp) / f"s{n}")
+            with MapStore.create(Path(tmp) / f"s{n}", _meta(z), z[0].size) as store:
+                store.add([{"name": str(i)} for i in range(n)], z.reshape(n, -1))
+                truth = np.array([h[0].id for h in search_rolls(store._index, rolls, 1, None)])
+                store.search(rolls[0], 1)  # the keys are built at the first search
+                ids, ms = _latencies(store, rolls[:TIMED])
+                full = []
+                for q in rolls[:TIMED]:
+                    start = time.perf_counter()
+                    search_rolls(store._index, q[None], 1, None)
+                    full.append(time.perf_counter() - start)
+            print(json.dumps({"exemplars": n, "store_search_recall_at_1": float(
+                np.mean(ids == truth[:TIMED])), "store_search_p50_ms": round(
+                float(np.median(ms)), 1), "exhaustive_p50_ms": round(
+                1000 * float(np.median(full)), 1), "timed_queries": TIMED}), flush=True)
             keys = roll_key(z)
             key_d = ((query_keys ** 2).sum(1)[:, None] + (keys ** 2).sum(1)[None]
                      - 2 * query_keys @ keys.T)
