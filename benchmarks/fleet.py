@@ -13,9 +13,9 @@ FAISS stores, side by side in one run. Three stages (each prints one JSON line a
 - ``scale OUT.npz --sizes 10000 50000``: synthetic maps drawn like real ones (real exemplar
   descriptors of the split, each rolled to a random heading, perturbed by Gaussian noise of
   ``--noise`` times the descriptor's own RMS, normalised), queried by the real queries: build
-  time, recall@1 against the exhaustive answer, p50/p99 latency of one query (all its rolls),
-  and the memory it holds, for FAISS flat, FAISS IVF (the store's ``index_type="ivf"``) and
-  pgvector, at each size.
+  time, recall@1 against the exhaustive answer (every roll against every exemplar), p50/p99
+  latency of one query (all its rolls), and the memory it holds, for FAISS flat, FAISS IVF
+  (the store's ``index_type="ivf"``) and pgvector, at each size.
 - ``keydepth OUT.npz --sizes 10000 50000 --depths 200 1000 2000 5000``: the key alone on
   the synthetic maps of ``scale``: the share of queries whose exhaustive best exemplar is
   among the key's exact top M (no ANN index: what any engine on the key could reach at that
@@ -250,7 +250,9 @@ def scale(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
                     info = store.info()
                     results[kind] = (build, ids, ms, info)
                     size = os.path.getsize(Path(tmp) / f"{kind}-{n}" / "index.faiss")
-                truth = results["flat"][1]
+                    if kind == "flat":  # every roll against every exemplar
+                        truth = np.array([h[0].id for h in
+                                          search_rolls(store._index, rolls, 1, None)])
                 print(json.dumps(_row(f"faiss-{kind}", n, build, ids, truth, ms, size,
                                       index=info["index"], nprobe=info.get("nprobe"))),
                       flush=True)
