@@ -226,13 +226,19 @@ def _pg_bytes(store: PgStore) -> int:
         "select pg_total_relation_size('ocnn_exemplars')").fetchone()[0])
 
 
-def scale(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
-          depths: list[int], pg: str | None) -> None:
+def _real_and_queries(descriptors: Path, queries_n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The split's mapping descriptors (what synthetic maps are drawn from) and a seeded
+    sample of ``queries_n`` of its queries, both conditions."""
     scenes = _load(descriptors)
     real = np.concatenate([p["mapping"] for p in scenes.values()])
     queries = np.concatenate([p[c] for p in scenes.values() for c in CONDITIONS[1:] if c in p])
     rng = np.random.default_rng(1)
-    queries = queries[rng.choice(len(queries), min(queries_n, len(queries)), replace=False)]
+    return real, queries[rng.choice(len(queries), min(queries_n, len(queries)), replace=False)]
+
+
+def scale(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
+          depths: list[int], pg: str | None) -> None:
+    real, queries = _real_and_queries(descriptors, queries_n)
     rolls = query_rolls(queries, True)
     with database(pg) as uri, tempfile.TemporaryDirectory() as tmp:
         for n in sizes:
@@ -277,11 +283,7 @@ TIMED = 30  # keydepth: queries timed through the store and exhaustively
 
 def keydepth(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
              depths: list[int]) -> None:
-    scenes = _load(descriptors)
-    real = np.concatenate([p["mapping"] for p in scenes.values()])
-    queries = np.concatenate([p[c] for p in scenes.values() for c in CONDITIONS[1:] if c in p])
-    rng = np.random.default_rng(1)
-    queries = queries[rng.choice(len(queries), min(queries_n, len(queries)), replace=False)]
+    real, queries = _real_and_queries(descriptors, queries_n)
     rolls = query_rolls(queries, True)
     query_keys = roll_key(queries)
     with tempfile.TemporaryDirectory() as tmp:

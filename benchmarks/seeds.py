@@ -22,12 +22,12 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
-import pickle
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
 from ocnn_cli.lab.bench.recall import Condition, MethodResult, split_conditions
+from ocnn_cli.lab.bench.rows import load_recall, save_rows
 
 
 def _parse_method(text: str) -> tuple[str, str, str]:
@@ -93,9 +93,9 @@ def main() -> None:
     results: dict[str, dict[Condition, MethodResult]] = {}
     todo = []
     for label, path, rerank in args.method:
-        cached = args.cache / f"{_key(label, path, rerank, args.data)}.pkl"
-        if cached.exists():
-            results[label] = pickle.loads(cached.read_bytes())
+        cached = args.cache / f"{_key(label, path, rerank, args.data)}.npz"
+        if cached.exists():  # the bench's own rows format (no pickles)
+            results[label] = {c: rs[0] for c, rs in load_recall(cached).items()}
         else:
             todo.append((label, path, rerank, cached))
     with ProcessPoolExecutor(max(1, min(args.workers, len(todo) or 1)),
@@ -104,7 +104,7 @@ def main() -> None:
                    for label, path, rerank, cached in todo}
         for future, (label, cached) in futures.items():
             results[label] = future.result()
-            cached.write_bytes(pickle.dumps(results[label]))
+            save_rows(cached, {c: [r] for c, r in results[label].items()}, [])
             print(f"scored {label}", flush=True)
     report: dict = {"data": str(args.data), "methods": {}, "pairs": {}}
     conditions = list(next(iter(results.values())))
