@@ -14,7 +14,9 @@ condition it prints the mean recall-tolerance and the exact recall (e = 0) with 
 intervals, and for each ``--pair A:B`` the paired difference A - B on the same queries
 (queries resampled within scenes: `MethodResult.difference_to`, as the bench). ``--cache``
 keeps each method's scored queries, keyed by its label, weights and split, so that a rerun
-with more pairs scores nothing again.
+with more pairs scores nothing again. ``--rows RUN/rows.npz`` takes methods already scored by
+a `ocnn bench --metric all` run instead (``--method NAME``, bare, names one of its methods):
+the ablation's and the two stages' paired differences in docs/RESULTS.md are read so.
 """
 
 from __future__ import annotations
@@ -33,8 +35,9 @@ from ocnn_cli.lab.bench.rows import load_recall, save_rows
 def _parse_method(text: str) -> tuple[str, str, str]:
     label, _, spec = text.partition("=")
     path, _, rerank = spec.partition(":")
-    if not label or not path:
-        raise SystemExit(f"--method {text!r}: give LABEL=CHECKPOINT[:auto]")
+    if not label:
+        raise SystemExit(f"--method {text!r}: give LABEL=CHECKPOINT[:auto] (or, with --rows, "
+                         "a method of the run)")
     return label, path, rerank or "none"
 
 
@@ -77,7 +80,8 @@ def _percent(interval: dict) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--data", type=Path, required=True)
+    parser.add_argument("--data", type=Path)
+    parser.add_argument("--rows", type=Path, help="a full run's rows.npz: its methods by name")
     parser.add_argument("--method", action="append", required=True, type=_parse_method)
     parser.add_argument("--pair", action="append", default=[])
     parser.add_argument("--workers", type=int, default=2)
@@ -89,10 +93,23 @@ def main() -> None:
     for pair in pairs:
         if len(pair) != 2 or not set(pair) <= set(labels):
             raise SystemExit(f"--pair {':'.join(pair)}: give A:B, two --method labels")
-    args.cache.mkdir(parents=True, exist_ok=True)
     results: dict[str, dict[Condition, MethodResult]] = {}
+    if args.rows is not None:
+        scored = load_recall(args.rows)
+        for label, path, _ in args.method:
+            found = {c: next((r for r in rs if r.name == label), None) for c, rs in scored.items()}
+            if path or None in found.values():
+                raise SystemExit(f"--method {label}: not a method of {args.rows}")
+            results[label] = found
+    elif args.data is None:
+        raise SystemExit("give --data SPLIT (methods to score) or --rows RUN/rows.npz")
+    else:
+        bare = next((label for label, path, _ in args.method if not path), None)
+        if bare is not None:
+            raise SystemExit(f"--method {bare}: give LABEL=CHECKPOINT[:auto] (bare: with --rows)")
+        args.cache.mkdir(parents=True, exist_ok=True)
     todo = []
-    for label, path, rerank in args.method:
+    for label, path, rerank in args.method if args.rows is None else []:
         cached = args.cache / f"{_key(label, path, rerank, args.data)}.npz"
         if cached.exists():  # the bench's own rows format (no pickles)
             results[label] = {c: rs[0] for c, rs in load_recall(cached).items()}
@@ -106,7 +123,7 @@ def main() -> None:
             results[label] = future.result()
             save_rows(cached, {c: [r] for c, r in results[label].items()}, [])
             print(f"scored {label}", flush=True)
-    report: dict = {"data": str(args.data), "methods": {}, "pairs": {}}
+    report: dict = {"data": str(args.rows or args.data), "methods": {}, "pairs": {}}
     conditions = list(next(iter(results.values())))
     for label, path, rerank in args.method:
         report["methods"][label] = {"checkpoint": path, "rerank": rerank, **{

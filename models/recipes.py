@@ -14,23 +14,23 @@ from dataclasses import dataclass, field
 from ocnn_cli.models.netvlad_training import NetVLADTrainConfig
 
 # The training sets the shipped checkpoints were trained on, and the command that renders each.
-# Every shipped checkpoint predates the validation hold-out: its set holds all 12 scenes
-# (`--split train-before-holdout`). The retrained ones (issue 23: the default and NetVLAD,
-# seeds 0-2, `--data HELD_OUT_DATA`) see the 10 training scenes only.
-TRAIN_DATA = "data/train-128x256-n0.1"
-HELD_OUT_DATA = "data/train10-128x256-n0.1"
+# The default and NetVLAD (retrained in issue 23, seed 0) see the 10 training scenes only, the
+# validation scenes held out (`--split train`). The ablation and GoogLeNet checkpoints predate
+# the hold-out: their sets hold all 12 scenes (`--split train-before-holdout`).
+TRAIN_DATA = "data/train10-128x256-n0.1"
+BEFORE_HOLDOUT_DATA = "data/train-128x256-n0.1"
 TRAINING_SETS = {
     # near samples within 0.1 m of their place, so that the loss must separate them
-    TRAIN_DATA: "ocnn world generate data/train-128x256-n0.1 --split train-before-holdout "
-                "--places 6 --size 128x256 --near-radius 0.1",
-    # the first version's set: near samples within 0.5 m
-    "data/train-128x256": "ocnn world generate data/train-128x256 --split train-before-holdout "
-                          "--places 6 --size 128x256",
-    # the same two on the 10 training scenes, the validation scenes held out
-    HELD_OUT_DATA: "ocnn world generate data/train10-128x256-n0.1 --split train --places 6 "
-                   "--size 128x256 --near-radius 0.1",
+    TRAIN_DATA: "ocnn world generate data/train10-128x256-n0.1 --split train --places 6 "
+                "--size 128x256 --near-radius 0.1",
+    # the first version's set, near samples within 0.5 m (the previous default's lever run)
     "data/train10-128x256": "ocnn world generate data/train10-128x256 --split train "
                             "--places 6 --size 128x256",
+    # the same two with the validation scenes in, as the older checkpoints were trained
+    BEFORE_HOLDOUT_DATA: "ocnn world generate data/train-128x256-n0.1 --split "
+                         "train-before-holdout --places 6 --size 128x256 --near-radius 0.1",
+    "data/train-128x256": "ocnn world generate data/train-128x256 --split train-before-holdout "
+                          "--places 6 --size 128x256",
 }
 TRAIN_DATA_COMMAND = TRAINING_SETS[TRAIN_DATA]
 DEFAULT_RECIPE = "ocnn-clcr"
@@ -81,15 +81,16 @@ ABLATION = ("l", "lc", "lcr", "cl", "clc", "clr")
 # The default's descriptor and batch, which the ablation shares: 5 height bands of 32 channels,
 # 4 rooms x 2 places x 4 samples a batch.
 _DEFAULT_SHAPE = {"d": 160, "rows": 5, "samples_per_place": 4}
+_ABLATION_SET = {**_DEFAULT_SHAPE, "data": BEFORE_HOLDOUT_DATA}
 _RECIPES: list[OCNNRecipe | NetVLADRecipe] = [
     OCNNRecipe("ocnn-clcr", "the default: full O-CNN, EfficientNet-Lite0, 80x160, 5 height "
                "bands, near samples within 0.1 m, radius 3 m", variant="clcr", iterations=1500,
                positive_radius=3.0, **_DEFAULT_SHAPE),
-    *[OCNNRecipe(f"ocnn-{v}", f"the ablation's {v}: the default's data and shape, 600 steps",
-                 variant=v, iterations=600, positive_radius=3.0, **_DEFAULT_SHAPE)
+    *[OCNNRecipe(f"ocnn-{v}", f"the ablation's {v}: the default's shape, all 12 scenes, 600 steps",
+                 variant=v, iterations=600, positive_radius=3.0, **_ABLATION_SET)
       for v in ABLATION],
-    OCNNRecipe("ocnn-clcr-ablation", "CLCR at the ablation's budget (600 steps)",
-               variant="clcr", iterations=600, positive_radius=3.0, **_DEFAULT_SHAPE),
+    OCNNRecipe("ocnn-clcr-ablation", "CLCR at the ablation's budget (600 steps, 12 scenes)",
+               variant="clcr", iterations=600, positive_radius=3.0, **_ABLATION_SET),
     OCNNRecipe("ocnn-clcr-googlenet", "CLCR on GoogLeNet (half width, from scratch)",
                variant="clcr", iterations=600, positive_radius=1.0, backbone="googlenet",
                data="data/train-128x256"),

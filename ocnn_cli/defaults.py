@@ -15,7 +15,6 @@ DEFAULT_MAP_HELP = f"${MAP_ENV} or ./{DEFAULT_MAP}"  # the same, as the help tex
 DEFAULT_MODEL = "ocnn-clcr"  # the shipped model a new map is built with
 DEFAULT_TOP_K = 5  # exemplars listed in an answer
 DEFAULT_RERANK = "auto"  # the second stage: the model's default (ocnn_cli/rerank.py RERANK)
-DEFAULT_RERANK_DEPTH = 10  # candidates of the search's shortlist a query re-ranks (validation)
 DEFAULT_EVERY = 0.5  # seconds between the frames sampled from a video
 DEFAULT_HOST = "127.0.0.1"  # `ocnn serve` binds to loopback
 DEFAULT_PORT = 8765

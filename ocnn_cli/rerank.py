@@ -30,7 +30,6 @@ from dataclasses import dataclass
 import numpy as np
 
 from ocnn_cli.db.store import Hit
-from ocnn_cli.defaults import DEFAULT_RERANK_DEPTH
 from ocnn_cli.models.rolls import rotation_from_roll_distances
 
 
@@ -51,10 +50,10 @@ class RerankSettings:
 
 # The product's second stage, a model family's own: depth, weight, radius and tolerance each
 # chosen on the validation split (benchmarks/rerank_choice.py; docs/RESULTS.md), never on
-# the evaluation split. O-CNN's and NetVLAD's best differ only in the parallax tolerance.
-RERANK = RerankSettings(depth=DEFAULT_RERANK_DEPTH, weight=None, radius_m=0.5, tolerance=1)
-NETVLAD_RERANK = RerankSettings(depth=DEFAULT_RERANK_DEPTH, weight=None, radius_m=0.5,
-                                tolerance=0)
+# the evaluation split, for the checkpoints shipped (the rule: the average over the three
+# seeds of each recipe). Neither gains from a gate or a fused coarse distance.
+RERANK = RerankSettings(depth=5, weight=None, radius_m=None, tolerance=0)
+NETVLAD_RERANK = RerankSettings(depth=20, weight=None, radius_m=None, tolerance=1)
 
 
 def settings_for(variant: str | None) -> RerankSettings:

@@ -64,8 +64,10 @@ def test_every_recipe_names_a_training_set_with_its_command():
     for recipe in RECIPES.values():
         command = shlex.split(TRAINING_SETS[recipe.data])
         assert command[:4] == ["ocnn", "world", "generate", recipe.data], recipe.name
-        # the shipped checkpoints predate the hold-out of the validation scenes
-        assert command[command.index("--split") + 1] == "train-before-holdout", recipe.name
+        # the default and NetVLAD were retrained without the validation scenes; the older
+        # checkpoints predate their hold-out
+        split = "train" if recipe.name in {"ocnn-clcr", "netvlad"} else "train-before-holdout"
+        assert command[command.index("--split") + 1] == split, recipe.name
     for data, command in TRAINING_SETS.items():  # and a held-out set never renders them
         split = shlex.split(command)[shlex.split(command).index("--split") + 1]
         assert (split == "train") == ("train10" in data), data
@@ -144,7 +146,7 @@ def test_cli_defaults_are_the_default_recipe(tmp_path, monkeypatch):
     # without --data the recipe's training set is used, and named when it is missing
     monkeypatch.chdir(tmp_path)
     result = runner.invoke(app, ["train", "--out", "x"])
-    assert result.exit_code == 2 and "data/train-128x256-n0.1: no poses.csv" in result.stderr
+    assert result.exit_code == 2 and "data/train10-128x256-n0.1: no poses.csv" in result.stderr
     result = runner.invoke(app, ["train", "--recipe", "nope", "--out", "x"])
     assert result.exit_code == 2 and "--recipe 'nope'" in result.stderr
 
