@@ -63,8 +63,9 @@ def markdown(payload: dict) -> str:
         bins = " / ".join(f"{lo:g}-{hi:g}" for lo, hi in rows[0]["distance_bins_m"])
         lines += [f"{condition}:", "",
                   "| method | recall at e = 0 (%) | mean recall-tolerance (%) "
-                  f"| recall at 0.5 m (%) | recall at 0.5 m by distance, {bins} m (%) | rotation within 18 deg (%) "
-                  "| ms/query (median) |", "|---|---|---|---|---|---|---|"]
+                  f"| recall at 0.5 m (%) | recall at 0.5 m by distance, {bins} m (%) "
+                  "| rotation within 18 deg (%) | ms/query (median) |",
+                  "|---|---|---|---|---|---|---|"]
         for m in rows:
             iv = m["intervals"]
             rotation = m.get("rotation_within_18deg")
