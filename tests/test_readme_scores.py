@@ -149,9 +149,8 @@ CLAIMS: list[tuple[str, list[float]]] = [
       for label, name in (("NetVLAD", "netvlad"), ("DisLoc", "disloc"), ("pixels", "pixels"),
                           ("PoseNet", "posenet"))],
     (r"At e = (0) \(the exact exemplar, (\S+) m from its neighbours\) O-CNN is not ahead: "
-     r"pixels is\s+ahead of it, (.*?); NetVLAD and O-CNN are not told apart\s+as mapped, "
-     r"(.*?), nor across seeds rearranged: this run's (.*?)\s+does not hold for all three "
-     r"retrained seed pairs",
+     r"pixels is\s+ahead of it, (.*?); NetVLAD and O-CNN are not told apart\s+across seeds: "
+     r"this run's (.*?)\s+does not hold for all three retrained seed pairs",
      [0.0, SPLIT["spacing"], *exact_lead("pixels", "recall"),
       *exact_lead("pixels", "recall_rearranged"), *exact_lead("netvlad", "recall"),
       *exact_lead("netvlad", "recall_rearranged")]),
@@ -189,8 +188,7 @@ CLAIMS: list[tuple[str, list[float]]] = [
      r"(\S+) m for (\S+)% of\s+those within (\d) m",
      [OCNN["tolerances_m"][5], 100 * OCNN["recall_tolerance"][5], 18.0,
       100 * OCNN["rotation_within_18deg"], 1.0, 0.5, 100 * OCNN["metres_within_0.5m"], 2.0]),
-    (r"Two stages \(issue (22)\): one run of `ocnn bench --metric recall-tolerance --condition "
-     r"both`\s+on the same split, (\S+) queries a condition",
+    (r"Two stages \(issue (22)\): the same run's two-stage rows,\s+(\S+) queries a condition",
      [22.0, RERANK["methods"][0]["queries"]]),
     *[(rf"\| {label} \|([^\n]*)\|\n",
        [x for name in RERANK_TABLE for x in reranked_ci(name, condition, key)])
@@ -229,12 +227,12 @@ def test_every_number_of_the_section_is_a_claims():
 
 def test_the_seed_claims_hold_for_the_three_same_seed_pairs():
     """README: O-CNN ahead of NetVLAD at the mean in every same-seed pair; NetVLAD not ahead
-    at e = 0 rearranged in all three (docs/seeds.json, the retrained checkpoints)."""
+    at e = 0 in all three, in either condition (docs/seeds.json, the retrained checkpoints)."""
     seeds = json.loads((ROOT / "docs" / "seeds.json").read_text())
     pairs = [seeds["pairs"][f"ocnn-s{s} - netvlad-s{s}"] for s in range(3)]
     text = (ROOT / "README.md").read_text()
     assert "retrained with three seeds, it is ahead in every same-seed pair" in text
     assert all(p[c]["mean"]["low"] > 0 for p in pairs for c in ("as-mapped", "rearranged"))
     assert "does not hold for all three retrained seed pairs" in text
-    assert not all(p["rearranged"]["e0"]["high"] < 0 for p in pairs)
+    assert all(not all(p[c]["e0"]["high"] < 0 for p in pairs) for c in ("as-mapped", "rearranged"))
 
