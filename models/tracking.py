@@ -100,14 +100,14 @@ class FilterSettings:
     """The filter's fixed parameters (the emission is the model's; these are the motion's).
 
     ``emission_scale``, ``sigma_m`` and ``max_states`` are what `ocnn bench --metric
-    sequence` chose for ocnn-clcr on its validation walks in training scenes (home-01,
-    office-01; 40 walks, both conditions; 24 settings, by the sum of mean recall-tolerance,
-    e = 0 and recall at 99% precision, with odometry and without); the bench chooses them
-    per method (NetVLAD, which gives no rotation to turn the odometry by, chose 1.0, 0.5 m
-    and 32)."""
+    sequence` chose for the shipped ocnn-clcr on its validation walks in the validation
+    scenes (home-01, office-01, held out of training; 40 walks, both conditions; 24 settings,
+    by the sum of mean recall-tolerance, e = 0 and recall at 99% precision, with odometry and
+    without); the bench chooses them per method (NetVLAD, which gives no rotation to turn the
+    odometry by, chose 1.0, 0.5 m and 32)."""
 
     speed_mps: float = 1.0  # without odometry: how fast the robot may move
-    sigma_m: float = 0.05  # spread of a step's position beyond the motion's own
+    sigma_m: float = 0.1  # spread of a step's position beyond the motion's own
     odometry_noise: float = 0.2  # odometry's translation error, a share of the move
     yaw_sigma_deg: float = 25.0  # the heading check's spread
     p_jump: float = 0.02  # a frame: carried anywhere (a kidnap)

@@ -174,9 +174,9 @@ CLAIMS: list[tuple[str, list[float]]] = [
     (r"Streams \(`ocnn bench --metric sequence`, (\d+) walks at (\d) Hz in (\d) scenes, with "
      r"noisy\s+odometry\): O-CNN's filtered answers minus its per-frame ones, as mapped / "
      r"rearranged, at the\s+mean (.*?) and at e = (0) (.*?) \(ahead\); recall at (\d+)% "
-     r"precision (.*?) \(not told\s+apart\); without odometry behind at the mean, (.*?)\. "
-     r"After\s+a kidnap the filter is right again within (\d+) frames \(median; (\d+)th "
-     r"percentile (\d+) / (\d+)\)\.",
+     r"precision (.*?) \(not told\s+apart\); without odometry at the mean (.*?) \(behind as\s+"
+     r"mapped, not told apart rearranged\)\. After a kidnap the filter is right again within "
+     r"(\d+)\s+frames \(median; (\d+)th percentile (\d+) / (\d+)\)\.",
      [SEQUENCE["methods"]["ocnn-clcr"]["conditions"]["as-mapped"]["walks"], 5.0,
       len(SEQUENCE["evaluation_scenes"]), *streams("filtered", "mean"), 0.0,
       *streams("filtered", "e0"), 99.0, *streams("filtered", "recall_at_99"),
