@@ -78,6 +78,44 @@ def _percent(interval: dict) -> dict:
     return {k: None if v is None else 100 * v for k, v in interval.items()}
 
 
+def _from_rows(rows: Path, methods: list[tuple[str, str, str]]
+               ) -> dict[str, dict[Condition, MethodResult]]:
+    """The ``methods`` (bare names) as a full run scored them, from its rows.npz."""
+    scored = load_recall(rows)
+    results = {}
+    for label, path, _ in methods:
+        found = {c: next((r for r in rs if r.name == label), None) for c, rs in scored.items()}
+        if path or None in found.values():
+            raise SystemExit(f"--method {label}: not a method of {rows}")
+        results[label] = found
+    return results
+
+
+def _scored(methods: list[tuple[str, str, str]], data: Path, cache: Path, workers: int
+            ) -> dict[str, dict[Condition, MethodResult]]:
+    """Each of ``methods`` (LABEL=CHECKPOINT) scored on ``data``, or read from ``cache``."""
+    bare = next((label for label, path, _ in methods if not path), None)
+    if bare is not None:
+        raise SystemExit(f"--method {bare}: give LABEL=CHECKPOINT[:auto] (bare: with --rows)")
+    cache.mkdir(parents=True, exist_ok=True)
+    results, todo = {}, []
+    for label, path, rerank in methods:
+        cached = cache / f"{_key(label, path, rerank, data)}.npz"
+        if cached.exists():  # the bench's own rows format (no pickles)
+            results[label] = {c: rs[0] for c, rs in load_recall(cached).items()}
+        else:
+            todo.append((label, path, rerank, cached))
+    with ProcessPoolExecutor(max(1, min(workers, len(todo) or 1)),
+                             mp_context=get_context("spawn")) as pool:
+        futures = {pool.submit(_score, label, path, rerank, data): (label, cached)
+                   for label, path, rerank, cached in todo}
+        for future, (label, cached) in futures.items():
+            results[label] = future.result()
+            save_rows(cached, {c: [r] for c, r in results[label].items()}, [])
+            print(f"scored {label}", flush=True)
+    return results
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path)
@@ -93,36 +131,12 @@ def main() -> None:
     for pair in pairs:
         if len(pair) != 2 or not set(pair) <= set(labels):
             raise SystemExit(f"--pair {':'.join(pair)}: give A:B, two --method labels")
-    results: dict[str, dict[Condition, MethodResult]] = {}
     if args.rows is not None:
-        scored = load_recall(args.rows)
-        for label, path, _ in args.method:
-            found = {c: next((r for r in rs if r.name == label), None) for c, rs in scored.items()}
-            if path or None in found.values():
-                raise SystemExit(f"--method {label}: not a method of {args.rows}")
-            results[label] = found
+        results = _from_rows(args.rows, args.method)
     elif args.data is None:
         raise SystemExit("give --data SPLIT (methods to score) or --rows RUN/rows.npz")
     else:
-        bare = next((label for label, path, _ in args.method if not path), None)
-        if bare is not None:
-            raise SystemExit(f"--method {bare}: give LABEL=CHECKPOINT[:auto] (bare: with --rows)")
-        args.cache.mkdir(parents=True, exist_ok=True)
-    todo = []
-    for label, path, rerank in args.method if args.rows is None else []:
-        cached = args.cache / f"{_key(label, path, rerank, args.data)}.npz"
-        if cached.exists():  # the bench's own rows format (no pickles)
-            results[label] = {c: rs[0] for c, rs in load_recall(cached).items()}
-        else:
-            todo.append((label, path, rerank, cached))
-    with ProcessPoolExecutor(max(1, min(args.workers, len(todo) or 1)),
-                             mp_context=get_context("spawn")) as pool:
-        futures = {pool.submit(_score, label, path, rerank, args.data): (label, cached)
-                   for label, path, rerank, cached in todo}
-        for future, (label, cached) in futures.items():
-            results[label] = future.result()
-            save_rows(cached, {c: [r] for c, r in results[label].items()}, [])
-            print(f"scored {label}", flush=True)
+        results = _scored(args.method, args.data, args.cache, args.workers)
     report: dict = {"data": str(args.rows or args.data), "methods": {}, "pairs": {}}
     conditions = list(next(iter(results.values())))
     for label, path, rerank in args.method:

@@ -7,8 +7,8 @@ two-stage O-CNN as the reference (docs/rerank.json; the README's "Two stages").
 `ocnn bench --metric all --methods ...,ocnn-clcr-rerank,netvlad-rerank` scores the second
 stage beside the single stage on the same queries, but compares every method with the
 single-stage O-CNN. This reads the run's per-query rows (rows.npz) and writes, for each
-condition, each of ``--methods`` with its intervals and its paired difference to
-``--reference``, in the format of `ocnn bench --metric recall-tolerance`'s results.json.
+condition, each of ``--methods`` with its intervals and its paired difference to the first
+of them, in the format of `ocnn bench --metric recall-tolerance`'s results.json.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ import argparse
 import json
 from pathlib import Path
 
+from ocnn_cli.lab.bench.report import md, md_ci
 from ocnn_cli.lab.bench.rows import ROWS_FILE, load_recall
 
 METHODS = ("ocnn-clcr-rerank", "ocnn-clcr", "netvlad-rerank", "netvlad", "pixels")
@@ -39,16 +40,6 @@ def two_stage_payload(run: Path, methods: tuple[str, ...] = METHODS) -> dict:
     return out
 
 
-def _pct(value: float) -> str:
-    return f"{100 * value:.1f}"
-
-
-def _ci(d: dict, signed: bool = False) -> str:
-    sign = "+" if signed else ""
-    return (f"{100 * d['estimate']:{sign}.1f} "
-            f"[{100 * d['low']:{sign}.1f}, {100 * d['high']:{sign}.1f}]")
-
-
 def _flipped(d: dict) -> dict:
     """``versus_reference`` is the method minus the reference; the table reads the reverse."""
     return {"estimate": -d["estimate"], "low": -d["high"], "high": -d["low"]}
@@ -68,12 +59,12 @@ def markdown(payload: dict) -> str:
                   "|---|---|---|---|---|---|---|"]
         for m in rows:
             iv = m["intervals"]
-            rotation = m.get("rotation_within_18deg")
             lines.append(
-                f"| {m['name']} | {_ci(iv['recall_tolerance'][0])} | "
-                f"{_ci(iv['mean_recall_tolerance'])} | {_ci(iv['recall_tolerance'][5])} | "
-                f"{' / '.join(_pct(v) for v in m['recall_distance'])} | "
-                f"{'-' if rotation is None else _pct(rotation)} | "
+                f"| {m['name']} | {md_ci(iv['recall_tolerance'][0])} | "
+                f"{md_ci(iv['mean_recall_tolerance'])} | "
+                f"{md_ci(iv['recall_tolerance'][5])} | "
+                f"{' / '.join(md(v) for v in m['recall_distance'])} | "
+                f"{md(m.get('rotation_within_18deg'))} | "
                 f"{m['speed']['median_ms']:.1f} |")
         heads = " | ".join(f"{lo:g}-{hi:g} m" for lo, hi in rows[0]["distance_bins_m"])
         lines += ["", f"| {ref} minus | e = 0 | mean | {heads} (recall at 0.5 m in each bin) |",
@@ -82,9 +73,8 @@ def markdown(payload: dict) -> str:
             if m["name"] == ref:
                 continue
             vs = m["versus_reference"]
-            cells = [_ci(_flipped(vs["recall_tolerance"][0]), True),
-                     _ci(_flipped(vs["mean_recall_tolerance"]), True),
-                     *(_ci(_flipped(d), True) for d in vs["recall_distance"])]
+            cells = [md_ci(_flipped(d), signed=True) for d in (
+                vs["recall_tolerance"][0], vs["mean_recall_tolerance"], *vs["recall_distance"])]
             lines.append(f"| {m['name']} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)

@@ -144,7 +144,8 @@ def speed_table(results: list[SpeedResult], title: str) -> Table:
     return table
 
 
-def _md(value: float | None, digits: int = 1, scale: float = 100.0) -> str:
+def md(value: float | None, digits: int = 1, scale: float = 100.0) -> str:
+    """A share of results.json in percent; ``-`` for None or NaN."""
     return "-" if value is None or value != value else f"{scale * value:.{digits}f}"
 
 
@@ -153,7 +154,8 @@ def _interval(d: dict) -> Interval:
     return Interval(*(math.nan if d[k] is None else d[k] for k in ("estimate", "low", "high")))
 
 
-def _md_ci(d: dict | None, signed: bool = False) -> str:
+def md_ci(d: dict | None, signed: bool = False) -> str:
+    """An interval of results.json (a dict) as ``64.5 [62.1, 66.9]``; ``-`` for None."""
     return "-" if d is None else _ci(_interval(d), signed)
 
 
@@ -170,11 +172,11 @@ def _markdown_recall(recall: list[dict], ref: str, paper: dict,
         theirs = paper["mean_recall_tolerance"].get(r["name"]) if with_paper else None
         versus = r["versus_reference"]
         lines.append(
-            f"| {r['name']} | {_md_ci(r['intervals']['mean_recall_tolerance'])} | "
-            f"{_md_ci(versus and versus['mean_recall_tolerance'], signed=True)} | "
+            f"| {r['name']} | {md_ci(r['intervals']['mean_recall_tolerance'])} | "
+            f"{md_ci(versus and versus['mean_recall_tolerance'], signed=True)} | "
             f"{'-' if theirs is None else theirs} | "
-            f"{_md_ci(r['intervals']['recall_tolerance'][half])} | "
-            f"{_md(r['rotation_within_18deg'])} | {_md(r['metres_within_0.5m'])} | "
+            f"{md_ci(r['intervals']['recall_tolerance'][half])} | "
+            f"{md(r['rotation_within_18deg'])} | {md(r['metres_within_0.5m'])} | "
             f"{r['speed']['median_ms']:.1f} |")
     tolerances = [f"{e:g} m" for e in recall[0]["tolerances_m"]]
     lines += ["", "Recall (%) at each tolerance e [95% interval]:", "",
@@ -182,14 +184,14 @@ def _markdown_recall(recall: list[dict], ref: str, paper: dict,
               "|---" * (len(tolerances) + 1) + "|"]
     for r in recall:
         lines.append(f"| {r['name']} | "
-                     + " | ".join(_md_ci(i) for i in r["intervals"]["recall_tolerance"]) + " |")
+                     + " | ".join(md_ci(i) for i in r["intervals"]["recall_tolerance"]) + " |")
     bins = [f"{lo:g}-{hi:g} m" for lo, hi in recall[0]["distance_bins_m"]]
     lines += ["", "Recall (%) at e = 0.5 m by the query's distance to its place "
               "[95% interval]:", "",
               "| method | " + " | ".join(bins) + " |", "|---" * (len(bins) + 1) + "|"]
     for r in recall:
         lines.append(f"| {r['name']} | "
-                     + " | ".join(_md_ci(i) for i in r["intervals"]["recall_distance"]) + " |")
+                     + " | ".join(md_ci(i) for i in r["intervals"]["recall_distance"]) + " |")
     lines.append("| (queries) | " + " | ".join(
         str(c) for c in recall[0]["recall_distance_counts"]) + " |")
     return lines
@@ -226,11 +228,11 @@ def markdown_summary(results: dict) -> str:
             o = n["outcomes"]
             versus = n["versus_reference"]
             lines.append(
-                f"| {n['name']} | {n['episodes']} | {_md_ci(n['success_interval'])} | "
-                f"{_md_ci(versus and versus['success_rate'], signed=True)} | "
+                f"| {n['name']} | {n['episodes']} | {md_ci(n['success_interval'])} | "
+                f"{md_ci(versus and versus['success_rate'], signed=True)} | "
                 f"{n['mean_steps']:.2f} | {n['mean_path_length_m']:.2f} | "
                 f"{o['reached']} / {o['stuck']} / {o['timeout']} | "
-                f"{_md(theirs.get('success_rate'), 0)} | {theirs.get('mean_steps', '-')} |")
+                f"{md(theirs.get('success_rate'), 0)} | {theirs.get('mean_steps', '-')} |")
     lines += ["", f"| method | median ms | p10-p90 ms | x {results['reference']} | paper ms |",
               "|---|---|---|---|---|"]
     for s in results["speed"]:
