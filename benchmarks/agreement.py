@@ -8,7 +8,7 @@
 `benchmarks/query.py`'s `LATENCY_SPLIT` (or --queries-per-room) is rendered into
 ./ocnn-data/ if missing. For every scene (a map with an exemplar every 0.1 m) and query
 condition (as mapped, rearranged: whichever the split has), each backend embeds the map
-and the queries (cached as benchmarks/key_shortlist.py caches them); reported: the share of
+and the queries (cached as benchmarks/band_shortlist.py caches them); reported: the share of
 queries whose best exemplar is the same, the largest descriptor difference, the largest
 difference in the best feature distance and the rotation, and each backend's
 recall-tolerance (the bench's metric: the best exemplar within e of the true closest place,
@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from key_shortlist import CONDITIONS, embedded
+from band_shortlist import CONDITIONS, embedded
 from ocnn_cli.models.rolls import feature_distance, relative_rotation_deg
 from query import LATENCY_SPLIT
 
@@ -51,7 +51,7 @@ def main() -> None:
     parser.add_argument("--data", type=Path, help="a rendered split's folder")
     parser.add_argument("--model", default=DEFAULT_MODEL)
     parser.add_argument("--queries-per-room", type=int, default=LATENCY_SPLIT.queries_per_room)
-    parser.add_argument("--cache", type=Path, default=Path(".cache/key_shortlist"))
+    parser.add_argument("--cache", type=Path, default=Path(".cache/embedded"))
     parser.add_argument("--scenes", nargs="+", help="only these scenes of the split (all)")
     args = parser.parse_args()
     limit_threads(DEFAULT_THREADS)

@@ -1,26 +1,22 @@
 """One map for a fleet: the PostgreSQL + pgvector store (db/pg_store.py) beside the embedded
-FAISS stores, side by side in one run. Three stages (each prints one JSON line a result):
+FAISS stores, side by side in one run. Four stages (each prints one JSON line a result):
 
 - ``embed SPLIT OUT.npz``: the default model's descriptors of a rendered split's scenes
   (mapping/, and a random ``--queries`` of each of localization/ and
   localization-rearranged/), cached for the other stages.
-- ``depth OUT.npz``: how deep the roll key's shortlist must be. Per scene, the map is its
-  mapping descriptors and the queries both localization conditions; the exhaustive answer is
-  the embedded flat store's (min over all rolls). Prints, for each depth M, the share of
-  queries whose exhaustive best exemplar is among the key's exact top M, and (at
-  ``--pg-depths``, default the store's shortlist) the share whose final answer through a
-  Postgres map (HNSW on the key, then the exact re-scoring) equals the exhaustive one.
+- ``depth OUT.npz --settings 10:50``: how deep the database map's first stage must reach
+  (db/pg_store.py: the bands each roll shortlists, and the candidates re-scored). Per scene,
+  the map is its mapping descriptors and the queries both localization conditions; the
+  exhaustive answer is every roll against every exemplar. Prints the share of queries whose
+  answer through a Postgres map equals it: the best at k = 1, the first 5 at the service's
+  k = 32.
 - ``scale OUT.npz --sizes 10000 50000``: synthetic maps drawn like real ones (real exemplar
   descriptors of the split, each rolled to a random heading, perturbed by Gaussian noise of
   ``--noise`` times the descriptor's own RMS, normalised), queried by the real queries: build
-  time, recall@1 against the exhaustive answer (every roll against every exemplar), p50/p99
-  latency of one query (all its rolls), and the memory it holds, for FAISS flat, FAISS IVF
-  (the store's ``index_type="ivf"``) and pgvector, at each size.
-- ``keydepth OUT.npz --sizes 10000 50000 --depths 200 1000 2000 5000``: the key alone on
-  the synthetic maps of ``scale``: the share of queries whose exhaustive best exemplar is
-  among the key's exact top M (no ANN index: what any engine on the key could reach at that
-  depth), and the embedded store's own search (its shortlist depth) against the exhaustive
-  one: answers and p50 latency of a few queries, side by side.
+  time, recall@1 against the exhaustive answer, p50/p99 latency of one query (all its
+  rolls), and the memory it holds, for FAISS flat searched at every roll (the exhaustive
+  answer), the embedded store's default (flat, shortlisted by the roll band), FAISS IVF (the
+  store's ``index_type="ivf"``) and pgvector (the roll band) at each ``--settings``.
 - ``serve SPLIT``: three ``ocnn serve`` processes on one Postgres map of a scene's mapping
   panoramas, four clients querying its localization panoramas for ``--seconds`` while one
   of them adds panoramas (new names) through the API: queries a second, errors, and whether
@@ -53,8 +49,7 @@ from pathlib import Path
 
 import numpy as np
 from ocnn_cli.db.index import search_rolls
-from ocnn_cli.db.pg_store import SHORTLIST, PgStore
-from ocnn_cli.db.roll_key import roll_key
+from ocnn_cli.db.pg_store import EF_SEARCH, PER_ROLL, SHORTLIST, PgStore
 from ocnn_cli.db.store import MapStore
 from ocnn_cli.models.images import load_panorama
 
@@ -64,7 +59,8 @@ from ocnn_cli.panorama import folder_images
 from ocnn_cli.ranking import query_rolls
 
 CONDITIONS = ("mapping", "localization", "localization-rearranged")
-DEPTHS = (5, 10, 20, 50, 100, 200, 400)
+SERVICE_K = 32  # the rows a service query reads (the open-set rule's)
+STORE_SETTING = (PER_ROLL, SHORTLIST, EF_SEARCH)  # the database map's first stage
 BATCH = 32
 ADD_BATCH = 1000
 
@@ -121,12 +117,13 @@ def _meta(z: np.ndarray) -> dict:
     return {"w": int(z.shape[1]), "d": int(z.shape[2])}
 
 
-def _exhaustive(map_z: np.ndarray, rolls: np.ndarray, folder: Path) -> np.ndarray:
-    """The best exemplar (min over rolls) of every query: exact, every roll against every
-    exemplar (`search_rolls` on the flat index; the store's own search shortlists by key)."""
+def _exhaustive(map_z: np.ndarray, rolls: np.ndarray, folder: Path, k: int = 1) -> np.ndarray:
+    """(Q, k) the k best exemplars (min over rolls) of every query: exact, every roll against
+    every exemplar (`search_rolls` on the flat index; the store's own search shortlists)."""
     with MapStore.create(folder, _meta(map_z), map_z[0].size) as store:
         store.add([{"name": str(i)} for i in range(len(map_z))], map_z.reshape(len(map_z), -1))
-        return np.array([h[0].id for h in search_rolls(store._index, rolls, 1, None)])
+        return np.array([[h.id for h in hits] for hits in
+                         search_rolls(store._index, rolls, k, None)])
 
 
 def _pg_store(uri: str, name: str, map_z: np.ndarray, quiet: bool = True) -> PgStore:
@@ -144,43 +141,43 @@ def _pg_store(uri: str, name: str, map_z: np.ndarray, quiet: bool = True) -> PgS
 # ------------------------------------------------------------------------------ depth
 
 
-def depth(descriptors: Path, pg_depths: list[int], pg: str | None) -> None:
+def depth(descriptors: Path, settings: list[tuple[int, int, int]], pg: str | None) -> None:
+    """Per scene (its mapping descriptors the map, both localization conditions the queries):
+    the share of queries whose answer through a Postgres map equals the exhaustive one, at
+    k = 1 (the best) and at the service's k = 32 (its first 5), for each (per roll,
+    shortlist) setting."""
     scenes = _load(descriptors)
     with database(pg) as uri, tempfile.TemporaryDirectory() as tmp:
-        totals = {m: [0, 0] for m in DEPTHS}
+        totals = {s: [0, 0] for s in settings}
         count = 0
         for scene, parts in scenes.items():
             map_z = parts["mapping"]
             queries = np.concatenate([parts[c] for c in CONDITIONS[1:] if c in parts])
             rolls = query_rolls(queries, True)
-            truth = _exhaustive(map_z, rolls, Path(tmp) / scene)
-            keys, query_keys = roll_key(map_z), roll_key(queries)
-            d = ((query_keys ** 2).sum(1)[:, None] + (keys ** 2).sum(1)[None]
-                 - 2 * query_keys @ keys.T)  # squared: the same order, no (Q, N, dims) array
-            rank = (d < d[np.arange(len(d)), truth][:, None]).sum(axis=1)
+            truth = _exhaustive(map_z, rolls, Path(tmp) / scene, SERVICE_K)
             store = _pg_store(uri, scene.replace("-", "_"), map_z)
             try:
-                for m in DEPTHS:
-                    equal = None
-                    if m in pg_depths:
-                        store.shortlist = m
-                        got = np.array([h[0].id for h in store.search_batch(rolls, 1)])
-                        equal = float(np.mean(got == truth))
-                        totals[m][1] += int((got == truth).sum())
-                    totals[m][0] += int((rank < m).sum())
+                for setting in settings:
+                    store.per_roll, store.shortlist, store.ef_search = setting
+                    best = np.array([h[0].id for h in store.search_batch(rolls, 1)])
+                    top = np.array([[h.id for h in hits[:5]]
+                                    for hits in store.search_batch(rolls, SERVICE_K)])
+                    equal = (best == truth[:, 0], (top == truth[:, :5]).all(axis=1))
+                    totals[setting][0] += int(equal[0].sum())
+                    totals[setting][1] += int(equal[1].sum())
                     print(json.dumps({"scene": scene, "exemplars": len(map_z),
-                                      "queries": len(queries), "depth": m,
-                                      "exact_key_top_m": float(np.mean(rank < m)),
-                                      "pgvector_equal": equal,
-                                      "worst_rank": int(rank.max())}), flush=True)
+                                      "queries": len(queries), "per_roll": setting[0],
+                                      "shortlist": setting[1], "ef_search": setting[2],
+                                      "best_equal": float(np.mean(equal[0])),
+                                      "top5_at_k32_equal": float(np.mean(equal[1]))}),
+                          flush=True)
             finally:
                 store.close()
             count += len(queries)
-        for m, (in_key, equal) in totals.items():
-            print(json.dumps({"scene": "all", "queries": count, "depth": m,
-                              "exact_key_top_m": in_key / count,
-                              "pgvector_equal": equal / count if m in pg_depths else None}),
-                  flush=True)
+        for (per_roll, shortlist, ef), (best, top) in totals.items():
+            print(json.dumps({"scene": "all", "queries": count, "per_roll": per_roll,
+                              "shortlist": shortlist, "ef_search": ef, "best_equal": best / count,
+                              "top5_at_k32_equal": top / count}), flush=True)
 
 
 # ------------------------------------------------------------------------------ scale
@@ -236,8 +233,21 @@ def _real_and_queries(descriptors: Path, queries_n: int) -> tuple[np.ndarray, np
     return real, queries[rng.choice(len(queries), min(queries_n, len(queries)), replace=False)]
 
 
+def _timed_rolls(index, rolls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exhaustive answers (every roll against every exemplar) and their latencies."""
+    ids, times = [], []
+    for q in rolls:
+        start = time.perf_counter()
+        ids.append(search_rolls(index, q[None], 1, None)[0][0].id)
+        times.append(time.perf_counter() - start)
+    return np.array(ids), np.array(times) * 1000
+
+
 def scale(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
-          depths: list[int], pg: str | None) -> None:
+          settings: list[tuple[int, int, int]], pg: str | None) -> None:
+    """At each size: FAISS flat searched at every roll (the exhaustive answer), the embedded
+    store's default search (its flat index, shortlisted by the roll band), FAISS IVF, and
+    pgvector (the roll band) at each (per roll, shortlist) setting."""
     real, queries = _real_and_queries(descriptors, queries_n)
     rolls = query_rolls(queries, True)
     with database(pg) as uri, tempfile.TemporaryDirectory() as tmp:
@@ -245,73 +255,41 @@ def scale(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
             z = synthetic(real, n, noise)
             flat_z = z.reshape(n, -1)
             records = [{"name": str(i)} for i in range(n)]
-            results = {}
-            for kind in ("flat", "ivf"):
+            for kind in ("flat", "ivf"):  # the flat store shortlists by band
                 start = time.perf_counter()
                 with MapStore.create(Path(tmp) / f"{kind}-{n}", _meta(z), flat_z.shape[1],
                                      kind) as store:
                     store.add(records, flat_z)
                     build = time.perf_counter() - start
+                    size = os.path.getsize(Path(tmp) / f"{kind}-{n}" / "index.faiss")
+                    if kind == "flat":
+                        truth, ms = _timed_rolls(store._index, rolls)
+                        print(json.dumps(_row("faiss-flat, every roll", n, build, truth, truth,
+                                              ms, size)), flush=True)
+                        store.search(rolls[0], 1)  # the keys are built at the first search
+                        kind = "flat, roll-band shortlist (the default)"
                     ids, ms = _latencies(store, rolls)
                     info = store.info()
-                    results[kind] = (build, ids, ms, info)
-                    size = os.path.getsize(Path(tmp) / f"{kind}-{n}" / "index.faiss")
-                    if kind == "flat":  # every roll against every exemplar
-                        truth = np.array([h[0].id for h in
-                                          search_rolls(store._index, rolls, 1, None)])
                 print(json.dumps(_row(f"faiss-{kind}", n, build, ids, truth, ms, size,
                                       index=info["index"], nprobe=info.get("nprobe"))),
                       flush=True)
+            if not settings:  # the embedded stores alone
+                continue
             start = time.perf_counter()
             store = _pg_store(uri, f"s{n}", z, quiet=False)
             build = time.perf_counter() - start
             try:
-                for m in depths:
-                    store.shortlist = m
+                for per_roll, shortlist, ef in settings:
+                    store.per_roll, store.shortlist, store.ef_search = per_roll, shortlist, ef
                     ids, ms = _latencies(store, rolls)
-                    print(json.dumps(_row("pgvector", n, build, ids, truth, ms,
-                                          _pg_bytes(store), shortlist=m)), flush=True)
+                    print(json.dumps(_row("pgvector, roll band", n, build, ids, truth, ms,
+                                          _pg_bytes(store), per_roll=per_roll,
+                                          shortlist=shortlist, ef_search=ef)), flush=True)
             finally:
                 store._conn.execute("delete from ocnn_maps where id = %s", [store._map_id])
                 store.close()
             print(json.dumps({"exemplars": n, "client_max_rss_mb": round(
                 resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)}), flush=True)
-
-
-TIMED = 30  # keydepth: queries timed through the store and exhaustively
-
-
-def keydepth(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
-             depths: list[int]) -> None:
-    real, queries = _real_and_queries(descriptors, queries_n)
-    rolls = query_rolls(queries, True)
-    query_keys = roll_key(queries)
-    with tempfile.TemporaryDirectory() as tmp:
-        for n in sizes:
-            z = synthetic(real, n, noise)
-            with MapStore.create(Path(tmp) / f"s{n}", _meta(z), z[0].size) as store:
-                store.add([{"name": str(i)} for i in range(n)], z.reshape(n, -1))
-                truth = np.array([h[0].id for h in search_rolls(store._index, rolls, 1, None)])
-                store.search(rolls[0], 1)  # the keys are built at the first search
-                ids, ms = _latencies(store, rolls[:TIMED])
-                full = []
-                for q in rolls[:TIMED]:
-                    start = time.perf_counter()
-                    search_rolls(store._index, q[None], 1, None)
-                    full.append(time.perf_counter() - start)
-            print(json.dumps({"exemplars": n, "store_search_recall_at_1": float(
-                np.mean(ids == truth[:TIMED])), "store_search_p50_ms": round(
-                float(np.median(ms)), 1), "exhaustive_p50_ms": round(
-                1000 * float(np.median(full)), 1), "timed_queries": TIMED}), flush=True)
-            keys = roll_key(z)
-            key_d = ((query_keys ** 2).sum(1)[:, None] + (keys ** 2).sum(1)[None]
-                     - 2 * query_keys @ keys.T)
-            order = np.argsort(key_d, axis=1)
-            rank = np.argmax(order == truth[:, None], axis=1)  # the truth's place in the key
-            for m in depths:
-                print(json.dumps({"exemplars": n, "depth": m,
-                                  "truth_in_key_shortlist": float(np.mean(rank < m))}),
-                      flush=True)
 
 
 # ------------------------------------------------------------------------------ serve
@@ -390,6 +368,15 @@ def _server(map_uri: str) -> tuple[subprocess.Popen, str]:
     return process, url
 
 
+def _setting(text: str) -> tuple[int, int, int]:
+    parts = text.split(":")
+    if len(parts) == 2:
+        parts.append(str(EF_SEARCH))
+    if len(parts) != 3 or not all(p.isdigit() for p in parts):
+        raise argparse.ArgumentTypeError(f"{text!r}: not PER_ROLL:SHORTLIST[:EF_SEARCH]")
+    return int(parts[0]), int(parts[1]), int(parts[2])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     stages = parser.add_subparsers(dest="stage", required=True)
@@ -401,9 +388,8 @@ def main() -> None:
                    help="Queries a scene and condition at most (a random sample).")
     p = stages.add_parser("depth")
     p.add_argument("descriptors", type=Path)
-    p.add_argument("--pg-depths", type=int, nargs="+", default=[SHORTLIST],
-                   help="The depths also searched through Postgres (the others: the key's "
-                   "exact ranking only).")
+    p.add_argument("--settings", type=_setting, nargs="+", default=[STORE_SETTING],
+                   help="PER_ROLL:SHORTLIST[:EF_SEARCH] (default: the store's).")
     p.add_argument("--pg", help="A database URI with pgvector (default: a throwaway server).")
     p = stages.add_parser("scale")
     p.add_argument("descriptors", type=Path)
@@ -412,15 +398,11 @@ def main() -> None:
     p.add_argument("--noise", type=float, default=0.12,
                    help="Perturbation, times the RMS: 0.12 puts copies as close as the dense "
                    "maps' neighbouring exemplars (median 0.16).")
-    p.add_argument("--depths", type=int, nargs="+", default=[SHORTLIST],
-                   help="The key shortlists pgvector is measured at.")
+    p.add_argument("--settings", type=_setting, nargs="+", default=[STORE_SETTING],
+                   help="PER_ROLL:SHORTLIST[:EF_SEARCH] pgvector is measured at (default: "
+                   "the store's).")
+    p.add_argument("--no-pg", action="store_true", help="The embedded stores alone.")
     p.add_argument("--pg")
-    p = stages.add_parser("keydepth")
-    p.add_argument("descriptors", type=Path)
-    p.add_argument("--sizes", type=int, nargs="+", default=[10_000, 50_000])
-    p.add_argument("--queries", type=int, default=300)
-    p.add_argument("--noise", type=float, default=0.12)
-    p.add_argument("--depths", type=int, nargs="+", default=[SHORTLIST, 1000, 2000, 5000])
     p = stages.add_parser("serve")
     p.add_argument("split", type=Path)
     p.add_argument("--seconds", type=float, default=60)
@@ -430,11 +412,10 @@ def main() -> None:
     if args.stage == "embed":
         embed(args.split, args.out, args.model, args.queries)
     elif args.stage == "depth":
-        depth(args.descriptors, args.pg_depths, args.pg)
-    elif args.stage == "keydepth":
-        keydepth(args.descriptors, args.sizes, args.queries, args.noise, args.depths)
+        depth(args.descriptors, args.settings, args.pg)
     elif args.stage == "scale":
-        scale(args.descriptors, args.sizes, args.queries, args.noise, args.depths, args.pg)
+        scale(args.descriptors, args.sizes, args.queries, args.noise,
+              [] if args.no_pg else args.settings, args.pg)
     else:
         serve(args.split, args.seconds, args.pg, args.model)
 

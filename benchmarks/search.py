@@ -1,4 +1,4 @@
-"""Search latency and recall@1 of the map store, flat (the roll key) vs IVF, synthetic data.
+"""Search latency and recall@1 of the map store, flat (the roll band) vs IVF, synthetic data.
 
 Data, `--data`:
 - `path` (default, the realistic one): one room per 50 exemplars, taken along a path through
@@ -15,7 +15,7 @@ Every descriptor is rolled to its heading and L2-normalised as a whole (CONVENTI
 Latency is one `MapStore.search` call (all w rolls of one query, ``--k`` answers: 32 by
 default, as the `Localizer` asks for the open-set rule; one FAISS thread by default: on a
 shared machine extra OpenMP threads only add waiting): median and 90th percentile over the
-queries. A flat map searches the roll key's shortlist (db/key_index.py), an IVF map FAISS
+queries. A flat map searches the roll band's shortlist (db/band_index.py), an IVF map FAISS
 over every roll with nprobe lists (db/index.py). Recall@1 is the share of queries whose top-1
 is the exhaustive one (FAISS over every roll of an exact index, `search_rolls`: exact by
 construction). Example:

@@ -38,7 +38,7 @@ NPROBE_RECALL = 0.995
 MAX_PROBED_SHARE = 1 / 8  # per roll; scanning more lists than that is slower than exact
 TUNE_SAMPLE = 200
 _CHUNK = 64  # queries per FAISS call in a batch search
-_BLAS_ROWS = 16  # from this many query rows on, FAISS should use BLAS (see _roll_search)
+_BLAS_ROWS = 16  # from this many query rows on, FAISS should use BLAS (see search_rows)
 _HASH_BLOCK = 1 << 24
 
 
@@ -129,7 +129,7 @@ def tune_nprobe(
     tolerance = 1e-4 * np.maximum(truth, 1e-3)
     nprobe = 1
     while nprobe <= MAX_PROBED_SHARE * ivf.nlist:
-        d, labels = _roll_search(ivf, queries, 2, nprobe)
+        d, labels = search_rows(ivf, queries, 2, nprobe)
         if np.mean(_nearest_other(d, labels, ids[rows], w) <= truth + tolerance) >= NPROBE_RECALL:
             return nprobe
         nprobe = max(nprobe + 1, round(nprobe * math.sqrt(2)))
@@ -193,7 +193,7 @@ def read_index(path: Path, sha256: str, size: int) -> faiss.Index:
             raise ValueError(f"FAISS cannot read the index file ({str(e).splitlines()[0]})") from e
 
 
-def _roll_search(
+def search_rows(
     index: faiss.Index, rows: np.ndarray, k: int, nprobe: int | None,
     selector: faiss.IDSelector | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -275,6 +275,6 @@ def search_rolls(
     results: list[list[Hit]] = []
     for start in range(0, b, _CHUNK):
         chunk = queries[start : start + _CHUNK]
-        _, labels = _roll_search(index, chunk.reshape(-1, dim), kk, nprobe, selector)
+        _, labels = search_rows(index, chunk.reshape(-1, dim), kk, nprobe, selector)
         results += rescore_candidates(index, chunk, labels.reshape(len(chunk), r * kk), k)
     return results

@@ -7,14 +7,18 @@ libpq as it is; the password may come from the URI, ``PGPASSWORD`` or a ``.pgpas
 never appears in a message (`redact`). ``&replica=HOST:PORT`` sends the reads of a read-only
 store to a streaming hot standby; writes always go to the primary.
 
-Search. A query cannot be "the minimum over 20 rolls" in SQL, so the first stage is the
-descriptor's rotation-invariant key (`db.roll_key`, one ``vector`` an exemplar, whose L2
-distance is a lower bound of the min-over-rolls distance), in an HNSW index of the map's
-rows (a partial index per map; pgvector indexes up to 2,000 dimensions, above that the key
-is scanned exactly): its ``SHORTLIST`` nearest rows are re-scored exactly at all rolls from
-their stored float32 descriptors (`db.hits.rescore`), as the embedded store does with its
-own candidates. Nothing is cached: each query reads the map as committed, so a process sees
-another's adds at its next query without reloading.
+Search. A descriptor of 20 x 160 values is too long for pgvector's HNSW (2,000 at most),
+and a query is the minimum over its rolls. So each exemplar also stores its roll band
+(`db.roll_band`: the lowest harmonics along the roll axis, phases kept, 1,760 values, whose
+L2 distance is a lower bound of the feature distance at one roll) in an HNSW index of the
+map's rows (a partial index per map). Each of the query's rolls is searched for its
+nearest bands, in one statement, and the nearest of those by band distance
+(`db.roll_band.shortlist_sizes`) are re-scored exactly at all rolls from their stored
+float32 descriptors (`db.hits.rescore`), as the embedded store does with its own. Nothing is cached:
+each query reads the map as committed, so a process sees another's adds at its next query
+without reloading. (Schema version 1 stored the rotation-invariant key, `db.roll_key`,
+instead; it drops the phases, and on large maps the exhaustive answer fell outside its
+reach; the upgrade to version 2 replaces it.)
 
 Changes. Every add and remove is one transaction that also bumps the map's generation; a
 writer holds a session advisory lock on the map's name (`MapLocked` for a second writer),
@@ -60,7 +64,14 @@ from ocnn_cli.db.inputs import (
     one_query,
 )
 from ocnn_cli.db.interface import KEPT_IMAGES, kept_source
-from ocnn_cli.db.roll_key import roll_key
+from ocnn_cli.db.roll_band import (
+    PER_ROLL,
+    SHORTLIST,
+    band_dims,
+    band_frequencies,
+    roll_band,
+    shortlist_sizes,
+)
 from ocnn_cli.db.schema import (
     FINE_DTYPE,
     RECORD_FIELDS,
@@ -73,9 +84,9 @@ from psycopg import sql
 from psycopg.adapt import Dumper
 from psycopg.pq import Format
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 # MIGRATIONS[v] takes the schema from version v to v + 1 (version 0: no ocnn tables yet).
-MIGRATIONS: tuple[str, ...] = (
+MIGRATIONS: tuple[str | Callable[[psycopg.Connection], None], ...] = (
     """
     create extension if not exists vector;
     create table ocnn_schema (version integer not null);
@@ -111,10 +122,10 @@ MIGRATIONS: tuple[str, ...] = (
         primary key (map_id, sha256)
     );
     """,
+    lambda conn: _key_to_band(conn),
 )
-SHORTLIST = 200  # key neighbours re-scored at all rolls: the exhaustive answer for >= 99.9% of
-# the validation split's queries (README "One map for a fleet"; benchmarks/fleet.py depth)
 HNSW_MAX_DIMS = 2000  # pgvector 0.6's limit for an HNSW index
+EF_SEARCH = 40  # HNSW candidates a roll's search keeps (hnsw.ef_search; at least PER_ROLL)
 EF_SEARCH_MAX = 1000  # pgvector's limit for hnsw.ef_search
 INDEX_TYPE = "hnsw"  # what `map info` calls the index: the key's HNSW, then exact re-scoring
 CONNECT_TIMEOUT_S = "5"
@@ -195,18 +206,18 @@ def redact(uri: str) -> str:
 # ---------------------------------------------------------------------- connections
 
 
-class _KeyDumper(Dumper):
-    """A key (float32 array) in pgvector's binary format: dims, 0, big-endian floats. The
+class _VectorDumper(Dumper):
+    """A band (float32 array) in pgvector's binary format: dims, 0, big-endian floats. The
     parameter's type comes from its ``::vector`` cast in the query."""
 
     format = Format.BINARY
 
-    def dump(self, obj: _Key) -> bytes:
+    def dump(self, obj: _Vector) -> bytes:
         return struct.pack(">HH", len(obj.values), 0) + obj.values.astype(">f4").tobytes()
 
 
 @dataclass(frozen=True)
-class _Key:
+class _Vector:
     values: np.ndarray
 
 
@@ -220,7 +231,7 @@ def _connect(target: Target, replica: bool = False) -> psycopg.Connection:
                              f"({target.scrub(str(exc).splitlines()[0])})") from None
     except psycopg.Error as exc:  # a parameter libpq does not know, and the like
         raise MapError(f"{target.shown}: {target.scrub(str(exc))}") from None
-    conn.adapters.register_dumper(_Key, _KeyDumper)
+    conn.adapters.register_dumper(_Vector, _VectorDumper)
     return conn
 
 
@@ -242,7 +253,11 @@ def _upgrade(conn: psycopg.Connection, target: Target) -> None:
                            f"newer than this ocnn's {SCHEMA_VERSION}; upgrade ocnn")
         try:
             for step in range(version, SCHEMA_VERSION):
-                conn.execute(MIGRATIONS[step])
+                migration = MIGRATIONS[step]
+                if callable(migration):
+                    migration(conn)
+                else:
+                    conn.execute(migration)
                 conn.execute("update ocnn_schema set version = %s", [step + 1])
         except psycopg.errors.FeatureNotSupported as exc:
             raise MapError(f"{target.shown}: pgvector is not installed on the server "
@@ -325,8 +340,11 @@ class PgStore:
         self._meta = dict(meta)
         w = int(self._meta.get("w", 1))
         self._w = w
-        self._key_dims = (w // 2 + 1) * (self.dim // w)
-        self.shortlist = SHORTLIST  # key neighbours re-scored (the benchmark varies it)
+        self._frequencies = band_frequencies(w, self.dim // w)
+        self._band_dims = band_dims(w, self.dim // w)
+        self.per_roll = PER_ROLL  # bands a roll shortlists (the benchmark varies them)
+        self.shortlist = SHORTLIST  # candidates re-scored
+        self.ef_search = EF_SEARCH
         self._seen = -1  # the generation the last search or listing read
 
     # ----------------------------------------------------------------- opening and closing
@@ -367,7 +385,7 @@ class PgStore:
                         "insert into ocnn_maps (name, meta, generation, epoch, next_id) "
                         "values (%s, %s, 1, 1, 0) returning id",
                         [target.map_name, json.dumps(stored)]).fetchone()[0]
-                    _create_key_index(conn, map_id, (w // 2 + 1) * (dim // w))
+                    _create_band_index(conn, map_id, band_dims(w, dim // w))
             if found is not None and not exist_ok:
                 raise MapError(f"{target.shown}: a map already exists here")
             store = cls(target, conn, _map_row(conn, target), writable=True)
@@ -516,9 +534,9 @@ class PgStore:
             generation, next_id = conn.execute(
                 "select generation, next_id from ocnn_maps where id = %s",
                 [self._map_id]).fetchone()
-        index = (f"HNSW on the {self._key_dims}-d roll key, top {self.shortlist} re-scored exactly"
-                 if self._key_dims <= HNSW_MAX_DIMS else
-                 f"exact scan of the {self._key_dims}-d roll key, top {self.shortlist} re-scored")
+        scan = "HNSW" if self._band_dims <= HNSW_MAX_DIMS else "exact scan"
+        index = (f"{scan} on the {self._band_dims}-d roll band, {self.per_roll} a roll, top "
+                 f"{self.shortlist} re-scored exactly")
         return {**self._meta, "path": self.path, "exemplars": int(count),
                 "index": index, "index_generation": int(generation),
                 "next_id": int(next_id), "writable": self._writable or self._primary_writes()}
@@ -546,7 +564,7 @@ class PgStore:
             return []
         names = [row["name"] for row in rows]
         taken = sorted({n for n, c in Counter(names).items() if c > 1})
-        keys = roll_key(x.reshape(len(x), self._w, -1))
+        bands = roll_band(x.reshape(len(x), self._w, -1), self._frequencies)
         with self._changing() as conn:
             taken += sorted(r[0] for r in conn.execute(
                 "select name from ocnn_exemplars where map_id = %s and name = any(%s)",
@@ -561,8 +579,8 @@ class PgStore:
             ids = list(range(int(first), int(first) + len(rows)))
             self._insert(conn, [
                 [self._map_id, i, *(row[f] for f in RECORD_FIELDS), added,
-                 vector.tobytes(), blob, _Key(key)]
-                for i, row, vector, blob, key in zip(ids, rows, x, blobs, keys, strict=True)])
+                 vector.tobytes(), blob, _Vector(band)]
+                for i, row, vector, blob, band in zip(ids, rows, x, blobs, bands, strict=True)])
             kept = [(row["sha256"], self._pending_images[row["sha256"]]) for row in rows
                     if row.get("sha256") in self._pending_images
                     and (row.get("source") or "").startswith(f"{KEPT_IMAGES}/")]
@@ -574,7 +592,7 @@ class PgStore:
         return ids
 
     def _insert(self, conn: psycopg.Connection, values: list[list[Any]]) -> None:
-        columns = ", ".join(("map_id", "id", *RECORD_FIELDS, "added", "vector", "fine", "key"))
+        columns = ", ".join(("map_id", "id", *RECORD_FIELDS, "added", "vector", "fine", "band"))
         marks = ", ".join(["%s"] * (len(RECORD_FIELDS) + 5) + ["%b::vector"])
         with conn.cursor() as cur:
             cur.executemany(f"insert into ocnn_exemplars ({columns}) values ({marks})", values)
@@ -661,24 +679,23 @@ class PgStore:
 
     def search_batch(self, queries: np.ndarray, k: int = 1,
                      exclude: Iterable[int] = ()) -> list[list[Hit]]:
-        """Top-k for B queries (B, R, dim) by min-over-rolls distance: the key's `SHORTLIST`
-        nearest rows from SQL, re-scored exactly at all rolls (module docstring)."""
+        """Top-k for B queries (B, R, dim) by min-over-rolls distance: each roll's
+        `per_roll` nearest bands from SQL, the `shortlist` nearest of those re-scored
+        exactly at all rolls (module docstring)."""
         q = checked_queries(self.path, queries, k, self.dim)
         excluded = sorted({int(i) for i in exclude})
-        depth = max(int(k), self.shortlist)
-        keys = roll_key(q[:, 0].reshape(len(q), self._w, -1))
-        dims = sql.Literal(self._key_dims)
-        query = sql.SQL(
-            "select id, vector from ocnn_exemplars where map_id = {map} and id <> all(%s) "
-            "order by key::vector({dims}) <-> %b::vector({dims}) limit %s").format(
-                map=sql.Literal(self._map_id), dims=dims)
+        per_roll, depth = shortlist_sizes(int(k), self.per_roll, self.shortlist)
+        bands = roll_band(q.reshape(*q.shape[:2], self._w, -1), self._frequencies)
+        query = self._band_query(q.shape[1])
         results: list[list[Hit]] = []
         with self._reading(snapshot=True) as conn:
             self._note_generation(conn)  # in the snapshot the rows are read in
-            ef = min(EF_SEARCH_MAX, max(40, depth + len(excluded)))
+            ef = min(EF_SEARCH_MAX, max(self.ef_search, per_roll + len(excluded)))
             conn.execute("select set_config('hnsw.ef_search', %s, true)", [str(ef)])
-            for rolls, key in zip(q, keys):
-                found = conn.execute(query, [excluded, _Key(key), depth]).fetchall()
+            for rolls, roll_bands in zip(q, bands):
+                params = {"excluded": excluded, "per_roll": per_roll, "depth": depth,
+                          **{f"q{r}": _Vector(b) for r, b in enumerate(roll_bands)}}
+                found = conn.execute(query, params).fetchall()
                 if not found:
                     if not results and not self._any_rows(conn):
                         raise MapEmpty(f"{self.path}: the map is empty; add exemplars "
@@ -689,6 +706,20 @@ class PgStore:
                 stored = np.stack([np.frombuffer(r[1], np.float32) for r in found])
                 results.append(rescore(rolls, ids, stored, int(k)))
         return results
+
+    def _band_query(self, rolls: int) -> sql.Composed:
+        """One statement for a query of ``rolls`` rows: each row's nearest bands (the index's
+        order), merged by their nearest band distance, with the candidates' vectors."""
+        nearest = " union all ".join(
+            f"(select id, band::vector({{dims}}) <-> %(q{r})b::vector({{dims}}) as d from "
+            f"ocnn_exemplars where map_id = {{map}} and id <> all(%(excluded)s) order by "
+            f"band::vector({{dims}}) <-> %(q{r})b::vector({{dims}}) limit %(per_roll)s)"
+            for r in range(rolls))
+        return sql.SQL(
+            "select e.id, e.vector from (select id, min(d) as d from (" + nearest + ") c "
+            "group by id order by d, id limit %(depth)s) s join ocnn_exemplars e on "
+            "e.map_id = {map} and e.id = s.id").format(
+                dims=sql.Literal(self._band_dims), map=sql.Literal(self._map_id))
 
     def _any_rows(self, conn: psycopg.Connection) -> bool:
         return conn.execute("select exists (select 1 from ocnn_exemplars where map_id = %s)",
@@ -752,8 +783,8 @@ class PgStore:
         return None if row is None else row[0]
 
     def verify(self) -> list[str]:
-        """Check the map in one snapshot: every vector's length, every key against its
-        vector, ids below next_id, the key index, and the kept images."""
+        """Check the map in one snapshot: every vector's length, every band against its
+        vector, ids below next_id, the band index, and the kept images."""
         problems: list[str] = []
         with self._reading(snapshot=True) as conn:
             row = conn.execute("select id, next_id from ocnn_maps where name = %s",
@@ -763,8 +794,8 @@ class PgStore:
             next_id = int(row[1])
             bad = conn.execute(
                 "select name from ocnn_exemplars where map_id = %s and (length(vector) <> %s "
-                "or vector_dims(key) <> %s or id >= %s) order by id limit 6",
-                [self._map_id, 4 * self.dim, self._key_dims, next_id]).fetchall()
+                "or vector_dims(band) <> %s or id >= %s) order by id limit 6",
+                [self._map_id, 4 * self.dim, self._band_dims, next_id]).fetchall()
             if self.fine_dim is not None:
                 short = conn.execute(
                     "select name from ocnn_exemplars where map_id = %s and (fine is null or "
@@ -775,29 +806,29 @@ class PgStore:
                                     f"{listing([r[0] for r in short])}; rebuild the map "
                                     "(map build --rebuild)")
             if bad:
-                problems.append(f"exemplars with a vector of the wrong size, a key of the "
-                                f"wrong dims or an id not below next_id {next_id}: "
+                problems.append(f"exemplars with a vector of the wrong size, a band of "
+                                f"the wrong dims or an id not below next_id {next_id}: "
                                 f"{listing([r[0] for r in bad])}")
             wrong: list[str] = []
             cur = conn.cursor(name="ocnn_verify")
-            cur.execute("select name, vector, key::real[] from ocnn_exemplars where "
+            cur.execute("select name, vector, band::real[] from ocnn_exemplars where "
                         "map_id = %s and length(vector) = %s order by id",
                         [self._map_id, 4 * self.dim])
             while chunk := cur.fetchmany(500):
                 x = np.stack([np.frombuffer(r[1], np.float32) for r in chunk])
                 stored = np.array([r[2] for r in chunk], np.float32)
-                again = roll_key(x.reshape(len(x), self._w, -1))
+                again = roll_band(x.reshape(len(x), self._w, -1), self._frequencies)
                 off = np.abs(again - stored).max(axis=1) > 1e-5
                 wrong += [r[0] for r, o in zip(chunk, off) if o]
             cur.close()
             if wrong:
-                problems.append(f"keys that do not match their vectors: {listing(wrong)}")
-            if self._key_dims <= HNSW_MAX_DIMS:
+                problems.append(f"bands that do not match their vectors: {listing(wrong)}")
+            if self._band_dims <= HNSW_MAX_DIMS:
                 valid = conn.execute("select i.indisvalid from pg_index i join pg_class c on "
                                      "c.oid = i.indexrelid where c.relname = %s",
                                      [_index_name(self._map_id)]).fetchone()
                 if valid is None or not valid[0]:
-                    problems.append(f"the key index {_index_name(self._map_id)} is missing "
+                    problems.append(f"the band index {_index_name(self._map_id)} is missing "
                                     "or invalid (reindex it)")
             lost = conn.execute(
                 "select name, source from ocnn_exemplars e where map_id = %s and source like "
@@ -815,18 +846,47 @@ class PgStore:
 
 
 def _index_name(map_id: int) -> str:
-    return f"ocnn_key_{map_id}"
+    return f"ocnn_band_{map_id}"
 
 
-def _create_key_index(conn: psycopg.Connection, map_id: int, key_dims: int) -> None:
-    """The map's HNSW index on its rows' keys (a partial index: one a map)."""
-    if key_dims > HNSW_MAX_DIMS:
+def _create_band_index(conn: psycopg.Connection, map_id: int, dims: int) -> None:
+    """The map's HNSW index on its rows' bands (a partial index: one a map)."""
+    if dims > HNSW_MAX_DIMS:
         return
     conn.execute(sql.SQL(
-        "create index {name} on ocnn_exemplars using hnsw ((key::vector({dims})) "
+        "create index {name} on ocnn_exemplars using hnsw ((band::vector({dims})) "
         "vector_l2_ops) where map_id = {map}").format(
-            name=sql.Identifier(_index_name(map_id)), dims=sql.Literal(key_dims),
+            name=sql.Identifier(_index_name(map_id)), dims=sql.Literal(dims),
             map=sql.Literal(map_id)))
+
+
+def _key_to_band(conn: psycopg.Connection) -> None:
+    """Schema 1 -> 2: each exemplar's roll key gives way to its roll band (computed here from
+    its vector), under a new index a map. A new column, not the key's rewritten: an index
+    built in the transaction also reads the rows' old versions."""
+    conn.execute("alter table ocnn_exemplars add column band vector")
+    maps = conn.execute("select id, meta from ocnn_maps").fetchall()
+    for map_id, meta in maps:
+        conn.execute(sql.SQL("drop index if exists {}").format(
+            sql.Identifier(f"ocnn_key_{map_id}")))
+        w = int(meta.get("w", 1))
+        d = int(meta["dim"]) // w
+        ids = [r[0] for r in conn.execute("select id from ocnn_exemplars where map_id = %s",
+                                          [map_id])]
+        for start in range(0, len(ids), 1000):
+            rows = conn.execute("select id, vector from ocnn_exemplars where map_id = %s and "
+                                "id = any(%s)", [map_id, ids[start:start + 1000]]).fetchall()
+            x = np.stack([np.frombuffer(r[1], np.float32) for r in rows])
+            bands = roll_band(x.reshape(len(x), w, d), band_frequencies(w, d))
+            with conn.cursor() as cur:
+                cur.executemany("update ocnn_exemplars set band = %b::vector where map_id = %s "
+                                "and id = %s", [[_Vector(b), map_id, r[0]]
+                                                for r, b in zip(rows, bands, strict=True)])
+    conn.execute("alter table ocnn_exemplars drop column key")
+    conn.execute("alter table ocnn_exemplars alter column band set not null")
+    for map_id, meta in maps:
+        w = int(meta.get("w", 1))
+        _create_band_index(conn, map_id, band_dims(w, int(meta["dim"]) // w))
 
 
 def _map_row(conn: psycopg.Connection, target: Target) -> tuple:

@@ -39,6 +39,7 @@ from typing import Any
 
 import faiss
 import numpy as np
+from ocnn_cli.db.band_index import BandIndex, search_bands
 from ocnn_cli.db.errors import (
     MapEmpty,
     MapError,
@@ -71,7 +72,6 @@ from ocnn_cli.db.inputs import (
     one_query,
 )
 from ocnn_cli.db.kept import keeping, kept_path, kept_problems
-from ocnn_cli.db.key_index import KeyIndex, are_rolls, search_keys
 from ocnn_cli.db.lock import WriterLock
 from ocnn_cli.db.schema import (
     FINE,
@@ -192,7 +192,7 @@ class MapStore:
         self._meta = meta
         self._lock = lock
         self._db_key = _db_key(path)
-        self._keys: KeyIndex | None = None  # built by the first search through the key
+        self._bands: BandIndex | None = None  # built by the first search of a flat map
 
     # ----------------------------------------------------------------- opening and closing
 
@@ -515,8 +515,8 @@ class MapStore:
                     {"id": int(i), "data": blob} for i, blob in zip(ids, blobs))
 
         self._commit(index, insert, updates)
-        if self._keys is not None:
-            self._keys.add(ids, x)
+        if self._bands is not None:
+            self._bands.add(ids, x)
         return ids.tolist()
 
     def remove(self, names: Iterable[str]) -> int:
@@ -543,8 +543,8 @@ class MapStore:
                         f"id in ({', '.join('?' * len(part))})", part)
 
         self._commit(self._index, delete, {})
-        if self._keys is not None:
-            self._keys.remove(ids)
+        if self._bands is not None:
+            self._bands.remove(ids)
         for path in kept:  # after the commit: a failed removal keeps the images
             if path is not None:
                 path.unlink(missing_ok=True)
@@ -582,7 +582,7 @@ class MapStore:
             if self._committed_generation() != generation:
                 pending.unlink(missing_ok=True)
             self._index, self._meta = self._load(self.path, self._db, writable=True)
-            self._keys = None
+            self._bands = None
             if isinstance(e, (OSError, sqlite3.Error)):
                 raise MapError(f"{self.path}: change not saved ({e})") from e
             raise
@@ -645,21 +645,20 @@ class MapStore:
         """`search` for B queries at once: `queries` is (B, R, dim); one list of hits each.
         Exemplars whose ids are in `exclude` are left out (fewer than k hits if few remain).
 
-        On an exact index, queries given as one descriptor's w rolls (what a roll-branched
-        model's are) are shortlisted by their roll key and re-scored at all rolls
-        (db/key_index.py); an IVF index, and rows that are not rolls, search FAISS at every
-        row (db/index.py `search_rolls`). The keys are computed from the stored vectors at
-        the first such search and follow this store's adds and removals.
+        On an exact index, each query row's nearest roll bands shortlist the exemplars, which
+        are re-scored at all rolls (db/band_index.py); an IVF index searches FAISS at every
+        row (db/index.py `search_rolls`). The bands are computed from the stored vectors at
+        the first search and follow this store's adds and removals.
         """
         if len(self) == 0:
             raise MapEmpty(f"{self.path}: the map is empty; add exemplars before searching")
         q = checked_queries(self.path, queries, k, self.dim)
         exclude = np.fromiter(exclude, np.int64)
         w = int(self._meta.get("w", 1))
-        if not is_ivf(self._index) and are_rolls(q, w):
-            if self._keys is None:
-                self._keys = KeyIndex.of(*all_vectors(self._index), w)
-            return search_keys(self._keys, self._index, q, int(k), exclude)
+        if not is_ivf(self._index):
+            if self._bands is None:
+                self._bands = BandIndex.of(*all_vectors(self._index), w)
+            return search_bands(self._bands, self._index, q, int(k), exclude)
         nprobe = self._meta.get("nprobe") if is_ivf(self._index) else None
         return search_rolls(self._index, q, int(k), nprobe, exclude)
 

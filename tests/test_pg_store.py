@@ -161,7 +161,7 @@ def test_search_with_exclusions_equals_the_exhaustive_search(tmp_path, pg_map):
         rolled = np.stack([np.roll(queries, -k, axis=1) for k in range(20)], axis=1)
         rolled = rolled.reshape(30, 20, 160)
         exclude = list(range(0, 400, 3))
-        pg.shortlist = 400  # the whole map: the SQL path must then be exact
+        pg.per_roll = pg.shortlist = 400  # the whole map: the SQL path must then be exact
         kept = np.array([i for i in range(400) if i % 3])  # the exhaustive search: rescore
         exhaustive = [rescore(q, kept, z[kept], 5) for q in rolled]  # (the store shortlists)
         for got, want in zip(pg.search_batch(rolled, 5, exclude), exhaustive, strict=True):
@@ -170,7 +170,7 @@ def test_search_with_exclusions_equals_the_exhaustive_search(tmp_path, pg_map):
             np.testing.assert_allclose([h.distance for h in got], [h.distance for h in want],
                                        atol=1e-5)
             assert [h.best_roll for h in got] == [h.best_roll for h in want]
-        pg.shortlist = 10  # the key's shortlist finds each query's own exemplar, turned
+        pg.per_roll, pg.shortlist = 2, 10  # the bands find each query's own exemplar, turned
         hits = pg.search_batch(rolled, 1)
         assert [h[0].id for h in hits] == picked.tolist()
         assert pg.verify() == []
@@ -261,6 +261,67 @@ def test_schema_versions_newer_are_refused_and_older_upgraded(pg_cluster):
     pg_cluster.execute("update ocnn_schema set version = 99", "ocnn_versions")
     with pytest.raises(MapError, match="schema is version 99, newer than this"):
         PgStore.open(uri)
+
+
+def test_look_alikes_under_the_rotation_invariant_key_do_not_hide_the_answer(pg_map):
+    """300 decoys are the query's place with each channel turned on its own: the same
+    rotation-invariant key (|DFT| along the rolls) as the place itself, but far from it at
+    every heading. Schema 1's key shortlist (its top 200 by key) held only decoys; the roll
+    band keeps the phases, so the place is found at the store's own depths."""
+    from ocnn_cli.db.roll_key import roll_key
+
+    rng = np.random.default_rng(3)
+    place = rng.normal(size=(20, 8)).astype(np.float32)
+    decoys = np.stack([np.stack([np.roll(place[:, c], int(rng.integers(1, 20)))
+                                 for c in range(8)], axis=1) for _ in range(300)])
+    exemplar = place + 0.02 * rng.normal(size=place.shape).astype(np.float32)
+    z = np.concatenate([decoys, exemplar[None]])
+    keys = roll_key(z)
+    key_order = np.argsort(((keys - roll_key(place)) ** 2).sum(1))
+    assert 300 not in key_order[:200]  # the key ranks every decoy first
+    query = np.roll(place, -7, axis=0)  # the same place, the camera turned by 7 columns
+    rolls = np.stack([np.roll(query, -k, axis=0) for k in range(20)]).reshape(20, 160)
+    with PgStore.create(pg_map, {"w": 20, "d": 8}, 160) as pg:
+        pg.add([{"name": f"e{i}"} for i in range(301)], z.reshape(301, 160))
+        best = pg.search(rolls, 1)[0]
+    assert best.id == 300 and best.best_roll == 13  # (13 + 7) % 20 = 0: the exemplar's heading
+
+
+def test_a_schema_1_map_is_upgraded_to_bands_and_answers_as_before(pg_cluster):
+    """A map written by schema 1 (the roll key in column ``key``, under ``ocnn_key_ID``)
+    gets bands computed from its vectors at the first writable open, and searches and
+    verifies as a new one."""
+    from ocnn_cli.db.hits import rescore
+    from ocnn_cli.db.roll_key import roll_key
+
+    uri = pg_cluster.new_database("ocnn_schema1") + "?map=old"
+    z = _random(120, seed=5)
+    with PgStore.create(uri, {"w": 20, "d": 8}, 160) as pg:
+        pg.add([{"name": f"e{i}"} for i in range(120)], z)
+        map_id = pg._map_id
+    keys = ", ".join(f"({i}, '{json.dumps(k.tolist())}')" for i, k in
+                     enumerate(roll_key(z.reshape(120, 20, 8))))
+    for statement in (
+            f"drop index ocnn_band_{map_id}",
+            "alter table ocnn_exemplars rename column band to key",
+            f"update ocnn_exemplars e set key = v.key::vector from (values {keys}) v(id, key) "
+            "where e.id = v.id",
+            f"create index ocnn_key_{map_id} on ocnn_exemplars using hnsw "
+            f"((key::vector(88)) vector_l2_ops) where map_id = {map_id}",
+            "update ocnn_schema set version = 1"):
+        pg_cluster.execute(statement, "ocnn_schema1")
+    with pytest.raises(MapError, match="schema is version 1; open the map for writing"):
+        PgStore.open(uri)
+    PgStore.open(uri, writable=True).close()
+    rolls = np.stack([np.roll(z[:10].reshape(10, 20, 8), -k, axis=1)
+                      for k in range(20)], axis=1).reshape(10, 20, 160)
+    with PgStore.open(uri) as pg:
+        assert pg.verify() == []
+        for q, got in zip(rolls, pg.search_batch(rolls, 3), strict=True):
+            assert [h.id for h in got] == [h.id for h in rescore(q, np.arange(120), z, 3)]
+    indexes = [r[0] for r in pg_cluster.execute(
+        "select indexname from pg_indexes where tablename = 'ocnn_exemplars'", "ocnn_schema1")]
+    assert f"ocnn_band_{map_id}" in indexes and f"ocnn_key_{map_id}" not in indexes
 
 
 # ------------------------------------------------------ replicas, faults and secrets

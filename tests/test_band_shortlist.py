@@ -1,4 +1,4 @@
-"""The store's roll-key shortlist (db/key_index.py): its answers equal an exhaustive search's."""
+"""The store's roll-band shortlist (db/band_index.py): its answers equal an exhaustive search's."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from conftest import small_split
-from ocnn_cli.db import key_index
+from ocnn_cli.db import band_index
 from ocnn_cli.db.hits import rescore
-from ocnn_cli.db.roll_key import roll_key, shortlist_depth
+from ocnn_cli.db.roll_band import band_frequencies, merge_rolls, roll_band, shortlist_sizes
 from ocnn_cli.db.store import MapStore
 from ocnn_cli.models.images import load_panorama
 from ocnn_cli.models.openset import TOP_K, decide
@@ -18,7 +18,7 @@ from ocnn_cli.models.rolls import roll_branches
 
 from ocnn_cli.descriptors import load_embedder
 
-W, D = 20, 8
+W, D = 20, 160  # the default model's shape: its band keeps 6 of 11 frequencies
 META = {"model": "test", "model_sha256": "0" * 64, "variant": "CLCR", "w": W, "d": D}
 
 
@@ -26,13 +26,11 @@ def unit(z: np.ndarray) -> np.ndarray:
     return (z / np.linalg.norm(z, axis=(-2, -1), keepdims=True)).astype(np.float32)
 
 
-def look_alike(z: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """``z`` (w, d) with the phases of its DFT along the roll axis scrambled: the same roll key,
-    another descriptor (far from z at every roll)."""
-    spectrum = np.fft.rfft(z.astype(np.float64), axis=0)
-    phases = np.exp(2j * np.pi * rng.random(spectrum.shape))
-    phases[0] = phases[-1] = rng.choice([-1.0, 1.0], size=spectrum.shape[1])  # stay real
-    return np.fft.irfft(spectrum * phases, n=len(z), axis=0).astype(np.float32)
+def high_frequencies(rng: np.random.Generator) -> np.ndarray:
+    """(w, d) made of the frequencies the band drops alone: invisible to it."""
+    spectrum = rng.normal(size=(W // 2 + 1, D)) + 1j * rng.normal(size=(W // 2 + 1, D))
+    spectrum[: band_frequencies(W, D)] = 0
+    return np.fft.irfft(spectrum, n=W, axis=0).astype(np.float32)
 
 
 def exhaustive(store: MapStore, rolls: np.ndarray, k: int) -> list[int]:
@@ -40,56 +38,56 @@ def exhaustive(store: MapStore, rolls: np.ndarray, k: int) -> list[int]:
     return [h.id for h in rescore(rolls, ids, vectors, k)]
 
 
-def test_look_alike_keys_ahead_of_the_nearest_exemplar_stay_in_the_shortlist(
+def test_merging_keeps_each_exemplar_once_at_its_nearest_roll() -> None:
+    distances = np.array([[0.5, 0.9, 2.0], [0.1, 0.7, 0.8]])
+    labels = np.array([[4, 7, 1], [7, 9, -1]])
+    assert merge_rolls(distances, labels, 10).tolist() == [7, 4, 9, 1]
+    assert merge_rolls(distances, labels, 2).tolist() == [7, 4]
+
+
+def test_look_alike_bands_ahead_of_the_nearest_exemplar_stay_in_the_shortlist(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """Ten exemplars share the query's key exactly but are far at every roll; the nearest
-    exemplar ranks 11th by key. A shortlist of one answers a look-alike; the store's depth
-    answers the nearest exemplar, as the exhaustive search does (in a map larger than that
-    depth, the others random: their keys say nothing, so only the best is compared)."""
+    """Five exemplars share the query's band at one heading exactly but differ in the
+    frequencies it drops, so they are far; the nearest exemplar ranks 6th there. A shortlist
+    of one answers a look-alike; the store's depths answer the nearest exemplar, as the
+    exhaustive search does (the others random)."""
     rng = np.random.default_rng(0)
-    query = unit(rng.normal(size=(W, D)))
-    nearest = unit(np.roll(query, 3, axis=0) + 0.03 * rng.normal(size=(W, D)))
-    decoys = [unit(look_alike(query, rng)) for _ in range(10)]
-    others = list(unit(rng.normal(size=(2 * shortlist_depth(TOP_K), W, D))))
+    place = rng.normal(size=(W, D)).astype(np.float32)
+    place -= np.fft.irfft(np.fft.rfft(place, axis=0) * (np.arange(W // 2 + 1) >=
+                          band_frequencies(W, D))[:, None], n=W, axis=0).astype(np.float32)
+    nearest = place + 0.05 * rng.normal(size=(W, D)).astype(np.float32)
+    decoys = [place + 3 * high_frequencies(rng) for _ in range(5)]
+    others = list(rng.normal(size=(200, W, D)).astype(np.float32))
     z = np.stack([*decoys, nearest, *others])
-    np.testing.assert_allclose(roll_key(z[:10]), roll_key(query)[None].repeat(10, 0), atol=1e-5)
+    frequencies = band_frequencies(W, D)
+    np.testing.assert_allclose(roll_band(z[:5], frequencies),
+                               roll_band(place, frequencies)[None].repeat(5, 0), atol=1e-4)
+    query = np.roll(place, -3, axis=0)  # the camera turned by 3 columns
+    rolls = roll_branches(query[None])[0]
     with MapStore.create(tmp_path / "map", META, W * D) as store:
         store.add([{"name": f"e{i}"} for i in range(len(z))], z.reshape(len(z), -1))
-        rolls = roll_branches(query[None])[0]
-        assert exhaustive(store, rolls, TOP_K)[0] == 10
-        assert store.search(rolls, TOP_K)[0].id == 10
-        monkeypatch.setattr(key_index, "shortlist_depth", lambda k, size=0: 1)
-        assert store.search(rolls, TOP_K)[0].id in range(10)  # a look-alike: too shallow
-        # Left-out exemplars are left out of the key search itself (FAISS's selector):
-        # without the look-alikes, the nearest exemplar is the key's first.
-        assert [h.id for h in store.search(rolls, TOP_K, exclude=range(10))] == [10]
+        assert exhaustive(store, rolls, 1) == [5]
+        best = store.search(rolls, 1)[0]
+        assert best.id == 5 and best.best_roll == W - 3
+        monkeypatch.setattr(band_index, "shortlist_sizes", lambda k: (1, 1))
+        assert store.search(rolls, 1)[0].id in range(5)  # a look-alike: too shallow
+        # Left-out exemplars are left out of the band search itself (FAISS's selector):
+        # without the look-alikes, the nearest exemplar is the band's first.
+        assert [h.id for h in store.search(rolls, 1, exclude=range(5))] == [5]
 
 
-def test_the_shortlist_grows_with_the_map(tmp_path: Path) -> None:
-    """More look-alikes than the smallest shortlist (256 at k = 32): a large map shortlists
-    a share of itself, so the nearest exemplar is still found (a fixed depth missed it)."""
+def test_queries_that_are_not_rolls_are_shortlisted_row_by_row(tmp_path: Path) -> None:
+    """The band bounds the distance to any row, not only to a descriptor's rolls: rows that
+    are each another exemplar turned and perturbed (a query of R rows that are not one
+    descriptor's rolls) get the exhaustive top 10. The map varies slowly with heading, as
+    real descriptors do, plus white noise that the band drops half of."""
     rng = np.random.default_rng(1)
-    query = unit(rng.normal(size=(W, D)))
-    nearest = unit(np.roll(query, 5, axis=0) + 0.03 * rng.normal(size=(W, D)))
-    decoys = [unit(look_alike(query, rng)) for _ in range(300)]
-    others = list(unit(rng.normal(size=(1600, W, D))))
-    z = np.stack([*decoys, nearest, *others])
-    assert shortlist_depth(TOP_K) < 301 <= shortlist_depth(TOP_K, len(z))
-    with MapStore.create(tmp_path / "map", META, W * D) as store:
-        store.add([{"name": f"e{i}"} for i in range(len(z))], z.reshape(len(z), -1))
-        rolls = roll_branches(query[None])[0]
-        assert exhaustive(store, rolls, TOP_K)[0] == 300
-        assert store.search(rolls, TOP_K)[0].id == 300
-
-
-def test_queries_that_are_not_rolls_are_searched_at_every_row(tmp_path: Path) -> None:
-    """Rows that are not one descriptor's rolls have no key: every row is searched."""
-    rng = np.random.default_rng(1)
-    z = unit(rng.normal(size=(300, W, D)))
-    rows = unit(rng.normal(size=(W, W, D))).reshape(W, -1)
-    assert not key_index.are_rolls(rows[None], W)
-    assert key_index.are_rolls(roll_branches(z[:2]), W)
+    smooth = np.fft.irfft(np.fft.rfft(rng.normal(size=(300, W, D)), axis=1)
+                          * (np.arange(W // 2 + 1) < 4)[:, None], n=W, axis=1)
+    z = unit(smooth + 0.1 * rng.normal(size=(300, W, D)))
+    rows = np.roll(z[:W], 2, axis=1) + 0.02 * rng.normal(size=(W, W, D))
+    rows = rows.reshape(W, -1).astype(np.float32)
     with MapStore.create(tmp_path / "map", META, W * D) as store:
         store.add([{"name": f"e{i}"} for i in range(len(z))], z.reshape(len(z), -1))
         assert [h.id for h in store.search(rows, 10)] == exhaustive(store, rows, 10)
@@ -111,7 +109,7 @@ def test_answers_on_real_descriptors_equal_the_exhaustive_search(
     embedder = load_embedder("ocnn-clcr")
     poses = read_poses(dense_home / "mapping" / "poses.csv")
     z = embedder.embed([load_panorama(dense_home / "mapping" / n) for n in poses])
-    assert len(z) > shortlist_depth(TOP_K, len(z))
+    assert len(z) > shortlist_sizes(TOP_K)[1]
     queries = [load_panorama(folder / n) for folder in
                (dense_home / "localization", dense_home / "localization-rearranged")
                for n in read_poses(folder / "poses.csv")]
@@ -136,10 +134,10 @@ def test_rescoring_narrowed_in_float32_ranks_as_float64_does() -> None:
     """Candidates tied to within float32's rounding (and exact copies): narrowing them in
     float32 first keeps every one of the k best, in float64's order."""
     rng = np.random.default_rng(2)
-    base = unit(rng.normal(size=(W, D)))
-    near = base[None] + 1e-4 * rng.normal(size=(300, W, D))
+    base = unit(rng.normal(size=(W, 8)))
+    near = base[None] + 1e-4 * rng.normal(size=(300, W, 8))
     near[::7] = base  # exact copies: ties broken by id
-    vectors = np.concatenate([near, unit(rng.normal(size=(300, W, D)))]).reshape(600, -1)
+    vectors = np.concatenate([near, unit(rng.normal(size=(300, W, 8)))]).reshape(600, -1)
     ids = rng.permutation(600)
     rolls = roll_branches(np.roll(base, 4, axis=0)[None])[0]
     for k in (1, 5, 32):

@@ -1,22 +1,20 @@
-"""How deep the roll-key shortlist must be for a store's answers to equal the exhaustive search.
+"""How deep the roll-band shortlist must be for a store's answers to equal the exhaustive search.
 
-    .venv/bin/python benchmarks/key_shortlist.py --data ocnn-data/VALIDATION_SPLIT [--m 64 128]
+    .venv/bin/python benchmarks/band_shortlist.py --data ocnn-data/VALIDATION_SPLIT \
+        [--settings 2:10 5:20 10:50]
 
 For every scene of a split (its dense mapping path as the map, the queries of both
 conditions), the model embeds the map and the queries (ONNX Runtime; cached in ``--cache``,
-as benchmarks/agreement.py caches them);
-each query is then searched exhaustively (``db.hits.rescore`` over every exemplar at all
-rolls) and through the key (``db.roll_key``): the exemplars ranked by key distance, the first
-M re-scored at all rolls. Reported, over all queries:
-
-- the depth each query needs: 1 + the largest key rank of its exhaustive top k (k = 1, 5 and
-  the rule's 32, and 64): with a shortlist that deep its k answers are exactly the exhaustive
-  ones (percentiles and the largest);
-- for each M of ``--m``: the share of queries whose best exemplar, whose answer's rows (the
-  default top 5: ids and distances), whose 32 rows that the open-set rule reads, and whose
-  rule outputs (``in_map`` and ``confidence``) equal the exhaustive search's;
-- the same for a `MapStore` of the map (what the `Localizer` runs: its `shortlist_depth`),
-  and the CPU a query its search took against FAISS over every roll of the same exact index.
+as benchmarks/agreement.py caches them); each query is then searched exhaustively
+(``db.hits.rescore`` over every exemplar at all rolls) and through the band
+(``db.roll_band``): each roll's PER_ROLL nearest bands, merged, the SHORTLIST nearest
+re-scored at all rolls (``shortlist_sizes`` at the open-set rule's k = 32). Reported, over
+all queries, for each ``--settings`` PER_ROLL:SHORTLIST and for a `MapStore` of the map
+(what the `Localizer` runs, its own depths): the share of queries whose best exemplar, whose
+answer's rows (the default top 5: ids and distances), whose 32 rows that the open-set rule
+reads, and whose rule outputs (``in_map`` and ``confidence``) equal the exhaustive search's;
+and the CPU a query the store's search took against FAISS over every roll of the same exact
+index.
 
 Settings are chosen on the validation split, then measured once on the evaluation split.
 """
@@ -33,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from ocnn_cli.db.hits import Hit, rescore
 from ocnn_cli.db.index import new_flat, search_rolls
-from ocnn_cli.db.roll_key import roll_key, shortlist_depth
+from ocnn_cli.db.roll_band import band_frequencies, merge_rolls, roll_band, shortlist_sizes
 from ocnn_cli.db.store import MapStore
 from ocnn_cli.models.images import load_panorama
 from ocnn_cli.models.openset import TOP_K, decide
@@ -48,7 +46,6 @@ from ocnn_cli.threads import DEFAULT_THREADS, limit_threads
 
 CONDITIONS = ("localization", REARRANGED)
 OUTPUTS = ("best", f"top {DEFAULT_TOP_K}", f"top {TOP_K}", "in_map", "confidence")
-DEPTHS = (1, 5, TOP_K, 64)
 
 
 def embedded(embedders: dict[str, Embedder], folder: Path,
@@ -80,78 +77,78 @@ def embedded(embedders: dict[str, Embedder], folder: Path,
     return out
 
 
-def key_distances(query_keys: np.ndarray, keys: np.ndarray) -> np.ndarray:
-    """(Q, N) float32 key distances, as a flat FAISS index computes them."""
-    squared = ((query_keys * query_keys).sum(1)[:, None] + (keys * keys).sum(1)[None]
-               - 2 * query_keys @ keys.T)
-    return np.sqrt(np.maximum(squared, 0))
+def band_shortlist(map_bands: np.ndarray, rolls: np.ndarray, frequencies: int, per_roll: int,
+                   depth: int) -> np.ndarray:
+    """One query's candidates (its rolls (R, dim)): each roll's ``per_roll`` nearest bands
+    (exact, float32, as a flat FAISS index), merged, the ``depth`` nearest."""
+    bands = roll_band(rolls.reshape(len(rolls), len(rolls), -1), frequencies)
+    squared = ((bands * bands).sum(1)[:, None] + (map_bands * map_bands).sum(1)[None]
+               - 2 * bands @ map_bands.T)  # (R, N)
+    nearest = np.argsort(squared, axis=1, kind="stable")[:, :per_roll]
+    return merge_rolls(np.take_along_axis(squared, nearest, 1), nearest, depth)
+
+
+def _setting(text: str) -> tuple[int, int]:
+    per_roll, _, shortlist = text.partition(":")
+    if not (per_roll.isdigit() and shortlist.isdigit()):
+        raise argparse.ArgumentTypeError(f"{text!r}: not PER_ROLL:SHORTLIST")
+    return int(per_roll), int(shortlist)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, required=True, help="a rendered split's folder")
     parser.add_argument("--model", default=DEFAULT_MODEL)
-    parser.add_argument("--m", type=int, nargs="+", default=[32, 48, 64, 96, 128, 192, 256])
-    parser.add_argument("--cache", type=Path, default=Path(".cache/key_shortlist"))
+    parser.add_argument("--settings", type=_setting, nargs="+",
+                        default=[(1, 5), (2, 10), (5, 20), (10, 50)])
+    parser.add_argument("--cache", type=Path, default=Path(".cache/embedded"))
     args = parser.parse_args()
     limit_threads(DEFAULT_THREADS)
     embedder = load_embedder(args.model, backend="onnx")
-    depth: dict[int, list[int]] = {k: [] for k in DEPTHS}
-    same = {m: np.zeros(len(OUTPUTS), np.int64) for m in args.m}
+    same = {s: np.zeros(len(OUTPUTS), np.int64) for s in args.settings}
     same_store = np.zeros(len(OUTPUTS), np.int64)
-    timing = {"key": 0.0, "rolls": 0.0}
+    timing = {"band": 0.0, "rolls": 0.0}
     total = 0
     start = time.perf_counter()
-    tmp = tempfile.mkdtemp(prefix="ocnn-key-shortlist-")
+    tmp = tempfile.mkdtemp(prefix="ocnn-band-shortlist-")
+    frequencies = band_frequencies(embedder.w, embedder.d)
     for scene in sorted(d for d in args.data.iterdir() if (d / "mapping").is_dir()):
         cache = args.cache / args.data.name / args.model / scene.name
         z_map, xy_map = embedded({"onnx": embedder}, scene / "mapping", cache)["onnx"]
         vectors = z_map.reshape(len(z_map), -1)
         ids = np.arange(len(vectors), dtype=np.int64)
-        keys = roll_key(z_map)
+        map_bands = roll_band(z_map, frequencies)
         for condition in CONDITIONS:
             if not (scene / condition).is_dir():
                 continue
             z_q, _ = embedded({"onnx": embedder}, scene / condition, cache)["onnx"]
-            distances = key_distances(roll_key(z_q), keys)
-            order = np.argsort(distances, axis=1, kind="stable")
             queries = roll_branches(z_q)
             stored, cpu = store_answers(z_map, queries, Path(tmp))
-            for name in ("key", "rolls"):
+            for name in ("band", "rolls"):
                 timing[name] += cpu[name]
-            for rolls, ranked, hits in zip(queries, order, stored, strict=True):
-                exact = rescore(rolls, ids, vectors, max(DEPTHS))
-                rank = np.empty(len(ids), np.int64)
-                rank[ranked] = np.arange(len(ids))
-                for k in DEPTHS:
-                    depth[k].append(1 + int(rank[[h.id for h in exact[:k]]].max()))
-                want = _outputs(embedder, exact[:TOP_K], xy_map)
+            for rolls, hits in zip(queries, stored, strict=True):
+                want = _outputs(embedder, rescore(rolls, ids, vectors, TOP_K), xy_map)
                 same_store += [g == w for g, w in zip(_outputs(embedder, hits, xy_map), want,
                                                       strict=True)]
-                for m in args.m:
-                    got = _outputs(embedder, rescore(rolls, ranked[:m], vectors[ranked[:m]],
-                                                     TOP_K), xy_map)
-                    same[m] += [g == w for g, w in zip(got, want, strict=True)]
+                for setting in args.settings:
+                    per_roll, depth = shortlist_sizes(TOP_K, *setting)
+                    found = band_shortlist(map_bands, rolls, frequencies, per_roll, depth)
+                    got = _outputs(embedder, rescore(rolls, found, vectors[found], TOP_K), xy_map)
+                    same[setting] += [g == w for g, w in zip(got, want, strict=True)]
                 total += 1
-            print(f"{scene.name} {condition}: {len(z_q)} queries, {len(ids)} exemplars, "
-                  f"needed depth for {TOP_K} rows: median {np.median(depth[TOP_K][-len(z_q):]):.0f}"
-                  f", max {max(depth[TOP_K][-len(z_q):])}", flush=True)
+            print(f"{scene.name} {condition}: {len(z_q)} queries, {len(ids)} exemplars",
+                  flush=True)
     print(f"\n{args.model} on {args.data.name}: {total} queries, "
           f"{time.perf_counter() - start:.0f} s, load average {os.getloadavg()[0]:.1f}")
-    print("shortlist depth a query needs for its exhaustive top k (1 + largest key rank):")
-    for k, needed in depth.items():
-        p = np.percentile(needed, [50, 90, 99, 99.9])
-        print(f"  k={k:3d}: median {p[0]:.0f}, p90 {p[1]:.0f}, p99 {p[2]:.0f}, "
-              f"p99.9 {p[3]:.0f}, max {max(needed)}")
-    print(f"equal to the exhaustive search, at shortlist depth M (of {total} queries):")
-    print("      M " + " ".join(f"{name:>10}" for name in OUTPUTS))
-    for m, counts in same.items():
+    print(f"equal to the exhaustive search (of {total} queries; k = {TOP_K}):")
+    print("  per roll:shortlist " + " ".join(f"{name:>10}" for name in OUTPUTS))
+    for (per_roll, shortlist), counts in same.items():
         shares = " ".join(f"{100 * c / total:10.3f}" for c in counts)
-        print(f"  {m:5d} {shares}")
+        print(f"  {f'{per_roll}:{shortlist}':>18} {shares}")
     shares = " ".join(f"{100 * c / total:10.3f}" for c in same_store)
-    print(f"  store {shares}   (MapStore.search_batch: depth {shortlist_depth(TOP_K)})")
-    print(f"search CPU a query (one at a time, k = {TOP_K}): the store's key shortlist "
-          f"{1000 * timing['key'] / total:.2f} ms, FAISS over every roll "
+    print(f"  {'store':>18} {shares}   (MapStore.search_batch: {shortlist_sizes(TOP_K)})")
+    print(f"search CPU a query (one at a time, k = {TOP_K}): the store's band shortlist "
+          f"{1000 * timing['band'] / total:.2f} ms, FAISS over every roll "
           f"{1000 * timing['rolls'] / total:.2f} ms")
     shutil.rmtree(tmp)
 
@@ -159,22 +156,22 @@ def main() -> None:
 def store_answers(z_map: np.ndarray, queries: np.ndarray,
                   tmp: Path) -> tuple[list[list[Hit]], dict[str, float]]:
     """A map store of ``z_map`` searched for each query (rolls) one at a time, as the
-    `Localizer` searches (the key shortlist), and the CPU seconds that took against FAISS
+    `Localizer` searches (the band shortlist), and the CPU seconds that took against FAISS
     over every roll of the same exact index (`search_rolls`)."""
     n, w, d = z_map.shape
     vectors = z_map.reshape(n, -1)
     with MapStore.create(tmp / f"map-{time.monotonic_ns()}", {"w": w, "d": d}, w * d) as store:
         store.add([{"name": str(i)} for i in range(n)], vectors)
-        store.search(queries[0], TOP_K)  # computes the keys
+        store.search(queries[0], TOP_K)  # computes the bands
         start = time.process_time()
         hits = [store.search(rolls, TOP_K) for rolls in queries]
-        key = time.process_time() - start
+        band = time.process_time() - start
     index = new_flat(w * d)
     index.add_with_ids(vectors, np.arange(n, dtype=np.int64))
     start = time.process_time()
     for rolls in queries:
         search_rolls(index, rolls[None], TOP_K, None)
-    return hits, {"key": key, "rolls": time.process_time() - start}
+    return hits, {"band": band, "rolls": time.process_time() - start}
 
 
 def _outputs(embedder: Embedder, hits: list, xy: np.ndarray) -> tuple:
