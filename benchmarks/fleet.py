@@ -127,13 +127,16 @@ def _exhaustive(map_z: np.ndarray, rolls: np.ndarray, folder: Path, k: int = 1) 
 
 
 def _pg_store(uri: str, name: str, map_z: np.ndarray, quiet: bool = True) -> PgStore:
-    store = PgStore.create(f"{uri}?map={name}", _meta(map_z), map_z[0].size)
-    flat = map_z.reshape(len(map_z), -1)
-    with progress_bar(f"pgvector {name}", len(flat), quiet) as update:
-        for start in range(0, len(flat), ADD_BATCH):
-            part = flat[start:start + ADD_BATCH]
-            store.add([{"name": str(i)} for i in range(start, start + len(part))], part)
-            update(start + len(part), len(flat))
+    """A database map of ``map_z`` built as `map build` builds one (rows in batches, the
+    band index when the writer closes), open read-only."""
+    with PgStore.create(f"{uri}?map={name}", _meta(map_z), map_z[0].size) as store:
+        flat = map_z.reshape(len(map_z), -1)
+        with progress_bar(f"pgvector {name}", len(flat), quiet) as update:
+            for start in range(0, len(flat), ADD_BATCH):
+                part = flat[start:start + ADD_BATCH]
+                store.add([{"name": str(i)} for i in range(start, start + len(part))], part)
+                update(start + len(part), len(flat))
+    store = PgStore.open(f"{uri}?map={name}")
     store._conn.execute("analyze ocnn_exemplars")
     return store
 

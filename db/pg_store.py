@@ -14,11 +14,15 @@ L2 distance is a lower bound of the feature distance at one roll) in an HNSW ind
 map's rows (a partial index per map). Each of the query's rolls is searched for its
 nearest bands, in one statement, and the nearest of those by band distance
 (`db.roll_band.shortlist_sizes`) are re-scored exactly at all rolls from their stored
-float32 descriptors (`db.hits.rescore`), as the embedded store does with its own. Nothing is cached:
-each query reads the map as committed, so a process sees another's adds at its next query
-without reloading. (Schema version 1 stored the rotation-invariant key, `db.roll_key`,
-instead; it drops the phases, and on large maps the exhaustive answer fell outside its
-reach; the upgrade to version 2 replaces it.)
+float32 descriptors (`db.hits.rescore`), as the embedded store does with its own. Nothing is
+cached: each query reads the map as committed, so a process sees another's adds at its next
+query without reloading. The index is built in one pass (13x faster than row by row) when a
+writer closes a map that has rows and no index (a new map after `map build`; a writer's
+open rebuilds one a killed build left invalid), concurrently, so other maps' writers go on;
+until then, and for bands too long to index, a search scans the map's bands exactly. Adds
+to an indexed map update it row by row. (Schema version 1 stored the rotation-invariant
+key, `db.roll_key`, instead; it drops the phases, and on large maps the exhaustive answer
+fell outside its reach; the upgrade to version 2 replaces it.)
 
 Changes. Every add and remove is one transaction that also bumps the map's generation; a
 writer holds a session advisory lock on the map's name (`MapLocked` for a second writer),
@@ -125,7 +129,14 @@ MIGRATIONS: tuple[str | Callable[[psycopg.Connection], None], ...] = (
     lambda conn: _key_to_band(conn),
 )
 HNSW_MAX_DIMS = 2000  # pgvector 0.6's limit for an HNSW index
-EF_SEARCH = 40  # HNSW candidates a roll's search keeps (hnsw.ef_search; at least PER_ROLL)
+# The HNSW graph's build settings. pgvector's defaults (m 16, ef_construction 64) left the
+# exhaustive answer unreachable for 1.7% of the validation split's queries on a synthetic map
+# of 10,000 exemplars at ef_search 100; ef_construction 200 reached all of them (and m 32 at
+# 128 did too, with slower searches; benchmarks/fleet.py scale).
+HNSW_M = 16
+HNSW_EF_CONSTRUCTION = 200
+INDEX_MEMORY = "1GB"  # maintenance_work_mem of a build: the graph of 50,000 bands fits
+EF_SEARCH = 100  # HNSW candidates a roll's search keeps (hnsw.ef_search; at least PER_ROLL)
 EF_SEARCH_MAX = 1000  # pgvector's limit for hnsw.ef_search
 INDEX_TYPE = "hnsw"  # what `map info` calls the index: the key's HNSW, then exact re-scoring
 CONNECT_TIMEOUT_S = "5"
@@ -381,11 +392,9 @@ class PgStore:
                 found = conn.execute("select id from ocnn_maps where name = %s",
                                      [target.map_name]).fetchone()
                 if found is None:
-                    map_id = conn.execute(
+                    conn.execute(
                         "insert into ocnn_maps (name, meta, generation, epoch, next_id) "
-                        "values (%s, %s, 1, 1, 0) returning id",
-                        [target.map_name, json.dumps(stored)]).fetchone()[0]
-                    _create_band_index(conn, map_id, band_dims(w, dim // w))
+                        "values (%s, %s, 1, 1, 0)", [target.map_name, json.dumps(stored)])
             if found is not None and not exist_ok:
                 raise MapError(f"{target.shown}: a map already exists here")
             store = cls(target, conn, _map_row(conn, target), writable=True)
@@ -412,6 +421,8 @@ class PgStore:
             if writable:
                 _take_lock(conn, target, target.map_name)
             store = cls(target, None if replica else conn, _map_row(conn, target), writable)
+            if writable:  # one a killed build left without its index
+                _ensure_band_index(conn, store._map_id, store._band_dims)
         except BaseException:
             conn.close()
             raise
@@ -435,7 +446,13 @@ class PgStore:
             self._epoch += 1
 
     def close(self) -> None:
-        """Close the connections (which drops the writer lock); idempotent."""
+        """Build the band index if a writer leaves the map without one (module docstring),
+        then close the connections (which drops the writer lock); idempotent."""
+        if self._writable and self._conn is not None and not self._conn.broken:
+            try:
+                _ensure_band_index(self._conn, self._map_id, self._band_dims)
+            except psycopg.OperationalError:
+                pass  # the database went away: the next writer builds it
         for conn in (self._conn, self._reader):
             if conn is not None:
                 conn.close()
@@ -534,7 +551,8 @@ class PgStore:
             generation, next_id = conn.execute(
                 "select generation, next_id from ocnn_maps where id = %s",
                 [self._map_id]).fetchone()
-        scan = "HNSW" if self._band_dims <= HNSW_MAX_DIMS else "exact scan"
+            indexed = self._band_dims <= HNSW_MAX_DIMS and _index_state(conn, self._map_id)
+        scan = "HNSW" if indexed else "exact scan"
         index = (f"{scan} on the {self._band_dims}-d roll band, {self.per_roll} a roll, top "
                  f"{self.shortlist} re-scored exactly")
         return {**self._meta, "path": self.path, "exemplars": int(count),
@@ -823,13 +841,10 @@ class PgStore:
             cur.close()
             if wrong:
                 problems.append(f"bands that do not match their vectors: {listing(wrong)}")
-            if self._band_dims <= HNSW_MAX_DIMS:
-                valid = conn.execute("select i.indisvalid from pg_index i join pg_class c on "
-                                     "c.oid = i.indexrelid where c.relname = %s",
-                                     [_index_name(self._map_id)]).fetchone()
-                if valid is None or not valid[0]:
-                    problems.append(f"the band index {_index_name(self._map_id)} is missing "
-                                    "or invalid (reindex it)")
+            if self._band_dims <= HNSW_MAX_DIMS and _index_state(conn, self._map_id) is False:
+                problems.append(f"the band index {_index_name(self._map_id)} is invalid (a "
+                                "build was interrupted); open the map for writing once (e.g. "
+                                "`map build`) to build it again")
             lost = conn.execute(
                 "select name, source from ocnn_exemplars e where map_id = %s and source like "
                 "%s and not exists (select 1 from ocnn_images i where i.map_id = e.map_id and "
@@ -849,15 +864,44 @@ def _index_name(map_id: int) -> str:
     return f"ocnn_band_{map_id}"
 
 
-def _create_band_index(conn: psycopg.Connection, map_id: int, dims: int) -> None:
-    """The map's HNSW index on its rows' bands (a partial index: one a map)."""
+def _create_band_index(conn: psycopg.Connection, map_id: int, dims: int,
+                       concurrently: bool = False) -> None:
+    """The map's HNSW index on its rows' bands (a partial index: one a map), built from the
+    rows there are; ``concurrently`` lets other maps' writers go on meanwhile (outside a
+    transaction only)."""
     if dims > HNSW_MAX_DIMS:
         return
-    conn.execute(sql.SQL(
-        "create index {name} on ocnn_exemplars using hnsw ((band::vector({dims})) "
-        "vector_l2_ops) where map_id = {map}").format(
-            name=sql.Identifier(_index_name(map_id)), dims=sql.Literal(dims),
-            map=sql.Literal(map_id)))
+    conn.execute(sql.SQL("set maintenance_work_mem = {}").format(sql.Literal(INDEX_MEMORY)))
+    try:
+        conn.execute(sql.SQL(
+            "create index {how} {name} on ocnn_exemplars using hnsw ((band::vector({dims})) "
+            "vector_l2_ops) with (m = {m}, ef_construction = {efc}) where map_id = {map}"
+        ).format(how=sql.SQL("concurrently" if concurrently else ""),
+                 name=sql.Identifier(_index_name(map_id)), dims=sql.Literal(dims),
+                 m=sql.Literal(HNSW_M), efc=sql.Literal(HNSW_EF_CONSTRUCTION),
+                 map=sql.Literal(map_id)))
+    finally:
+        conn.execute("reset maintenance_work_mem")
+
+
+def _index_state(conn: psycopg.Connection, map_id: int) -> bool | None:
+    """Whether the map's band index is valid (None: there is none)."""
+    row = conn.execute("select i.indisvalid from pg_index i join pg_class c on c.oid = "
+                       "i.indexrelid where c.relname = %s", [_index_name(map_id)]).fetchone()
+    return None if row is None else bool(row[0])
+
+
+def _ensure_band_index(conn: psycopg.Connection, map_id: int, dims: int) -> None:
+    """Build the map's band index if it has rows and no valid index (a build that was
+    killed leaves an invalid one, dropped first)."""
+    if dims > HNSW_MAX_DIMS or _index_state(conn, map_id):
+        return
+    if not conn.execute("select exists (select 1 from ocnn_exemplars where map_id = %s)",
+                        [map_id]).fetchone()[0]:
+        return
+    conn.execute(sql.SQL("drop index concurrently if exists {}").format(
+        sql.Identifier(_index_name(map_id))))
+    _create_band_index(conn, map_id, dims, concurrently=True)
 
 
 def _key_to_band(conn: psycopg.Connection) -> None:

@@ -247,6 +247,37 @@ def test_a_writer_killed_mid_add_leaves_no_partial_exemplar(pg_map):
         assert wait_for(lambda: _lock_free(pg_map))  # the lock went with the connection
 
 
+ADD_AND_VANISH = textwrap.dedent("""
+    import os, sys
+    import numpy as np
+    from ocnn_cli.db.pg_store import PgStore
+    z = np.random.default_rng(7).normal(size=(300, 160)).astype(np.float32)
+    store = PgStore.create(sys.argv[1], {"w": 20, "d": 8}, 160)
+    store.add([{"name": f"e{i}"} for i in range(300)], z)
+    os._exit(0)  # committed, never closed: as a build killed before its end
+""")
+
+
+def test_the_band_index_is_built_when_a_writer_closes_or_next_opens(pg_map):
+    """A map whose writer vanished after its adds has no index: searches scan its bands
+    exactly; the next writer's open builds the index, and the answers stay the same."""
+    from ocnn_cli.db.hits import rescore
+
+    subprocess.run([sys.executable, "-c", ADD_AND_VANISH, pg_map], env=_env(), check=True)
+    z = np.random.default_rng(7).normal(size=(300, 160)).astype(np.float32)
+    queries = np.stack([np.roll(z[:20].reshape(20, 20, 8), -k, axis=1)
+                        for k in range(20)], axis=1).reshape(20, 20, 160)
+    want = [[h.id for h in rescore(q, np.arange(300), z, 3)] for q in queries]
+    with PgStore.open(pg_map) as pg:
+        assert pg.info()["index"].startswith("exact scan")
+        assert [[h.id for h in hits] for hits in pg.search_batch(queries, 3)] == want
+        assert pg.verify() == []
+    PgStore.open(pg_map, writable=True).close()
+    with PgStore.open(pg_map) as pg:
+        assert pg.info()["index"].startswith("HNSW")
+        assert [[h.id for h in hits] for hits in pg.search_batch(queries, 3)] == want
+
+
 def _lock_free(uri: str) -> bool:
     try:
         PgStore.open(uri, writable=True).close()
@@ -283,6 +314,8 @@ def test_look_alikes_under_the_rotation_invariant_key_do_not_hide_the_answer(pg_
     rolls = np.stack([np.roll(query, -k, axis=0) for k in range(20)]).reshape(20, 160)
     with PgStore.create(pg_map, {"w": 20, "d": 8}, 160) as pg:
         pg.add([{"name": f"e{i}"} for i in range(301)], z.reshape(301, 160))
+    with PgStore.open(pg_map) as pg:  # through the HNSW index the writer built
+        assert pg.info()["index"].startswith("HNSW")
         best = pg.search(rolls, 1)[0]
     assert best.id == 300 and best.best_roll == 13  # (13 + 7) % 20 = 0: the exemplar's heading
 
