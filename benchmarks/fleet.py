@@ -57,6 +57,7 @@ from ocnn_cli.commands.common import progress_bar
 from ocnn_cli.descriptors import DEFAULT_MODEL, load_embedder
 from ocnn_cli.panorama import folder_images
 from ocnn_cli.ranking import query_rolls
+from ocnn_cli.signals import sigterm_raises
 
 CONDITIONS = ("mapping", "localization", "localization-rearranged")
 SERVICE_K = 32  # the rows a service query reads (the open-set rule's)
@@ -412,15 +413,16 @@ def main() -> None:
     p.add_argument("--model", default=DEFAULT_MODEL)
     p.add_argument("--pg")
     args = parser.parse_args()
-    if args.stage == "embed":
-        embed(args.split, args.out, args.model, args.queries)
-    elif args.stage == "depth":
-        depth(args.descriptors, args.settings, args.pg)
-    elif args.stage == "scale":
-        scale(args.descriptors, args.sizes, args.queries, args.noise,
-              [] if args.no_pg else args.settings, args.pg)
-    else:
-        serve(args.split, args.seconds, args.pg, args.model)
+    with sigterm_raises():  # a killed run still stops its throwaway server
+        if args.stage == "embed":
+            embed(args.split, args.out, args.model, args.queries)
+        elif args.stage == "depth":
+            depth(args.descriptors, args.settings, args.pg)
+        elif args.stage == "scale":
+            scale(args.descriptors, args.sizes, args.queries, args.noise,
+                  [] if args.no_pg else args.settings, args.pg)
+        else:
+            serve(args.split, args.seconds, args.pg, args.model)
 
 
 if __name__ == "__main__":

@@ -129,14 +129,16 @@ MIGRATIONS: tuple[str | Callable[[psycopg.Connection], None], ...] = (
     lambda conn: _key_to_band(conn),
 )
 HNSW_MAX_DIMS = 2000  # pgvector 0.6's limit for an HNSW index
-# The HNSW graph's build settings. pgvector's defaults (m 16, ef_construction 64) left the
-# exhaustive answer unreachable for 1.7% of the validation split's queries on a synthetic map
-# of 10,000 exemplars at ef_search 100; ef_construction 200 reached all of them (and m 32 at
-# 128 did too, with slower searches; benchmarks/fleet.py scale).
-HNSW_M = 16
-HNSW_EF_CONSTRUCTION = 200
-INDEX_MEMORY = "1GB"  # maintenance_work_mem of a build: the graph of 50,000 bands fits
-EF_SEARCH = 100  # HNSW candidates a roll's search keeps (hnsw.ef_search; at least PER_ROLL)
+# The HNSW graph's build settings and search depth, chosen on synthetic maps drawn from the
+# validation split's descriptors (benchmarks/fleet.py scale; 10 bands a roll, 50 re-scored):
+# with pgvector's defaults (m 16, ef_construction 64) the exhaustive answer was out of the
+# graph's reach for 1.7% of queries at 10,000 exemplars (ef_search 100); m 16 at 200 reached
+# all there but missed 3% at 50,000 (1% at ef_search 400); m 32 at 256 reached all 200
+# queries at 50,000 with ef_search 200 (99% at 100), in 58 ms a query.
+HNSW_M = 32
+HNSW_EF_CONSTRUCTION = 256
+INDEX_MEMORY = "2GB"  # maintenance_work_mem of a build: 200,000 bands' graph fits
+EF_SEARCH = 200  # HNSW candidates a roll's search keeps (hnsw.ef_search; at least PER_ROLL)
 EF_SEARCH_MAX = 1000  # pgvector's limit for hnsw.ef_search
 INDEX_TYPE = "hnsw"  # what `map info` calls the index: the key's HNSW, then exact re-scoring
 CONNECT_TIMEOUT_S = "5"
@@ -713,7 +715,9 @@ class PgStore:
             for rolls, roll_bands in zip(q, bands):
                 params = {"excluded": excluded, "per_roll": per_roll, "depth": depth,
                           **{f"q{r}": _Vector(b) for r, b in enumerate(roll_bands)}}
-                found = conn.execute(query, params).fetchall()
+                # planned for each query (never a cached generic plan): a generic plan does not
+                # see the limits, and may scan every band instead of using the index
+                found = conn.execute(query, params, prepare=False).fetchall()
                 if not found:
                     if not results and not self._any_rows(conn):
                         raise MapEmpty(f"{self.path}: the map is empty; add exemplars "
