@@ -712,12 +712,17 @@ class PgStore:
             self._note_generation(conn)  # in the snapshot the rows are read in
             ef = min(EF_SEARCH_MAX, max(self.ef_search, per_roll + len(excluded)))
             conn.execute("select set_config('hnsw.ef_search', %s, true)", [str(ef)])
+            # the HNSW index, never a scan and sort of every band, which pgvector's rough
+            # index costs chose on maps of a few thousand (6x slower at 3,000 exemplars,
+            # reading each band from TOAST); a map without an index is still scanned
+            for plan in ("seqscan", "bitmapscan", "sort"):
+                conn.execute(f"set local enable_{plan} = off")
             for rolls, roll_bands in zip(q, bands):
                 params = {"excluded": excluded, "per_roll": per_roll, "depth": depth,
                           **{f"q{r}": _Vector(b) for r, b in enumerate(roll_bands)}}
-                # planned for each query (never a cached generic plan): a generic plan does not
-                # see the limits, and may scan every band instead of using the index
-                found = conn.execute(query, params, prepare=False).fetchall()
+                ids = [r[0] for r in conn.execute(query, params).fetchall()]
+                found = conn.execute("select id, vector from ocnn_exemplars where map_id = %s "
+                                     "and id = any(%s)", [self._map_id, ids]).fetchall()
                 if not found:
                     if not results and not self._any_rows(conn):
                         raise MapEmpty(f"{self.path}: the map is empty; add exemplars "
@@ -731,16 +736,15 @@ class PgStore:
 
     def _band_query(self, rolls: int) -> sql.Composed:
         """One statement for a query of ``rolls`` rows: each row's nearest bands (the index's
-        order), merged by their nearest band distance, with the candidates' vectors."""
+        order), merged by their nearest band distance: the candidates' ids."""
         nearest = " union all ".join(
             f"(select id, band::vector({{dims}}) <-> %(q{r})b::vector({{dims}}) as d from "
             f"ocnn_exemplars where map_id = {{map}} and id <> all(%(excluded)s) order by "
             f"band::vector({{dims}}) <-> %(q{r})b::vector({{dims}}) limit %(per_roll)s)"
             for r in range(rolls))
         return sql.SQL(
-            "select e.id, e.vector from (select id, min(d) as d from (" + nearest + ") c "
-            "group by id order by d, id limit %(depth)s) s join ocnn_exemplars e on "
-            "e.map_id = {map} and e.id = s.id").format(
+            "select id from (" + nearest + ") c group by id order by min(d), id "
+            "limit %(depth)s").format(
                 dims=sql.Literal(self._band_dims), map=sql.Literal(self._map_id))
 
     def _any_rows(self, conn: psycopg.Connection) -> bool:
