@@ -130,17 +130,18 @@ MIGRATIONS: tuple[str | Callable[[psycopg.Connection], None], ...] = (
 )
 HNSW_MAX_DIMS = 2000  # pgvector 0.6's limit for an HNSW index
 # The HNSW graph's build settings and search depth, chosen on synthetic maps drawn from the
-# validation split's descriptors (benchmarks/fleet.py scale; 10 bands a roll, 50 re-scored):
-# with pgvector's defaults (m 16, ef_construction 64) the exhaustive answer was out of the
-# graph's reach for 1.7% of queries at 10,000 exemplars (ef_search 100); m 16 at 200 reached
-# all there but missed 3% at 50,000 (1% at ef_search 400); m 32 at 256 reached all 200
-# queries at 50,000 with ef_search 200 (99% at 100), in 58 ms a query.
+# validation split's descriptors (benchmarks/fleet.py scale; 10 bands a roll, 50 re-scored,
+# 300 queries): with pgvector's defaults (m 16, ef_construction 64) the exhaustive answer
+# was out of the graph's reach for 1.7% of queries at 10,000 exemplars (ef_search 100);
+# m 16 at 200 reached all there but missed 3% at 50,000 (1% at ef_search 400); m 32 at 256
+# missed 1% at 50,000 with ef_search 100, 0.33% at 200 (more bands a roll did not help),
+# none at 400.
 HNSW_M = 32
 HNSW_EF_CONSTRUCTION = 256
 INDEX_MEMORY = "2GB"  # maintenance_work_mem of a build: 200,000 bands' graph fits
-EF_SEARCH = 200  # HNSW candidates a roll's search keeps (hnsw.ef_search; at least PER_ROLL)
+EF_SEARCH = 400  # HNSW candidates a roll's search keeps (hnsw.ef_search; at least PER_ROLL)
 EF_SEARCH_MAX = 1000  # pgvector's limit for hnsw.ef_search
-INDEX_TYPE = "hnsw"  # what `map info` calls the index: the key's HNSW, then exact re-scoring
+INDEX_TYPE = "hnsw"  # what `map info` calls the index: the bands' HNSW, then exact re-scoring
 CONNECT_TIMEOUT_S = "5"
 _MIGRATION_LOCK = 0x6F636E6E  # an advisory lock key ("ocnn"): one upgrade at a time
 _ROW_COLUMNS = ("id", *RECORD_FIELDS, "added")
@@ -369,7 +370,7 @@ class PgStore:
         ``fine_dim``: each exemplar keeps a fine descriptor (int8) of that many values."""
         target = parse(uri)
         if index_type != "flat":
-            raise MapError(f"{target.shown}: a database map indexes the roll key with HNSW "
+            raise MapError(f"{target.shown}: a database map indexes the roll bands with HNSW "
                            f"and re-scores exactly; index_type {index_type!r} is for "
                            "directory maps")
         if not isinstance(dim, int) or dim < 1:
