@@ -49,7 +49,7 @@ from pathlib import Path
 
 import numpy as np
 from ocnn_cli.db.index import search_rolls
-from ocnn_cli.db.pg_store import EF_SEARCH, PER_ROLL, SHORTLIST, PgStore
+from ocnn_cli.db.pg_store import PER_ROLL, PROBES, SHORTLIST, PgStore
 from ocnn_cli.db.store import MapStore
 from ocnn_cli.models.images import load_panorama
 
@@ -61,7 +61,7 @@ from ocnn_cli.signals import sigterm_raises
 
 CONDITIONS = ("mapping", "localization", "localization-rearranged")
 SERVICE_K = 32  # the rows a service query reads (the open-set rule's)
-STORE_SETTING = (PER_ROLL, SHORTLIST, EF_SEARCH)  # the database map's first stage
+STORE_SETTING = (PER_ROLL, SHORTLIST, PROBES)  # the database map's first stage
 BATCH = 32
 ADD_BATCH = 1000
 
@@ -162,7 +162,7 @@ def depth(descriptors: Path, settings: list[tuple[int, int, int]], pg: str | Non
             store = _pg_store(uri, scene.replace("-", "_"), map_z)
             try:
                 for setting in settings:
-                    store.per_roll, store.shortlist, store.ef_search = setting
+                    store.per_roll, store.shortlist, store.probes = setting
                     best = np.array([h[0].id for h in store.search_batch(rolls, 1)])
                     top = np.array([[h.id for h in hits[:5]]
                                     for hits in store.search_batch(rolls, SERVICE_K)])
@@ -171,16 +171,16 @@ def depth(descriptors: Path, settings: list[tuple[int, int, int]], pg: str | Non
                     totals[setting][1] += int(equal[1].sum())
                     print(json.dumps({"scene": scene, "exemplars": len(map_z),
                                       "queries": len(queries), "per_roll": setting[0],
-                                      "shortlist": setting[1], "ef_search": setting[2],
+                                      "shortlist": setting[1], "probes": setting[2],
                                       "best_equal": float(np.mean(equal[0])),
                                       "top5_at_k32_equal": float(np.mean(equal[1]))}),
                           flush=True)
             finally:
                 store.close()
             count += len(queries)
-        for (per_roll, shortlist, ef), (best, top) in totals.items():
+        for (per_roll, shortlist, probes), (best, top) in totals.items():
             print(json.dumps({"scene": "all", "queries": count, "per_roll": per_roll,
-                              "shortlist": shortlist, "ef_search": ef, "best_equal": best / count,
+                              "shortlist": shortlist, "probes": probes, "best_equal": best / count,
                               "top5_at_k32_equal": top / count}), flush=True)
 
 
@@ -283,12 +283,12 @@ def scale(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
             store = _pg_store(uri, f"s{n}", z, quiet=False)
             build = time.perf_counter() - start
             try:
-                for per_roll, shortlist, ef in settings:
-                    store.per_roll, store.shortlist, store.ef_search = per_roll, shortlist, ef
+                for per_roll, shortlist, probes in settings:
+                    store.per_roll, store.shortlist, store.probes = per_roll, shortlist, probes
                     ids, ms = _latencies(store, rolls)
                     print(json.dumps(_row("pgvector, roll band", n, build, ids, truth, ms,
                                           _pg_bytes(store), per_roll=per_roll,
-                                          shortlist=shortlist, ef_search=ef)), flush=True)
+                                          shortlist=shortlist, probes=probes)), flush=True)
             finally:
                 store._conn.execute("delete from ocnn_maps where id = %s", [store._map_id])
                 store.close()
@@ -375,9 +375,9 @@ def _server(map_uri: str) -> tuple[subprocess.Popen, str]:
 def _setting(text: str) -> tuple[int, int, int]:
     parts = text.split(":")
     if len(parts) == 2:
-        parts.append(str(EF_SEARCH))
+        parts.append(str(PROBES))
     if len(parts) != 3 or not all(p.isdigit() for p in parts):
-        raise argparse.ArgumentTypeError(f"{text!r}: not PER_ROLL:SHORTLIST[:EF_SEARCH]")
+        raise argparse.ArgumentTypeError(f"{text!r}: not PER_ROLL:SHORTLIST[:PROBES]")
     return int(parts[0]), int(parts[1]), int(parts[2])
 
 
@@ -393,7 +393,7 @@ def main() -> None:
     p = stages.add_parser("depth")
     p.add_argument("descriptors", type=Path)
     p.add_argument("--settings", type=_setting, nargs="+", default=[STORE_SETTING],
-                   help="PER_ROLL:SHORTLIST[:EF_SEARCH] (default: the store's).")
+                   help="PER_ROLL:SHORTLIST[:PROBES] (default: the store's).")
     p.add_argument("--pg", help="A database URI with pgvector (default: a throwaway server).")
     p = stages.add_parser("scale")
     p.add_argument("descriptors", type=Path)
@@ -403,7 +403,7 @@ def main() -> None:
                    help="Perturbation, times the RMS: 0.12 puts copies as close as the dense "
                    "maps' neighbouring exemplars (median 0.16).")
     p.add_argument("--settings", type=_setting, nargs="+", default=[STORE_SETTING],
-                   help="PER_ROLL:SHORTLIST[:EF_SEARCH] pgvector is measured at (default: "
+                   help="PER_ROLL:SHORTLIST[:PROBES] pgvector is measured at (default: "
                    "the store's).")
     p.add_argument("--no-pg", action="store_true", help="The embedded stores alone.")
     p.add_argument("--pg")

@@ -7,10 +7,10 @@ libpq as it is; the password may come from the URI, ``PGPASSWORD`` or a ``.pgpas
 never appears in a message (`redact`). ``&replica=HOST:PORT`` sends the reads of a read-only
 store to a streaming hot standby; writes always go to the primary.
 
-Search. A descriptor of 20 x 160 values is too long for pgvector's HNSW (2,000 at most),
+Search. A descriptor of 20 x 160 values is too long for pgvector's indexes (2,000 at most),
 and a query is the minimum over its rolls. So each exemplar also stores its roll band
 (`db.roll_band`: the lowest harmonics along the roll axis, phases kept, 1,760 values, whose
-L2 distance is a lower bound of the feature distance at one roll) in an HNSW index of the
+L2 distance is a lower bound of the feature distance at one roll) in an IVFFlat index of the
 map's rows (a partial index per map). Each of the query's rolls is searched for its
 nearest bands, in one statement, and the nearest of those by band distance
 (`db.roll_band.shortlist_sizes`) are re-scored exactly at all rolls from their stored
@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import secrets
 import struct
@@ -128,20 +129,19 @@ MIGRATIONS: tuple[str | Callable[[psycopg.Connection], None], ...] = (
     """,
     lambda conn: _key_to_band(conn),
 )
-HNSW_MAX_DIMS = 2000  # pgvector 0.6's limit for an HNSW index
-# The HNSW graph's build settings and search depth, chosen on synthetic maps drawn from the
+INDEX_MAX_DIMS = 2000  # pgvector 0.6's limit for an index (IVFFlat and HNSW alike)
+# The index: IVFFlat, sqrt(N) lists (k-means over the map's bands when it is built), each
+# roll's search scanning the PROBES lists nearest it. Chosen on synthetic maps drawn from the
 # validation split's descriptors (benchmarks/fleet.py scale; 10 bands a roll, 50 re-scored,
-# 300 queries): with pgvector's defaults (m 16, ef_construction 64) the exhaustive answer
-# was out of the graph's reach for 1.7% of queries at 10,000 exemplars (ef_search 100);
-# m 16 at 200 reached all there but missed 3% at 50,000 (1% at ef_search 400); m 32 at 256
-# missed 1% at 50,000 with ef_search 100, 0.33% at 200 (more bands a roll did not help),
-# none at 400.
-HNSW_M = 32
-HNSW_EF_CONSTRUCTION = 256
-INDEX_MEMORY = "2GB"  # maintenance_work_mem of a build: 200,000 bands' graph fits
-EF_SEARCH = 400  # HNSW candidates a roll's search keeps (hnsw.ef_search; at least PER_ROLL)
-EF_SEARCH_MAX = 1000  # pgvector's limit for hnsw.ef_search
-INDEX_TYPE = "hnsw"  # what `map info` calls the index: the bands' HNSW, then exact re-scoring
+# 300 queries, 50,000 exemplars): 10 probes of 224 lists reached the exhaustive answer for
+# every query (20 probes too, 1.7x slower). HNSW did not, at any setting tried: its graph
+# left the exhaustive answer out of reach for 1.7% of queries at 10,000 exemplars with
+# pgvector's defaults (m 16, ef_construction 64, ef_search 100), and at 50,000 for 3% with
+# m 16 / 200, 0.33% to 1% with m 32 / 256 at ef_search 100 to 400, varying from build to
+# build; it also took 20x longer to build (122 s against 6).
+PROBES = 10
+INDEX_MEMORY = "2GB"  # maintenance_work_mem of a build
+INDEX_TYPE = "ivfflat"  # what `map info` calls the index: the bands' IVFFlat, then exact re-scoring
 CONNECT_TIMEOUT_S = "5"
 _MIGRATION_LOCK = 0x6F636E6E  # an advisory lock key ("ocnn"): one upgrade at a time
 _ROW_COLUMNS = ("id", *RECORD_FIELDS, "added")
@@ -358,7 +358,7 @@ class PgStore:
         self._band_dims = band_dims(w, self.dim // w)
         self.per_roll = PER_ROLL  # bands a roll shortlists (the benchmark varies them)
         self.shortlist = SHORTLIST  # candidates re-scored
-        self.ef_search = EF_SEARCH
+        self.probes = PROBES
         self._seen = -1  # the generation the last search or listing read
 
     # ----------------------------------------------------------------- opening and closing
@@ -370,7 +370,7 @@ class PgStore:
         ``fine_dim``: each exemplar keeps a fine descriptor (int8) of that many values."""
         target = parse(uri)
         if index_type != "flat":
-            raise MapError(f"{target.shown}: a database map indexes the roll bands with HNSW "
+            raise MapError(f"{target.shown}: a database map indexes the roll bands with IVFFlat "
                            f"and re-scores exactly; index_type {index_type!r} is for "
                            "directory maps")
         if not isinstance(dim, int) or dim < 1:
@@ -554,8 +554,8 @@ class PgStore:
             generation, next_id = conn.execute(
                 "select generation, next_id from ocnn_maps where id = %s",
                 [self._map_id]).fetchone()
-            indexed = self._band_dims <= HNSW_MAX_DIMS and _index_state(conn, self._map_id)
-        scan = "HNSW" if indexed else "exact scan"
+            indexed = self._band_dims <= INDEX_MAX_DIMS and _index_state(conn, self._map_id)
+        scan = f"IVFFlat ({self.probes} lists probed a roll)" if indexed else "exact scan"
         index = (f"{scan} on the {self._band_dims}-d roll band, {self.per_roll} a roll, top "
                  f"{self.shortlist} re-scored exactly")
         return {**self._meta, "path": self.path, "exemplars": int(count),
@@ -711,9 +711,8 @@ class PgStore:
         results: list[list[Hit]] = []
         with self._reading(snapshot=True) as conn:
             self._note_generation(conn)  # in the snapshot the rows are read in
-            ef = min(EF_SEARCH_MAX, max(self.ef_search, per_roll + len(excluded)))
-            conn.execute("select set_config('hnsw.ef_search', %s, true)", [str(ef)])
-            # the HNSW index, never a scan and sort of every band, which pgvector's rough
+            conn.execute("select set_config('ivfflat.probes', %s, true)", [str(self.probes)])
+            # the index, never a scan and sort of every band, which pgvector's rough
             # index costs chose on maps of a few thousand (6x slower at 3,000 exemplars,
             # reading each band from TOAST); a map without an index is still scanned
             for plan in ("seqscan", "bitmapscan", "sort"):
@@ -850,7 +849,7 @@ class PgStore:
             cur.close()
             if wrong:
                 problems.append(f"bands that do not match their vectors: {listing(wrong)}")
-            if self._band_dims <= HNSW_MAX_DIMS and _index_state(conn, self._map_id) is False:
+            if self._band_dims <= INDEX_MAX_DIMS and _index_state(conn, self._map_id) is False:
                 problems.append(f"the band index {_index_name(self._map_id)} is invalid (a "
                                 "build was interrupted); open the map for writing once (e.g. "
                                 "`map build`) to build it again")
@@ -875,20 +874,21 @@ def _index_name(map_id: int) -> str:
 
 def _create_band_index(conn: psycopg.Connection, map_id: int, dims: int,
                        concurrently: bool = False) -> None:
-    """The map's HNSW index on its rows' bands (a partial index: one a map), built from the
-    rows there are; ``concurrently`` lets other maps' writers go on meanwhile (outside a
-    transaction only)."""
-    if dims > HNSW_MAX_DIMS:
+    """The map's IVFFlat index on its rows' bands (a partial index: one a map; sqrt(N)
+    lists, from the rows there are); ``concurrently`` lets other maps' writers go on
+    meanwhile (outside a transaction only)."""
+    if dims > INDEX_MAX_DIMS:
         return
+    rows = conn.execute("select count(*) from ocnn_exemplars where map_id = %s",
+                        [map_id]).fetchone()[0]
     conn.execute(sql.SQL("set maintenance_work_mem = {}").format(sql.Literal(INDEX_MEMORY)))
     try:
         conn.execute(sql.SQL(
-            "create index {how} {name} on ocnn_exemplars using hnsw ((band::vector({dims})) "
-            "vector_l2_ops) with (m = {m}, ef_construction = {efc}) where map_id = {map}"
+            "create index {how} {name} on ocnn_exemplars using ivfflat ((band::vector({dims})) "
+            "vector_l2_ops) with (lists = {lists}) where map_id = {map}"
         ).format(how=sql.SQL("concurrently" if concurrently else ""),
                  name=sql.Identifier(_index_name(map_id)), dims=sql.Literal(dims),
-                 m=sql.Literal(HNSW_M), efc=sql.Literal(HNSW_EF_CONSTRUCTION),
-                 map=sql.Literal(map_id)))
+                 lists=sql.Literal(max(1, round(math.sqrt(rows)))), map=sql.Literal(map_id)))
     finally:
         conn.execute("reset maintenance_work_mem")
 
@@ -903,7 +903,7 @@ def _index_state(conn: psycopg.Connection, map_id: int) -> bool | None:
 def _ensure_band_index(conn: psycopg.Connection, map_id: int, dims: int) -> None:
     """Build the map's band index if it has rows and no valid index (a build that was
     killed leaves an invalid one, dropped first)."""
-    if dims > HNSW_MAX_DIMS or _index_state(conn, map_id):
+    if dims > INDEX_MAX_DIMS or _index_state(conn, map_id):
         return
     if not conn.execute("select exists (select 1 from ocnn_exemplars where map_id = %s)",
                         [map_id]).fetchone()[0]:

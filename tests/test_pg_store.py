@@ -274,7 +274,7 @@ def test_the_band_index_is_built_when_a_writer_closes_or_next_opens(pg_map):
         assert pg.verify() == []
     PgStore.open(pg_map, writable=True).close()
     with PgStore.open(pg_map) as pg:
-        assert pg.info()["index"].startswith("HNSW")
+        assert pg.info()["index"].startswith("IVFFlat")
         assert [[h.id for h in hits] for hits in pg.search_batch(queries, 3)] == want
 
 
@@ -314,8 +314,8 @@ def test_look_alikes_under_the_rotation_invariant_key_do_not_hide_the_answer(pg_
     rolls = np.stack([np.roll(query, -k, axis=0) for k in range(20)]).reshape(20, 160)
     with PgStore.create(pg_map, {"w": 20, "d": 8}, 160) as pg:
         pg.add([{"name": f"e{i}"} for i in range(301)], z.reshape(301, 160))
-    with PgStore.open(pg_map) as pg:  # through the HNSW index the writer built
-        assert pg.info()["index"].startswith("HNSW")
+    with PgStore.open(pg_map) as pg:  # through the IVFFlat index the writer built
+        assert pg.info()["index"].startswith("IVFFlat")
         best = pg.search(rolls, 1)[0]
     assert best.id == 300 and best.best_roll == 13  # (13 + 7) % 20 = 0: the exemplar's heading
 
