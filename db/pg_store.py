@@ -16,11 +16,11 @@ nearest bands, in one statement, and the nearest of those by band distance
 (`db.roll_band.shortlist_sizes`) are re-scored exactly at all rolls from their stored
 float32 descriptors (`db.hits.rescore`), as the embedded store does with its own. Nothing is
 cached: each query reads the map as committed, so a process sees another's adds at its next
-query without reloading. The index is built in one pass (13x faster than row by row) when a
-writer closes a map that has rows and no index (a new map after `map build`; a writer's
-open rebuilds one a killed build left invalid), concurrently, so other maps' writers go on;
-until then, and for bands too long to index, a search scans the map's bands exactly. Adds
-to an indexed map update it row by row. (Schema version 1 stored the rotation-invariant
+query without reloading. The index is built in one pass (k-means over the map's bands)
+when a writer closes a map that has rows and no index (a new map after `map build`; a
+writer's open rebuilds one a killed build left invalid), concurrently, so other maps'
+writers go on; until then, and for bands too long to index, a search scans the map's bands
+exactly. Later adds join their nearest list. (Schema version 1 stored the rotation-invariant
 key, `db.roll_key`, instead; it drops the phases, and on large maps the exhaustive answer
 fell outside its reach; the upgrade to version 2 replaces it.)
 
