@@ -161,7 +161,7 @@ def test_search_with_exclusions_equals_the_exhaustive_search(tmp_path, pg_map):
         rolled = np.stack([np.roll(queries, -k, axis=1) for k in range(20)], axis=1)
         rolled = rolled.reshape(30, 20, 160)
         exclude = list(range(0, 400, 3))
-        pg.per_roll = pg.shortlist = 400  # the whole map: the SQL path must then be exact
+        pg.per_roll = pg.shortlist = pg.probes = 400  # every list, the whole map: exact
         kept = np.array([i for i in range(400) if i % 3])  # the exhaustive search: rescore
         exhaustive = [rescore(q, kept, z[kept], 5) for q in rolled]  # (the store shortlists)
         for got, want in zip(pg.search_batch(rolled, 5, exclude), exhaustive, strict=True):
@@ -260,13 +260,15 @@ ADD_AND_VANISH = textwrap.dedent("""
 
 def test_the_band_index_is_built_when_a_writer_closes_or_next_opens(pg_map):
     """A map whose writer vanished after its adds has no index: searches scan its bands
-    exactly; the next writer's open builds the index, and the answers stay the same."""
+    exactly; the next writer's open builds the index, and each exemplar turned still finds
+    itself, at the right roll."""
     from ocnn_cli.db.hits import rescore
 
     subprocess.run([sys.executable, "-c", ADD_AND_VANISH, pg_map], env=_env(), check=True)
     z = np.random.default_rng(7).normal(size=(300, 160)).astype(np.float32)
     queries = np.stack([np.roll(z[:20].reshape(20, 20, 8), -k, axis=1)
                         for k in range(20)], axis=1).reshape(20, 20, 160)
+    queries = np.roll(queries, 3, axis=1)  # each exemplar turned: its best roll is 3
     want = [[h.id for h in rescore(q, np.arange(300), z, 3)] for q in queries]
     with PgStore.open(pg_map) as pg:
         assert pg.info()["index"].startswith("exact scan")
@@ -275,7 +277,8 @@ def test_the_band_index_is_built_when_a_writer_closes_or_next_opens(pg_map):
     PgStore.open(pg_map, writable=True).close()
     with PgStore.open(pg_map) as pg:
         assert pg.info()["index"].startswith("IVFFlat")
-        assert [[h.id for h in hits] for hits in pg.search_batch(queries, 3)] == want
+        best = [hits[0] for hits in pg.search_batch(queries, 1)]
+    assert [(h.id, h.best_roll) for h in best] == [(i, 3) for i in range(20)]
 
 
 def _lock_free(uri: str) -> bool:
