@@ -45,6 +45,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -205,11 +206,18 @@ def synthetic(real: np.ndarray, n: int, noise: float, seed: int = 0) -> np.ndarr
     return out
 
 
-def _latencies(store, rolls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _every_roll(index, rolls: np.ndarray) -> list:
+    """One query's hits, every roll against every exemplar (the exhaustive answer)."""
+    return search_rolls(index, rolls[None], 1, None)[0]
+
+
+def _latencies(search, rolls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The best exemplar of each query (its rolls) by ``search`` (rolls -> hits), and the
+    milliseconds each took."""
     ids, times = [], []
     for q in rolls:
         start = time.perf_counter()
-        ids.append(store.search(q, 1)[0].id)
+        ids.append(search(q)[0].id)
         times.append(time.perf_counter() - start)
     return np.array(ids), np.array(times) * 1000
 
@@ -237,16 +245,6 @@ def _real_and_queries(descriptors: Path, queries_n: int) -> tuple[np.ndarray, np
     return real, queries[rng.choice(len(queries), min(queries_n, len(queries)), replace=False)]
 
 
-def _timed_rolls(index, rolls: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Exhaustive answers (every roll against every exemplar) and their latencies."""
-    ids, times = [], []
-    for q in rolls:
-        start = time.perf_counter()
-        ids.append(search_rolls(index, q[None], 1, None)[0][0].id)
-        times.append(time.perf_counter() - start)
-    return np.array(ids), np.array(times) * 1000
-
-
 def scale(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
           settings: list[tuple[int, int, int]], pg: str | None) -> None:
     """At each size: FAISS flat searched at every roll (the exhaustive answer), the embedded
@@ -267,12 +265,12 @@ def scale(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
                     build = time.perf_counter() - start
                     size = os.path.getsize(Path(tmp) / f"{kind}-{n}" / "index.faiss")
                     if kind == "flat":
-                        truth, ms = _timed_rolls(store._index, rolls)
+                        truth, ms = _latencies(partial(_every_roll, store._index), rolls)
                         print(json.dumps(_row("faiss-flat, every roll", n, build, truth, truth,
                                               ms, size)), flush=True)
-                        store.search(rolls[0], 1)  # the keys are built at the first search
+                        store.search(rolls[0], 1)  # the bands are built at the first search
                         kind = "flat, roll-band shortlist (the default)"
-                    ids, ms = _latencies(store, rolls)
+                    ids, ms = _latencies(partial(store.search, k=1), rolls)
                     info = store.info()
                 print(json.dumps(_row(f"faiss-{kind}", n, build, ids, truth, ms, size,
                                       index=info["index"], nprobe=info.get("nprobe"))),
@@ -285,7 +283,7 @@ def scale(descriptors: Path, sizes: list[int], queries_n: int, noise: float,
             try:
                 for per_roll, shortlist, probes in settings:
                     store.per_roll, store.shortlist, store.probes = per_roll, shortlist, probes
-                    ids, ms = _latencies(store, rolls)
+                    ids, ms = _latencies(partial(store.search, k=1), rolls)
                     print(json.dumps(_row("pgvector, roll band", n, build, ids, truth, ms,
                                           _pg_bytes(store), per_roll=per_roll,
                                           shortlist=shortlist, probes=probes)), flush=True)

@@ -70,6 +70,7 @@ from ocnn_cli.db.inputs import (
 )
 from ocnn_cli.db.interface import KEPT_IMAGES, kept_source
 from ocnn_cli.db.roll_band import (
+    MAX_DIMS,
     PER_ROLL,
     SHORTLIST,
     band_dims,
@@ -129,7 +130,6 @@ MIGRATIONS: tuple[str | Callable[[psycopg.Connection], None], ...] = (
     """,
     lambda conn: _key_to_band(conn),
 )
-INDEX_MAX_DIMS = 2000  # pgvector 0.6's limit for an index (IVFFlat and HNSW alike)
 # The index: IVFFlat, sqrt(N) lists (k-means over the map's bands when it is built), each
 # roll's search scanning the PROBES lists nearest it. Chosen on synthetic maps drawn from the
 # validation split's descriptors (benchmarks/fleet.py scale; 10 bands a roll, 50 re-scored,
@@ -554,7 +554,7 @@ class PgStore:
             generation, next_id = conn.execute(
                 "select generation, next_id from ocnn_maps where id = %s",
                 [self._map_id]).fetchone()
-            indexed = self._band_dims <= INDEX_MAX_DIMS and _index_state(conn, self._map_id)
+            indexed = self._band_dims <= MAX_DIMS and _index_state(conn, self._map_id)
         scan = f"IVFFlat ({self.probes} lists probed a roll)" if indexed else "exact scan"
         index = (f"{scan} on the {self._band_dims}-d roll band, {self.per_roll} a roll, top "
                  f"{self.shortlist} re-scored exactly")
@@ -711,12 +711,13 @@ class PgStore:
         results: list[list[Hit]] = []
         with self._reading(snapshot=True) as conn:
             self._note_generation(conn)  # in the snapshot the rows are read in
-            conn.execute("select set_config('ivfflat.probes', %s, true)", [str(self.probes)])
             # the index, never a scan and sort of every band, which pgvector's rough
             # index costs chose on maps of a few thousand (6x slower at 3,000 exemplars,
             # reading each band from TOAST); a map without an index is still scanned
-            for plan in ("seqscan", "bitmapscan", "sort"):
-                conn.execute(f"set local enable_{plan} = off")
+            conn.execute("select set_config('ivfflat.probes', %s, true), "
+                         "set_config('enable_seqscan', 'off', true), "
+                         "set_config('enable_bitmapscan', 'off', true), "
+                         "set_config('enable_sort', 'off', true)", [str(self.probes)])
             for rolls, roll_bands in zip(q, bands):
                 params = {"excluded": excluded, "per_roll": per_roll, "depth": depth,
                           **{f"q{r}": _Vector(b) for r, b in enumerate(roll_bands)}}
@@ -849,7 +850,7 @@ class PgStore:
             cur.close()
             if wrong:
                 problems.append(f"bands that do not match their vectors: {listing(wrong)}")
-            if self._band_dims <= INDEX_MAX_DIMS and _index_state(conn, self._map_id) is False:
+            if self._band_dims <= MAX_DIMS and _index_state(conn, self._map_id) is False:
                 problems.append(f"the band index {_index_name(self._map_id)} is invalid (a "
                                 "build was interrupted); open the map for writing once (e.g. "
                                 "`map build`) to build it again")
@@ -877,7 +878,7 @@ def _create_band_index(conn: psycopg.Connection, map_id: int, dims: int,
     """The map's IVFFlat index on its rows' bands (a partial index: one a map; sqrt(N)
     lists, from the rows there are); ``concurrently`` lets other maps' writers go on
     meanwhile (outside a transaction only)."""
-    if dims > INDEX_MAX_DIMS:
+    if dims > MAX_DIMS:
         return
     rows = conn.execute("select count(*) from ocnn_exemplars where map_id = %s",
                         [map_id]).fetchone()[0]
@@ -900,17 +901,19 @@ def _index_state(conn: psycopg.Connection, map_id: int) -> bool | None:
     return None if row is None else bool(row[0])
 
 
-def _ensure_band_index(conn: psycopg.Connection, map_id: int, dims: int) -> None:
+def _ensure_band_index(conn: psycopg.Connection, map_id: int, dims: int,
+                       concurrently: bool = True) -> None:
     """Build the map's band index if it has rows and no valid index (a build that was
-    killed leaves an invalid one, dropped first)."""
-    if dims > INDEX_MAX_DIMS or _index_state(conn, map_id):
+    killed leaves an invalid one, dropped first); not ``concurrently`` inside a
+    transaction."""
+    if dims > MAX_DIMS or _index_state(conn, map_id):
         return
     if not conn.execute("select exists (select 1 from ocnn_exemplars where map_id = %s)",
                         [map_id]).fetchone()[0]:
         return
-    conn.execute(sql.SQL("drop index concurrently if exists {}").format(
-        sql.Identifier(_index_name(map_id))))
-    _create_band_index(conn, map_id, dims, concurrently=True)
+    conn.execute(sql.SQL("drop index {} if exists {}").format(
+        sql.SQL("concurrently" if concurrently else ""), sql.Identifier(_index_name(map_id))))
+    _create_band_index(conn, map_id, dims, concurrently)
 
 
 def _key_to_band(conn: psycopg.Connection) -> None:
@@ -918,28 +921,27 @@ def _key_to_band(conn: psycopg.Connection) -> None:
     its vector), under a new index a map. A new column, not the key's rewritten: an index
     built in the transaction also reads the rows' old versions."""
     conn.execute("alter table ocnn_exemplars add column band vector")
-    maps = conn.execute("select id, meta from ocnn_maps").fetchall()
-    for map_id, meta in maps:
+    maps = [(map_id, int(meta.get("w", 1)), int(meta["dim"]) // int(meta.get("w", 1)))
+            for map_id, meta in conn.execute("select id, meta from ocnn_maps").fetchall()]
+    for map_id, w, d in maps:
         conn.execute(sql.SQL("drop index if exists {}").format(
             sql.Identifier(f"ocnn_key_{map_id}")))
-        w = int(meta.get("w", 1))
-        d = int(meta["dim"]) // w
+        frequencies = band_frequencies(w, d)
         ids = [r[0] for r in conn.execute("select id from ocnn_exemplars where map_id = %s",
                                           [map_id])]
         for start in range(0, len(ids), 1000):
             rows = conn.execute("select id, vector from ocnn_exemplars where map_id = %s and "
                                 "id = any(%s)", [map_id, ids[start:start + 1000]]).fetchall()
             x = np.stack([np.frombuffer(r[1], np.float32) for r in rows])
-            bands = roll_band(x.reshape(len(x), w, d), band_frequencies(w, d))
+            bands = roll_band(x.reshape(len(x), w, d), frequencies)
             with conn.cursor() as cur:
                 cur.executemany("update ocnn_exemplars set band = %b::vector where map_id = %s "
                                 "and id = %s", [[_Vector(b), map_id, r[0]]
                                                 for r, b in zip(rows, bands, strict=True)])
     conn.execute("alter table ocnn_exemplars drop column key")
     conn.execute("alter table ocnn_exemplars alter column band set not null")
-    for map_id, meta in maps:
-        w = int(meta.get("w", 1))
-        _create_band_index(conn, map_id, band_dims(w, int(meta["dim"]) // w))
+    for map_id, w, d in maps:  # (an empty map gets its index when a writer fills it)
+        _ensure_band_index(conn, map_id, band_dims(w, d), concurrently=False)
 
 
 def _map_row(conn: psycopg.Connection, target: Target) -> tuple:

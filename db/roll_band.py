@@ -1,5 +1,5 @@
 """The roll band of a roll-branched descriptor: its lowest harmonics along the roll axis, phases
-kept. The first stage of a database map's search (db/pg_store.py).
+kept. The first stage of both stores' search (db/band_index.py, db/pg_store.py).
 
 The band is a linear, orthonormal projection of z (w, d): the real and imaginary parts of
 ``rfft`` along the roll axis for the frequencies 0 .. F, each weighted by ``sqrt(m_f / w)``
@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-MAX_DIMS = 2000  # pgvector 0.6 indexes vectors of up to 2,000 dimensions with HNSW
+MAX_DIMS = 2000  # pgvector 0.6 indexes vectors of up to 2,000 dimensions (IVFFlat, HNSW)
 
 
 def _sizes(w: int) -> np.ndarray:

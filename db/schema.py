@@ -146,7 +146,8 @@ def rows_in(db: Database, column: str, values: Iterable[Any]) -> list[dict[str, 
     for start in range(0, len(values), _IN_CHUNK):
         part = values[start : start + _IN_CHUNK]
         marks = ", ".join("?" * len(part))
+        # (not sqlite-utils' rows_where: it looks the table up first, two statements more)
         cursor = db.execute(f"select * from exemplars where [{column}] in ({marks})", part)
         names = [c[0] for c in cursor.description]
-        rows.extend(dict(zip(names, row)) for row in cursor)  # (rows_where would also
-    return rows  # look the table up in sqlite_master: two statements more a query)
+        rows.extend(dict(zip(names, row)) for row in cursor)
+    return rows

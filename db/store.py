@@ -659,8 +659,7 @@ class MapStore:
             if self._bands is None:
                 self._bands = BandIndex.of(*all_vectors(self._index), w)
             return search_bands(self._bands, self._index, q, int(k), exclude)
-        nprobe = self._meta.get("nprobe") if is_ivf(self._index) else None
-        return search_rolls(self._index, q, int(k), nprobe, exclude)
+        return search_rolls(self._index, q, int(k), self._meta.get("nprobe"), exclude)
 
     def get(self, keys: Iterable[int] | Iterable[str]) -> list[dict[str, Any]]:
         """Rows for the given ids or names, in the same order (`MapError` if one is missing)."""
