@@ -6,8 +6,11 @@ Runs, interleaved in one process on the same inputs: torch (the checkpoint, infe
 and ONNX Runtime (the shipped graph, static batch 1: what the query path runs) on one
 panorama and on 32 (the graph run once a panorama), ONNX Runtime on a graph exported with a
 dynamic batch (a batch of 32 in one run), and OpenVINO on the shipped graph if it is
-installed (it is not a dependency: `pip install openvino` to measure it). Then the cold
-import time of each runtime, in fresh processes. Medians and best runs, ms a panorama.
+installed (it is not a dependency: `pip install openvino` to measure it), in float32 (its
+default on a CPU with bfloat16 arithmetic is bfloat16: descriptors 2e-3 off). Then the time
+to load the shipped graph (a session, a compiled model) and the cold import time of each
+runtime, in fresh processes: what a cold `ocnn query` pays. Medians and best runs, ms a
+panorama.
 """
 
 # ruff: noqa: E402  (the thread count is set before the libraries that read it load)
@@ -43,14 +46,18 @@ def dynamic_graph(model: torch.nn.Module, folder: Path) -> Path:
 
 
 def openvino_runner(graph: Path):
+    """OpenVINO's run of the graph, and the seconds its compile took (None: not installed)."""
     try:
         import openvino
     except ModuleNotFoundError:
-        return None
-    compiled = openvino.Core().compile_model(
-        str(graph), "CPU", {"INFERENCE_NUM_THREADS": 1, "PERFORMANCE_HINT": "LATENCY"})
-    return lambda batch: np.concatenate([compiled(batch[i : i + 1])[0]
-                                         for i in range(len(batch))])
+        return None, None
+    start = time.perf_counter()
+    compiled = openvino.Core().compile_model(str(graph), "CPU", {
+        "INFERENCE_NUM_THREADS": 1, "PERFORMANCE_HINT": "LATENCY",
+        "INFERENCE_PRECISION_HINT": "f32"})
+    seconds = time.perf_counter() - start
+    return (lambda batch: np.concatenate([compiled(batch[i : i + 1])[0]
+                                          for i in range(len(batch))])), seconds
 
 
 def import_seconds(module: str, repeats: int = 3) -> float | None:
@@ -76,7 +83,9 @@ def main() -> None:
     rng = np.random.default_rng(0)
     one = rng.random((1, 3, height, width), dtype=np.float32)
     many = rng.random((32, 3, height, width), dtype=np.float32)
+    start = time.perf_counter()
     shipped = OnnxNetwork(graph_path(weights), threads=1)
+    loads = {"onnxruntime": time.perf_counter() - start}
     with tempfile.TemporaryDirectory() as tmp:
         dynamic = OnnxNetwork(dynamic_graph(model, Path(tmp)), threads=1)
 
@@ -94,7 +103,7 @@ def main() -> None:
 
     runners = {"torch eager": eager, "onnxruntime, static batch 1 (shipped)": shipped_batch,
                "onnxruntime, dynamic batch": dynamic_batch}
-    openvino = openvino_runner(graph_path(weights))
+    openvino, loads["openvino"] = openvino_runner(graph_path(weights))
     if openvino is not None:
         runners["openvino, static batch 1"] = openvino
     reference = eager(many)
@@ -114,10 +123,12 @@ def main() -> None:
     for (name, batch), values in times.items():
         ms = np.asarray(values) * 1000
         print(f"| {name} | {batch} | {np.median(ms):.2f} | {ms.min():.2f} |")
-    print("\n| import | seconds (median of 3 fresh processes) |\n|---|---|")
+    print("\n| runtime | import, s (median of 3 fresh processes) | load the shipped graph, s |"
+          "\n|---|---|---|")
     for module in ("onnxruntime", "openvino", "torch"):
-        seconds = import_seconds(module)
-        print(f"| {module} | {'not installed' if seconds is None else f'{seconds:.2f}'} |")
+        seconds, load = import_seconds(module), loads.get(module)
+        print(f"| {module} | {'not installed' if seconds is None else f'{seconds:.2f}'} | "
+              f"{'-' if load is None else f'{load:.2f}'} |")
 
 
 if __name__ == "__main__":

@@ -59,6 +59,41 @@ def roll_band(z: np.ndarray, frequencies: int) -> np.ndarray:
     return band.reshape(*z.shape[:-2], -1).astype(np.float32)
 
 
+def band_factors(rows: np.ndarray, w: int, frequencies: int) -> tuple[np.ndarray, np.ndarray]:
+    """The bands of a query's rows (R, w * d) in factored form: (columns (blocks, d, J),
+    mixing (blocks, J, R)), so that block b (d values) of row r's band is
+    ``columns[b] @ mixing[b, :, r]``, and a map's inner products with every row's band cost
+    J products a stored value instead of R.
+
+    A descriptor's w rolls (row k: z rolled left by k columns, as models/rolls.py's
+    `roll_branches` gives the query path) need J = 2: rolling z left by k turns each
+    frequency f of its spectrum by the phase 2 pi f k / w, so each (real, imaginary) block
+    pair of a roll's band is the descriptor's own pair and its quarter-turn partner
+    (-imaginary, real), mixed by that phase's cosine and sine. Any other rows are their own
+    bands (J = R, mixing the identity).
+    """
+    rows = np.asarray(rows, np.float32)
+    d = rows.shape[1] // w
+    sizes = _sizes(w)[:frequencies]
+    turned = (np.arange(w)[:, None] + np.arange(w)[None]) % w  # [k, c]: column (c + k) % w
+    if len(rows) != w or w == 1 or not np.array_equal(
+            rows, rows[0].reshape(w, d)[turned].reshape(w, -1)):
+        bands = roll_band(rows.reshape(len(rows), w, d), frequencies)
+        blocks = bands.reshape(len(rows), -1, d).transpose(1, 2, 0)
+        mixing = np.broadcast_to(np.eye(len(rows), dtype=np.float32),
+                                 (len(blocks), len(rows), len(rows)))
+        return np.ascontiguousarray(blocks), mixing
+    own = roll_band(rows[:1].reshape(1, w, d), frequencies)[0].reshape(-1, d)
+    partner = np.zeros_like(own)
+    frequency = np.repeat(np.arange(frequencies), sizes)  # of each block
+    for b in np.flatnonzero(np.diff(frequency, prepend=-1) == 0):  # the imaginary blocks
+        partner[b - 1], partner[b] = -own[b], own[b - 1]
+    phase = 2 * np.pi * frequency[:, None] * np.arange(w)[None] / w  # (blocks, w)
+    columns = np.stack([own, partner], axis=2)
+    mixing = np.stack([np.cos(phase), np.sin(phase)], axis=1).astype(np.float32)
+    return columns, mixing
+
+
 # The first stage's depths, for both stores (db/band_index.py, db/pg_store.py): each of a
 # query's rolls shortlists its PER_ROLL nearest bands, and the SHORTLIST nearest of those by
 # band distance are re-scored exactly at all rolls. Chosen on the validation split (README

@@ -72,7 +72,8 @@ def test_look_alike_bands_ahead_of_the_nearest_exemplar_stay_in_the_shortlist(
         assert best.id == 5 and best.best_roll == W - 3
         monkeypatch.setattr(band_index, "shortlist_sizes", lambda k: (1, 1))
         assert store.search(rolls, 1)[0].id in range(5)  # a look-alike: too shallow
-        # Left-out exemplars are left out of the band search itself (FAISS's selector):
+        # Left-out exemplars are left out of the band search itself (masked before each roll's
+        # nearest are taken):
         # without the look-alikes, the nearest exemplar is the band's first.
         assert [h.id for h in store.search(rolls, 1, exclude=range(5))] == [5]
 
@@ -145,3 +146,24 @@ def test_rescoring_narrowed_in_float32_ranks_as_float64_does() -> None:
         narrowed = rescore(rolls, ids, vectors, k)
         assert [(h.id, h.distance, h.best_roll) for h in narrowed] == \
             [(h.id, h.distance, h.best_roll) for h in everything]
+
+
+def test_bands_grown_one_add_at_a_time_and_pruned_shortlist_as_if_built_at_once() -> None:
+    """Adds of one (the service's) grow the block-major arrays by doubling, removals compact
+    them: the shortlist is that of the bands of the rows left, built in one go; left-out
+    ids are never listed."""
+    rng = np.random.default_rng(2)
+    z = unit(rng.normal(size=(150, W, D))).reshape(150, -1)
+    grown = band_index.BandIndex(W, W * D)
+    for i in range(150):
+        grown.add(np.array([i]), z[i : i + 1])
+    grown.remove(np.arange(0, 150, 3))
+    left = np.setdiff1d(np.arange(150), np.arange(0, 150, 3))
+    built = band_index.BandIndex.of(left, z[left], W)
+    queries = roll_branches(np.roll(z[[1, 5]].reshape(2, W, D), 4, axis=1))
+    none = np.empty(0, np.int64)
+    np.testing.assert_array_equal(grown.shortlist(queries, 10, 50, none),
+                                  built.shortlist(queries, 10, 50, none))
+    assert grown.shortlist(queries, 10, 50, none)[:, 0].tolist() == [1, 5]
+    excluded = grown.shortlist(queries, 10, 50, np.array([1, 5]))
+    assert not np.isin(excluded, [1, 5]).any() and (excluded >= 0).all()

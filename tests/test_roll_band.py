@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from ocnn_cli.db.roll_band import band_dims, band_frequencies, roll_band
+from ocnn_cli.db.roll_band import band_dims, band_factors, band_frequencies, roll_band
 from ocnn_cli.db.roll_key import roll_key
 
 
@@ -49,3 +49,21 @@ def test_smooth_descriptors_lose_little_to_the_cap():
     noise = rng.normal(size=(w, d))
     kept = np.linalg.norm(roll_band(noise, frequencies)) ** 2 / np.linalg.norm(noise) ** 2
     assert 0.45 < kept < 0.65  # 11 of 20 values a channel
+
+
+@pytest.mark.parametrize("w, d", [(20, 160), (7, 3), (4, 5)])
+def test_factored_bands_are_each_rows_band(w, d):
+    """A descriptor's rolls factor into 2 columns a block mixed by each roll's phase; other
+    rows (one roll perturbed) into themselves: either way each row's band comes back."""
+    rng = np.random.default_rng(w)
+    frequencies = band_frequencies(w, d)
+    z = rng.normal(size=(w, d)).astype(np.float32)
+    rolls = np.stack([np.roll(z, -k, axis=0).ravel() for k in range(w)])
+    not_rolls = rolls.copy()
+    not_rolls[3, 0] += 1e-3
+    for rows, columns in ((rolls, 2), (not_rolls, w)):
+        own, mixing = band_factors(rows, w, frequencies)
+        assert own.shape[2] == columns
+        bands = np.einsum("bdj,bjr->rbd", own, mixing).reshape(w, -1)
+        np.testing.assert_allclose(bands, roll_band(rows.reshape(w, w, d), frequencies),
+                                   atol=1e-5)
