@@ -6,7 +6,8 @@ Runs, one after the other on the same maps and JPEGs: benchmarks/runtime.py (the
 alone, one thread), benchmarks/query.py (map build and warm `Localizer.query` by stage, on
 the split's home-11, the default second stage), benchmarks/serve.py (`ocnn serve` with 1, 2
 and 4 clients, 1 and then 2 workers; the in-process query; cold `ocnn query img.jpg` and
-`ocnn --help`), each backend in turn inside each. Prints the load average at the start and
+`ocnn --help`), the two backends side by side inside each (interleaved run by run, query by
+query or round by round). Prints the load average at the start and
 the end, and the figures the issue's targets name with the ratio of the two backends; every
 script's full output is kept in ``--logs``. About 5 minutes on an idle 2-core machine.
 """

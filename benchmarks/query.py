@@ -10,9 +10,9 @@ pass), search (the roll key's shortlist re-scored at all rolls, the rows read), 
 second stage: the shortlist's fine descriptors read and compared, ocnn_cli/rerank.py) and
 answer (rotation, "not in the map"), on a dense split's home-11 (``--data``, else
 `LATENCY_SPLIT`, rendered into ./ocnn-data/ if missing);
-each backend (models/runtime.py: ONNX Runtime, torch) in turn, on the same maps and queries,
-and each ``--rerank`` value on the same map, interleaved query by query (both stages back to
-back in one run, so that a load that comes and goes is shared alike).
+each backend (models/runtime.py: ONNX Runtime, torch) and each ``--rerank`` value on the same
+map and queries, interleaved query by query (back to back in one run, so that a load that
+comes and goes is shared alike).
 ``--search`` then runs benchmarks/search.py for search latency and recall@1 at 10k-1M
 synthetic descriptors.
 All times are medians on this machine, measured in one run.
@@ -70,9 +70,8 @@ def main() -> None:
     args = parser.parse_args()
 
     data = ensure_test_split(args.data, LATENCY_SPLIT)
-    for backend in args.backends:
-        measure(load_embedder(args.model, backend=backend), data, args.scene, args.queries,
-                args.rerank)
+    measure({b: load_embedder(args.model, backend=b) for b in args.backends}, data, args.scene,
+            args.queries, args.rerank)
     print(f"\nload average {os.getloadavg()[0]:.1f} on {os.cpu_count()} CPUs at the end")
     if args.search:
         here = Path(__file__).resolve().parent
@@ -80,57 +79,66 @@ def main() -> None:
                         "1000000"], check=True)
 
 
-def measure(embedder: Embedder, data: Path, scene: str, queries: int,
+def measure(embedders: dict[str, Embedder], data: Path, scene: str, queries: int,
             reranks: list[str]) -> None:
-    """One backend's map build throughput and warm query latency by stage, for each of
-    ``reranks`` on the same queries in turn."""
+    """Each backend's map build throughput (one after the other), then its warm query
+    latency by stage for each of ``reranks``: the backends' Localizers open side by side on
+    one map, asked in turn query by query."""
     mapping_dir = data / scene / "mapping"
     queries_dir = data / scene / "localization"
-    print(f"\nmodel {embedder.name} ({embedder.input_size[0]}x{embedder.input_size[1]} input, "
-          f"{embedder.w}x{embedder.d} descriptor) on {type(embedder.network).__name__}, "
-          f"{DEFAULT_THREADS} thread")
+    all_mapping = [d / "mapping" for d in sorted(data.iterdir()) if (d / "mapping").is_dir()]
+    count = sum(len(folder_images(d).files) for d in all_mapping)
     with tempfile.TemporaryDirectory() as tmp:
+        builds = {}
+        for backend, embedder in embedders.items():
+            start = time.perf_counter()
+            for i, folder in enumerate(all_mapping):
+                build_map(folder, Path(tmp) / f"build-{backend}-{i}", embedder)
+            builds[backend] = time.perf_counter() - start
         map_path = Path(tmp) / "map"
-        all_mapping = [d / "mapping" for d in sorted(data.iterdir()) if (d / "mapping").is_dir()]
-        count = sum(len(folder_images(d).files) for d in all_mapping)
-        start = time.perf_counter()
-        for i, folder in enumerate(all_mapping):
-            build_map(folder, Path(tmp) / f"build{i}", embedder)
-        elapsed = time.perf_counter() - start
-        print(f"map build: {count} panoramas in {elapsed:.1f} s = {count / elapsed:.1f} panoramas/s"
-              " (read, validate, embed, atomic adds)")
-
-        build_map(mapping_dir, map_path, embedder)
+        build_map(mapping_dir, map_path, next(iter(embedders.values())))
         names = list(read_poses(queries_dir / "poses.csv"))[:queries]
         keys = (*STAGES, "total")
-        stages = {rerank: {key: [] for key in keys} for rerank in reranks}
-        decided = {rerank: 0 for rerank in reranks}
-        with Localizer.open(map_path, embedder) as localizer:
+        stages = {(b, r): {key: [] for key in keys} for b in embedders for r in reranks}
+        decided = dict.fromkeys(stages, 0)
+        localizers = {b: Localizer.open(map_path, e) for b, e in embedders.items()}
+        try:
             for warm, name in enumerate(["warm-up"] * 5 + names):
                 path = queries_dir / (names[0] if name == "warm-up" else name)
-                for rerank in reranks:
-                    timings: dict[str, float] = {}
-                    start = time.perf_counter()
-                    answer = localizer.query(path, top_k=5, timings=timings, rerank=rerank)
-                    timings["total"] = time.perf_counter() - start
-                    if warm >= 5:
-                        decided[rerank] += answer.decided_by == "rerank"
-                        for key, values in stages[rerank].items():
-                            values.append(timings[key])
-            info = localizer.info()
+                for backend, localizer in localizers.items():
+                    for rerank in reranks:
+                        timings: dict[str, float] = {}
+                        start = time.perf_counter()
+                        answer = localizer.query(path, top_k=5, timings=timings, rerank=rerank)
+                        timings["total"] = time.perf_counter() - start
+                        if warm >= 5:
+                            decided[backend, rerank] += answer.decided_by == "rerank"
+                            for key, values in stages[backend, rerank].items():
+                                values.append(timings[key])
+            info = next(iter(localizers.values())).info()
+        finally:
+            for localizer in localizers.values():
+                localizer.close()
+    for backend, embedder in embedders.items():
+        print(f"\nmodel {embedder.name} ({embedder.input_size[0]}x{embedder.input_size[1]} input, "
+              f"{embedder.w}x{embedder.d} descriptor) on {type(embedder.network).__name__}, "
+              f"{DEFAULT_THREADS} thread")
+        print(f"map build: {count} panoramas in {builds[backend]:.1f} s = "
+              f"{count / builds[backend]:.1f} panoramas/s (read, validate, embed, atomic adds)")
         print(f"warm per-query latency over {len(names)} queries (Localizer.query), map of "
-              f"{info['exemplars']} exemplars ({info['index']}):")
+              f"{info['exemplars']} exemplars ({info['index']}), the backends asked in turn:")
         for rerank in reranks:
-            print(f" --rerank {rerank} (answers the re-rank decided: {decided[rerank]}):")
-            for key, values in stages[rerank].items():
+            print(f" --rerank {rerank} (answers the re-rank decided: {decided[backend, rerank]}):")
+            for key, values in stages[backend, rerank].items():
                 print(f"  {key:<10} {_ms(values)}")
         if len(reranks) > 1:
-            base = np.asarray(stages[reranks[0]]["total"])
+            base = np.asarray(stages[backend, reranks[0]]["total"])
             for rerank in reranks[1:]:
-                extra = (np.asarray(stages[rerank]["total"]) - base) * 1000
+                extra = (np.asarray(stages[backend, rerank]["total"]) - base) * 1000
                 print(f" total, --rerank {rerank} minus --rerank {reranks[0]}, query by query: "
                       f"median {np.median(extra):+.2f} ms (p10 {np.percentile(extra, 10):+.2f}, "
                       f"p90 {np.percentile(extra, 90):+.2f})")
+
 
 if __name__ == "__main__":
     main()

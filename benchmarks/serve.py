@@ -14,7 +14,10 @@ Reports:
   own connection); the server's CPU a query at each of those (all its processes, /proc);
 - the cold time of one `ocnn query img.jpg` process (start to answer) and of `ocnn --help`.
 
-Each backend (models/runtime.py: ONNX Runtime, torch) in turn, on the same map and JPEGs.
+The backends (models/runtime.py: ONNX Runtime, torch) side by side on the same map and
+JPEGs: in process query by query in turn, and one server each, asked in turn ``--rounds``
+times for every figure (the median rate), so that a load that comes and goes on a shared
+machine is shared alike. The cold runs alternate too (median of 3).
 """
 
 # ruff: noqa: E402  (the thread count is set before the libraries that read it load)
@@ -89,20 +92,32 @@ def _ms(samples: list[float]) -> tuple[float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
-def in_process(map_path: Path, jpegs: list[bytes], queries: int) -> tuple[list[float], float]:
-    """Wall times of ``queries`` `Localizer.query` calls, and the CPU seconds a query."""
+def in_process(map_path: Path, model: str, backends: list[str], jpegs: list[bytes],
+               queries: int) -> dict[str, tuple[list[float], float]]:
+    """Each backend's wall times of ``queries`` `Localizer.query` calls and its CPU seconds a
+    query: one `Localizer` a backend, open side by side, asked in turn query by query (a load
+    that comes and goes is shared alike)."""
+    from ocnn_cli.descriptors import load_embedder
     from ocnn_cli.localize import Localizer
 
-    with Localizer.open(map_path) as localizer:
-        for data in jpegs[:3]:
-            localizer.query(data)  # warm-up
-        times = []
-        cpu = time.process_time()
+    localizers = {b: Localizer.open(map_path, load_embedder(model, backend=b))
+                  for b in backends}
+    try:
+        for localizer in localizers.values():
+            for data in jpegs[:3]:
+                localizer.query(data)  # warm-up
+        times = {b: [] for b in backends}
+        cpu = dict.fromkeys(backends, 0.0)
         for k in range(queries):
-            start = time.perf_counter()
-            localizer.query(jpegs[k % len(jpegs)])
-            times.append(time.perf_counter() - start)
-        return times, (time.process_time() - cpu) / queries
+            for backend, localizer in localizers.items():
+                start, started = time.perf_counter(), time.process_time()
+                localizer.query(jpegs[k % len(jpegs)])
+                times[backend].append(time.perf_counter() - start)
+                cpu[backend] += time.process_time() - started
+        return {b: (times[b], cpu[b] / queries) for b in backends}
+    finally:
+        for localizer in localizers.values():
+            localizer.close()
 
 
 def cpu_seconds(pid: int) -> float:
@@ -119,17 +134,17 @@ def cpu_seconds(pid: int) -> float:
     return total / os.sysconf("SC_CLK_TCK")
 
 
-def _env() -> dict[str, str]:
-    return {**os.environ, "PYTHONPATH": str(ROOT)}
+def _env(backend: str) -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT), "OCNN_BACKEND": backend}
 
 
-def start_server(map_path: Path, workers: int) -> tuple[subprocess.Popen, str]:
+def start_server(map_path: Path, workers: int, backend: str) -> tuple[subprocess.Popen, str]:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     process = subprocess.Popen(
         [sys.executable, "-m", "ocnn_cli", "serve", "--map", str(map_path), "--port", str(port),
-         "--workers", str(workers)], env=_env(),
+         "--workers", str(workers)], env=_env(backend),
         stderr=subprocess.DEVNULL)  # its request log (written, not shown)
     url = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 180
@@ -183,55 +198,74 @@ def throughput(url: str, jpegs: list[bytes], clients: int, per_client: int) -> f
     return clients * per_client / (time.perf_counter() - start)
 
 
-def cold(command: list[str], repeats: int = 3) -> float:
-    """Median wall time of a fresh process running ``command`` (it must succeed)."""
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        subprocess.run(command, check=True, capture_output=True, env=_env())
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
+def cold(command: list[str], backend: str) -> float:
+    """Wall time of a fresh process running ``command`` on ``backend`` (it must succeed)."""
+    start = time.perf_counter()
+    subprocess.run(command, check=True, capture_output=True, env=_env(backend))
+    return time.perf_counter() - start
 
 
-def measure(backend: str, map_path: Path, image: Path, jpegs: list[bytes],
-            args: argparse.Namespace) -> list[tuple[str, str]]:
-    """Every figure of one backend: (measure, value) rows."""
-    os.environ["OCNN_BACKEND"] = backend  # in process, and the servers' and cold runs' env
-    local_times, local_cpu = in_process(map_path, jpegs, args.queries)
-    local = _ms(local_times)
-    rows = [("Localizer.query in process, p50 / p99", f"{local[0]:.1f} / {local[1]:.1f} ms"),
-            ("CPU a query in process", f"{local_cpu * 1000:.1f} ms")]
+def measure(backends: list[str], map_path: Path, image: Path, jpegs: list[bytes],
+            args: argparse.Namespace) -> dict[str, list[tuple[str, str]]]:
+    """Every figure of each backend: (measure, value) rows. The backends are measured side
+    by side: in process query by query, and for each ``--workers`` one server each, all
+    started at once (an idle server sleeps), each figure taken from every server in turn
+    ``--rounds`` times (the median rate; CPU over all rounds)."""
+    local = in_process(map_path, args.model, backends, jpegs, args.queries)
+    rows = {b: [("Localizer.query in process, p50 / p99",
+                 "{:.1f} / {:.1f} ms".format(*_ms(local[b][0]))),
+                ("CPU a query in process", f"{local[b][1] * 1000:.1f} ms")] for b in backends}
+    per_client = max(25, args.queries // 2)
     for workers in args.workers:
-        process, url = start_server(map_path, workers)
+        servers = {b: start_server(map_path, workers, b) for b in backends}
         try:
-            before = cpu_seconds(process.pid)
-            http = _ms(one_client(url, jpegs, args.queries))
-            server_cpu = (cpu_seconds(process.pid) - before) / (args.queries + 3)  # + warm-ups
-            rates, cpus = {}, {}
+            http = {b: [] for b in backends}
+            cpu = dict.fromkeys(backends, 0.0)
+            rates = {(b, n): [] for b in backends for n in (1, 2, 4)}
+            cpus = {(b, n): 0.0 for b in backends for n in (1, 2, 4)}
+            for _ in range(args.rounds):
+                for b, (process, url) in servers.items():
+                    before = cpu_seconds(process.pid)
+                    http[b] += one_client(url, jpegs, args.queries // args.rounds)
+                    cpu[b] += cpu_seconds(process.pid) - before
             for n in (1, 2, 4):
-                per_client = max(25, args.queries // 2)
-                before = cpu_seconds(process.pid)
-                rates[n] = throughput(url, jpegs, n, per_client)
-                cpus[n] = (cpu_seconds(process.pid) - before) / (n * (per_client + 1))
+                for _ in range(args.rounds):
+                    for b, (process, url) in servers.items():
+                        before = cpu_seconds(process.pid)
+                        rates[b, n].append(throughput(url, jpegs, n, per_client))
+                        cpus[b, n] += cpu_seconds(process.pid) - before
         finally:
-            process.send_signal(signal.SIGTERM)
-            process.wait(30)
+            for process, _ in servers.values():
+                process.send_signal(signal.SIGTERM)
+            for process, _ in servers.values():
+                process.wait(30)
         served = f"--workers {workers}"
-        rows += [
-            (f"{served}: HTTP, 1 client, p50 / p99", f"{http[0]:.1f} / {http[1]:.1f} ms"),
-            (f"{served}: HTTP overhead at p50", f"{http[0] - local[0]:+.1f} ms"),
-            (f"{served}: server CPU a query (1 client)", f"{server_cpu * 1000:.1f} ms"),
-            *((f"{served}: throughput, {n} client{'s' * (n > 1)} (server CPU a query)",
-               f"{rate:.1f} queries/s ({cpus[n] * 1000:.1f} ms)") for n, rate in rates.items()),
-        ]
+        for b in backends:
+            latency = _ms(http[b])
+            asked = args.rounds * (args.queries // args.rounds + 3)  # + warm-ups
+            rows[b] += [
+                (f"{served}: HTTP, 1 client, p50 / p99", f"{latency[0]:.1f} / {latency[1]:.1f} ms"),
+                (f"{served}: HTTP overhead at p50", f"{latency[0] - _ms(local[b][0])[0]:+.1f} ms"),
+                (f"{served}: server CPU a query (1 client)", f"{cpu[b] / asked * 1000:.1f} ms"),
+                *((f"{served}: throughput, {n} client{'s' * (n > 1)} (server CPU a query)",
+                   f"{np.median(rates[b, n]):.1f} queries/s "
+                   f"({cpus[b, n] / (args.rounds * n * (per_client + 1)) * 1000:.1f} ms)")
+                  for n in (1, 2, 4)),
+            ]
     ocnn = [sys.executable, "-m", "ocnn_cli"]
-    cold_query = cold([*ocnn, "query", str(image), "--map", str(map_path), "--json"])
-    cold_help = cold([*ocnn, "--help"])
-    return [
-        *rows,
-        ("cold `ocnn query img.jpg` (process start to answer)", f"{cold_query:.2f} s"),
-        ("cold `ocnn --help`", f"{cold_help:.2f} s"),
-    ]
+    colds = {(b, name): [] for b in backends for name in ("query", "help")}
+    for _ in range(3):
+        for b in backends:
+            colds[b, "query"].append(cold([*ocnn, "query", str(image), "--map", str(map_path),
+                                           "--json"], b))
+            colds[b, "help"].append(cold([*ocnn, "--help"], b))
+    for b in backends:
+        rows[b] += [
+            ("cold `ocnn query img.jpg` (process start to answer)",
+             f"{np.median(colds[b, 'query']):.2f} s"),
+            ("cold `ocnn --help`", f"{np.median(colds[b, 'help']):.2f} s"),
+        ]
+    return rows
 
 
 def main() -> None:
@@ -248,6 +282,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, nargs="+", default=[1],
                         help="ocnn serve --workers: each in turn")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
+    parser.add_argument("--rounds", type=int, default=3,
+                        help="times each server figure is taken, the backends in turn")
     args = parser.parse_args()
 
     embedder = load_embedder(args.model)
@@ -261,8 +297,7 @@ def main() -> None:
         print(f"map: {args.exemplars} world exemplars, model {embedder.name} "
               f"({embedder.input_size[0]}x{embedder.input_size[1]} input); queries: 1920x960 "
               f"JPEG, {len(jpegs[0]) // 1024} KB; {os.cpu_count()} CPUs", flush=True)
-        results = {backend: measure(backend, map_path, image, jpegs, args)
-                   for backend in args.backends}
+        results = measure(args.backends, map_path, image, jpegs, args)
 
     load = os.getloadavg()[0]
     print(f"\nload average {load:.1f} on {os.cpu_count()} CPUs at the end (wall times grow "

@@ -68,10 +68,11 @@ class BandIndex:
             self._n += len(bands)
 
     def _reserve(self, n: int) -> None:
-        """Room for ``n`` bands, growing by doubling (an add of one copies only now and then)."""
+        """Room for ``n`` bands, growing by a quarter (an add of one copies only now and then,
+        and a large map's first add holds a quarter more, not twice)."""
         if n <= len(self._ids):
             return
-        capacity = max(n, 2 * len(self._ids), 64)
+        capacity = max(n, len(self._ids) + len(self._ids) // 4, 64)
         blocks = np.empty((len(self._blocks), capacity, self.d), np.float32)
         blocks[:, : self._n] = self._blocks[:, : self._n]
         norms, ids = np.empty(capacity, np.float32), np.empty(capacity, np.int64)

@@ -149,7 +149,7 @@ def test_rescoring_narrowed_in_float32_ranks_as_float64_does() -> None:
 
 
 def test_bands_grown_one_add_at_a_time_and_pruned_shortlist_as_if_built_at_once() -> None:
-    """Adds of one (the service's) grow the block-major arrays by doubling, removals compact
+    """Adds of one (the service's) grow the block-major arrays, removals compact
     them: the shortlist is that of the bands of the rows left, built in one go; left-out
     ids are never listed."""
     rng = np.random.default_rng(2)
