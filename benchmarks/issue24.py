@@ -9,7 +9,7 @@ and 4 clients, 1 and then 2 workers; the in-process query; cold `ocnn query img.
 `ocnn --help`), the two backends side by side inside each (interleaved run by run, query by
 query or round by round). Prints the load average at the start and
 the end, and the figures the issue's targets name with the ratio of the two backends; every
-script's full output is kept in ``--logs``. About 5 minutes on an idle 2-core machine.
+script's full output is kept in ``--logs``. About 7 minutes on an idle 2-core machine.
 """
 
 from __future__ import annotations
@@ -91,6 +91,9 @@ def main() -> None:
     parser.add_argument("--split", type=Path, default=SPLIT,
                         help="the dense evaluation split (its home-11 is queried)")
     parser.add_argument("--logs", type=Path, help="keep every script's output here")
+    parser.add_argument("--queries", type=int, default=200,
+                        help="serve.py's queries a latency figure (half that a client and round)")
+    parser.add_argument("--rounds", type=int, default=6, help="serve.py's rounds a server figure")
     args = parser.parse_args()
     if not (args.split / ".complete").exists():
         raise SystemExit(f"{args.split}: not a complete rendered split")
@@ -105,8 +108,9 @@ def main() -> None:
         rows = runtime_rows(run("runtime.py", ["--repeats", "10"], logs))
         rows += query_rows(run("query.py", ["--data", str(one_scene), "--queries", "100",
                                             "--backends", *BACKENDS, "--rerank", "auto"], logs))
-        rows += serve_rows(run("serve.py", ["--queries", "100", "--workers", "1", "2",
-                                            "--backends", *BACKENDS], logs))
+        served = run("serve.py", ["--queries", str(args.queries), "--rounds", str(args.rounds),
+                                  "--workers", "1", "2", "--backends", *BACKENDS], logs)
+        rows += serve_rows(served)
     end_load = os.getloadavg()
     print(f"\nload average (1, 5, 15 min) at the start {start_load[0]:.1f} {start_load[1]:.1f} "
           f"{start_load[2]:.1f}, at the end {end_load[0]:.1f} {end_load[1]:.1f} "
@@ -118,6 +122,11 @@ def main() -> None:
         ratio = (onnx / torch if rate else torch / onnx) if onnx > 0 and torch > 0 else None
         shown = "" if ratio is None else f"{ratio:.2f}x"
         print(f"{name:<{width}}  {onnx:9.2f}  {torch:9.2f}  {shown:>8} ({unit})")
+    print("\nonnx's speed-up, paired (benchmarks/serve.py: queries asked in turn, rounds):")
+    for line in served.splitlines():
+        if line.startswith("speed-up |"):
+            _, name, speedup = (cell.strip() for cell in line.split("|"))
+            print(f"  {name}: {speedup}")
 
 
 if __name__ == "__main__":

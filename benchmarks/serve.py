@@ -24,6 +24,7 @@ machine is shared alike. The cold runs alternate too (median of 3).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import shutil
@@ -35,6 +36,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 from ocnn_cli.threads import DEFAULT_THREADS, limit_threads
 
@@ -92,32 +94,35 @@ def _ms(samples: list[float]) -> tuple[float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
-def in_process(map_path: Path, model: str, backends: list[str], jpegs: list[bytes],
-               queries: int) -> dict[str, tuple[list[float], float]]:
-    """Each backend's wall times of ``queries`` `Localizer.query` calls and its CPU seconds a
-    query: one `Localizer` a backend, open side by side, asked in turn query by query (a load
-    that comes and goes is shared alike)."""
+def open_localizers(stack: contextlib.ExitStack, map_path: Path, model: str,
+                    backends: list[str], jpegs: list[bytes]) -> dict[str, Any]:
+    """One warm `Localizer` a backend on the map, open side by side until ``stack`` closes."""
     from ocnn_cli.descriptors import load_embedder
     from ocnn_cli.localize import Localizer
 
-    localizers = {b: Localizer.open(map_path, load_embedder(model, backend=b))
-                  for b in backends}
-    try:
-        for localizer in localizers.values():
-            for data in jpegs[:3]:
-                localizer.query(data)  # warm-up
-        times = {b: [] for b in backends}
-        cpu = dict.fromkeys(backends, 0.0)
-        for k in range(queries):
-            for backend, localizer in localizers.items():
-                start, started = time.perf_counter(), time.process_time()
-                localizer.query(jpegs[k % len(jpegs)])
-                times[backend].append(time.perf_counter() - start)
-                cpu[backend] += time.process_time() - started
-        return {b: (times[b], cpu[b] / queries) for b in backends}
-    finally:
-        for localizer in localizers.values():
-            localizer.close()
+    localizers = {}
+    for b in backends:
+        localizers[b] = stack.enter_context(Localizer.open(map_path,
+                                                           load_embedder(model, backend=b)))
+        for data in jpegs[:3]:
+            localizers[b].query(data)  # warm-up
+    return localizers
+
+
+def in_process(localizers: dict[str, Any], jpegs: list[bytes], queries: int
+               ) -> dict[str, tuple[list[float], float]]:
+    """Each backend's wall times of ``queries`` `Localizer.query` calls and its CPU seconds a
+    query, the backends asked in turn query by query (a load that comes and goes is shared
+    alike)."""
+    times = {b: [] for b in localizers}
+    cpu = dict.fromkeys(localizers, 0.0)
+    for k in range(queries):
+        for backend, localizer in localizers.items():
+            start, started = time.perf_counter(), time.process_time()
+            localizer.query(jpegs[k % len(jpegs)])
+            times[backend].append(time.perf_counter() - start)
+            cpu[backend] += time.process_time() - started
+    return {b: (times[b], cpu[b] / queries) for b in localizers}
 
 
 def cpu_seconds(pid: int) -> float:
@@ -205,13 +210,43 @@ def cold(command: list[str], backend: str) -> float:
     return time.perf_counter() - start
 
 
+def paired_speedup(slow: np.ndarray, fast: np.ndarray, rate: bool) -> str:
+    """The first backend's speed-up over the second from paired samples (queries asked in
+    turn, or rounds): the ratio of their medians, with a 95% bootstrap interval over the
+    pairs. ``rate``: samples are queries a second (higher is faster), else times."""
+    rng = np.random.default_rng(0)
+    a, b = np.asarray(fast, float), np.asarray(slow, float)
+    ratio = (lambda x, y: np.median(x) / np.median(y)) if rate else (
+        lambda x, y: np.median(y) / np.median(x))
+    picks = rng.integers(0, len(a), size=(2000, len(a)))
+    boot = [ratio(a[i], b[i]) for i in picks]
+    low, high = np.percentile(boot, [2.5, 97.5])
+    return f"{ratio(a, b):.2f}x (95% interval {low:.2f}-{high:.2f}, {len(a)} pairs)"
+
+
 def measure(backends: list[str], map_path: Path, image: Path, jpegs: list[bytes],
-            args: argparse.Namespace) -> dict[str, list[tuple[str, str]]]:
-    """Every figure of each backend: (measure, value) rows. The backends are measured side
-    by side: in process query by query, and for each ``--workers`` one server each, all
-    started at once (an idle server sleeps), each figure taken from every server in turn
-    ``--rounds`` times (the median rate; CPU over all rounds)."""
-    local = in_process(map_path, args.model, backends, jpegs, args.queries)
+            args: argparse.Namespace) -> tuple[dict[str, list[tuple[str, str]]],
+                                               list[tuple[str, str]]]:
+    """Every figure of each backend: (measure, value) rows; and, for two backends, the
+    first's paired speed-up over the second (measure, speed-up). The backends are measured
+    side by side: in process query by query, and for each ``--workers`` one server each,
+    all started at once (an idle server sleeps), each figure taken from every server in
+    turn ``--rounds`` times (the median rate; CPU over all rounds). The HTTP overhead is the
+    HTTP client's median against the in-process median of queries asked just before it in
+    each round."""
+    with contextlib.ExitStack() as stack:
+        localizers = open_localizers(stack, map_path, args.model, backends, jpegs)
+        return _measure(localizers, map_path, image, jpegs, args)
+
+
+def _measure(localizers: dict[str, Any], map_path: Path, image: Path, jpegs: list[bytes],
+             args: argparse.Namespace) -> tuple[dict[str, list[tuple[str, str]]],
+                                                list[tuple[str, str]]]:
+    backends = list(localizers)
+    local = in_process(localizers, jpegs, args.queries)
+    paired = len(backends) == 2
+    speedups = [("Localizer.query in process, p50", paired_speedup(
+        local[backends[1]][0], local[backends[0]][0], rate=False))] if paired else []
     rows = {b: [("Localizer.query in process, p50 / p99",
                  "{:.1f} / {:.1f} ms".format(*_ms(local[b][0]))),
                 ("CPU a query in process", f"{local[b][1] * 1000:.1f} ms")] for b in backends}
@@ -219,12 +254,14 @@ def measure(backends: list[str], map_path: Path, image: Path, jpegs: list[bytes]
     for workers in args.workers:
         servers = {b: start_server(map_path, workers, b) for b in backends}
         try:
-            http = {b: [] for b in backends}
+            http, beside = {b: [] for b in backends}, {b: [] for b in backends}
             cpu = dict.fromkeys(backends, 0.0)
             rates = {(b, n): [] for b in backends for n in (1, 2, 4)}
             cpus = {(b, n): 0.0 for b in backends for n in (1, 2, 4)}
             for _ in range(args.rounds):
                 for b, (process, url) in servers.items():
+                    beside[b] += in_process({b: localizers[b]}, jpegs,
+                                            args.queries // args.rounds)[b][0]
                     before = cpu_seconds(process.pid)
                     http[b] += one_client(url, jpegs, args.queries // args.rounds)
                     cpu[b] += cpu_seconds(process.pid) - before
@@ -240,12 +277,15 @@ def measure(backends: list[str], map_path: Path, image: Path, jpegs: list[bytes]
             for process, _ in servers.values():
                 process.wait(30)
         served = f"--workers {workers}"
+        if paired:
+            speedups += [(f"{served}: throughput, {n} client{'s' * (n > 1)}", paired_speedup(
+                rates[backends[1], n], rates[backends[0], n], rate=True)) for n in (1, 2, 4)]
         for b in backends:
             latency = _ms(http[b])
             asked = args.rounds * (args.queries // args.rounds + 3)  # + warm-ups
             rows[b] += [
                 (f"{served}: HTTP, 1 client, p50 / p99", f"{latency[0]:.1f} / {latency[1]:.1f} ms"),
-                (f"{served}: HTTP overhead at p50", f"{latency[0] - _ms(local[b][0])[0]:+.1f} ms"),
+                (f"{served}: HTTP overhead at p50", f"{latency[0] - _ms(beside[b])[0]:+.1f} ms"),
                 (f"{served}: server CPU a query (1 client)", f"{cpu[b] / asked * 1000:.1f} ms"),
                 *((f"{served}: throughput, {n} client{'s' * (n > 1)} (server CPU a query)",
                    f"{np.median(rates[b, n]):.1f} queries/s "
@@ -265,7 +305,7 @@ def measure(backends: list[str], map_path: Path, image: Path, jpegs: list[bytes]
              f"{np.median(colds[b, 'query']):.2f} s"),
             ("cold `ocnn --help`", f"{np.median(colds[b, 'help']):.2f} s"),
         ]
-    return rows
+    return rows, speedups
 
 
 def main() -> None:
@@ -297,7 +337,7 @@ def main() -> None:
         print(f"map: {args.exemplars} world exemplars, model {embedder.name} "
               f"({embedder.input_size[0]}x{embedder.input_size[1]} input); queries: 1920x960 "
               f"JPEG, {len(jpegs[0]) // 1024} KB; {os.cpu_count()} CPUs", flush=True)
-        results = measure(args.backends, map_path, image, jpegs, args)
+        results, speedups = measure(args.backends, map_path, image, jpegs, args)
 
     load = os.getloadavg()[0]
     print(f"\nload average {load:.1f} on {os.cpu_count()} CPUs at the end (wall times grow "
@@ -307,6 +347,11 @@ def main() -> None:
     print("|---|" + "---|" * len(results))
     for k, (name, _) in enumerate(next(iter(results.values()))):
         print(f"| {name} | " + " | ".join(rows[k][1] for rows in results.values()) + " |")
+    if speedups:
+        print(f"\n--backend {args.backends[0]}'s speed-up over --backend {args.backends[1]}, "
+              "paired (queries asked in turn, rounds):")
+        for name, speedup in speedups:
+            print(f"speed-up | {name} | {speedup}")
 
 
 if __name__ == "__main__":
