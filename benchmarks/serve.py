@@ -224,24 +224,16 @@ def paired_speedup(slow: np.ndarray, fast: np.ndarray, rate: bool) -> str:
     return f"{ratio(a, b):.2f}x (95% interval {low:.2f}-{high:.2f}, {len(a)} pairs)"
 
 
-def measure(backends: list[str], map_path: Path, image: Path, jpegs: list[bytes],
+def measure(localizers: dict[str, Any], map_path: Path, image: Path, jpegs: list[bytes],
             args: argparse.Namespace) -> tuple[dict[str, list[tuple[str, str]]],
                                                list[tuple[str, str]]]:
-    """Every figure of each backend: (measure, value) rows; and, for two backends, the
-    first's paired speed-up over the second (measure, speed-up). The backends are measured
-    side by side: in process query by query, and for each ``--workers`` one server each,
-    all started at once (an idle server sleeps), each figure taken from every server in
-    turn ``--rounds`` times (the median rate; CPU over all rounds). The HTTP overhead is the
-    HTTP client's median against the in-process median of queries asked just before it in
-    each round."""
-    with contextlib.ExitStack() as stack:
-        localizers = open_localizers(stack, map_path, args.model, backends, jpegs)
-        return _measure(localizers, map_path, image, jpegs, args)
-
-
-def _measure(localizers: dict[str, Any], map_path: Path, image: Path, jpegs: list[bytes],
-             args: argparse.Namespace) -> tuple[dict[str, list[tuple[str, str]]],
-                                                list[tuple[str, str]]]:
+    """Every figure of each backend (one open `Localizer` each): (measure, value) rows;
+    and, for two backends, the first's paired speed-up over the second (measure, speed-up).
+    The backends are measured side by side: in process query by query, and for each
+    ``--workers`` one server each, all started at once (an idle server sleeps), each figure
+    taken from every server in turn ``--rounds`` times (the median rate; CPU over all
+    rounds). The HTTP overhead is the HTTP client's median against the in-process median of
+    queries asked just before it in each round."""
     backends = list(localizers)
     local = in_process(localizers, jpegs, args.queries)
     paired = len(backends) == 2
@@ -337,7 +329,9 @@ def main() -> None:
         print(f"map: {args.exemplars} world exemplars, model {embedder.name} "
               f"({embedder.input_size[0]}x{embedder.input_size[1]} input); queries: 1920x960 "
               f"JPEG, {len(jpegs[0]) // 1024} KB; {os.cpu_count()} CPUs", flush=True)
-        results, speedups = measure(args.backends, map_path, image, jpegs, args)
+        with contextlib.ExitStack() as stack:
+            localizers = open_localizers(stack, map_path, args.model, args.backends, jpegs)
+            results, speedups = measure(localizers, map_path, image, jpegs, args)
 
     load = os.getloadavg()[0]
     print(f"\nload average {load:.1f} on {os.cpu_count()} CPUs at the end (wall times grow "
